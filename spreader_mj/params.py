@@ -1,0 +1,418 @@
+"""Typed, immutable parameters of a spreader simulation.
+
+Every value of ``../shared/SPEC.md`` is a field here with the SPEC's value as
+its default; every SPEC *assumption* is a named field too, so a study can vary
+it. Units are in the field names. Validation happens once, in
+:func:`validate`, called by :func:`load_config` and by the command line; the
+rest of the package trusts a :class:`Config` it is handed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+
+class ParameterError(ValueError):
+    """A parameter value outside its allowed range (the CLI exits with 2)."""
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """The throwing unit (SPEC §3). Lengths in metres, angles in degrees."""
+
+    disc_radius_m: float = 0.25
+    disc_tilt_deg: float = 75.0
+    """Tilt α of each disc from the horizontal."""
+    tau_deg: float = 80.0
+    """Blade–disc angle τ: 90° stands the blade perpendicular to the disc."""
+    disc_spacing_m: float = 0.32
+    """Distance Lp between the two disc centres along x."""
+    blades_per_disc: int = 4
+    blade_root_radius_m: float = 0.04
+    """Assumption: the blades span from this radius to the rim."""
+    blade_height_m: float = 0.06
+    """Assumption: blade height h_b off the disc face, along the blade plane."""
+    blade_thickness_m: float = 0.004
+    """Assumption."""
+    disc_thickness_m: float = 0.005
+    """Assumption."""
+    disc_height_m: float = 1.0
+    """Assumption: height H of the disc centres above the ground (z = -H)."""
+    housing: bool = False
+    """Assumption: the ejection-chamber housing is off unless a scene needs it."""
+
+
+@dataclass(frozen=True)
+class Operation:
+    """How the machine is run."""
+
+    speed_rpm: float = 700.0
+    travel_speed_mps: float = 3.6
+    """Machine travel speed; +x is rear, so the machine moves toward -x."""
+    spin_kp: float = 200.0
+    """Velocity-servo gain of each disc's spin actuator (N·m·s/rad)."""
+
+
+@dataclass(frozen=True)
+class Material:
+    """Particles and their surroundings (SPEC §3 and the DEM table)."""
+
+    particle_density_kgpm3: float = 800.0
+    reference_particle_mass_kg: float = 4e-4
+    """Mass of the single-particle model's particle."""
+    size_classes_mm: tuple[float, ...] = (1.25, 3.75, 7.5, 12.5, 25.0)
+    """Simulated sphere diameters of the sieve classes."""
+    mass_fractions: tuple[float, ...] = (0.4160, 0.2615, 0.1515, 0.1440, 0.0270)
+    """Mass fraction of each size class (normalised on use)."""
+    steel_density_kgpm3: float = 7900.0
+    gravity_mps2: float = 9.81
+    air_density_kgpm3: float = 1.2
+
+
+@dataclass(frozen=True)
+class Contact:
+    """Contact model per pair (friction μ, normal restitution e).
+
+    MuJoCo has no JKR cohesion; the study's surface energies are not modelled.
+    The solver settings are the calibrated defaults (``tools/calibrate_contact.py``).
+    """
+
+    steel_friction: float = 0.11
+    steel_restitution: float = 0.6
+    particle_friction: float = 0.65
+    particle_restitution: float = 0.6
+    soil_friction: float = 0.66
+    soil_restitution: float = 0.4
+    particle_collisions: bool = True
+    """Particle–particle contacts; they shape the stream, so on by default."""
+    friction_timeconst_s: float = 5e-4
+    """Time constant of the soft friction constraint (``solreffriction``)."""
+    solimp_width_m: float = 0.001
+    impedance: float = 0.995
+    """solimp d0 = dwidth: close to 1 makes the one-step damper nearly rigid."""
+    cone: str = "elliptic"
+    """Friction cone: "elliptic" (honours the friction time constant) or "pyramidal"."""
+    speculative: bool = False
+    """MuJoCo 4 speculative contacts: insurance against tunnelling, ~2x step cost."""
+
+
+@dataclass(frozen=True)
+class Solver:
+    """MuJoCo integration settings."""
+
+    timestep_s: float = 1e-4
+    integrator: str = "implicitfast"
+    solver: str = "CG"
+    iterations: int = 50
+    max_penetration_ratio: float = 0.5
+    """Guard: stop when a particle sinks deeper than this fraction of its radius."""
+    guard_interval_steps: int = 10
+    """How often the cheaper guards run (the tunnelling guard runs every step)."""
+
+
+@dataclass(frozen=True)
+class Feed:
+    """How particles reach the throwing unit."""
+
+    feed_rate_kgps: float = 6.0
+    """Mass feed rate of both discs together."""
+    parcels_per_second: float = 1000.0
+    """Simulated parcels per second per disc; each carries the mass it stands for."""
+    feed_phi_deg: float = 95.0
+    """Assumption: angle φ_f on the face where the feed lands (0° top, 90° far side)."""
+    feed_radius_m: float = 0.08
+    """Assumption: radius r_f on the face where the feed lands."""
+    feed_spread_m: float = 0.02
+    """Half-width of the square inlet patch around the feed point."""
+    inlet_gap_m: float = 0.03
+    """How far off the face (along x') parcels are released."""
+    inlet_speed_mps: float = 1.0
+    """Speed of released parcels toward the face."""
+    pulsed: bool = False
+    """Release in step with the blades instead of continuously."""
+    pool_size: int = 0
+    """Particle bodies pre-allocated per disc; 0 sizes the pool from the feed."""
+
+
+@dataclass(frozen=True)
+class Flight:
+    """Flight through the air after the throwing unit."""
+
+    drag: bool = True
+    drag_coefficient: float = 0.44
+    magnus: bool = False
+    handoff: bool = True
+    """Carry particles that can no longer touch the unit outside MuJoCo."""
+    handoff_clearance_m: float = 0.05
+    """Distance outside the unit's reach at which a particle is handed off."""
+
+
+@dataclass(frozen=True)
+class Hopper:
+    """Assumption: hopper over the gap between the discs (scene ``full``)."""
+
+    width_m: float = 0.30
+    """Along x."""
+    depth_m: float = 0.25
+    """Along y."""
+    height_m: float = 0.40
+    outlet_height_m: float = 0.35
+    """Height of the hopper's bottom above the disc centres."""
+    outlet_width_m: float = 0.12
+    wall_thickness_m: float = 0.005
+    baffle_open_time_s: float = 2.0
+    fill_time_s: float = 2.0
+
+
+@dataclass(frozen=True)
+class Camera:
+    """The study's view: on the throw side, looking along -y."""
+
+    distance_m: float = 4.0
+    height_m: float = 0.6
+    """Height of the camera above the disc centres."""
+    fovy_deg: float = 40.0
+    orthographic: bool = False
+    width_px: int = 640
+    height_px: int = 480
+    snapshot_after_s: float = 1.0
+    """Snapshot time after spreading starts."""
+
+
+@dataclass(frozen=True)
+class Run:
+    """What one run simulates."""
+
+    scene: str = "single"
+    duration_s: float = 2.0
+    seed: int = 1
+
+
+@dataclass(frozen=True)
+class Config:
+    """All parameters of one run."""
+
+    geometry: Geometry = field(default_factory=Geometry)
+    operation: Operation = field(default_factory=Operation)
+    material: Material = field(default_factory=Material)
+    contact: Contact = field(default_factory=Contact)
+    solver: Solver = field(default_factory=Solver)
+    feed: Feed = field(default_factory=Feed)
+    flight: Flight = field(default_factory=Flight)
+    hopper: Hopper = field(default_factory=Hopper)
+    camera: Camera = field(default_factory=Camera)
+    run: Run = field(default_factory=Run)
+
+    def replace(self, **sections: Mapping[str, Any]) -> "Config":
+        """A copy with ``section={field: value}`` overrides, validated."""
+        return validate(from_dict(to_dict(self), overrides=sections))
+
+
+SCENES = ("particle", "single", "dual", "full")
+INTEGRATORS = ("Euler", "implicitfast", "implicit", "RK4")
+SOLVERS = ("CG", "PGS", "Newton")
+CONES = ("elliptic", "pyramidal")
+
+# (lower, upper, lower-inclusive, upper-inclusive) for every number; the
+# cross-field rules live in validate().
+_POS = (0.0, math.inf, False, False)
+_NONNEG = (0.0, math.inf, True, False)
+_UNIT = (0.0, 1.0, True, True)
+_RANGES: dict[str, dict[str, tuple]] = {
+    "geometry": {
+        "disc_radius_m": (0.01, 5.0, True, True),
+        "disc_tilt_deg": (0.0, 90.0, True, True),
+        "tau_deg": (0.0, 180.0, False, False),
+        "disc_spacing_m": _POS,
+        "blades_per_disc": (1, 16, True, True),
+        "blade_root_radius_m": _NONNEG,
+        "blade_height_m": _POS,
+        "blade_thickness_m": _POS,
+        "disc_thickness_m": _POS,
+        "disc_height_m": _POS,
+    },
+    "operation": {"speed_rpm": (0.0, 5000.0, False, True),
+                  "travel_speed_mps": (0.0, 50.0, True, True),
+                  "spin_kp": _POS},
+    "material": {"particle_density_kgpm3": _POS, "reference_particle_mass_kg": _POS,
+                 "steel_density_kgpm3": _POS, "gravity_mps2": (0.0, 100.0, True, True),
+                 "air_density_kgpm3": _NONNEG},
+    "contact": {"steel_friction": (0.0, 5.0, True, True), "steel_restitution": _UNIT,
+                "particle_friction": (0.0, 5.0, True, True), "particle_restitution": _UNIT,
+                "soil_friction": (0.0, 5.0, True, True), "soil_restitution": _UNIT,
+                "friction_timeconst_s": _POS, "solimp_width_m": _POS,
+                "impedance": (0.0001, 0.9999, True, True)},
+    "solver": {"timestep_s": (1e-6, 4e-4, True, True), "iterations": (1, 10000, True, True),
+               "max_penetration_ratio": (0.0, 1.0, False, True),
+               "guard_interval_steps": (1, 10000, True, True)},
+    "feed": {"feed_rate_kgps": (0.0, 100.0, False, True),
+             "parcels_per_second": (1.0, 1e6, True, True),
+             "feed_phi_deg": (0.0, 360.0, True, True), "feed_radius_m": _NONNEG,
+             "feed_spread_m": _NONNEG, "inlet_gap_m": _NONNEG, "inlet_speed_mps": _NONNEG,
+             "pool_size": (0, 1_000_000, True, True)},
+    "flight": {"drag_coefficient": _NONNEG, "handoff_clearance_m": _NONNEG},
+    "hopper": {"width_m": _POS, "depth_m": _POS, "height_m": _POS,
+               "outlet_height_m": _POS, "outlet_width_m": _POS, "wall_thickness_m": _POS,
+               "baffle_open_time_s": _NONNEG, "fill_time_s": _NONNEG},
+    "camera": {"distance_m": _POS, "height_m": (-10.0, 10.0, True, True),
+               "fovy_deg": (1.0, 170.0, True, True), "width_px": (16, 8192, True, True),
+               "height_px": (16, 8192, True, True), "snapshot_after_s": _NONNEG},
+    "run": {"duration_s": (0.0, 600.0, False, True), "seed": (0, 2**32 - 1, True, True)},
+}
+_CHOICES = {("run", "scene"): SCENES, ("solver", "integrator"): INTEGRATORS,
+            ("solver", "solver"): SOLVERS, ("contact", "cone"): CONES}
+
+
+def _describe(lo, hi, lo_inc, hi_inc) -> str:
+    return f"{'[' if lo_inc else '('}{lo}, {hi}{']' if hi_inc else ')'}"
+
+
+def _fail(section: str, name: str, value: Any, allowed: str) -> None:
+    raise ParameterError(f"{section}.{name} = {value!r} is out of range; allowed: {allowed}")
+
+
+def validate(config: Config) -> Config:
+    """Check every value of ``config``; raise :class:`ParameterError` naming the first bad one.
+
+    Returns ``config`` unchanged so the call can be chained.
+    """
+    for section, ranges in _RANGES.items():
+        part = getattr(config, section)
+        for name, (lo, hi, lo_inc, hi_inc) in ranges.items():
+            v = getattr(part, name)
+            ok = math.isfinite(v) and (v >= lo if lo_inc else v > lo) and (v <= hi if hi_inc else v < hi)
+            if not ok:
+                _fail(section, name, v, _describe(lo, hi, lo_inc, hi_inc))
+    for (section, name), choices in _CHOICES.items():
+        v = getattr(getattr(config, section), name)
+        if v not in choices:
+            _fail(section, name, v, "one of " + ", ".join(choices))
+    g, m, s = config.geometry, config.material, config.solver
+    if g.blade_root_radius_m >= g.disc_radius_m:
+        _fail("geometry", "blade_root_radius_m", g.blade_root_radius_m,
+              f"[0, disc_radius_m = {g.disc_radius_m}) (the blade must fit on the disc)")
+    if g.disc_spacing_m < 2 * g.disc_radius_m * math.cos(math.radians(g.disc_tilt_deg)) + g.disc_thickness_m:
+        _fail("geometry", "disc_spacing_m", g.disc_spacing_m,
+              "large enough that the tilted discs do not intersect: >= 2·R·cos α + disc thickness")
+    if len(m.size_classes_mm) != len(m.mass_fractions) or not m.size_classes_mm:
+        _fail("material", "mass_fractions", m.mass_fractions,
+              f"one fraction per size class ({len(m.size_classes_mm)} classes)")
+    if any(d <= 0 or not math.isfinite(d) for d in m.size_classes_mm):
+        _fail("material", "size_classes_mm", m.size_classes_mm, "positive diameters")
+    if any(f < 0 for f in m.mass_fractions) or sum(m.mass_fractions) <= 0:
+        _fail("material", "mass_fractions", m.mass_fractions, "non-negative, summing to > 0")
+    # The one-step damper of the contact model (solref = (0, -(1+e)/dt)) needs
+    # the contact to resolve within a step: the friction time constant must
+    # span at least two steps or MuJoCo clamps it and friction goes wrong.
+    if config.contact.friction_timeconst_s < 2 * s.timestep_s:
+        _fail("contact", "friction_timeconst_s", config.contact.friction_timeconst_s,
+              f">= 2 * solver.timestep_s = {2 * s.timestep_s:g} s")
+    return config
+
+
+def _coerce(section: str, name: str, typ: Any, value: Any) -> Any:
+    origin = typing.get_origin(typ)
+    try:
+        if typ is bool:
+            if isinstance(value, str):
+                if value.lower() in ("1", "true", "yes", "on"):
+                    return True
+                if value.lower() in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError
+            if not isinstance(value, bool):
+                raise ValueError
+            return value
+        if typ is int:
+            if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
+                raise ValueError
+            return int(value)
+        if typ is float:
+            if isinstance(value, bool):
+                raise ValueError
+            return float(value)
+        if typ is str:
+            return str(value)
+        if origin is tuple:
+            if isinstance(value, str):
+                value = [v for v in value.split(",") if v.strip()]
+            return tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ParameterError(f"{section}.{name} = {value!r} is not a valid {getattr(typ, '__name__', typ)}") from None
+    raise TypeError(f"unsupported parameter type {typ}")
+
+
+def from_dict(data: Mapping[str, Any], *, overrides: Mapping[str, Mapping[str, Any]] | None = None) -> Config:
+    """Build a :class:`Config` from nested ``{section: {field: value}}`` mappings.
+
+    Unknown sections or fields raise :class:`ParameterError`. Not validated.
+    """
+    hints = typing.get_type_hints(Config)
+    merged: dict[str, dict[str, Any]] = {}
+    for source in (data, overrides or {}):
+        for section, values in source.items():
+            if section not in hints:
+                raise ParameterError(f"unknown section [{section}]; allowed: {', '.join(hints)}")
+            if not isinstance(values, Mapping):
+                raise ParameterError(f"[{section}] must be a table of parameters")
+            merged.setdefault(section, {}).update(values)
+    parts = {}
+    for section, cls in hints.items():
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        types = typing.get_type_hints(cls)
+        kwargs = {}
+        for name, value in merged.get(section, {}).items():
+            if name not in fields:
+                raise ParameterError(f"unknown parameter {section}.{name}; allowed: {', '.join(fields)}")
+            kwargs[name] = _coerce(section, name, types[name], value)
+        parts[section] = cls(**kwargs)
+    return Config(**parts)
+
+
+def to_dict(config: Config) -> dict[str, dict[str, Any]]:
+    """Nested plain dict of every parameter (tuples become lists)."""
+    out = {}
+    for f in dataclasses.fields(config):
+        part = dataclasses.asdict(getattr(config, f.name))
+        out[f.name] = {k: list(v) if isinstance(v, tuple) else v for k, v in part.items()}
+    return out
+
+
+def load_config(path: str | Path | None = None, *,
+                overrides: Mapping[str, Mapping[str, Any]] | None = None) -> Config:
+    """Defaults, updated by the TOML file at ``path``, then by ``overrides``; validated."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text())
+        except FileNotFoundError:
+            raise ParameterError(f"config file {p} does not exist") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ParameterError(f"config file {p} is not valid TOML: {exc}") from None
+    return validate(from_dict(data, overrides=overrides))
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(v)
+
+
+def to_toml(config: Config) -> str:
+    """TOML text that :func:`load_config` reads back to an equal :class:`Config`."""
+    lines = ["# spreader-mj parameters: `spreader-mj run --config THIS_FILE` repeats the run"]
+    for section, values in to_dict(config).items():
+        lines.append(f"\n[{section}]")
+        lines.extend(f"{k} = {_toml_value(v)}" for k, v in values.items())
+    return "\n".join(lines) + "\n"
