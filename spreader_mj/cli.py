@@ -1,0 +1,44 @@
+"""``spreader-mj``: the command line. Each sub-command lives in ``spreader_mj.commands``."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .params import ParameterError
+
+COMMANDS = ("model", "run", "reference", "accuracy", "angle", "replay", "sweep", "params")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="spreader-mj",
+        description="Simulate side-throwing centrifugal fertilizer spreaders with MuJoCo.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f".commands.{name}", __package__)
+        except ModuleNotFoundError as exc:
+            if exc.name != f"{__package__}.commands.{name}":
+                raise
+            continue  # a command still being written is simply not offered
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ParameterError as exc:
+        print(f"spreader-mj {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"spreader-mj {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

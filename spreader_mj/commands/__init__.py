@@ -1,0 +1,1 @@
+"""Sub-commands of ``spreader-mj``; each module defines ``register(subparsers)``."""

@@ -1,0 +1,1072 @@
+"""Scattering angles of a spreader stream measured from an image.
+
+The study measured the scattering angle on photographs of the stream in the
+air with OpenCV: (1) grayscale, (2) preprocessing, (3) Canny, (4) contours,
+(5) straight-line fits of the stream's two edges, (6) angles.  This module
+does the same, on our own renders or on photographs, and adds the refinements
+that the measurements in ``shared/RERUN_OPENCV_NOTES.md`` showed were needed
+to get within a degree of the truth:
+
+* preprocessing decides accuracy: a robust large-scale background surface is
+  subtracted (uneven lighting), the residual is blurred and thresholded at a
+  noise-based level (median + k * MAD, never Otsu, which fails on sparse noisy
+  frames), isolated stray dots are removed, and the dots are closed into one
+  region with a kernel scaled to the *measured* dot spacing (a fixed kernel
+  fails on sparse far fields);
+* the contour edges are fitted with ``cv2.fitLine(DIST_HUBER)`` (robust fits
+  beat least squares by ~0.8 degrees);
+* because the closed outline of a sparse stream sits inside the true edges,
+  each edge is then refined with extreme quantiles (1 % / 99 %) of
+  foreground-pixel angles about the apex.  Here the quantiles are taken in
+  radial bands, turned back into edge points and fitted by a line again, so a
+  constant outward offset (dot radius, blur) shifts the line but does not
+  rotate it, and the apex is re-estimated as the two lines' intersection.
+
+Conventions (SPEC section 2 and 4.3): the camera on the throw side looks along
+-y; image vertical is world z (up in the image is up in the world) and image
+RIGHT is world -x.  The stream rises from an apex (the outlet) and fans
+upward.  For one disc the *inner* edge is the edge nearer the central plane
+x = 0.  Each edge's angle is measured from the image vertical and is POSITIVE
+when the edge leans away from the central plane.  For the ``px`` (+x) disc the
+central plane is to the image right of its stream, so leaning away means
+leaning toward image left; ``nx`` is the mirror case.  The scattering angle is
+outer - inner.  Pixel coordinates are (x, y) = (column, row), y grows downward.
+
+Internally an "image angle" theta is measured from image-up, positive toward
+image right: theta = atan2(dx, -dy).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+__all__ = [
+    "ImageAnalysisError",
+    "EdgeLine",
+    "FanMeasurement",
+    "DualMeasurement",
+    "Preprocessed",
+    "load_image",
+    "to_gray",
+    "estimate_background",
+    "remove_background",
+    "noise_threshold",
+    "threshold_foreground",
+    "remove_stray_components",
+    "estimate_dot_spacing",
+    "close_stream",
+    "stream_contour_points",
+    "preprocess",
+    "fit_edge_line",
+    "edge_angles_from_points",
+    "measure_fan",
+    "measure_dual",
+    "mirror_single",
+    "draw_overlay",
+    "synthetic_fan",
+    "synthetic_dual",
+]
+
+DISCS = ("px", "nx")
+
+# Below this many stream pixels the quantiles and line fits are dominated by a
+# handful of dots; the study's photographs have tens of thousands.
+MIN_FOREGROUND_PX = 200
+# A region narrower than this cannot hold a fan plus the closing kernel.
+MIN_REGION_SIDE_PX = 16
+
+
+class ImageAnalysisError(ValueError):
+    """The image cannot be measured: no stream, too few pixels, bad region or file."""
+
+
+# ----------------------------------------------------------------------------
+# result types
+# ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EdgeLine:
+    """A fitted edge: a point on it and a unit direction pointing up the stream (pixels)."""
+
+    point: tuple[float, float]
+    direction: tuple[float, float]
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {"point": [float(v) for v in self.point], "direction": [float(v) for v in self.direction]}
+
+
+@dataclass(frozen=True)
+class FanMeasurement:
+    """The two edges of one disc's stream and the angles derived from them.
+
+    ``confidence`` in [0, 1] is the product of four factors, each 1 when the
+    measurement looks sound:
+
+    * ``n_foreground_px / 2000`` capped at 1 (enough stream pixels);
+    * the number of radial bands that produced an edge point on the worse edge,
+      divided by 6, capped at 1 (the edge was seen over a useful length);
+    * ``exp(-e / 1 deg)`` where ``e`` is the angle that the worse edge's RMS
+      point-to-line residual subtends over the fitted radial span (straightness);
+    * ``exp(-d / 3 deg)`` where ``d`` is the mean disagreement between the
+      contour fit (study method) and the quantile refinement.
+
+    ``contour_inner_edge_deg`` / ``contour_outer_edge_deg`` are the study-style
+    values (Canny -> contours -> Huber line fits) before the quantile
+    refinement; the headline angles are the refined ones.
+    ``*_fit_residual_px`` are RMS perpendicular distances of the band edge
+    points from the final edge lines.
+    """
+
+    disc: str
+    inner_edge_deg: float
+    outer_edge_deg: float
+    scattering_angle_deg: float
+    apex_px: tuple[float, float]
+    inner_line: EdgeLine
+    outer_line: EdgeLine
+    inner_fit_residual_px: float
+    outer_fit_residual_px: float
+    confidence: float
+    n_foreground_px: int
+    contour_inner_edge_deg: float
+    contour_outer_edge_deg: float
+    fan_length_px: float
+    dot_spacing_px: float
+
+    @property
+    def fit_residual_px(self) -> dict[str, float]:
+        return {"inner": self.inner_fit_residual_px, "outer": self.outer_fit_residual_px}
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "disc": self.disc,
+            "inner_edge_deg": float(self.inner_edge_deg),
+            "outer_edge_deg": float(self.outer_edge_deg),
+            "scattering_angle_deg": float(self.scattering_angle_deg),
+            "apex_px": [float(v) for v in self.apex_px],
+            "inner_line": self.inner_line.to_dict(),
+            "outer_line": self.outer_line.to_dict(),
+            "fit_residual_px": {k: float(v) for k, v in self.fit_residual_px.items()},
+            "confidence": float(self.confidence),
+            "n_foreground_px": int(self.n_foreground_px),
+            "contour_inner_edge_deg": float(self.contour_inner_edge_deg),
+            "contour_outer_edge_deg": float(self.contour_outer_edge_deg),
+            "fan_length_px": float(self.fan_length_px),
+            "dot_spacing_px": float(self.dot_spacing_px),
+        }
+
+
+@dataclass(frozen=True)
+class DualMeasurement:
+    """Both discs' fans from one image, and the combined angles.
+
+    overall_scattering_angle_deg = outer_px + outer_nx (angle between the two
+    outer edges); overlap_separation_deg = inner_px + inner_nx (negative: the
+    streams overlap by that angle, positive: they separate).
+    """
+
+    px: FanMeasurement
+    nx: FanMeasurement
+    overall_scattering_angle_deg: float
+    overlap_separation_deg: float
+    split_x: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "overall_scattering_angle_deg": float(self.overall_scattering_angle_deg),
+            "overlap_separation_deg": float(self.overlap_separation_deg),
+            "split_x": float(self.split_x),
+            "px": self.px.to_dict(),
+            "nx": self.nx.to_dict(),
+        }
+
+
+@dataclass(frozen=True)
+class Preprocessed:
+    """Intermediate products of :func:`preprocess` (all in region coordinates)."""
+
+    gray: np.ndarray  # float32, 0..255 scale
+    residual: np.ndarray  # float32, background removed, stream positive, blurred
+    threshold: float
+    foreground: np.ndarray  # bool, thresholded and cleaned of stray dots
+    spacing_px: float
+    closed: np.ndarray  # bool, foreground closed with a spacing-scaled kernel
+
+
+# ----------------------------------------------------------------------------
+# small helpers
+# ----------------------------------------------------------------------------
+
+
+def _check_disc(disc: str) -> str:
+    if disc not in DISCS:
+        raise ValueError(f"disc must be one of {DISCS}, got {disc!r}")
+    return disc
+
+
+def _image_theta_deg(dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
+    return np.degrees(np.arctan2(dx, -dy))
+
+
+def _theta_direction(theta_deg: float) -> np.ndarray:
+    t = math.radians(theta_deg)
+    return np.array([math.sin(t), -math.cos(t)])
+
+
+def _edges_to_disc_angles(theta_left: float, theta_right: float, disc: str) -> tuple[float, float]:
+    """(inner, outer) edge angles from the image angles of the left and right edges."""
+    if disc == "px":
+        # Central plane on the image right: the right edge is inner, and
+        # leaning away (toward image left) is negative theta.
+        return -theta_right, -theta_left
+    return theta_left, theta_right
+
+
+def _disc_to_image_thetas(inner_deg: float, outer_deg: float, disc: str) -> tuple[float, float]:
+    """(theta_left, theta_right) in image angles for given edge angles."""
+    if disc == "px":
+        return -outer_deg, -inner_deg
+    return inner_deg, outer_deg
+
+
+def _intersect(p1, d1, p2, d2, *, min_angle_deg: float = 2.0) -> np.ndarray | None:
+    p1, d1, p2, d2 = (np.asarray(v, float) for v in (p1, d1, p2, d2))
+    cross = d1[0] * d2[1] - d1[1] * d2[0]
+    # Nearly parallel edges give an intersection anywhere along them.
+    if abs(cross) < math.sin(math.radians(min_angle_deg)):
+        return None
+    diff = p2 - p1
+    t = (diff[0] * d2[1] - diff[1] * d2[0]) / cross
+    return p1 + t * d1
+
+
+def _validate_roi(roi, shape) -> tuple[int, int, int, int]:
+    h, w = shape[:2]
+    if roi is None:
+        return 0, 0, w, h
+    try:
+        x0, y0, x1, y1 = (int(round(float(v))) for v in roi)
+    except (TypeError, ValueError) as exc:
+        raise ImageAnalysisError(f"roi must be four numbers (x0, y0, x1, y1), got {roi!r}") from exc
+    if x1 <= x0 or y1 <= y0:
+        raise ImageAnalysisError(f"roi {roi!r} is empty: need x1 > x0 and y1 > y0")
+    if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
+        raise ImageAnalysisError(f"roi {roi!r} lies outside the {w}x{h} image")
+    if x1 - x0 < MIN_REGION_SIDE_PX or y1 - y0 < MIN_REGION_SIDE_PX:
+        raise ImageAnalysisError(
+            f"roi {roi!r} is too small to hold a stream (sides must be >= {MIN_REGION_SIDE_PX} px)"
+        )
+    return x0, y0, x1, y1
+
+
+# ----------------------------------------------------------------------------
+# (1) loading and grayscale
+# ----------------------------------------------------------------------------
+
+
+def load_image(path) -> np.ndarray:
+    """Read an image file as cv2 does (BGR uint8, or grayscale); ImageAnalysisError if unreadable."""
+    p = Path(path)
+    if not p.is_file():
+        raise ImageAnalysisError(f"cannot read image {str(p)!r}: no such file")
+    # IMREAD_UNCHANGED keeps 16-bit photographs at full depth.
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        raise ImageAnalysisError(f"cannot read image {str(p)!r}: not an image format OpenCV can decode")
+    return img
+
+
+def to_gray(image) -> np.ndarray:
+    """Grayscale float32 on a 0..255 scale from HxW, HxWx3 (BGR) or HxWx4 (BGRA) input.
+
+    Float images whose maximum is <= 1 are taken to be on a 0..1 scale, so the
+    noise and contrast floors below mean the same thing for every input type.
+    """
+    a = np.asarray(image)
+    if a.ndim not in (2, 3) or a.size == 0:
+        raise ValueError(f"image must be HxW or HxWxC, got shape {a.shape}")
+    if a.ndim == 3:
+        if a.shape[2] == 1:
+            a = a[:, :, 0]
+        elif a.shape[2] in (3, 4):
+            a = a[:, :, :3]
+        else:
+            raise ValueError(f"image must have 1, 3 or 4 channels, got {a.shape[2]}")
+    if a.dtype == np.bool_:
+        a = a.astype(np.uint8) * 255
+    if a.dtype == np.uint8:
+        scale = 1.0
+    elif a.dtype == np.uint16:
+        scale = 255.0 / 65535.0
+    elif np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer):
+        af = a.astype(np.float32)
+        if not np.all(np.isfinite(af)):
+            raise ValueError("image contains NaN or infinite values")
+        scale = 255.0 if float(af.max(initial=0.0)) <= 1.0 else 1.0
+        a = af
+    else:
+        raise ValueError(f"unsupported image dtype {a.dtype}")
+    a = a.astype(np.float32)
+    if a.ndim == 3:
+        # BGR weights as cv2.cvtColor uses them.
+        a = 0.114 * a[:, :, 0] + 0.587 * a[:, :, 1] + 0.299 * a[:, :, 2]
+    return np.ascontiguousarray(a * np.float32(scale), dtype=np.float32)
+
+
+# ----------------------------------------------------------------------------
+# (2) preprocessing
+# ----------------------------------------------------------------------------
+
+
+def _poly_design(x: np.ndarray, y: np.ndarray, degree: int) -> np.ndarray:
+    cols = [x**i * y**j for i in range(degree + 1) for j in range(degree + 1 - i)]
+    return np.stack(cols, axis=-1)
+
+
+def estimate_background(gray: np.ndarray, *, degree: int = 2, stride: int = 4, n_iter: int = 6,
+                        clip_sigma: float = 2.5) -> np.ndarray:
+    """Large-scale illumination as a low-order polynomial surface, fitted robustly.
+
+    A median or opening filter would need a kernel larger than the dense core
+    of the stream and then cannot follow a gradient; a smooth surface fitted
+    with iterative sigma clipping ignores the stream (bright or dark) however
+    large it is, as long as it covers less than about half the frame.
+    """
+    g = np.asarray(gray, dtype=np.float32)
+    if g.ndim != 2:
+        raise ValueError("gray must be a 2-D array")
+    if degree < 0 or stride < 1 or n_iter < 1:
+        raise ValueError("degree must be >= 0, stride and n_iter >= 1")
+    h, w = g.shape
+    ys, xs = np.mgrid[0:h:stride, 0:w:stride]
+    xn = (xs.ravel() / max(w - 1, 1)) * 2.0 - 1.0
+    yn = (ys.ravel() / max(h - 1, 1)) * 2.0 - 1.0
+    v = g[ys, xs].ravel().astype(np.float64)
+    A = _poly_design(xn, yn, degree)
+    keep = np.ones(v.size, bool)
+    coef = np.zeros(A.shape[1])
+    for _ in range(n_iter):
+        if keep.sum() < A.shape[1] * 4:
+            break
+        coef, *_ = np.linalg.lstsq(A[keep], v[keep], rcond=None)
+        res = v - A @ coef
+        med = np.median(res[keep])
+        # Floor of half a grey level: a noiseless render has MAD = 0.
+        sigma = max(1.4826 * np.median(np.abs(res[keep] - med)), 0.5)
+        keep = np.abs(res - med) < clip_sigma * sigma
+    yy, xx = np.mgrid[0:h, 0:w]
+    full = _poly_design((xx / max(w - 1, 1)) * 2.0 - 1.0, (yy / max(h - 1, 1)) * 2.0 - 1.0, degree) @ coef
+    return full.astype(np.float32)
+
+
+def _robust_center_sigma(values: np.ndarray, *, n_iter: int = 4, clip: float = 3.0) -> tuple[float, float]:
+    v = np.asarray(values, dtype=np.float64).ravel()
+    if v.size > 200_000:
+        v = v[:: v.size // 200_000 + 1]
+    keep = np.ones(v.size, bool)
+    med, sigma = 0.0, 0.0
+    for _ in range(n_iter):
+        med = float(np.median(v[keep]))
+        sigma = float(1.4826 * np.median(np.abs(v[keep] - med)))
+        if sigma <= 0:
+            break
+        keep = np.abs(v - med) < clip * sigma
+    return med, sigma
+
+
+def remove_background(gray: np.ndarray, *, polarity: str = "auto", degree: int = 2,
+                      k: float = 4.0) -> np.ndarray:
+    """Gray minus its background surface, signed so that the stream is positive.
+
+    polarity: "bright" (stream brighter than background, like our renders),
+    "dark" (dark particles against sky) or "auto", which takes the sign whose
+    tail beyond k noise sigmas carries more signal.
+    """
+    if polarity not in ("auto", "bright", "dark"):
+        raise ValueError(f"polarity must be 'auto', 'bright' or 'dark', got {polarity!r}")
+    g = np.asarray(gray, dtype=np.float32)
+    res = g - estimate_background(g, degree=degree)
+    if polarity == "dark":
+        return -res
+    if polarity == "bright":
+        return res
+    med, sigma = _robust_center_sigma(res)
+    t = k * max(sigma, 0.5)
+    up = np.clip(res - med - t, 0, None).sum()
+    down = np.clip(med - res - t, 0, None).sum()
+    return res if up >= down else -res
+
+
+def noise_threshold(residual: np.ndarray, *, k: float = 4.0, min_contrast: float = 8.0) -> float:
+    """median + k * (1.4826 * MAD) of the residual, sigma-clipped so the stream does not inflate it.
+
+    ``min_contrast`` (grey levels on the 0..255 scale) keeps a noiseless
+    render from being thresholded at the quantisation level, where blur tails
+    and background-fit ripples would become foreground.
+    """
+    if k <= 0:
+        raise ValueError("k must be positive")
+    med, sigma = _robust_center_sigma(residual)
+    return float(max(med + k * sigma, med + min_contrast))
+
+
+def threshold_foreground(residual: np.ndarray, *, k: float = 4.0, blur_sigma: float = 1.0,
+                         min_contrast: float = 8.0) -> tuple[np.ndarray, float, np.ndarray]:
+    """Blur the residual (averages pixel noise over a dot) and threshold it at a noise-based level.
+
+    Returns (mask, threshold, blurred residual).
+    """
+    r = np.asarray(residual, dtype=np.float32)
+    if blur_sigma > 0:
+        r = cv2.GaussianBlur(r, (0, 0), blur_sigma)
+    t = noise_threshold(r, k=k, min_contrast=min_contrast)
+    return r > t, t, r
+
+
+def remove_stray_components(mask: np.ndarray, *, min_area: int = 3, k_neighbours: int = 3,
+                            isolation_factor: float = 4.0) -> np.ndarray:
+    """Drop specks smaller than ``min_area`` and dots that stand isolated from the rest.
+
+    A component is isolated when its k-th nearest neighbouring component is
+    more than ``isolation_factor`` times the median k-th-neighbour distance
+    away.  Stray dots in a photograph are the same size as stream dots, so
+    area alone cannot separate them; the stream's dots have close neighbours
+    even in the sparse far field.
+    """
+    m = np.asarray(mask, dtype=bool)
+    n, labels, stats, centroids = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return np.zeros_like(m)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    cents = centroids[1:]
+    keep = areas >= min_area
+    idx = np.flatnonzero(keep)
+    if idx.size > k_neighbours + 1:
+        tree = cKDTree(cents[idx])
+        d, _ = tree.query(cents[idx], k=k_neighbours + 1)
+        dk = d[:, -1]
+        limit = isolation_factor * max(float(np.median(dk)), 1.0)
+        # Large merged blobs (the dense core) are stream by construction.
+        big = areas[idx] > 20 * max(float(np.median(areas[idx])), 1.0)
+        keep[idx[(dk > limit) & ~big]] = False
+    lut = np.concatenate([[False], keep])
+    return lut[labels]
+
+
+def estimate_dot_spacing(mask: np.ndarray, *, percentile: float = 90.0) -> float:
+    """A high percentile of nearest-neighbour distances between dot components (pixels).
+
+    The high percentile measures the sparse far field, which is what the
+    closing kernel must bridge; the dense core is one merged blob anyway.
+    """
+    m = np.asarray(mask, dtype=bool)
+    n, _, stats, centroids = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=8)
+    if n <= 2:
+        return 1.0
+    d, _ = cKDTree(centroids[1:]).query(centroids[1:], k=2)
+    return float(max(np.percentile(d[:, 1], percentile), 1.0))
+
+
+def close_stream(mask: np.ndarray, *, spacing_px: float, factor: float = 2.0) -> np.ndarray:
+    """Morphological closing with an elliptical kernel ~ factor * dot spacing across."""
+    m = np.asarray(mask, dtype=bool)
+    if spacing_px <= 0:
+        raise ValueError("spacing_px must be positive")
+    ksize = int(round(factor * spacing_px)) | 1
+    ksize = int(np.clip(ksize, 3, max(3, (min(m.shape) // 4) | 1)))
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (ksize, ksize))
+    # Pad so the erosion half of the closing does not eat the region at the border.
+    pad = ksize
+    padded = cv2.copyMakeBorder(m.astype(np.uint8), pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+    closed = cv2.morphologyEx(padded, cv2.MORPH_CLOSE, kernel)
+    return closed[pad:-pad, pad:-pad].astype(bool)
+
+
+def preprocess(image, *, polarity: str = "auto", k: float = 4.0, blur_sigma: float = 1.0,
+               min_contrast: float = 8.0, background_degree: int = 2) -> Preprocessed:
+    """Steps (1)-(2): grayscale, background removal, blur, noise threshold, stray removal, closing."""
+    gray = to_gray(image)
+    residual = remove_background(gray, polarity=polarity, degree=background_degree, k=k)
+    raw, t, blurred = threshold_foreground(residual, k=k, blur_sigma=blur_sigma, min_contrast=min_contrast)
+    fg = remove_stray_components(raw)
+    spacing = estimate_dot_spacing(fg)
+    closed = close_stream(fg, spacing_px=spacing) if fg.any() else fg.copy()
+    return Preprocessed(gray=gray, residual=blurred, threshold=t, foreground=fg,
+                        spacing_px=spacing, closed=closed)
+
+
+# ----------------------------------------------------------------------------
+# (3)-(5) Canny, contours, line fits
+# ----------------------------------------------------------------------------
+
+
+def stream_contour_points(region_mask: np.ndarray) -> np.ndarray:
+    """Canny edges of the closed stream mask, then cv2.findContours; all contour points as (N, 2) x, y."""
+    m = np.asarray(region_mask, dtype=bool).astype(np.uint8) * 255
+    # On a clean binary mask the thresholds barely matter (the notes); Canny
+    # is kept because it is the study's step.
+    edges = cv2.Canny(m, 50, 150)
+    contours, _ = cv2.findContours(edges, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return np.zeros((0, 2), float)
+    return np.concatenate([c.reshape(-1, 2) for c in contours]).astype(float)
+
+
+def fit_edge_line(points_xy) -> tuple[np.ndarray, np.ndarray, float]:
+    """cv2.fitLine with DIST_HUBER; returns (point, unit direction pointing up the image, RMS residual px)."""
+    p = np.asarray(points_xy, dtype=np.float32).reshape(-1, 2)
+    if p.shape[0] < 2:
+        raise ValueError("need at least two points to fit a line")
+    vx, vy, x0, y0 = cv2.fitLine(p, cv2.DIST_HUBER, 0, 0.01, 0.01).ravel()
+    d = np.array([vx, vy], float)
+    d /= np.linalg.norm(d)
+    if d[1] > 0:  # point up the stream (toward smaller y)
+        d = -d
+    c = np.array([x0, y0], float)
+    rel = p - c
+    resid = rel[:, 0] * d[1] - rel[:, 1] * d[0]
+    return c, d, float(np.sqrt(np.mean(resid**2)))
+
+
+# ----------------------------------------------------------------------------
+# (6) angles
+# ----------------------------------------------------------------------------
+
+
+def edge_angles_from_points(points_xy, *, apex_xy, disc: str, lower_q: float = 0.01,
+                            upper_q: float = 0.99) -> tuple[float, float]:
+    """(inner_deg, outer_deg) from point positions (u, v) in pixels about an apex pixel.
+
+    The edges are the ``lower_q`` / ``upper_q`` quantiles of the points' angles
+    about the apex (measured from image-up; v grows downward), converted with
+    the same sign convention as :func:`measure_fan`.  Meant for projected
+    simulated particles, where quantiles of exact positions need no image
+    processing.  Points at the apex itself have no direction and are ignored.
+    """
+    _check_disc(disc)
+    if not (0.0 <= lower_q < upper_q <= 1.0):
+        raise ValueError(f"need 0 <= lower_q < upper_q <= 1, got {lower_q}, {upper_q}")
+    p = np.asarray(points_xy, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise ValueError(f"points_xy must be (N, 2), got shape {p.shape}")
+    a = np.asarray(apex_xy, dtype=float).reshape(2)
+    d = p - a
+    d = d[np.hypot(d[:, 0], d[:, 1]) > 1e-9]
+    if d.shape[0] < 2:
+        raise ValueError("need at least two points away from the apex")
+    th = _image_theta_deg(d[:, 0], d[:, 1])
+    lo, hi = np.quantile(th, [lower_q, upper_q])
+    return _edges_to_disc_angles(float(lo), float(hi), disc)
+
+
+def _polar(xy: np.ndarray, apex: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    d = xy - apex
+    return np.hypot(d[:, 0], d[:, 1]), _image_theta_deg(d[:, 0], d[:, 1])
+
+
+def _band_edge_points(fg_xy, apex, *, r_lo, r_hi, n_bands, q, theta_window, min_px):
+    """Per radial band, the q / 1-q angle quantiles of the stream pixels, as edge points.
+
+    A uniform angular spread puts the q-quantile q * width inside the true
+    edge; extrapolating by q / (1 - 2q) of the inter-quantile width removes
+    that (exact for uniform, a partial correction for a tapering profile).
+    """
+    r, th = _polar(fg_xy, apex)
+    sel = (r >= r_lo) & (r <= r_hi) & (th >= theta_window[0]) & (th <= theta_window[1])
+    r, th = r[sel], th[sel]
+    left, right = [], []
+    edges = np.linspace(r_lo, r_hi, n_bands + 1)
+    band = np.clip(np.searchsorted(edges, r, side="right") - 1, 0, n_bands - 1)
+    for b in range(n_bands):
+        in_b = band == b
+        if np.count_nonzero(in_b) < min_px:
+            continue
+        tb, rb = th[in_b], r[in_b]
+        ql, qh = np.quantile(tb, [q, 1.0 - q])
+        w = (qh - ql) / (1.0 - 2.0 * q)
+        ql, qh = ql - q * w, qh + q * w
+        rm = float(np.median(rb))
+        left.append(apex + rm * _theta_direction(ql))
+        right.append(apex + rm * _theta_direction(qh))
+    return np.array(left).reshape(-1, 2), np.array(right).reshape(-1, 2)
+
+
+def _away_from_boundary(points: np.ndarray, boundary_dist: np.ndarray, margin: float) -> np.ndarray:
+    """Keep points farther than margin from the analysed region's boundary.
+
+    Where the fan runs into the image border (or the split between two fans)
+    its extreme pixels mark the boundary, not the edge.
+    """
+    if points.shape[0] == 0:
+        return points
+    h, w = boundary_dist.shape
+    xi = np.clip(np.round(points[:, 0]).astype(int), 0, w - 1)
+    yi = np.clip(np.round(points[:, 1]).astype(int), 0, h - 1)
+    inside = (points[:, 0] >= 0) & (points[:, 0] <= w - 1) & (points[:, 1] >= 0) & (points[:, 1] <= h - 1)
+    return points[inside & (boundary_dist[yi, xi] > margin)]
+
+
+def _line_theta(d: np.ndarray) -> float:
+    return float(_image_theta_deg(d[0], d[1]))
+
+
+def _lowest_dense_point(region: np.ndarray, spacing: float) -> np.ndarray:
+    ys, xs = np.nonzero(region)
+    y_bot = ys.max()
+    near = ys >= y_bot - max(3.0, spacing)
+    return np.array([float(np.median(xs[near])), float(y_bot)])
+
+
+def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, offset,
+                    radial_range: tuple[float, float], n_bands: int, edge_quantile: float) -> FanMeasurement:
+    """Measure one fan inside the boolean ``valid`` part of a preprocessed region."""
+    ox, oy = offset
+    spacing = pre.spacing_px
+    closed = pre.closed & valid
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(closed.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        raise ImageAnalysisError("no stream found: nothing stands out of the background noise")
+    main = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    region = labels == main
+    fg = pre.foreground & region
+    n_fg = int(np.count_nonzero(fg))
+    if n_fg < MIN_FOREGROUND_PX:
+        raise ImageAnalysisError(
+            f"too few foreground pixels in the region ({n_fg} < {MIN_FOREGROUND_PX}): no measurable stream")
+    # A stream is many dots close together; specks scattered over the frame
+    # (pure noise) only close into a region with a kernel as large as the frame.
+    if spacing > min(valid.shape) / 8:
+        raise ImageAnalysisError(
+            f"no stream found: foreground is scattered specks (dot spacing {spacing:.0f} px)")
+
+    ys, xs = np.nonzero(fg)
+    fg_xy = np.column_stack([xs, ys]).astype(float)
+    contour = stream_contour_points(region)
+
+    # Distance of every pixel to the analysed region's boundary (image border,
+    # roi border, split between fans).
+    vpad = cv2.copyMakeBorder(valid.astype(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    bdist = cv2.distanceTransform(vpad, cv2.DIST_L2, 3)[1:-1, 1:-1]
+    margin = max(3.0, 1.5 * spacing)
+
+    apex_fixed = apex is not None
+    if apex_fixed:
+        a = np.asarray(apex, float).reshape(2) - (ox, oy)
+    else:
+        a = _lowest_dense_point(region, spacing)
+
+    def extent(a_):
+        r_, _ = _polar(fg_xy, a_)
+        return float(np.percentile(r_, 95))
+
+    length = extent(a)
+    if length < 10 * max(1.0, spacing / 4):
+        raise ImageAnalysisError(f"no fan-shaped stream found: the foreground spans only {length:.0f} px")
+
+    def radii(length_):
+        return max(radial_range[0] * length_, 2.0 * spacing), radial_range[1] * length_
+
+    # Initial edges: extreme angle quantiles about the first apex guess.
+    r_lo, r_hi = radii(length)
+    r, th = _polar(fg_xy, a)
+    s = (r >= r_lo) & (r <= r_hi)
+    if np.count_nonzero(s) < 50:
+        raise ImageAnalysisError("no fan-shaped stream found: too few pixels away from the outlet")
+    th_l, th_r = (float(v) for v in np.quantile(th[s], [edge_quantile, 1 - edge_quantile]))
+
+    # (4)-(5) study method: contour points near each edge, Huber line fits.
+    contour_thetas = None
+    for _ in range(2):
+        tol = max(4.0, 0.2 * (th_r - th_l))
+        cr, cth = _polar(contour, a)
+        cs = (cr >= r_lo) & (cr <= r_hi)
+        pl = _away_from_boundary(contour[cs & (np.abs(cth - th_l) < tol)], bdist, margin)
+        pr = _away_from_boundary(contour[cs & (np.abs(cth - th_r) < tol)], bdist, margin)
+        if pl.shape[0] < 5 or pr.shape[0] < 5:
+            break
+        cl, dl, _ = fit_edge_line(pl)
+        cr_, dr, _ = fit_edge_line(pr)
+        contour_thetas = (_line_theta(dl), _line_theta(dr))
+        th_l, th_r = contour_thetas
+        if not apex_fixed:
+            x = _intersect(cl, dl, cr_, dr)
+            if x is not None and np.hypot(*(x - a)) < 0.3 * length:
+                a = x
+                length = extent(a)
+                r_lo, r_hi = radii(length)
+
+    # Quantile refinement in radial bands.
+    best = None
+    for _ in range(3):
+        window = (th_l - 15.0, th_r + 15.0)
+        pts_l, pts_r = _band_edge_points(fg_xy, a, r_lo=r_lo, r_hi=r_hi, n_bands=n_bands, q=edge_quantile,
+                                         theta_window=window, min_px=30)
+        pts_l = _away_from_boundary(pts_l, bdist, margin)
+        pts_r = _away_from_boundary(pts_r, bdist, margin)
+        if pts_l.shape[0] < 3 or pts_r.shape[0] < 3:
+            break
+        cl, dl, rl = fit_edge_line(pts_l)
+        cr_, dr, rr = fit_edge_line(pts_r)
+        best = (cl, dl, rl, pts_l.shape[0], cr_, dr, rr, pts_r.shape[0])
+        th_l, th_r = _line_theta(dl), _line_theta(dr)
+        if apex_fixed:
+            break
+        x = _intersect(cl, dl, cr_, dr)
+        if x is None or np.hypot(*(x - a)) > 0.3 * length:
+            break
+        moved = np.hypot(*(x - a))
+        a = x
+        length = extent(a)
+        r_lo, r_hi = radii(length)
+        if moved < 0.25:
+            break
+    if best is None:
+        if contour_thetas is None:
+            raise ImageAnalysisError("could not fit the stream's edges: too few edge points away from the borders")
+        # Fall back on the study's contour fit alone.
+        best = (cl, dl, 0.0, 0, cr_, dr, 0.0, 0)
+    cl, dl, rl, nl, cr_, dr, rr, nr = best
+    th_l, th_r = _line_theta(dl), _line_theta(dr)
+    if th_r - th_l < 0.5:
+        raise ImageAnalysisError("no fan-shaped stream found: the two edges coincide")
+
+    inner, outer = _edges_to_disc_angles(th_l, th_r, disc)
+    if contour_thetas is None:
+        c_inner, c_outer = inner, outer
+    else:
+        c_inner, c_outer = _edges_to_disc_angles(contour_thetas[0], contour_thetas[1], disc)
+    if disc == "px":
+        inner_line, outer_line, inner_res, outer_res = (cr_, dr), (cl, dl), rr, rl
+    else:
+        inner_line, outer_line, inner_res, outer_res = (cl, dl), (cr_, dr), rl, rr
+
+    span = max(r_hi - r_lo, 1.0)
+    c_count = min(1.0, n_fg / 2000.0)
+    c_points = min(1.0, min(nl, nr) / 6.0)
+    c_straight = math.exp(-math.degrees(max(rl, rr) / span) / 1.0)
+    c_agree = math.exp(-0.5 * (abs(c_inner - inner) + abs(c_outer - outer)) / 3.0)
+    confidence = float(np.clip(c_count * c_points * c_straight * c_agree, 0.0, 1.0))
+
+    def to_image(line):
+        c, d = line
+        return EdgeLine(point=(float(c[0] + ox), float(c[1] + oy)), direction=(float(d[0]), float(d[1])))
+
+    return FanMeasurement(
+        disc=disc,
+        inner_edge_deg=float(inner),
+        outer_edge_deg=float(outer),
+        scattering_angle_deg=float(outer - inner),
+        apex_px=(float(a[0] + ox), float(a[1] + oy)),
+        inner_line=to_image(inner_line),
+        outer_line=to_image(outer_line),
+        inner_fit_residual_px=float(inner_res),
+        outer_fit_residual_px=float(outer_res),
+        confidence=confidence,
+        n_foreground_px=n_fg,
+        contour_inner_edge_deg=float(c_inner),
+        contour_outer_edge_deg=float(c_outer),
+        fan_length_px=float(length),
+        dot_spacing_px=float(spacing),
+    )
+
+
+def measure_fan(image, *, disc: str = "px", roi=None, apex=None, polarity: str = "auto",
+                radial_range: tuple[float, float] = (0.12, 0.75), n_bands: int = 10,
+                edge_quantile: float = 0.01) -> FanMeasurement:
+    """Measure one disc's stream: inner and outer edge angles and the scattering angle.
+
+    image: HxW or HxWx3 (BGR) uint8 / uint16 / float.  roi: (x0, y0, x1, y1)
+    pixel box to analyse.  apex: (x, y) of the outlet in full-image pixels, or
+    None to estimate it as the intersection of the two fitted edges (started
+    from the lowest dense point of the stream).  With a given apex the edge
+    lines are still fitted freely (a dot-radius offset must not rotate them);
+    the apex only anchors the radial bands.  radial_range: the part of the
+    stream, as fractions of its length from the apex, whose edges are fitted
+    ("near the outlet", before gravity bends the trajectories).
+    """
+    _check_disc(disc)
+    if not (0.0 <= radial_range[0] < radial_range[1] <= 1.0):
+        raise ValueError(f"radial_range must satisfy 0 <= lo < hi <= 1, got {radial_range}")
+    if not (0.0 < edge_quantile < 0.2):
+        raise ValueError(f"edge_quantile must be in (0, 0.2), got {edge_quantile}")
+    if n_bands < 3:
+        raise ValueError("n_bands must be >= 3")
+    arr = np.asarray(image)
+    if arr.ndim not in (2, 3) or arr.size == 0:
+        raise ValueError(f"image must be HxW or HxWxC, got shape {arr.shape}")
+    x0, y0, x1, y1 = _validate_roi(roi, arr.shape)
+    pre = preprocess(arr[y0:y1, x0:x1], polarity=polarity)
+    if not pre.foreground.any():
+        raise ImageAnalysisError("no stream found: nothing stands out of the background noise")
+    valid = np.ones(pre.foreground.shape, bool)
+    return _measure_region(pre, valid, disc=disc, apex=apex, offset=(x0, y0), radial_range=radial_range,
+                           n_bands=n_bands, edge_quantile=edge_quantile)
+
+
+def _split_column(fg: np.ndarray, spacing: float) -> float:
+    """Column between the two fans: the valley of the column histogram near the outlets.
+
+    Above the outlets the fans may overlap, so only the lowest quarter of the
+    stream's height is used, where they are still apart.
+    """
+    ys, xs = np.nonzero(fg)
+    y_bot, y_top = ys.max(), ys.min()
+    low = ys >= y_bot - 0.25 * (y_bot - y_top)
+    hist = np.bincount(xs[low], minlength=fg.shape[1]).astype(np.float32)
+    hist = cv2.GaussianBlur(hist.reshape(1, -1), (0, 0), max(2.0, spacing)).ravel()
+    x_lo, x_hi = np.percentile(xs[low], [2, 98])
+    mid = float(np.median(xs[low]))
+    left = int(np.argmax(np.where(np.arange(hist.size) < mid, hist, -1)))
+    right = int(np.argmax(np.where(np.arange(hist.size) >= mid, hist, -1)))
+    if right - left < 2 or not (x_lo <= left < right <= x_hi + 1):
+        return mid
+    return float(left + np.argmin(hist[left:right + 1]))
+
+
+def measure_dual(image, *, roi=None, apex_px=None, apex_nx=None, split_x=None,
+                 polarity: str = "auto", radial_range: tuple[float, float] = (0.12, 0.75),
+                 n_bands: int = 10, edge_quantile: float = 0.01) -> DualMeasurement:
+    """Measure both discs' fans in one image (px fan on the image left, nx on the right).
+
+    The image is split at ``split_x`` (full-image column) or, if None, at the
+    midpoint of the two given apexes, or at the valley of the column
+    foreground histogram near the outlets.  Edge points that touch the split
+    are dropped, so where the streams overlap higher up only the part of each
+    inner edge below the crossing is fitted.
+    """
+    arr = np.asarray(image)
+    if arr.ndim not in (2, 3) or arr.size == 0:
+        raise ValueError(f"image must be HxW or HxWxC, got shape {arr.shape}")
+    x0, y0, x1, y1 = _validate_roi(roi, arr.shape)
+    pre = preprocess(arr[y0:y1, x0:x1], polarity=polarity)
+    if np.count_nonzero(pre.foreground) < 2 * MIN_FOREGROUND_PX:
+        raise ImageAnalysisError("no stream found: too few foreground pixels for two fans")
+    if split_x is not None:
+        sx = float(split_x) - x0
+    elif apex_px is not None and apex_nx is not None:
+        sx = 0.5 * (float(apex_px[0]) + float(apex_nx[0])) - x0
+    else:
+        sx = _split_column(pre.foreground, pre.spacing_px)
+    w = pre.foreground.shape[1]
+    if not (MIN_REGION_SIDE_PX <= sx <= w - MIN_REGION_SIDE_PX):
+        raise ImageAnalysisError(f"split column {sx + x0:.0f} leaves no room for one of the fans")
+    cols = np.arange(w)[None, :]
+    valid_px = np.broadcast_to(cols < sx, pre.foreground.shape)
+    valid_nx = np.broadcast_to(cols >= sx, pre.foreground.shape)
+    kw = dict(offset=(x0, y0), radial_range=radial_range, n_bands=n_bands, edge_quantile=edge_quantile)
+    try:
+        m_px = _measure_region(pre, valid_px, disc="px", apex=apex_px, **kw)
+        m_nx = _measure_region(pre, valid_nx, disc="nx", apex=apex_nx, **kw)
+    except ImageAnalysisError as exc:
+        raise ImageAnalysisError(f"dual image: {exc}") from exc
+    return DualMeasurement(
+        px=m_px,
+        nx=m_nx,
+        overall_scattering_angle_deg=m_px.outer_edge_deg + m_nx.outer_edge_deg,
+        overlap_separation_deg=m_px.inner_edge_deg + m_nx.inner_edge_deg,
+        split_x=float(sx + x0),
+    )
+
+
+def mirror_single(m: FanMeasurement) -> dict[str, float]:
+    """Two-disc angles by mirroring one disc's stream in the central plane, as the study did."""
+    return {
+        "overall_scattering_angle_deg": 2.0 * float(m.outer_edge_deg),
+        "overlap_separation_deg": 2.0 * float(m.inner_edge_deg),
+    }
+
+
+# ----------------------------------------------------------------------------
+# overlay
+# ----------------------------------------------------------------------------
+
+
+def _to_bgr8(image) -> np.ndarray:
+    a = np.asarray(image)
+    if a.dtype != np.uint8 or a.ndim == 2 or a.shape[2] != 3:
+        g = to_gray(image)
+        g8 = np.clip(g, 0, 255).astype(np.uint8)
+        if a.ndim == 3 and a.shape[2] >= 3 and a.dtype == np.uint8:
+            return np.ascontiguousarray(a[:, :, :3])
+        return cv2.cvtColor(g8, cv2.COLOR_GRAY2BGR)
+    return a.copy()
+
+
+def _draw_fan(out: np.ndarray, m: FanMeasurement, text_origin: tuple[int, int]) -> None:
+    apex = np.array(m.apex_px)
+    length = max(m.fan_length_px, 20.0)
+    for line, colour in ((m.inner_line, (0, 200, 255)), (m.outer_line, (255, 120, 0))):
+        c, d = np.array(line.point), np.array(line.direction)
+        # Draw from the apex's projection onto the line out to the fan length.
+        t0 = float(np.dot(apex - c, d))
+        p0 = c + t0 * d
+        p1 = c + (t0 + length) * d
+        cv2.line(out, tuple(int(round(v)) for v in p0), tuple(int(round(v)) for v in p1), colour, 2, cv2.LINE_AA)
+    cv2.circle(out, tuple(int(round(v)) for v in apex), 5, (0, 0, 255), 2, cv2.LINE_AA)
+    x, y = text_origin
+    lines = [
+        f"{m.disc}: inner {m.inner_edge_deg:+.1f} deg",
+        f"{m.disc}: outer {m.outer_edge_deg:+.1f} deg",
+        f"{m.disc}: scattering {m.scattering_angle_deg:.1f} deg (conf {m.confidence:.2f})",
+    ]
+    for i, s in enumerate(lines):
+        cv2.putText(out, s, (x, y + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 0), 1, cv2.LINE_AA)
+
+
+def draw_overlay(image, measurement) -> np.ndarray:
+    """A BGR uint8 copy of the image with the fitted edges, apex and angles drawn on it."""
+    out = _to_bgr8(image)
+    if isinstance(measurement, FanMeasurement):
+        _draw_fan(out, measurement, (10, 20))
+    elif isinstance(measurement, DualMeasurement):
+        _draw_fan(out, measurement.px, (10, 20))
+        _draw_fan(out, measurement.nx, (10, 80))
+        s = (f"overall {measurement.overall_scattering_angle_deg:.1f} deg, "
+             f"overlap/separation {measurement.overlap_separation_deg:+.1f} deg")
+        cv2.putText(out, s, (10, 140), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 0), 1, cv2.LINE_AA)
+        x = int(round(measurement.split_x))
+        cv2.line(out, (x, 0), (x, out.shape[0] - 1), (128, 128, 128), 1)
+    else:
+        raise ValueError(f"measurement must be a FanMeasurement or DualMeasurement, got {type(measurement)}")
+    return out
+
+
+# ----------------------------------------------------------------------------
+# synthetic images
+# ----------------------------------------------------------------------------
+
+
+def _fan_dots(rng, *, apex, theta_left, theta_right, n_dots, length, density_falloff, profile):
+    if profile == "uniform":
+        t = rng.random(n_dots)
+    elif profile == "peaked":
+        # Denser in the middle, half as dense at the edges (rejection sampling).
+        t = np.empty(0)
+        while t.size < n_dots:
+            c = rng.random(2 * n_dots)
+            c = c[rng.random(c.size) < 0.5 + 0.5 * np.sin(np.pi * c)]
+            t = np.concatenate([t, c])
+        t = t[:n_dots]
+    else:
+        raise ValueError(f"profile must be 'uniform' or 'peaked', got {profile!r}")
+    th = np.radians(theta_left + t * (theta_right - theta_left))
+    # Areal density ~ r**-falloff, i.e. radial pdf ~ r**(1 - falloff).
+    p = 2.0 - density_falloff
+    r0 = 0.01 * length
+    r = (r0**p + rng.random(n_dots) * (length**p - r0**p)) ** (1.0 / p)
+    return np.column_stack([apex[0] + r * np.sin(th), apex[1] - r * np.cos(th)])
+
+
+def _render(width, height, dots_xy, *, rng, dot_radius_px, noise_sigma, blur_sigma, lighting_gradient,
+            dark_dots) -> np.ndarray:
+    canvas = np.zeros((height, width), np.uint8)
+    n = dots_xy.shape[0]
+    radii = dot_radius_px * rng.uniform(0.7, 1.3, n)
+    levels = rng.uniform(0.7, 1.0, n) * 255
+    # Sub-pixel centres (shift=4) and anti-aliasing, so dots are not snapped to the grid.
+    for (x, y), rad, lev in zip(dots_xy, radii, levels):
+        if -10 < x < width + 10 and -10 < y < height + 10:
+            cv2.circle(canvas, (int(round(x * 16)), int(round(y * 16))), max(8, int(round(rad * 16))),
+                       int(lev), -1, cv2.LINE_AA, 4)
+    dots = canvas.astype(np.float32) / 255.0
+    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+    X = xx / max(width - 1, 1) * 2 - 1
+    Y = yy / max(height - 1, 1) * 2 - 1
+    g = float(lighting_gradient)
+    # Multiplicative illumination (light falls off across the frame) plus a
+    # brighter sky toward the top.
+    illum = 1.0 + g * (0.6 * X + 0.3 * Y)
+    sky = g * 50.0 * (-Y) + g * 20.0 * X * Y
+    if dark_dots:
+        img = (200.0 + sky) * illum - 150.0 * dots * illum
+    else:
+        img = 30.0 + sky + 180.0 * dots * illum
+    if blur_sigma > 0:
+        img = cv2.GaussianBlur(img, (0, 0), blur_sigma)
+    if noise_sigma > 0:
+        img = img + rng.normal(0.0, noise_sigma, img.shape).astype(np.float32)
+    return cv2.cvtColor(np.clip(np.round(img), 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+
+
+def _check_synthetic_args(width, height, inner_deg, outer_deg, n_dots, dot_radius_px, density_falloff,
+                          noise_sigma, blur_sigma, lighting_gradient, stray_dots):
+    if width < MIN_REGION_SIDE_PX or height < MIN_REGION_SIDE_PX:
+        raise ValueError("width and height must be >= 16")
+    if not (-85.0 < inner_deg < outer_deg < 85.0):
+        raise ValueError(f"need -85 < inner_deg < outer_deg < 85, got {inner_deg}, {outer_deg}")
+    if n_dots < 1 or dot_radius_px <= 0 or stray_dots < 0:
+        raise ValueError("n_dots must be >= 1, dot_radius_px > 0, stray_dots >= 0")
+    if not (0.0 <= density_falloff < 2.0):
+        raise ValueError("density_falloff must be in [0, 2)")
+    if noise_sigma < 0 or blur_sigma < 0 or not (0.0 <= lighting_gradient < 1.0):
+        raise ValueError("noise_sigma, blur_sigma must be >= 0 and lighting_gradient in [0, 1)")
+
+
+def synthetic_fan(*, width: int = 640, height: int = 480, apex=(320, 420), inner_deg: float,
+                  outer_deg: float, disc: str = "px", n_dots: int = 4000, dot_radius_px: float = 2,
+                  density_falloff: float = 1.0, noise_sigma: float = 0, blur_sigma: float = 0,
+                  lighting_gradient: float = 0, stray_dots: int = 0, seed: int = 0,
+                  length_px: float | None = None, profile: str = "uniform",
+                  dark_dots: bool = False) -> np.ndarray:
+    """A BGR uint8 image of one disc's stream with known edges (for tests and benchmarks).
+
+    Dot directions are spread uniformly ("uniform") or denser in the middle
+    ("peaked") between the two edges, whose angles follow the measurement
+    convention for ``disc``.  The areal dot density falls as
+    r**-density_falloff with distance r from the apex (1: uniform in r, a
+    sparse far field).  ``length_px`` is the stream's length from the apex
+    (default 0.8 * the apex height).  ``lighting_gradient`` in [0, 1) adds a
+    multiplicative illumination ramp and a brighter sky; ``stray_dots``
+    scatters dots over the whole frame; ``dark_dots`` draws dark particles on
+    a bright background, like a photograph against the sky.
+    """
+    _check_disc(disc)
+    _check_synthetic_args(width, height, inner_deg, outer_deg, n_dots, dot_radius_px, density_falloff,
+                          noise_sigma, blur_sigma, lighting_gradient, stray_dots)
+    rng = np.random.default_rng(seed)
+    length = 0.8 * float(apex[1]) if length_px is None else float(length_px)
+    th_l, th_r = _disc_to_image_thetas(inner_deg, outer_deg, disc)
+    dots = _fan_dots(rng, apex=apex, theta_left=th_l, theta_right=th_r, n_dots=n_dots, length=length,
+                     density_falloff=density_falloff, profile=profile)
+    if stray_dots:
+        dots = np.vstack([dots, rng.uniform((0, 0), (width, height), (stray_dots, 2))])
+    return _render(width, height, dots, rng=rng, dot_radius_px=dot_radius_px, noise_sigma=noise_sigma,
+                   blur_sigma=blur_sigma, lighting_gradient=lighting_gradient, dark_dots=dark_dots)
+
+
+def synthetic_dual(*, width: int = 640, height: int = 480, apex_px=(270, 420), apex_nx=(370, 420),
+                   inner_deg: float, outer_deg: float, inner_nx_deg: float | None = None,
+                   outer_nx_deg: float | None = None, n_dots: int = 4000, dot_radius_px: float = 2,
+                   density_falloff: float = 1.0, noise_sigma: float = 0, blur_sigma: float = 0,
+                   lighting_gradient: float = 0, stray_dots: int = 0, seed: int = 0,
+                   length_px: float | None = None) -> np.ndarray:
+    """Two discs' streams in one image: the px fan on the left, the nx fan on the right.
+
+    ``inner_deg`` / ``outer_deg`` are the px disc's edges; the nx disc's
+    default to the mirror image (same values).  ``n_dots`` is per fan.
+    """
+    inner_nx = inner_deg if inner_nx_deg is None else inner_nx_deg
+    outer_nx = outer_deg if outer_nx_deg is None else outer_nx_deg
+    for i, o in ((inner_deg, outer_deg), (inner_nx, outer_nx)):
+        _check_synthetic_args(width, height, i, o, n_dots, dot_radius_px, density_falloff, noise_sigma,
+                              blur_sigma, lighting_gradient, stray_dots)
+    rng = np.random.default_rng(seed)
+    parts = []
+    for apex, i, o, disc in ((apex_px, inner_deg, outer_deg, "px"), (apex_nx, inner_nx, outer_nx, "nx")):
+        length = 0.8 * float(apex[1]) if length_px is None else float(length_px)
+        th_l, th_r = _disc_to_image_thetas(i, o, disc)
+        parts.append(_fan_dots(rng, apex=apex, theta_left=th_l, theta_right=th_r, n_dots=n_dots,
+                               length=length, density_falloff=density_falloff, profile="uniform"))
+    if stray_dots:
+        parts.append(rng.uniform((0, 0), (width, height), (stray_dots, 2)))
+    return _render(width, height, np.vstack(parts), rng=rng, dot_radius_px=dot_radius_px,
+                   noise_sigma=noise_sigma, blur_sigma=blur_sigma, lighting_gradient=lighting_gradient,
+                   dark_dots=False)

@@ -1,0 +1,284 @@
+"""Measurements of a run (SPEC §4.3), as plain functions on arrays and event tables.
+
+Every reported quantity is defined here once, in its function's docstring and
+in :data:`DEFINITIONS` (copied verbatim into summary.json), and each result
+says how many parcels it rests on.
+
+The study's view (SPEC §4.3): a camera on the throw side looks along -y, so the
+image shows the stream's x–z cross-section with image vertical = world z and
+image right = world -x. Fan angles are measured in that x–z plane.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .events import AIRBORNE, LANDED, ON_UNIT, PENDING, Events
+
+MIN_FAN_PARTICLES = 10
+"""Fewest particles a fan-angle estimate may rest on (else ValueError; callers report null)."""
+
+DEFAULT_MIN_RISE_M = 0.1
+"""Default height above the apex below which particles are left out of fan angles."""
+
+DEFINITIONS: dict[str, str] = {
+    "weighted_percentile": (
+        "The p-th mass-weighted percentile of values x_i with masses m_i is the smallest x_k such that "
+        "the mass of parcels with x_i <= x_k is at least p/100 of the total mass (the inverse of the "
+        "cumulative mass distribution, no interpolation)."),
+    "throw_distance_p50_m": (
+        "Mass-weighted 50th percentile of the landing y (metres along the throw side from the "
+        "central point between the discs) over the parcels that have landed."),
+    "throw_distance_p90_m": "Mass-weighted 90th percentile of landing y over the landed parcels.",
+    "throw_distance_p95_m": (
+        "Mass-weighted 95th percentile of landing y over the landed parcels: the effective throwing distance."),
+    "exit_speed_mean_mps": (
+        "Unweighted mean over parcels of the world-frame speed |v| at which each parcel left the throwing unit."),
+    "exit_speed_p5_mps": (
+        "Unweighted 5th percentile over parcels of the exit speed (numpy linear interpolation)."),
+    "exit_speed_p95_mps": (
+        "Unweighted 95th percentile over parcels of the exit speed (numpy linear interpolation)."),
+    "outlet_point_m": (
+        "Apex of one disc's stream: the component-wise median of the exit positions of that disc's "
+        "parcels that have left the unit."),
+    "fan_angle": (
+        "Angle of an airborne particle about its disc's apex in the x-z plane (the camera view along -y), "
+        "from the vertical: atan2(side*(x - x_apex), z - z_apex), positive when leaning away from the "
+        "central plane x = 0 (side = +1 for disc_px, -1 for disc_nx); only particles at least min_rise_m "
+        "above the apex count."),
+    "inner_edge_deg": (
+        "Lower (default 2 %) quantile of the fan angles of one disc's airborne particles at the snapshot time: "
+        "the stream edge nearer the central plane, positive when it leans away from it."),
+    "outer_edge_deg": (
+        "Upper (default 98 %) quantile of the fan angles of one disc's airborne particles at the snapshot time: "
+        "the stream edge farther from the central plane."),
+    "scattering_angle_deg": "Single-disc scattering angle: outer edge angle minus inner edge angle.",
+    "overall_scattering_angle_deg": (
+        "Angle spanned by the two-disc stream from one outer edge to the other: outer_px + outer_nx "
+        "(2 x outer edge when the second disc is the mirror image of the first)."),
+    "overlap_separation_deg": (
+        "Angle between the two discs' inner edges: inner_px + inner_nx (2 x inner edge for a mirrored "
+        "stream); negative means the streams overlap by that angle, positive that they separate."),
+    "mass_fed_kg": "Mass fed to the throwing unit: the given fed mass, else the sum of all parcel masses.",
+    "mass_pending_kg": "Mass of parcels fed but not yet released (state pending).",
+    "mass_on_unit_kg": "Mass of parcels on or about the throwing unit (state on_unit).",
+    "mass_airborne_kg": "Mass of parcels in flight (state airborne).",
+    "mass_landed_kg": "Mass of parcels on the ground (state landed).",
+    "mass_lost_kg": (
+        "Fed mass not accounted for: fed - (pending + on_unit + airborne + landed); includes parcels "
+        "flagged lost and any fed mass missing from the table."),
+}
+
+
+def weighted_percentile(values, weights, p):
+    """Mass-weighted percentile(s) ``p`` (0–100) of ``values`` (see ``DEFINITIONS``).
+
+    Sort the values; with cumulative mass fraction F_k = Σ_{i<=k} m_i / Σ m_i,
+    return the first x_k with F_k >= p/100 (to a relative 1e-12, so that equal
+    weights hit their exact steps). p = 0 gives the minimum, p = 100 the maximum.
+    Zero weights are ignored.
+    ``p`` may be a scalar or a sequence. NaN values (and their weights) are
+    dropped; raises ``ValueError`` when nothing with positive weight is left.
+    """
+    x = np.asarray(values, dtype=float).reshape(-1)
+    w = np.broadcast_to(np.asarray(weights, dtype=float), x.shape).reshape(-1)
+    ok = np.isfinite(x) & np.isfinite(w)
+    if np.any(w[ok] < 0):
+        raise ValueError("weights must be non-negative")
+    ok &= w > 0  # zero-weight values do not move the distribution
+    x, w = x[ok], w[ok]
+    total = w.sum()
+    if not x.size or not total > 0:
+        raise ValueError("no values with positive weight")
+    order = np.argsort(x, kind="stable")
+    x, w = x[order], w[order]
+    frac = np.cumsum(w) / total
+    q = np.asarray(p, dtype=float) / 100.0
+    if np.any((q < 0) | (q > 1)):
+        raise ValueError("percentiles must lie in [0, 100]")
+    k = np.searchsorted(frac, q * (1.0 - 1e-12), side="left")
+    out = x[np.clip(k, 0, x.size - 1)]
+    return float(out) if np.ndim(out) == 0 else out
+
+
+def throw_distance(land_y, mass) -> dict:
+    """Mass-weighted 50th, 90th, 95th percentiles of landing y (``DEFINITIONS``).
+
+    ``land_y`` (N,) landing y of each parcel (NaN for parcels that have not
+    landed, which are left out), ``mass`` (N,) or scalar parcel mass. Returns
+    ``{"p50", "p90", "p95"}`` in metres plus ``"parcels"`` (landed parcels used)
+    and ``"mass_kg"`` (their mass). Raises ``ValueError`` when none has landed.
+    """
+    y = np.asarray(land_y, dtype=float).reshape(-1)
+    m = np.broadcast_to(np.asarray(mass, dtype=float), y.shape)
+    ok = np.isfinite(y) & np.isfinite(m)
+    p50, p90, p95 = weighted_percentile(y[ok], m[ok], [50.0, 90.0, 95.0])
+    return {"p50": float(p50), "p90": float(p90), "p95": float(p95),
+            "parcels": int(ok.sum()), "mass_kg": float(m[ok].sum())}
+
+
+def exit_speed_stats(exit_vel) -> dict:
+    """Exit speed |v| per parcel: unweighted mean, 5th and 95th percentiles.
+
+    ``exit_vel`` (N,3); rows with NaN (not exited) are left out. Percentiles
+    use numpy's default linear interpolation; every parcel counts once,
+    whatever its mass. Returns ``{"mean", "p5", "p95", "parcels"}`` (m/s).
+    Raises ``ValueError`` when no parcel has exited.
+    """
+    v = np.asarray(exit_vel, dtype=float).reshape(-1, 3)
+    ok = np.all(np.isfinite(v), axis=1)
+    if not np.any(ok):
+        raise ValueError("no parcel has left the unit")
+    s = np.linalg.norm(v[ok], axis=1)
+    p5, p95 = np.percentile(s, [5.0, 95.0])
+    return {"mean": float(s.mean()), "p5": float(p5), "p95": float(p95), "parcels": int(ok.sum())}
+
+
+def _side(disc) -> int:
+    if isinstance(disc, str):
+        disc = {"px": 1, "disc_px": 1, "nx": -1, "disc_nx": -1}.get(disc, disc)
+    if disc not in (1, -1):
+        raise ValueError(f"disc must be +1 (disc_px) or -1 (disc_nx), got {disc!r}")
+    return int(disc)
+
+
+def outlet_point(exit_pos, disc, side=None) -> np.ndarray:
+    """Apex of one disc's stream: component-wise median of its parcels' exit positions.
+
+    ``exit_pos`` (N,3); ``disc`` is either the per-parcel disc codes (N,), in
+    which case ``side`` (+1/-1) picks the stream (``side`` may be omitted only
+    if all rows belong to one disc), or a scalar ±1 saying the rows are all of
+    that disc. NaN rows (not exited) are skipped. The median is used, not a
+    mean, so that a few parcels leaving elsewhere (off a blade edge, a bounce)
+    do not move the apex. Raises ``ValueError`` when no parcel has exited.
+    """
+    p = np.asarray(exit_pos, dtype=float).reshape(-1, 3)
+    d = np.asarray(disc)
+    if d.ndim == 0:
+        _side(int(d))
+        rows = np.ones(len(p), dtype=bool)
+    else:
+        if d.shape != (len(p),):
+            raise ValueError("disc must be a scalar or one code per row")
+        if side is None:
+            codes = np.unique(d[np.all(np.isfinite(p), axis=1)])
+            if codes.size > 1:
+                raise ValueError("rows of both discs: say which side")
+            rows = np.ones(len(p), dtype=bool)
+        else:
+            rows = d == _side(side)
+    rows &= np.all(np.isfinite(p), axis=1)
+    if not np.any(rows):
+        raise ValueError("no exited parcel of that disc")
+    return np.median(p[rows], axis=0)
+
+
+def fan_angles(positions, *, disc, apex, lower_q: float = 0.02, upper_q: float = 0.98,
+               min_rise_m: float = DEFAULT_MIN_RISE_M, weights=None,
+               min_particles: int = MIN_FAN_PARTICLES) -> dict:
+    """Inner and outer edge angles of ONE disc's stream seen from the throw side.
+
+    ``positions`` (M,3): that disc's particles at the snapshot time (NaN rows,
+    i.e. not airborne, are skipped); ``disc`` its side (+1 disc_px, -1
+    disc_nx); ``apex`` (3,) the outlet point (:func:`outlet_point`). Each
+    particle's angle is θ = atan2(side·(x − x_apex), z − z_apex) in degrees:
+    from the vertical, positive when it leans away from the central plane.
+
+    Only particles at least ``min_rise_m`` above the apex count: the photograph
+    measures the rising fan near the outlet, whose edges are straight lines
+    through the apex; particles level with or below the apex (falling back, or
+    just leaving) have angles near or beyond ±90° that describe the trajectory's
+    curvature, not the fan, and very near the apex the angle is dominated by
+    the outlet's finite size.
+
+    Inner edge = ``lower_q`` quantile of θ, outer edge = ``upper_q`` quantile
+    (mass-weighted when ``weights`` are given, else every particle weighs
+    the same; both by the inverse cumulative distribution of
+    :func:`weighted_percentile`); scattering = outer − inner. Returns
+    ``{"inner_edge_deg", "outer_edge_deg", "scattering_angle_deg", "particles"}``.
+    Raises ``ValueError`` with fewer than ``min_particles`` usable particles.
+    """
+    s = _side(disc)
+    if not 0.0 <= lower_q <= upper_q <= 1.0:
+        raise ValueError("need 0 <= lower_q <= upper_q <= 1")
+    p = np.asarray(positions, dtype=float).reshape(-1, 3)
+    a = np.asarray(apex, dtype=float).reshape(3)
+    w = np.ones(len(p)) if weights is None else np.broadcast_to(np.asarray(weights, dtype=float), (len(p),))
+    dz = p[:, 2] - a[2]
+    ok = np.all(np.isfinite(p), axis=1) & np.isfinite(w) & (dz >= min_rise_m)
+    n = int(ok.sum())
+    if n < min_particles:
+        raise ValueError(f"only {n} particles at least {min_rise_m} m above the apex "
+                         f"(need {min_particles})")
+    theta = np.degrees(np.arctan2(s * (p[ok, 0] - a[0]), dz[ok]))
+    inner, outer = weighted_percentile(theta, w[ok], [100.0 * lower_q, 100.0 * upper_q])
+    return {"inner_edge_deg": float(inner), "outer_edge_deg": float(outer),
+            "scattering_angle_deg": float(outer - inner), "particles": n}
+
+
+def stream_fan_angles(events: Events, positions, *, side, mass_weighted: bool = False, **kwargs) -> dict:
+    """:func:`fan_angles` of disc ``side``'s stream from an event table.
+
+    ``positions`` (N,3) are snapshot positions aligned with the table's rows
+    (NaN for parcels not airborne, as :func:`spreader_mj.flight.fly_to_ground`
+    gives them); the apex is :func:`outlet_point` of that disc. The result
+    also carries ``"apex_m"``.
+    """
+    s = _side(side)
+    rows = events.disc == s
+    apex = outlet_point(events.exit_pos_m, events.disc, side=s)
+    pos = np.asarray(positions, dtype=float).reshape(-1, 3)
+    if len(pos) != len(events):
+        raise ValueError("positions must have one row per event")
+    w = events.mass_kg[rows] if mass_weighted else None
+    out = fan_angles(pos[rows], disc=s, apex=apex, weights=w, **kwargs)
+    out["apex_m"] = [float(v) for v in apex]
+    return out
+
+
+def dual_fan_angles(px: dict, nx: dict) -> dict:
+    """Two-disc angles from each disc's :func:`fan_angles` (``DEFINITIONS``).
+
+    overall_scattering_angle_deg = outer_px + outer_nx;
+    overlap_separation_deg = inner_px + inner_nx (negative: overlap, positive: separation).
+    """
+    return {"overall_scattering_angle_deg": float(px["outer_edge_deg"] + nx["outer_edge_deg"]),
+            "overlap_separation_deg": float(px["inner_edge_deg"] + nx["inner_edge_deg"]),
+            "particles": int(px.get("particles", 0) + nx.get("particles", 0))}
+
+
+def mirrored_fan_angles(single: dict) -> dict:
+    """Two-disc angles of a stream mirrored in x = 0, as the study reconstructs them.
+
+    overall_scattering_angle_deg = 2·outer; overlap_separation_deg = 2·inner.
+    ``particles`` is the single disc's count (the mirror adds no information).
+    """
+    return {"overall_scattering_angle_deg": float(2.0 * single["outer_edge_deg"]),
+            "overlap_separation_deg": float(2.0 * single["inner_edge_deg"]),
+            "particles": int(single.get("particles", 0))}
+
+
+def mass_balance(events: Events, *, fed_mass: float | None = None) -> dict:
+    """Where the fed mass is, in kg, from the state codes (``DEFINITIONS``).
+
+    Returns ``{"fed", "pending", "on_unit", "airborne", "landed", "lost"}``:
+    per-state sums of ``mass_kg``; ``fed`` is ``fed_mass`` if given, else the
+    sum over all rows; ``lost`` = fed − (pending + on_unit + airborne + landed),
+    which covers parcels in state LOST and fed mass the table lacks.
+    """
+    m = np.asarray(events.mass_kg, dtype=float)
+    st = np.asarray(events.state)
+    mm = np.where(np.isfinite(m), m, 0.0)
+
+    def total(code: int) -> float:
+        return float(mm[st == code].sum())
+
+    out = {"fed": float(mm.sum()) if fed_mass is None else float(fed_mass),
+           "pending": total(PENDING), "on_unit": total(ON_UNIT),
+           "airborne": total(AIRBORNE), "landed": total(LANDED)}
+    out["lost"] = out["fed"] - (out["pending"] + out["on_unit"] + out["airborne"] + out["landed"])
+    if math.isclose(out["lost"], 0.0, abs_tol=1e-12 * max(1.0, abs(out["fed"]))):
+        out["lost"] = 0.0
+    return out

@@ -1,0 +1,386 @@
+"""MJCF models of the spreader, composed from parts with ``mujoco.MjSpec``.
+
+Each scene holds only what it needs (SPEC, "each scene contains only what it
+needs"):
+
+========== ===================================================================
+``particle`` the +x disc with its blades and one particle
+``single``   the +x disc, its blades, its feed inlet, the ground, a particle pool
+``dual``     both discs, their inlets, the ground, a particle pool
+``full``     both discs, the hopper with its outlet and feed baffle, the ground,
+             a particle pool, and (``geometry.housing``) the ejection chamber
+========== ===================================================================
+
+Names other tools rely on: bodies ``disc_px``/``disc_nx``, hinges
+``disc_px_spin``/``disc_nx_spin``, blade geoms ``disc_px_blade0`` …, disc plates
+``disc_px_plate``, inlet sites ``disc_px_inlet``, motors ``disc_px_motor``, body
+``hopper``, body ``baffle`` with joint ``baffle_slide``, geom ``ground``, pool
+bodies and geoms ``particle_<i>``.
+
+Contact design (see ``tools/calibrate_contact.py`` for the measurements): every
+contact uses a one-step damper for its normal direction, ``solref = (0,
+-(1+e)/dt)``, which gives restitution ``e`` at any impact speed for the step it
+was computed with. Particle–steel contacts are explicit ``<pair>`` elements
+because only pairs carry ``solreffriction``; particle–particle and
+particle–soil contacts are ordinary geom collisions selected by
+contype/conaffinity, with ``priority`` giving the ground its own soil values.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from . import frames
+from .params import Config, ParameterError
+
+# contype/conaffinity bits: particles collide with each other through bit 0
+# and with the ground and hopper through bit 1; steel parts of the throwing
+# unit collide only through explicit pairs.
+_BIT_PARTICLE = 1
+_BIT_STATIC = 2
+
+PARK_HEIGHT_M = 50.0
+"""Height of the pool's parking slots, far from everything that collides."""
+PARK_SPACING_M = 0.1
+
+STEEL_RGBA = (0.55, 0.57, 0.6, 1.0)
+BLADE_RGBA = (0.85, 0.35, 0.15, 1.0)
+GROUND_RGBA = (0.45, 0.38, 0.3, 1.0)
+CLASS_RGBA = ((0.95, 0.9, 0.3, 1), (0.3, 0.8, 0.3, 1), (0.2, 0.6, 0.95, 1),
+              (0.7, 0.3, 0.9, 1), (0.95, 0.25, 0.25, 1))
+
+
+@dataclasses.dataclass(frozen=True)
+class Pool:
+    """Particle bodies pre-allocated in a model, grouped by size class.
+
+    Attributes:
+      diameter_m: (P,) diameter of each pool body.
+      size_class: (P,) index into ``material.size_classes_mm``.
+      disc: (P,) +1/-1, the disc this body is fed to and has steel contact
+        pairs with; 0 in the ``full`` scene, where material from the hopper
+        may land on either disc and every body has pairs with both.
+      park_pos_m: (P, 3) parking slot of each body.
+    """
+
+    diameter_m: np.ndarray
+    size_class: np.ndarray
+    disc: np.ndarray
+    park_pos_m: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return len(self.diameter_m)
+
+
+def scene_sides(scene: str) -> tuple[int, ...]:
+    """The discs a scene holds: (+1,) for one-disc scenes, (+1, -1) for two."""
+    return (1,) if scene in ("particle", "single") else (1, -1)
+
+
+def side_name(side: int) -> str:
+    return "disc_px" if side == 1 else "disc_nx"
+
+
+def one_step_damper(restitution: float, timestep_s: float) -> list[float]:
+    """``solref`` that reverses the normal approach speed to ``-e·v`` in one step."""
+    return [0.0, -(1.0 + restitution) / timestep_s]
+
+
+def _solimp(config: Config) -> list[float]:
+    c = config.contact
+    return [c.impedance, c.impedance, c.solimp_width_m, 0.5, 2.0]
+
+
+def default_pool_sizes(config: Config) -> np.ndarray:
+    """Pool bodies per size class for one disc, sized by particles alive at once.
+
+    A parcel occupies a body from release until hand-off (about 0.15 s on the
+    unit and the first stretch of flight) or, without hand-off, until it lands
+    (about 2.5 s); the expected count plus five standard deviations of its
+    Poisson fluctuation keeps the pool from running dry.
+    """
+    fractions = np.asarray(config.material.mass_fractions, float)
+    fractions = fractions / fractions.sum()
+    residence_s = 0.15 if config.flight.handoff else 2.5
+    if config.feed.pool_size:
+        alive = np.full(len(fractions), config.feed.pool_size / len(fractions))
+        return np.maximum(np.round(alive).astype(int), 1)
+    expected = config.feed.parcels_per_second * residence_s * fractions
+    return np.ceil(expected + 5.0 * np.sqrt(expected) + 2.0).astype(int)
+
+
+def _set_options(spec: mujoco.MjSpec, config: Config) -> None:
+    s, c = config.solver, config.contact
+    spec.option.timestep = s.timestep_s
+    spec.option.integrator = getattr(mujoco.mjtIntegrator, f"mjINT_{s.integrator.upper()}")
+    spec.option.solver = getattr(mujoco.mjtSolver, f"mjSOL_{s.solver.upper()}")
+    spec.option.iterations = s.iterations
+    spec.option.cone = getattr(mujoco.mjtCone, f"mjCONE_{c.cone.upper()}")
+    spec.option.gravity = [0.0, 0.0, -config.material.gravity_mps2]
+    flags = int(mujoco.mjtEnableBit.mjENBL_SLEEP)
+    if c.speculative:
+        flags |= int(mujoco.mjtEnableBit.mjENBL_SPECULATIVE)
+    spec.option.enableflags = flags
+    q = spec.visual.quality
+    q.offsamples, q.numslices, q.numstacks, q.shadowsize = 0, 8, 6, 0
+    spec.visual.global_.offwidth = max(config.camera.width_px, 640)
+    spec.visual.global_.offheight = max(config.camera.height_px, 480)
+    spec.stat.extent = 3.0
+    spec.stat.center = [0.0, 1.0, -0.3]
+
+
+def _frame_quat(columns: np.ndarray) -> list[float]:
+    """Quaternion of the rotation whose columns are the given orthonormal axes."""
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(columns).reshape(-1))
+    return q.tolist()
+
+
+def _disc_body_axes(side: int, tilt_rad: float) -> np.ndarray:
+    """Right-handed body frame of a disc: columns (x′, z′ × x′, z′)."""
+    ax = frames.disc_axes(side=side, tilt_rad=tilt_rad)
+    return np.column_stack([ax[0], np.cross(ax[2], ax[0]), ax[2]])
+
+
+def _add_disc(spec: mujoco.MjSpec, config: Config, side: int) -> list[str]:
+    """A spinning disc with its blades and inlet site; returns its steel geom names."""
+    g, op = config.geometry, config.operation
+    name = side_name(side)
+    tilt = math.radians(g.disc_tilt_deg)
+    tau = math.radians(g.tau_deg)
+    centre = frames.disc_centre(side=side, spacing_m=g.disc_spacing_m)
+    body_axes = _disc_body_axes(side, tilt)
+    body = spec.worldbody.add_body(name=name, pos=centre.tolist(), quat=_frame_quat(body_axes))
+    body.add_joint(name=f"{name}_spin", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[1, 0, 0])
+    to_local = body_axes.T  # world vector -> body coordinates
+    plate = body.add_geom(
+        name=f"{name}_plate", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+        size=[g.disc_radius_m, g.disc_thickness_m / 2, 0],
+        pos=[-g.disc_thickness_m / 2, 0, 0], quat=_frame_quat(np.column_stack([(0, 0, -1), (0, 1, 0), (1, 0, 0)])),  # cylinder axis = x′
+        density=config.material.steel_density_kgpm3, rgba=STEEL_RGBA)
+    plate.contype = plate.conaffinity = 0
+    steel = [plate.name]
+    span = g.disc_radius_m - g.blade_root_radius_m
+    r_mid = g.blade_root_radius_m + span / 2
+    for k in range(g.blades_per_disc):
+        phi = 2 * math.pi * k / g.blades_per_disc
+        axes = frames.blade_axes(side=side, tilt_rad=tilt, phi_rad=phi)
+        radial = axes[2]
+        up = axes.T @ frames.blade_up(tau)
+        centre_w = radial * r_mid + up * (g.blade_height_m / 2)
+        columns = np.column_stack([radial, up, np.cross(radial, up)])
+        blade = body.add_geom(
+            name=f"{name}_blade{k}", type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[span / 2, g.blade_height_m / 2, g.blade_thickness_m / 2],
+            pos=(to_local @ centre_w).tolist(), quat=_frame_quat(to_local @ columns),
+            density=config.material.steel_density_kgpm3, rgba=BLADE_RGBA)
+        blade.contype = blade.conaffinity = 0
+        steel.append(blade.name)
+    f = config.feed
+    inlet = (frames.face_direction(side=side, tilt_rad=tilt, phi_rad=math.radians(f.feed_phi_deg)) * f.feed_radius_m
+             + frames.disc_axes(side=side, tilt_rad=tilt)[0] * f.inlet_gap_m)
+    spec.worldbody.add_site(name=f"{name}_inlet", pos=(centre + inlet).tolist(),
+                            size=[max(f.feed_spread_m, 0.005), 0, 0], rgba=(0.2, 0.9, 0.2, 0.3))
+    act = spec.add_actuator(name=f"{name}_motor", target=f"{name}_spin",
+                            trntype=mujoco.mjtTrn.mjTRN_JOINT)
+    act.set_to_velocity(kv=op.spin_kp)
+    return steel
+
+
+def _add_ground(spec: mujoco.MjSpec, config: Config) -> None:
+    c = config.contact
+    ground = spec.worldbody.add_geom(
+        name="ground", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 1],
+        pos=[0, 0, -config.geometry.disc_height_m], rgba=GROUND_RGBA,
+        friction=[c.soil_friction, 0.005, 0.0001],
+        solref=one_step_damper(c.soil_restitution, config.solver.timestep_s), solimp=_solimp(config))
+    ground.contype, ground.conaffinity, ground.priority = _BIT_STATIC, 0, 1
+
+
+def _static_steel(geom, config: Config) -> None:
+    """Steel that collides with particles as an ordinary (priority) geom."""
+    c = config.contact
+    geom.contype, geom.conaffinity, geom.priority = _BIT_STATIC, 0, 1
+    geom.friction = [c.steel_friction, 0.005, 0.0001]
+    geom.solref = one_step_damper(c.steel_restitution, config.solver.timestep_s)
+    geom.solimp = _solimp(config)
+    geom.rgba = STEEL_RGBA
+
+
+def _box(body, name, centre, half, config: Config):
+    geom = body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(half), pos=list(centre))
+    _static_steel(geom, config)
+    return geom
+
+
+def _add_hopper(spec: mujoco.MjSpec, config: Config) -> None:
+    """Hopper over the gap between the discs, its outlet slot and the feed baffle.
+
+    The hopper is a box of ``width`` (x) × ``depth`` (y) × ``height`` whose
+    floor has a slot ``outlet_width`` wide (x) over the gap; the baffle is a
+    plate under the slot that slides along +y on ``baffle_slide`` to open it.
+    """
+    h = config.hopper
+    t = h.wall_thickness_m
+    body = spec.worldbody.add_body(name="hopper", pos=[0, 0, h.outlet_height_m])
+    wx, wy, hz = h.width_m / 2, h.depth_m / 2, h.height_m / 2
+    _box(body, "hopper_wall_px", (wx + t, 0, hz), (t, wy + 2 * t, hz), config)
+    _box(body, "hopper_wall_nx", (-wx - t, 0, hz), (t, wy + 2 * t, hz), config)
+    _box(body, "hopper_wall_py", (0, wy + t, hz), (wx, t, hz), config)
+    _box(body, "hopper_wall_ny", (0, -wy - t, hz), (wx, t, hz), config)
+    floor_half = (h.width_m - h.outlet_width_m) / 4
+    for sign, tag in ((1, "px"), (-1, "nx")):
+        _box(body, f"hopper_floor_{tag}", (sign * (h.outlet_width_m / 2 + floor_half), 0, -t),
+             (floor_half, wy, t), config)
+    baffle = body.add_body(name="baffle", pos=[0, 0, -3 * t])
+    baffle.add_joint(name="baffle_slide", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 1, 0],
+                     range=[0, h.depth_m + 0.02])
+    _box(baffle, "baffle_plate", (0, 0, 0), (h.outlet_width_m / 2 + t, wy, t), config)
+    act = spec.add_actuator(name="baffle_motor", target="baffle_slide", trntype=mujoco.mjtTrn.mjTRN_JOINT)
+    act.set_to_position(kp=2000.0, kv=200.0)
+    # The baffle plate is thin and light; give it a real mass so the pile's
+    # weight does not make the position servo sag.
+    baffle.first_geom().density = config.material.steel_density_kgpm3
+
+
+def _add_housing(spec: mujoco.MjSpec, config: Config) -> None:
+    """Assumption: a back wall on the far (-y) side and end walls beyond both discs.
+
+    The study's ejection chamber is not dimensioned; this shell only stops
+    material that leaves toward -y or past the outer disc tops.
+    """
+    g = config.geometry
+    body = spec.worldbody.add_body(name="housing")
+    reach = g.disc_spacing_m / 2 + g.disc_radius_m + 0.05
+    t = 0.003
+    _box(body, "housing_back", (0, -g.disc_radius_m - 0.04, 0), (reach, t, g.disc_radius_m + 0.05), config)
+    for sign, tag in ((1, "px"), (-1, "nx")):
+        _box(body, f"housing_end_{tag}", (sign * reach, 0, 0),
+             (t, g.disc_radius_m + 0.04, g.disc_radius_m + 0.05), config)
+
+
+def _add_pool(spec: mujoco.MjSpec, config: Config, scene: str, steel: dict[int, list[str]],
+              *, point_mass: bool) -> Pool:
+    """Pre-allocated, parked particle bodies and their steel contact pairs."""
+    m, c, s = config.material, config.contact, config.solver
+    sides = scene_sides(scene)
+    if scene == "particle":
+        diameters, classes, discs = [_reference_diameter(config)], [0], [1]
+    else:
+        per_class = default_pool_sizes(config)
+        diameters, classes, discs = [], [], []
+        for side in ((0,) if scene == "full" else sides):
+            for k, count in enumerate(per_class * (len(sides) if scene == "full" else 1)):
+                diameters += [m.size_classes_mm[k] / 1000] * int(count)
+                classes += [k] * int(count)
+                discs += [side] * int(count)
+    n = len(diameters)
+    park = np.column_stack([np.arange(n) * PARK_SPACING_M - n * PARK_SPACING_M / 2,
+                            np.full(n, 5.0), np.full(n, PARK_HEIGHT_M)])
+    pp = c.particle_collisions and scene != "particle"
+    for i in range(n):
+        body = spec.worldbody.add_body(name=f"particle_{i}", pos=park[i].tolist(),
+                                       gravcomp=1.0, sleep=mujoco.mjtSleepPolicy.mjSLEEP_INIT)
+        if point_mass:
+            for axis, jname in zip(np.eye(3), "xyz"):
+                body.add_joint(name=f"particle_{i}_{jname}", type=mujoco.mjtJoint.mjJNT_SLIDE,
+                               axis=axis.tolist())
+        else:
+            body.add_freejoint(name=f"particle_{i}")
+        geom = body.add_geom(
+            name=f"particle_{i}", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[diameters[i] / 2, 0, 0],
+            density=m.particle_density_kgpm3, rgba=CLASS_RGBA[classes[i] % len(CLASS_RGBA)],
+            friction=[c.particle_friction, 0.005, 0.0001],
+            solref=one_step_damper(c.particle_restitution, s.timestep_s), solimp=_solimp(config))
+        geom.contype = _BIT_PARTICLE if pp else 0
+        geom.conaffinity = (_BIT_PARTICLE if pp else 0) | _BIT_STATIC
+        for target in (steel[discs[i]] if discs[i] else [g for side in sides for g in steel[side]]):
+            spec.add_pair(geomname1=target, geomname2=geom.name, condim=3,
+                          friction=[c.steel_friction, c.steel_friction, 0.005, 0.0001, 0.0001],
+                          solref=one_step_damper(c.steel_restitution, s.timestep_s),
+                          solimp=_solimp(config),
+                          solreffriction=[c.friction_timeconst_s, 1.0])
+    return Pool(diameter_m=np.asarray(diameters, float), size_class=np.asarray(classes, int),
+                disc=np.asarray(discs, int), park_pos_m=park)
+
+
+def _reference_diameter(config: Config) -> float:
+    """Diameter of a sphere of the single-particle model's mass and density."""
+    m = config.material
+    return float((6 * m.reference_particle_mass_kg / (math.pi * m.particle_density_kgpm3)) ** (1 / 3))
+
+
+def _add_keyframe(spec: mujoco.MjSpec, model: mujoco.MjModel, config: Config, sides) -> None:
+    """Keyframe ``spinning``: discs at speed, motors commanding it, baffle closed."""
+    omega = config.operation.speed_rpm * 2 * math.pi / 60
+    qpos = model.qpos0.copy()
+    qvel = np.zeros(model.nv)
+    ctrl = np.zeros(model.nu)
+    for side in sides:
+        name = side_name(side)
+        jnt = model.joint(f"{name}_spin")
+        qvel[model.jnt_dofadr[jnt.id]] = side * omega
+        ctrl[model.actuator(f"{name}_motor").id] = side * omega
+    spec.add_key(name="spinning", qpos=qpos.tolist(), qvel=qvel.tolist(), ctrl=ctrl.tolist())
+
+
+def build_spec(config: Config, *, scene: str | None = None, point_mass: bool = False) -> tuple[mujoco.MjSpec, Pool]:
+    """Compose the MjSpec of a scene.
+
+    Args:
+      config: validated parameters.
+      scene: one of ``particle``, ``single``, ``dual``, ``full``; defaults to
+        ``config.run.scene``.
+      point_mass: give pool particles three slide joints instead of a free
+        joint, so they cannot rotate (the study's point-mass model).
+
+    Returns:
+      (spec, pool): the spec (not compiled) and the particle pool layout.
+    """
+    scene = scene or config.run.scene
+    if scene not in ("particle", "single", "dual", "full"):
+        raise ParameterError(f"scene = {scene!r}; allowed: particle, single, dual, full")
+    spec = mujoco.MjSpec()
+    spec.modelname = f"spreader_{scene}_tau{config.geometry.tau_deg:g}"
+    _set_options(spec, config)
+    spec.worldbody.add_light(name="sun", pos=[0, 3, 4], dir=[0, -0.6, -0.8], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+                             castshadow=0)
+    sides = scene_sides(scene)
+    steel = {side: _add_disc(spec, config, side) for side in sides}
+    if scene != "particle":
+        _add_ground(spec, config)
+    if scene == "full":
+        _add_hopper(spec, config)
+    if scene == "full" and config.geometry.housing:
+        _add_housing(spec, config)
+    pool = _add_pool(spec, config, scene, steel, point_mass=point_mass)
+    model = spec.compile()
+    _add_keyframe(spec, model, config, sides)
+    return spec, pool
+
+
+def build_model(config: Config, *, scene: str | None = None,
+                point_mass: bool = False) -> tuple[mujoco.MjModel, mujoco.MjSpec, Pool]:
+    """Compile a scene; returns (model, spec, pool)."""
+    spec, pool = build_spec(config, scene=scene, point_mass=point_mass)
+    return spec.compile(), spec, pool
+
+
+def model_filename(scene: str, tau_deg: float) -> str:
+    return f"spreader_{scene}_tau{tau_deg:g}.xml"
+
+
+def write_model(spec: mujoco.MjSpec, path: str | Path) -> Path:
+    """Write the spec's MJCF atomically (temporary file, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(spec.to_xml())
+    tmp.replace(path)
+    return path
