@@ -97,6 +97,22 @@ def _solimp(config: Config) -> list[float]:
     return [c.impedance, c.impedance, c.solimp_width_m, 0.5, 2.0]
 
 
+def steel_pair_settings(config: Config) -> dict:
+    """Keyword arguments of ``MjSpec.add_pair`` for a particle–steel contact."""
+    c = config.contact
+    return dict(condim=3, friction=[c.steel_friction, c.steel_friction, 0.005, 0.0001, 0.0001],
+                solref=one_step_damper(c.steel_restitution, config.solver.timestep_s),
+                solimp=_solimp(config), solreffriction=[c.friction_timeconst_s, 1.0])
+
+
+def particle_geom_settings(config: Config) -> dict:
+    """Contact keyword arguments of a particle's sphere geom (particle–particle values)."""
+    c = config.contact
+    return dict(friction=[c.particle_friction, 0.005, 0.0001],
+                solref=one_step_damper(c.particle_restitution, config.solver.timestep_s),
+                solimp=_solimp(config))
+
+
 def default_pool_sizes(config: Config) -> np.ndarray:
     """Pool bodies per size class for one disc, sized by particles alive at once.
 
@@ -268,7 +284,7 @@ def _add_housing(spec: mujoco.MjSpec, config: Config) -> None:
 def _add_pool(spec: mujoco.MjSpec, config: Config, scene: str, steel: dict[int, list[str]],
               *, point_mass: bool) -> Pool:
     """Pre-allocated, parked particle bodies and their steel contact pairs."""
-    m, c, s = config.material, config.contact, config.solver
+    m, c = config.material, config.contact
     sides = scene_sides(scene)
     if scene == "particle":
         diameters, classes, discs = [_reference_diameter(config)], [0], [1]
@@ -284,6 +300,7 @@ def _add_pool(spec: mujoco.MjSpec, config: Config, scene: str, steel: dict[int, 
     park = np.column_stack([np.arange(n) * PARK_SPACING_M - n * PARK_SPACING_M / 2,
                             np.full(n, 5.0), np.full(n, PARK_HEIGHT_M)])
     pp = c.particle_collisions and scene != "particle"
+    pair = steel_pair_settings(config)
     for i in range(n):
         body = spec.worldbody.add_body(name=f"particle_{i}", pos=park[i].tolist(),
                                        gravcomp=1.0, sleep=mujoco.mjtSleepPolicy.mjSLEEP_INIT)
@@ -296,16 +313,11 @@ def _add_pool(spec: mujoco.MjSpec, config: Config, scene: str, steel: dict[int, 
         geom = body.add_geom(
             name=f"particle_{i}", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[diameters[i] / 2, 0, 0],
             density=m.particle_density_kgpm3, rgba=CLASS_RGBA[classes[i] % len(CLASS_RGBA)],
-            friction=[c.particle_friction, 0.005, 0.0001],
-            solref=one_step_damper(c.particle_restitution, s.timestep_s), solimp=_solimp(config))
+            **particle_geom_settings(config))
         geom.contype = _BIT_PARTICLE if pp else 0
         geom.conaffinity = (_BIT_PARTICLE if pp else 0) | _BIT_STATIC
         for target in (steel[discs[i]] if discs[i] else [g for side in sides for g in steel[side]]):
-            spec.add_pair(geomname1=target, geomname2=geom.name, condim=3,
-                          friction=[c.steel_friction, c.steel_friction, 0.005, 0.0001, 0.0001],
-                          solref=one_step_damper(c.steel_restitution, s.timestep_s),
-                          solimp=_solimp(config),
-                          solreffriction=[c.friction_timeconst_s, 1.0])
+            spec.add_pair(geomname1=target, geomname2=geom.name, **pair)
     return Pool(diameter_m=np.asarray(diameters, float), size_class=np.asarray(classes, int),
                 disc=np.asarray(discs, int), park_pos_m=park)
 
