@@ -1,0 +1,295 @@
+"""Metrics on hand-made event sets with known answers, and the event table itself."""
+
+import math
+
+import numpy as np
+import pytest
+
+from spreader_mj import events as ev
+from spreader_mj.events import Events, load_events, mirror_events, save_events
+from spreader_mj.flight import FlightModel, fly_to_ground
+from spreader_mj.metrics import (DEFINITIONS, dual_fan_angles, exit_speed_stats, fan_angles,
+                                 mass_balance, mirrored_fan_angles, outlet_point,
+                                 stream_fan_angles, throw_distance, weighted_percentile)
+
+# ---------------------------------------------------------------- event table
+
+
+def _table(n=6, seed=0):
+    rng = np.random.default_rng(seed)
+    e = Events.allocate(n)
+    e.disc[:] = 1
+    e.diameter_m[:] = 5e-3
+    e.mass_kg[:] = rng.uniform(0.001, 0.01, n)
+    e.count[:] = e.mass_kg / 4e-4
+    e.feed_time_s[:] = np.arange(n) * 0.01
+    e.exit_time_s[:3] = 0.5
+    e.exit_pos_m[:3] = rng.normal(size=(3, 3))
+    e.exit_vel_mps[:3] = rng.normal(size=(3, 3))
+    e.exit_vel_blade_mps[:3] = rng.normal(size=(3, 3))
+    e.land_pos_m[:2] = rng.normal(size=(2, 3))
+    e.land_time_s[:2] = 1.5
+    e.state[:] = [ev.LANDED, ev.LANDED, ev.AIRBORNE, ev.ON_UNIT, ev.PENDING, ev.LOST]
+    return e
+
+
+def test_allocate_empty_and_concatenate():
+    e = Events.allocate(4)
+    assert len(e) == 4 and e.exit_pos_m.shape == (4, 3) and np.isnan(e.land_time_s).all()
+    assert e.disc.dtype == np.int8 and e.state.dtype == np.int8 and (e.state == ev.PENDING).all()
+    assert len(Events.empty()) == 0 and Events.empty().land_pos_m.shape == (0, 3)
+    both = Events.concatenate([_table(), Events.empty(), _table(seed=1)])
+    assert len(both) == 12 and np.array_equal(both.mass_kg[6:], _table(seed=1).mass_kg)
+    assert len(ev.concatenate([])) == 0
+    with pytest.raises(ValueError):
+        Events(**{**Events.allocate(3).as_dict(), "exit_pos_m": np.zeros((2, 3))})
+
+
+def test_state_codes_are_distinct():
+    codes = [ev.PENDING, ev.ON_UNIT, ev.AIRBORNE, ev.LANDED, ev.LOST]
+    assert codes == [0, 1, 2, 3, 4] and set(ev.STATE_NAMES) == set(codes)
+
+
+def test_save_load_roundtrip_is_atomic(tmp_path):
+    e = _table()
+    path = save_events(tmp_path / "sub" / "events.npz", e)
+    assert path.exists() and [p.name for p in path.parent.iterdir()] == ["events.npz"]
+    back = load_events(path)
+    for name in ev.field_names():
+        a, b = getattr(e, name), getattr(back, name)
+        assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True), name
+    save_events(path, Events.empty())  # replaces
+    assert len(load_events(path)) == 0
+
+
+def test_load_fills_optional_and_rejects_missing(tmp_path):
+    cols = _table().as_dict()
+    cols.pop("exit_angvel_radps")
+    np.savez(tmp_path / "old.npz", **cols)
+    assert np.isnan(load_events(tmp_path / "old.npz").exit_angvel_radps).all()
+    cols.pop("mass_kg")
+    np.savez(tmp_path / "bad.npz", **cols)
+    with pytest.raises(ValueError, match="mass_kg"):
+        load_events(tmp_path / "bad.npz")
+
+
+def test_mirror_events():
+    e = _table()
+    e.exit_angvel_radps[:3] = [[1.0, 2.0, 3.0]] * 3
+    m = mirror_events(e)
+    assert np.array_equal(m.disc, -e.disc)
+    for name in ("exit_pos_m", "exit_vel_mps", "land_pos_m"):
+        a, b = getattr(e, name), getattr(m, name)
+        assert np.array_equal(b[:, 0], -a[:, 0], equal_nan=True)
+        assert np.array_equal(b[:, 1:], a[:, 1:], equal_nan=True)
+    assert np.array_equal(m.exit_vel_blade_mps, e.exit_vel_blade_mps, equal_nan=True)
+    assert np.array_equal(m.exit_angvel_radps[0], [1.0, -2.0, -3.0])  # axial vector
+    assert np.array_equal(m.state, e.state) and np.array_equal(m.mass_kg, e.mass_kg)
+    assert np.array_equal(mirror_events(m).exit_pos_m, e.exit_pos_m, equal_nan=True)
+    assert e.disc[0] == 1  # input untouched
+
+
+# --------------------------------------------------------------- percentiles
+
+
+def test_weighted_percentile_equal_masses():
+    y = np.arange(1.0, 101.0)
+    rng = np.random.default_rng(1)
+    shuffled = rng.permutation(y)
+    assert weighted_percentile(shuffled, 1.0, 50) == 50.0
+    assert weighted_percentile(shuffled, 1.0, 90) == 90.0
+    assert weighted_percentile(shuffled, 1.0, 95) == 95.0
+    assert weighted_percentile(shuffled, 1.0, 0) == 1.0 and weighted_percentile(shuffled, 1.0, 100) == 100.0
+    assert weighted_percentile(shuffled, 1.0, 50.5) == 51.0  # steps, no interpolation
+
+
+def test_weighted_percentile_unequal_masses_and_numpy_agrees():
+    y = np.array([10.0, 20.0, 30.0, 40.0])
+    m = np.array([0.5, 0.2, 0.2, 0.1])  # cumulative 0.5, 0.7, 0.9, 1.0
+    assert weighted_percentile(y, m, 50) == 10.0
+    assert weighted_percentile(y, m, 50.01) == 20.0
+    assert weighted_percentile(y, m, 90) == 30.0
+    assert weighted_percentile(y, m, 95) == 40.0
+    rng = np.random.default_rng(2)
+    x, w = rng.normal(size=200), rng.uniform(0.1, 2.0, 200)
+    for p in (5, 37.5, 50, 90, 95):
+        assert weighted_percentile(x, w, p) == np.percentile(x, p, weights=w, method="inverted_cdf")
+    with pytest.raises(ValueError):
+        weighted_percentile([np.nan], [1.0], 50)
+
+
+def test_throw_distance_known_landings():
+    # 10 kg at 5 m, 5 kg at 12 m, 3 kg at 20 m, 2 kg at 30 m; one parcel still in the air
+    y = np.array([20.0, 5.0, np.nan, 30.0, 12.0])
+    m = np.array([3.0, 10.0, 7.0, 2.0, 5.0])
+    td = throw_distance(y, m)
+    # cumulative fraction of the 20 kg landed: 0.5 at 5, 0.75 at 12, 0.9 at 20, 1.0 at 30
+    assert (td["p50"], td["p90"], td["p95"]) == (5.0, 20.0, 30.0)
+    assert td["parcels"] == 4 and td["mass_kg"] == 20.0
+    with pytest.raises(ValueError):
+        throw_distance([np.nan, np.nan], 1.0)
+
+
+def test_exit_speed_stats_unweighted():
+    speeds = np.arange(1.0, 22.0)  # 21 parcels, 1..21 m/s
+    dirs = np.random.default_rng(3).normal(size=(21, 3))
+    v = speeds[:, None] * dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    v = np.vstack([v, [[np.nan] * 3]])
+    s = exit_speed_stats(v)
+    assert s["mean"] == pytest.approx(11.0) and s["parcels"] == 21
+    assert s["p5"] == pytest.approx(2.0) and s["p95"] == pytest.approx(20.0)  # linear interpolation
+
+
+# ---------------------------------------------------------------- fan angles
+
+
+def _fan(side, apex, inner, outer, n_edge=10, n_mid=80, seed=0):
+    """Particles on rays from the apex: n_edge at each edge angle, n_mid between, plus noise rows."""
+    rng = np.random.default_rng(seed)
+    theta = np.radians(np.r_[np.full(n_edge, inner), np.full(n_edge, outer),
+                             rng.uniform(inner, outer, n_mid)])
+    r = rng.uniform(0.3, 3.0, theta.size)
+    p = np.c_[apex[0] + side * r * np.sin(theta), apex[1] + rng.uniform(0.5, 8.0, theta.size),
+              apex[2] + r * np.cos(theta)]
+    junk = np.array([[apex[0] + 5.0 * side, 4.0, apex[2] - 0.5],   # below the apex
+                     [apex[0] - 2.0 * side, 4.0, apex[2] + 0.05],  # too close above it
+                     [np.nan, np.nan, np.nan]])                    # not airborne
+    return rng.permutation(np.vstack([p, junk]))
+
+
+@pytest.mark.parametrize("side", [1, -1])
+@pytest.mark.parametrize("inner,outer", [(5.0, 30.0), (-12.0, 18.0), (-25.0, -5.0)])
+def test_fan_angles_known_edges(side, inner, outer):
+    apex = np.array([side * 0.2, 0.15, 0.3])
+    p = _fan(side, apex, inner, outer)
+    f = fan_angles(p, disc=side, apex=apex, min_rise_m=0.1)
+    assert f["inner_edge_deg"] == pytest.approx(inner, abs=1e-9)
+    assert f["outer_edge_deg"] == pytest.approx(outer, abs=1e-9)
+    assert f["scattering_angle_deg"] == pytest.approx(outer - inner, abs=1e-9)
+    assert f["particles"] == 100
+
+
+def test_fan_angle_sign_convention():
+    # disc_px: a particle straight above the apex but at larger x leans away (+)
+    apex = np.array([0.16, 0.0, 0.3])
+    up_right = np.tile([0.16 + 1.0, 2.0, 1.3], (10, 1))
+    assert fan_angles(up_right, disc=1, apex=apex)["outer_edge_deg"] == pytest.approx(45.0)
+    # the same point seen as disc_nx's stream leans across the central plane (-)
+    assert fan_angles(up_right, disc=-1, apex=apex)["outer_edge_deg"] == pytest.approx(-45.0)
+    assert fan_angles(up_right, disc="px", apex=apex)["inner_edge_deg"] == pytest.approx(45.0)
+
+
+def test_fan_angles_too_few_particles():
+    apex = np.zeros(3)
+    p = np.tile([0.1, 1.0, 1.0], (9, 1))
+    with pytest.raises(ValueError):
+        fan_angles(p, disc=1, apex=apex)
+    assert fan_angles(p, disc=1, apex=apex, min_particles=9)["particles"] == 9
+    with pytest.raises(ValueError):
+        fan_angles(np.tile([0.1, 1.0, 0.05], (50, 1)), disc=1, apex=apex)  # all below min_rise
+
+
+def test_fan_angles_mass_weighted():
+    apex = np.zeros(3)
+    th = np.radians([0.0, 10.0, 20.0])
+    p = np.c_[np.sin(th), np.ones(3), np.cos(th)]
+    p = np.repeat(p, 5, axis=0)
+    w = np.repeat([1.0, 1.0, 98.0], 5)
+    f = fan_angles(p, disc=1, apex=apex, weights=w, lower_q=0.05)
+    assert f["inner_edge_deg"] == pytest.approx(20.0)  # 98 % of the mass at 20°
+    assert fan_angles(p, disc=1, apex=apex, lower_q=0.05)["inner_edge_deg"] == pytest.approx(0.0)
+
+
+def _stream_events(side, inner, outer, n=60, seed=0):
+    """One disc's parcels leaving one apex with velocities at chosen fan angles (no gravity)."""
+    rng = np.random.default_rng(seed)
+    apex = np.array([side * 0.25, 0.2, 0.35])
+    e = Events.allocate(n)
+    e.disc[:] = side
+    e.diameter_m[:] = 5e-3
+    e.mass_kg[:] = 1e-3
+    e.count[:] = 2.5
+    e.exit_time_s[:] = rng.uniform(0.0, 0.4, n)
+    e.exit_pos_m[:] = apex
+    theta = np.radians(np.r_[[inner] * 6, [outer] * 6, rng.uniform(inner, outer, n - 12)])
+    speed, climb = rng.uniform(10, 20, n), np.radians(rng.uniform(20, 60, n))
+    vxz = speed * np.sin(climb)  # component in the x-z plane
+    e.exit_vel_mps[:] = np.c_[side * vxz * np.sin(theta), speed * np.cos(climb), vxz * np.cos(theta)]
+    e.state[:] = ev.AIRBORNE
+    return e
+
+
+@pytest.mark.parametrize("side", [1, -1])
+def test_fan_angles_from_flown_velocities(side):
+    e = _stream_events(side, -8.0, 22.0)
+    model = FlightModel(gravity_mps2=0.0, drag=False, ground_z_m=-1.0)  # straight lines
+    res = fly_to_ground(model, e.exit_pos_m, e.exit_vel_mps, e.diameter_m, 800.0,
+                        t0=e.exit_time_s, t_max=0.5, snapshot_times=[0.45])
+    f = stream_fan_angles(e, res.snapshots[0.45], side=side, min_rise_m=0.1)
+    assert f["inner_edge_deg"] == pytest.approx(-8.0, abs=1e-9)
+    assert f["outer_edge_deg"] == pytest.approx(22.0, abs=1e-9)
+    assert np.allclose(f["apex_m"], e.exit_pos_m[0])
+
+
+def test_mirrored_single_equals_dual_of_symmetric_pair():
+    px = _stream_events(1, -6.0, 19.0)
+    nx = mirror_events(px)
+    both = Events.concatenate([px, nx])
+    model = FlightModel(gravity_mps2=0.0, drag=False)
+    res = fly_to_ground(model, both.exit_pos_m, both.exit_vel_mps, both.diameter_m, 800.0,
+                        t0=both.exit_time_s, t_max=0.5, snapshot_times=[0.45])
+    snap = res.snapshots[0.45]
+    f_px = stream_fan_angles(both, snap, side=1)
+    f_nx = stream_fan_angles(both, snap, side=-1)
+    for k in ("inner_edge_deg", "outer_edge_deg", "scattering_angle_deg"):
+        assert f_nx[k] == pytest.approx(f_px[k], abs=1e-9)
+    mir = mirrored_fan_angles(f_px)
+    dual = dual_fan_angles(f_px, f_nx)
+    assert mir["overall_scattering_angle_deg"] == pytest.approx(2 * 19.0)
+    assert mir["overlap_separation_deg"] == pytest.approx(2 * -6.0)  # negative: overlap
+    assert dual["overall_scattering_angle_deg"] == pytest.approx(mir["overall_scattering_angle_deg"])
+    assert dual["overlap_separation_deg"] == pytest.approx(mir["overlap_separation_deg"])
+    assert dual["particles"] == 2 * mir["particles"]
+
+
+def test_dual_fan_angles_asymmetric():
+    px = {"inner_edge_deg": 4.0, "outer_edge_deg": 25.0, "particles": 30}
+    nx = {"inner_edge_deg": -1.0, "outer_edge_deg": 20.0, "particles": 40}
+    d = dual_fan_angles(px, nx)
+    assert d == {"overall_scattering_angle_deg": 45.0, "overlap_separation_deg": 3.0, "particles": 70}
+
+
+def test_outlet_point_median_per_disc():
+    p = np.array([[0.2, 0.1, 0.3], [0.3, 0.2, 0.4], [0.25, 0.15, 9.0],  # px, one outlier
+                  [-0.2, 0.1, 0.3], [np.nan] * 3])
+    disc = np.array([1, 1, 1, -1, -1])
+    assert np.allclose(outlet_point(p, disc, side=1), [0.25, 0.15, 0.4])
+    assert np.allclose(outlet_point(p, disc, side=-1), [-0.2, 0.1, 0.3])
+    assert np.allclose(outlet_point(p[:3], 1), [0.25, 0.15, 0.4])
+    with pytest.raises(ValueError):
+        outlet_point(p, disc)  # both discs, no side
+    with pytest.raises(ValueError):
+        outlet_point(p[4:], -1)
+
+
+# -------------------------------------------------------------- mass balance
+
+
+def test_mass_balance_sums():
+    e = Events.allocate(6)
+    e.mass_kg[:] = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+    e.state[:] = [ev.LANDED, ev.LANDED, ev.AIRBORNE, ev.ON_UNIT, ev.PENDING, ev.LOST]
+    mb = mass_balance(e)
+    assert mb == {"fed": 21.0, "pending": 5.0, "on_unit": 4.0, "airborne": 3.0, "landed": 3.0, "lost": 6.0}
+    mb = mass_balance(e, fed_mass=25.0)  # 4 kg fed that the table does not hold
+    assert mb["lost"] == pytest.approx(10.0)
+    assert math.isclose(sum(mb[k] for k in ("pending", "on_unit", "airborne", "landed", "lost")), mb["fed"])
+    assert mass_balance(Events.empty()) == {"fed": 0.0, "pending": 0.0, "on_unit": 0.0,
+                                            "airborne": 0.0, "landed": 0.0, "lost": 0.0}
+
+
+def test_definitions_cover_reported_metrics():
+    for key in ("throw_distance_p95_m", "exit_speed_mean_mps", "inner_edge_deg", "outer_edge_deg",
+                "scattering_angle_deg", "overall_scattering_angle_deg", "overlap_separation_deg",
+                "outlet_point_m", "mass_lost_kg", "weighted_percentile"):
+        assert isinstance(DEFINITIONS[key], str) and DEFINITIONS[key].endswith(".")
