@@ -21,7 +21,6 @@ LOST          4    gone without landing (left the domain, guard tripped)
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import tempfile
 from dataclasses import dataclass

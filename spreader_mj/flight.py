@@ -54,7 +54,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-_MAGNUS_MODEL = "Rubinow-Keller: F = (pi/8) rho_air d^3 omega x v_rel"
+MAGNUS_MODEL = "Rubinow-Keller sphere lift: F = (pi/8) rho_air d^3 omega x v_rel, spin constant in flight"
+"""One-line statement of the Magnus model, for run summaries."""
 
 
 @dataclass(frozen=True)
