@@ -87,9 +87,17 @@ def side_name(side: int) -> str:
     return "disc_px" if side == 1 else "disc_nx"
 
 
-def one_step_damper(restitution: float, timestep_s: float) -> list[float]:
-    """``solref`` that reverses the normal approach speed to ``-e·v`` in one step."""
-    return [0.0, -(1.0 + restitution) / timestep_s]
+def one_step_damper(restitution: float, timestep_s: float, recovery_timeconst_s: float = 0.0) -> list[float]:
+    """Direct ``solref`` (-stiffness, -damping) that reverses the approach speed to ``-e·v`` in one step.
+
+    The damper alone has no stiffness, so an overlap, once made, never
+    recovers and grows under sustained load (a small sphere squeezed between a
+    blade and a large one); a weak stiffness ``1/T²`` with ``T =
+    recovery_timeconst_s`` (≫ dt) pushes it out over ``T`` while adding only
+    ``depth·dt/T²`` of speed per step to an impact.
+    """
+    stiffness = 1.0 / recovery_timeconst_s ** 2 if recovery_timeconst_s > 0 else 0.0
+    return [-stiffness, -(1.0 + restitution) / timestep_s]
 
 
 def _solimp(config: Config) -> list[float]:
@@ -101,7 +109,7 @@ def steel_pair_settings(config: Config) -> dict:
     """Keyword arguments of ``MjSpec.add_pair`` for a particle–steel contact."""
     c = config.contact
     return dict(condim=3, friction=[c.steel_friction, c.steel_friction, 0.005, 0.0001, 0.0001],
-                solref=one_step_damper(c.steel_restitution, config.solver.timestep_s),
+                solref=one_step_damper(c.steel_restitution, config.solver.timestep_s, c.recovery_timeconst_s),
                 solimp=_solimp(config), solreffriction=[c.friction_timeconst_s, 1.0])
 
 
@@ -109,7 +117,7 @@ def particle_geom_settings(config: Config) -> dict:
     """Contact keyword arguments of a particle's sphere geom (particle–particle values)."""
     c = config.contact
     return dict(friction=[c.particle_friction, 0.005, 0.0001],
-                solref=one_step_damper(c.particle_restitution, config.solver.timestep_s),
+                solref=one_step_damper(c.particle_restitution, config.solver.timestep_s, c.recovery_timeconst_s),
                 solimp=_solimp(config))
 
 
@@ -215,7 +223,7 @@ def _add_ground(spec: mujoco.MjSpec, config: Config) -> None:
         name="ground", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 1],
         pos=[0, 0, -config.geometry.disc_height_m], rgba=GROUND_RGBA,
         friction=[c.soil_friction, 0.005, 0.0001],
-        solref=one_step_damper(c.soil_restitution, config.solver.timestep_s), solimp=_solimp(config))
+        solref=one_step_damper(c.soil_restitution, config.solver.timestep_s, c.recovery_timeconst_s), solimp=_solimp(config))
     ground.contype, ground.conaffinity, ground.priority = _BIT_STATIC, 0, 1
 
 
@@ -224,7 +232,7 @@ def _static_steel(geom, config: Config) -> None:
     c = config.contact
     geom.contype, geom.conaffinity, geom.priority = _BIT_STATIC, 0, 1
     geom.friction = [c.steel_friction, 0.005, 0.0001]
-    geom.solref = one_step_damper(c.steel_restitution, config.solver.timestep_s)
+    geom.solref = one_step_damper(c.steel_restitution, config.solver.timestep_s, c.recovery_timeconst_s)
     geom.solimp = _solimp(config)
     geom.rgba = STEEL_RGBA
 

@@ -93,13 +93,16 @@ class Contact:
     """Particle–particle contacts; they shape the stream, so on by default."""
     friction_timeconst_s: float = 5e-4
     """Time constant of the soft friction constraint (``solreffriction``)."""
+    recovery_timeconst_s: float = 1e-3
+    """Time over which a contact's weak stiffness pushes an overlap out (0: none)."""
     solimp_width_m: float = 0.001
     impedance: float = 0.995
     """solimp d0 = dwidth: close to 1 makes the one-step damper nearly rigid."""
     cone: str = "elliptic"
     """Friction cone: "elliptic" (honours the friction time constant) or "pyramidal"."""
-    speculative: bool = False
-    """MuJoCo 4 speculative contacts: insurance against tunnelling, ~2x step cost."""
+    speculative: bool = True
+    """MuJoCo 4 speculative contacts. On by default: without them 1.25 mm spheres
+    meeting at ~20 m/s overlap by more than their radius within one 1e-4 s step."""
 
 
 @dataclass(frozen=True)
@@ -110,7 +113,7 @@ class Solver:
     integrator: str = "implicitfast"
     solver: str = "CG"
     iterations: int = 50
-    max_penetration_ratio: float = 0.5
+    max_penetration_ratio: float = 0.9
     """Guard: stop when a particle sinks deeper than this fraction of its radius."""
     guard_interval_steps: int = 10
     """How often the cheaper guards run (the tunnelling guard runs every step)."""
@@ -128,12 +131,12 @@ class Feed:
     """Assumption: angle φ_f on the face where the feed lands (0° top, 90° far side)."""
     feed_radius_m: float = 0.08
     """Assumption: radius r_f on the face where the feed lands."""
-    feed_spread_m: float = 0.02
+    feed_spread_m: float = 0.03
     """Half-width of the square inlet patch around the feed point."""
     inlet_gap_m: float = 0.03
     """How far off the face (along x') parcels are released."""
-    inlet_speed_mps: float = 1.0
-    """Speed of released parcels toward the face."""
+    inlet_speed_mps: float = 2.5
+    """Speed of released parcels toward the face (≈ a fall of 0.3 m from the hopper)."""
     pulsed: bool = False
     """Release in step with the blades instead of continuously."""
     pool_size: int = 0
@@ -246,7 +249,7 @@ _RANGES: dict[str, dict[str, tuple]] = {
     "contact": {"steel_friction": (0.0, 5.0, True, True), "steel_restitution": _UNIT,
                 "particle_friction": (0.0, 5.0, True, True), "particle_restitution": _UNIT,
                 "soil_friction": (0.0, 5.0, True, True), "soil_restitution": _UNIT,
-                "friction_timeconst_s": _POS, "solimp_width_m": _POS,
+                "friction_timeconst_s": _POS, "solimp_width_m": _POS, "recovery_timeconst_s": _NONNEG,
                 "impedance": (0.0001, 0.9999, True, True)},
     "solver": {"timestep_s": (1e-6, 4e-4, True, True), "iterations": (1, 10000, True, True),
                "max_penetration_ratio": (0.0, 1.0, False, True),
@@ -310,6 +313,9 @@ def validate(config: Config) -> Config:
     # The one-step damper of the contact model (solref = (0, -(1+e)/dt)) needs
     # the contact to resolve within a step: the friction time constant must
     # span at least two steps or MuJoCo clamps it and friction goes wrong.
+    if 0 < config.contact.recovery_timeconst_s < 5 * s.timestep_s:
+        _fail("contact", "recovery_timeconst_s", config.contact.recovery_timeconst_s,
+              f"0 (off) or >= 5 * solver.timestep_s = {5 * s.timestep_s:g} s (it must be slow next to the damper)")
     if config.contact.friction_timeconst_s < 2 * s.timestep_s:
         _fail("contact", "friction_timeconst_s", config.contact.friction_timeconst_s,
               f">= 2 * solver.timestep_s = {2 * s.timestep_s:g} s")

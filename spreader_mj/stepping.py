@@ -1,0 +1,423 @@
+"""The stepping core: MuJoCo steps, the particle pool, hand-off to flight, and guards.
+
+:class:`Stepper` advances one compiled scene. Between MuJoCo steps it releases
+planned parcels from the pool, records each parcel's events (first contact,
+exit, hand-off, landing) into an :class:`~spreader_mj.events.Events` table,
+parks finished bodies back in the pool, and runs guards that refuse to produce
+garbage:
+
+=================  =========================================================
+``non_finite``     NaN or inf anywhere in the state
+``tunnelling``     a particle centre crossed the mid-plane of a blade or disc
+                   plate between two steps while inside its outline
+``penetration``    a contact deeper than ``solver.max_penetration_ratio`` of
+                   the particle radius
+``energy``         a particle faster than the machine can make it: more than
+                   ``2.5·ω·R`` (a rebound off the blade tip at e = 1 gives 2ωR)
+                   plus its release speed plus free fall from the hopper
+``pool``           more parcels alive than the pool holds
+=================  =========================================================
+
+The tunnelling guard runs every step (a crossing is invisible a step later);
+the others, the bookkeeping and the feed run every ``solver.guard_interval_steps``
+steps, so event times have that resolution (1 ms by default) except the exit,
+which is interpolated back to the rim. A violated guard raises
+:class:`GuardError` naming the guard, the time and what tripped it.
+
+Hand-off: a particle farther than ``R + flight.handoff_clearance_m`` from every
+disc centre (and outside the hopper's reach), moving away from all of them,
+faster than 0.5 m/s, can no longer touch the unit; its state goes to the
+flight model and its body back to the pool.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import mujoco
+import numpy as np
+
+from . import events as ev
+from . import frames
+from .feeding import FeedPlan, PoolSlots, PoolExhausted, parcel_mass_kg, sphere_mass_kg
+from .model import Pool, scene_sides, side_name
+from .params import Config
+
+MIN_HANDOFF_SPEED_MPS = 0.5
+LOST_DISTANCE_M = 200.0
+
+
+class GuardError(RuntimeError):
+    """A guard stopped the run: ``guard`` names it, ``time_s`` says when."""
+
+    def __init__(self, guard: str, time_s: float, detail: str):
+        super().__init__(f"guard '{guard}' stopped the run at t = {time_s:.5f} s: {detail}")
+        self.guard, self.time_s, self.detail = guard, time_s, detail
+
+
+@dataclasses.dataclass
+class Handoff:
+    """Particles handed to the flight model: parcel index and state at hand-off."""
+
+    parcel: list = dataclasses.field(default_factory=list)
+    time_s: list = dataclasses.field(default_factory=list)
+    pos_m: list = dataclasses.field(default_factory=list)
+    vel_mps: list = dataclasses.field(default_factory=list)
+    angvel_radps: list = dataclasses.field(default_factory=list)
+
+    def arrays(self):
+        n = len(self.parcel)
+        return (np.asarray(self.parcel, int), np.asarray(self.time_s, float),
+                np.asarray(self.pos_m, float).reshape(n, 3), np.asarray(self.vel_mps, float).reshape(n, 3),
+                np.asarray(self.angvel_radps, float).reshape(n, 3))
+
+
+@dataclasses.dataclass
+class Frame:
+    """Particles inside MuJoCo at one recorded time (for recordings and renders)."""
+
+    time_s: float
+    parcel: np.ndarray
+    pos_m: np.ndarray
+    disc_angle_rad: np.ndarray
+    qpos: np.ndarray | None = None
+
+
+class Stepper:
+    """Advance one scene with its feed plan; see the module docstring.
+
+    Args:
+      model, data: the compiled scene, ``data`` reset to keyframe ``spinning``.
+      pool: the scene's pool layout (from :func:`spreader_mj.model.build_spec`).
+      config: validated parameters.
+      plan: parcels to release (may be empty, e.g. for the hopper scene).
+      frame_times: times at which to record a :class:`Frame`.
+      keep_qpos_at: times whose frames also keep the full ``qpos`` (renders).
+    """
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, pool: Pool, config: Config,
+                 plan: FeedPlan, *, frame_times=(), keep_qpos_at=()):
+        self.m, self.d, self.pool, self.config, self.plan = model, data, pool, config, plan
+        g = config.geometry
+        self.dt = model.opt.timestep
+        self.interval = config.solver.guard_interval_steps
+        self.sides = scene_sides(config.run.scene)
+        self.omega = config.operation.speed_rpm * math.pi / 30
+        self.tilt = math.radians(g.disc_tilt_deg)
+        self.R = g.disc_radius_m
+        self.slots = PoolSlots(pool)
+
+        names = [f"particle_{i}" for i in range(pool.size)]
+        self.body = np.array([model.body(n).id for n in names], int)
+        self.geom = np.array([model.geom(n).id for n in names], int)
+        jnt = model.body_jntadr[self.body]
+        self.qadr = model.jnt_qposadr[jnt]
+        self.vadr = model.jnt_dofadr[jnt]
+        self.free = model.jnt_type[jnt[0]] == mujoco.mjtJoint.mjJNT_FREE if pool.size else True
+        self.radius = pool.diameter_m / 2
+        self.geom_to_slot = np.full(model.ngeom, -1, int)
+        self.geom_to_slot[self.geom] = np.arange(pool.size)
+        self.slot_parcel = np.full(pool.size, -1, int)
+
+        self.centres = np.array([frames.disc_centre(side=s, spacing_m=g.disc_spacing_m) for s in self.sides])
+        self.spin_dof = np.array([model.jnt_dofadr[model.joint(f"{side_name(s)}_spin").id] for s in self.sides])
+        self.spin_qpos = np.array([model.jnt_qposadr[model.joint(f"{side_name(s)}_spin").id] for s in self.sides])
+        self.blade_phase = 2 * np.pi * np.arange(g.blades_per_disc) / g.blades_per_disc
+
+        # Steel the tunnelling guard watches: (geom id, half extents in its
+        # plate plane, kind) — boxes check |x|,|y|, cylinders the radius.
+        steel = []
+        for s in self.sides:
+            n = side_name(s)
+            steel.append(model.geom(f"{n}_plate").id)
+            steel += [model.geom(f"{n}_blade{k}").id for k in range(g.blades_per_disc)]
+        self.steel = np.array(steel, int)
+        self.steel_is_box = model.geom_type[self.steel] == mujoco.mjtGeom.mjGEOM_BOX
+        self.steel_half = model.geom_size[self.steel, :2].copy()
+        self.unit_geom = np.zeros(model.ngeom, bool)
+        self.unit_geom[self.steel] = True
+        self.prev_side = np.zeros((pool.size, len(self.steel)), np.int8)
+        self.reach = [(c, self.R + config.flight.handoff_clearance_m) for c in self.centres]
+        if config.run.scene == "full":
+            h = config.hopper
+            centre = np.array([0.0, 0.0, h.outlet_height_m + h.height_m / 2])
+            half_diag = math.sqrt((h.width_m / 2) ** 2 + (h.depth_m / 2) ** 2 + (h.height_m / 2 + 0.03) ** 2)
+            self.reach.append((centre, half_diag + config.flight.handoff_clearance_m))
+
+        self.v_max = (2.5 * self.omega * self.R + config.feed.inlet_speed_mps
+                      + math.sqrt(2 * config.material.gravity_mps2 * (g.disc_height_m + 2.0)) + 5.0)
+        self.ground_z = -g.disc_height_m
+
+        self.events = ev.Events.allocate(plan.size)
+        self.events.disc[:] = plan.disc
+        self.events.diameter_m[:] = np.asarray(config.material.size_classes_mm)[plan.size_class] / 1000
+        self.events.mass_kg[:] = parcel_mass_kg(config)
+        self.events.count[:] = self.events.mass_kg / sphere_mass_kg(self.events.diameter_m,
+                                                                    config.material.particle_density_kgpm3)
+        self.next_release = 0
+        self.handoff = Handoff()
+        self.frames: list[Frame] = []
+        self.frame_times = sorted(float(t) for t in frame_times)
+        self.keep_qpos_at = {round(float(t), 9) for t in keep_qpos_at}
+        self._frame_i = 0
+        self.disc_speed_error = 0.0
+        self.max_penetration_ratio = 0.0
+        self.steps = 0
+        self.wall_mujoco_s = 0.0
+
+    # -- state access ---------------------------------------------------------
+
+    def _positions(self, slots: np.ndarray) -> np.ndarray:
+        q = self.d.qpos[self.qadr[slots, None] + np.arange(3)]
+        return q if self.free else q + self.pool.park_pos_m[slots]
+
+    def _velocities(self, slots: np.ndarray) -> np.ndarray:
+        return self.d.qvel[self.vadr[slots, None] + np.arange(3)]
+
+    def _angvel(self, slots: np.ndarray) -> np.ndarray:
+        if not self.free:
+            return np.zeros((len(slots), 3))
+        return self.d.qvel[self.vadr[slots, None] + np.arange(3, 6)]
+
+    def active_slots(self) -> np.ndarray:
+        return np.flatnonzero(self.slot_parcel >= 0)
+
+    # -- pool -----------------------------------------------------------------
+
+    def place(self, slot: int, pos, vel, angvel=(0.0, 0.0, 0.0)) -> None:
+        """Put a pool body in the scene with the given state (world frame)."""
+        q, v = self.qadr[slot], self.vadr[slot]
+        self.m.body_gravcomp[self.body[slot]] = 0.0
+        if self.free:
+            self.d.qpos[q:q + 3] = pos
+            self.d.qpos[q + 3:q + 7] = (1.0, 0.0, 0.0, 0.0)
+            self.d.qvel[v:v + 3] = vel
+            self.d.qvel[v + 3:v + 6] = angvel
+        else:
+            self.d.qpos[q:q + 3] = np.asarray(pos) - self.pool.park_pos_m[slot]
+            self.d.qvel[v:v + 3] = vel
+
+    def _park(self, slots: np.ndarray) -> None:
+        q = self.qadr[slots, None] + np.arange(3)
+        self.d.qpos[q] = self.pool.park_pos_m[slots] if self.free else 0.0
+        self.d.qvel[self.vadr[slots, None] + np.arange(6 if self.free else 3)] = 0.0
+        self.m.body_gravcomp[self.body[slots]] = 1.0
+        self.slot_parcel[slots] = -1
+        self.prev_side[slots] = 0
+        self.slots.give(slots)
+
+    def _release(self, t: float) -> None:
+        plan = self.plan
+        while self.next_release < plan.size and plan.time_s[self.next_release] <= t:
+            i = self.next_release
+            try:
+                slot = self.slots.take(int(plan.disc[i]), int(plan.size_class[i]))
+            except PoolExhausted as exc:
+                raise GuardError("pool", t, str(exc)) from None
+            self.place(slot, plan.pos_m[i], plan.vel_mps[i])
+            self.slot_parcel[slot] = i
+            self.events.feed_time_s[i] = t
+            self.events.state[i] = ev.ON_UNIT
+            self.next_release += 1
+
+    def adopt(self, slot: int, parcel: int, t: float) -> None:
+        """Track a body placed by someone else (e.g. the hopper's generator) as ``parcel``."""
+        self.slot_parcel[slot] = parcel
+        self.events.feed_time_s[parcel] = t
+        self.events.state[parcel] = ev.ON_UNIT
+
+    # -- guards ---------------------------------------------------------------
+
+    def _tunnel_guard(self, t: float) -> None:
+        slots = self.active_slots()
+        if not len(slots):
+            return
+        p = self.d.xpos[self.body[slots]]
+        rel = p[:, None, :] - self.d.geom_xpos[self.steel][None]
+        local = np.einsum("agi,gij->agj", rel, self.d.geom_xmat[self.steel].reshape(-1, 3, 3))
+        r = self.radius[slots, None]
+        box_in = (np.abs(local[..., 0]) < self.steel_half[:, 0] + r) & (np.abs(local[..., 1]) < self.steel_half[:, 1] + r)
+        cyl_in = np.hypot(local[..., 0], local[..., 1]) < self.steel_half[:, 0] + r
+        inside = np.where(self.steel_is_box, box_in, cyl_in)
+        side = np.where(inside, np.sign(local[..., 2]).astype(np.int8), 0)
+        prev = self.prev_side[slots]
+        crossed = (side * prev) < 0
+        if crossed.any():
+            a, g = np.argwhere(crossed)[0]
+            slot = slots[a]
+            raise GuardError("tunnelling", t,
+                             f"particle {self.slot_parcel[slot]} (d = {2e3 * self.radius[slot]:.2f} mm) crossed "
+                             f"{self.m.geom(self.steel[g]).name} at {np.round(p[a], 4).tolist()} m; "
+                             f"lower solver.timestep_s or turn on contact.speculative")
+        self.prev_side[slots] = side
+
+    def _state_guards(self, t: float, slots: np.ndarray, vel: np.ndarray) -> None:
+        if not (np.isfinite(self.d.qpos).all() and np.isfinite(self.d.qvel).all()):
+            bad = np.flatnonzero(~np.isfinite(self.d.qvel))
+            raise GuardError("non_finite", t, f"non-finite state (dofs {bad[:5].tolist()}); "
+                             f"the step {self.dt:g} s is too large for these contacts")
+        if len(slots):
+            speed = np.linalg.norm(vel, axis=1)
+            worst = int(np.argmax(speed))
+            if speed[worst] > self.v_max:
+                raise GuardError("energy", t, f"particle {self.slot_parcel[slots[worst]]} at "
+                                 f"{speed[worst]:.1f} m/s exceeds the {self.v_max:.1f} m/s the machine can give")
+        n = self.d.ncon
+        if n:
+            geom = self.d.contact.geom[:n]
+            dist = self.d.contact.dist[:n]
+            slot = np.maximum(self.geom_to_slot[geom[:, 0]], self.geom_to_slot[geom[:, 1]])
+            hit = slot >= 0
+            if hit.any():
+                ratio = -dist[hit] / self.radius[slot[hit]]
+                k = int(np.argmax(ratio))
+                self.max_penetration_ratio = max(self.max_penetration_ratio, float(ratio[k]))
+                if ratio[k] > self.config.solver.max_penetration_ratio:
+                    raise GuardError("penetration", t, f"particle {self.slot_parcel[slot[hit][k]]} sank "
+                                     f"{ratio[k]:.2f} of its radius into "
+                                     f"{self.m.geom(int(geom[hit][k][0])).name or 'a particle'}")
+            unit = self.unit_geom[geom[:, 0]] | self.unit_geom[geom[:, 1]]
+            touching = slot[unit & hit]
+            parcels = self.slot_parcel[touching]
+            fresh = parcels[np.isnan(self.events.first_contact_time_s[parcels])]
+            self.events.first_contact_time_s[fresh] = t
+
+    # -- bookkeeping ----------------------------------------------------------
+
+    def _blade_frame_velocity(self, which: np.ndarray, pos: np.ndarray, vel: np.ndarray,
+                              dt_back: np.ndarray) -> np.ndarray:
+        """Velocity relative to the blade that threw each particle, in its blade axes.
+
+        ``which`` indexes ``self.sides``; ``pos``, ``vel`` are the state
+        ``dt_back`` seconds ago. The thrower is the blade just behind the
+        particle (blades move toward decreasing φ); a particle may lead its
+        blade by its radius and the blade's thickness or trail it slightly as
+        it slides off the tip, hence the window of -20° … +340° for the lead.
+        """
+        sides = np.asarray(self.sides)[which]
+        rel = pos - self.centres[which]
+        axes = np.stack([frames.disc_axes(side=s, tilt_rad=self.tilt) for s in self.sides])[which]
+        omega = self.d.qvel[self.spin_dof][which] * sides  # φ-rate of each particle's disc, ~ω
+        spin = sides[:, None] * omega[:, None] * axes[:, 0]
+        v_rel = vel - np.cross(spin, rel)
+        phi_p = np.arctan2(-np.einsum("ij,ij->i", rel, axes[:, 1]), np.einsum("ij,ij->i", rel, axes[:, 2]))
+        phi_b = (self.blade_phase[None, :] - sides[:, None] * self.d.qpos[self.spin_qpos][which][:, None]
+                 + (omega * dt_back)[:, None])
+        window = math.radians(20.0)
+        lead = np.mod(phi_b - phi_p[:, None] + window, 2 * np.pi)
+        phi = phi_b[np.arange(len(which)), np.argmin(lead, axis=1)]
+        vx, vy, vz = (np.einsum("ij,ij->i", v_rel, axes[:, k]) for k in range(3))
+        return np.column_stack([vx, np.sin(phi) * vz + np.cos(phi) * vy, np.cos(phi) * vz - np.sin(phi) * vy])
+
+    def _bookkeeping(self, t: float) -> None:
+        slots = self.active_slots()
+        pos = self._positions(slots)
+        vel = self._velocities(slots)
+        self._state_guards(t, slots, vel)
+        theta_dot = self.d.qvel[self.spin_dof] * np.asarray(self.sides)
+        self.disc_speed_error = max(self.disc_speed_error, float(np.max(np.abs(theta_dot / self.omega - 1))))
+        if not len(slots):
+            return
+        parcels = self.slot_parcel[slots]
+        E = self.events
+        # Exit: first check beyond the rim of the parcel's disc, interpolated
+        # back to the rim. In the full scene a parcel belongs to the disc it is nearest.
+        if self.config.run.scene == "full":
+            which = np.argmin(np.linalg.norm(pos[:, None] - self.centres[None], axis=2), axis=1)
+        else:
+            which = (E.disc[parcels] == -1).astype(int) if len(self.sides) > 1 else np.zeros(len(slots), int)
+        rel = pos - self.centres[which]
+        exiting = ((np.einsum("ij,ij->i", rel, rel) > self.R ** 2) & np.isnan(E.exit_time_s[parcels])
+                   & ~np.isnan(E.first_contact_time_s[parcels]))
+        if exiting.any():
+            rows = np.flatnonzero(exiting)
+            r, v = rel[rows], vel[rows]
+            # Solve |r - v·Δt| = R for the most recent crossing (Δt >= 0).
+            a = np.einsum("ij,ij->i", v, v)
+            b = -2 * np.einsum("ij,ij->i", r, v)
+            c = np.einsum("ij,ij->i", r, r) - self.R ** 2
+            root = np.sqrt(np.maximum(b * b - 4 * a * c, 0))
+            dt_back = np.clip((-b - root) / (2 * np.maximum(a, 1e-12)), 0, self.interval * self.dt)
+            p_exit = pos[rows] - v * dt_back[:, None]
+            ids = parcels[rows]
+            E.disc[ids] = np.asarray(self.sides)[which[rows]]
+            E.exit_time_s[ids] = t - dt_back
+            E.exit_pos_m[ids] = p_exit
+            E.exit_vel_mps[ids] = v
+            E.exit_angvel_radps[ids] = self._angvel(slots[rows])
+            E.exit_vel_blade_mps[ids] = self._blade_frame_velocity(which[rows], p_exit, v, dt_back)
+        done = np.zeros(len(slots), bool)
+        # Landing inside MuJoCo (no bounce): on the ground plane.
+        landed = pos[:, 2] - self.radius[slots] <= self.ground_z + 1e-3
+        if landed.any():
+            rows = parcels[landed]
+            E.land_time_s[rows] = t
+            E.land_pos_m[rows] = pos[landed]
+            E.land_pos_m[rows, 2] = self.ground_z
+            E.state[rows] = ev.LANDED
+            done |= landed
+        lost = (np.linalg.norm(pos, axis=1) > LOST_DISTANCE_M) & ~done
+        if lost.any():
+            E.state[parcels[lost]] = ev.LOST
+            done |= lost
+        if self.config.flight.handoff:
+            away = np.ones(len(slots), bool)
+            for centre, reach in self.reach:
+                rel = pos - centre
+                away &= (np.linalg.norm(rel, axis=1) > reach) & (np.einsum("ij,ij->i", rel, vel) > 0)
+            away &= (np.linalg.norm(vel, axis=1) > MIN_HANDOFF_SPEED_MPS) & ~done
+            if away.any():
+                rows = np.flatnonzero(away)
+                h = self.handoff
+                h.parcel.extend(parcels[rows].tolist())
+                h.time_s.extend([t] * len(rows))
+                h.pos_m.extend(pos[rows].tolist())
+                h.vel_mps.extend(vel[rows].tolist())
+                h.angvel_radps.extend(self._angvel(slots[rows]).tolist())
+                E.state[parcels[rows]] = ev.AIRBORNE
+                done |= away
+        if done.any():
+            self._park(slots[done])
+
+    def _record_frame(self, t: float) -> None:
+        while self._frame_i < len(self.frame_times) and self.frame_times[self._frame_i] <= t + 1e-12:
+            ft = self.frame_times[self._frame_i]
+            slots = self.active_slots()
+            keep = round(ft, 9) in self.keep_qpos_at
+            self.frames.append(Frame(time_s=ft, parcel=self.slot_parcel[slots].copy(),
+                                     pos_m=self._positions(slots).copy(),
+                                     disc_angle_rad=self.d.qpos[self.spin_qpos].copy(),
+                                     qpos=self.d.qpos.copy() if keep else None))
+            self._frame_i += 1
+
+    # -- driving --------------------------------------------------------------
+
+    def run_until(self, t_end: float, *, progress=None) -> None:
+        """Step until ``data.time >= t_end``; ``progress(t)`` is called every bookkeeping round."""
+        m, d = self.m, self.d
+        n = self.interval
+        while d.time < t_end - 0.5 * self.dt:
+            t = d.time
+            self._release(t)
+            self._record_frame(t)
+            steps = min(n, max(1, int(round((t_end - t) / self.dt))))
+            w0 = time.perf_counter()
+            for _ in range(steps):
+                mujoco.mj_step(m, d)
+                self._tunnel_guard(d.time)
+            self.wall_mujoco_s += time.perf_counter() - w0
+            self.steps += steps
+            self._bookkeeping(d.time)
+            if progress is not None:
+                progress(d.time)
+        self._record_frame(d.time)
+
+    def finish(self) -> None:
+        """Mark parcels still in MuJoCo: on the unit, or in the air near it."""
+        slots = self.active_slots()
+        parcels = self.slot_parcel[slots]
+        airborne = ~np.isnan(self.events.exit_time_s[parcels])
+        self.events.state[parcels[airborne]] = ev.AIRBORNE
+        self.events.state[parcels[~airborne]] = ev.ON_UNIT
