@@ -20,7 +20,7 @@ from .feeding import plan_feed
 from .flight import FlightModel, fly_to_ground
 from .model import Pool, build_model
 from .params import Config
-from .stepping import Frame, Stepper
+from .stepping import Frame, GuardError, Stepper
 
 FLIGHT_DT_S = 2e-3
 """Flight step: RK4 at 2 ms lands within 1e-8 m of DOP853 for 25 m/s launches."""
@@ -52,6 +52,9 @@ class SimulationResult:
       model, pool: the compiled scene and its pool layout.
       timings_s: wall time of each phase.
       stats: disc speed error, deepest penetration, steps, hand-offs.
+      stopped: None for a complete run; else {"reason": "guard"|"interrupted",
+        "guard", "time_s", "message"} — the result then holds what happened
+        up to that time.
     """
 
     config: Config
@@ -64,6 +67,7 @@ class SimulationResult:
     pool: Pool
     timings_s: dict
     stats: dict
+    stopped: dict | None = None
 
 
 def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: bool = False,
@@ -95,7 +99,14 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
     if stepper_hook is not None:
         stepper_hook(stepper)
     t_build = time.perf_counter()
-    stepper.run_until(duration, progress=progress)
+    stopped = None
+    try:
+        stepper.run_until(duration, progress=progress)
+    except GuardError as exc:
+        stopped = {"reason": "guard", "guard": exc.guard, "time_s": exc.time_s, "message": str(exc)}
+    except KeyboardInterrupt:
+        stopped = {"reason": "interrupted", "guard": None, "time_s": float(data.time),
+                   "message": f"interrupted at t = {data.time:.4f} s"}
     stepper.finish()
     t_step = time.perf_counter()
 
@@ -106,9 +117,9 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
     if len(parcel):
         result = fly_to_ground(flight, pos, vel, events.diameter_m[parcel],
                                config.material.particle_density_kgpm3, t0=t_hand, dt=FLIGHT_DT_S,
-                               t_max=max(duration - float(t_hand.min()), 0.0) + 1.0,
+                               t_max=max(data.time - float(t_hand.min()), 0.0) + 1.0,
                                snapshot_times=times, omega=angvel if config.flight.magnus else None)
-        landed = result.landed & (result.land_time_s <= duration)
+        landed = result.landed & (result.land_time_s <= data.time)
         ids = parcel[landed]
         events.land_time_s[ids] = result.land_time_s[landed]
         events.land_pos_m[ids] = result.land_pos_m[landed]
@@ -143,4 +154,4 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
                "flight_s": t_flight - t_step}
     return SimulationResult(config=config, events=events, snapshot_time_s=t_snap, snapshot_pos_m=snapshot_pos,
                             frames=frames, snapshot_qpos=snapshot_qpos, model=model, pool=pool,
-                            timings_s=timings, stats=stats)
+                            timings_s=timings, stats=stats, stopped=stopped)

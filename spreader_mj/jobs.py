@@ -1,0 +1,81 @@
+"""One job = one run directory: simulate, measure, and write every file, atomically.
+
+Layout of ``runs/NAME/`` (it appears only when complete):
+
+================  ==========================================================
+``summary.json``  every metric with its definition (written last)
+``events.npz``    one row per parcel (:mod:`spreader_mj.events`)
+``config.toml``   all parameters: ``spreader-mj run --config`` repeats the run
+``model.xml``     the compiled scene's MJCF
+``snapshot.png``  with ``--render``: the study's view at the snapshot, and
+                  ``snapshot_angles.png`` with the detected edges
+``recording.rrd`` with ``--rerun``: the Rerun recording
+================  ==========================================================
+
+A run stopped by a guard or interrupted leaves ``runs/NAME.failed/`` with
+``error.json`` (and the recording, if asked for) and never ``runs/NAME``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Callable
+
+from .events import save_events
+from .model import build_spec
+from .params import Config, to_toml
+from .rundir import staged_directory, write_json
+from .simulation import simulate
+from .summary import build_summary
+
+RECORDING_RATE_HZ = 50.0
+"""Default rate of recorded frames (recordings only; renders need only the snapshot)."""
+
+
+class RunFailed(RuntimeError):
+    """The simulation stopped early; ``info`` is its ``stopped`` record, ``path`` the .failed directory."""
+
+    def __init__(self, info: dict, path: Path):
+        super().__init__(f"{info['message']} (details in {path})")
+        self.info, self.path = info, path
+
+
+def run_job(config: Config, out: str | Path, *, render: bool = False, rerun: bool = False,
+            recording_rate_hz: float = RECORDING_RATE_HZ,
+            progress: Callable[[float], None] | None = None) -> dict:
+    """Simulate ``config`` and write its run directory at ``out``; returns the summary.
+
+    Raises:
+      RunFailed: a guard stopped the run or it was interrupted; ``out`` is not
+        created, ``out.failed`` holds ``error.json``.
+    """
+    out = Path(out)
+    t0 = time.perf_counter()
+    failed: dict | None = None
+    try:
+        with staged_directory(out) as tmp:
+            result = simulate(config, frame_rate_hz=recording_rate_hz if rerun else 0.0,
+                              keep_snapshot_qpos=render, progress=progress)
+            (tmp / "config.toml").write_text(to_toml(config))
+            spec, _ = build_spec(config)
+            (tmp / "model.xml").write_text(spec.to_xml())
+            save_events(tmp / "events.npz", result.events)
+            fan_image = image = None
+            if render and result.stopped is None:
+                from .rendering import render_run
+                fan_image, image = render_run(result, tmp)
+            if rerun:
+                from .recording import write_recording
+                write_recording(result, tmp / "recording.rrd", image=image, fan_image=fan_image)
+            if result.stopped is not None:
+                failed = result.stopped
+                write_json(tmp / "error.json", failed)
+                raise RunFailed(failed, out.with_name(out.name + ".failed"))
+            summary = build_summary(result, wall_time_s=time.perf_counter() - t0)
+            if render:
+                summary["fan_image"] = fan_image
+            write_json(tmp / "summary.json", summary)
+    except RunFailed:
+        raise
+    return summary
