@@ -91,8 +91,13 @@ class Contact:
     soil_restitution: float = 0.4
     particle_collisions: bool = True
     """Particle–particle contacts; they shape the stream, so on by default."""
-    friction_timeconst_s: float = 5e-4
-    """Time constant of the soft friction constraint (``solreffriction``)."""
+    friction_timeconst_s: float = 3.5e-4
+    """Time constant of the friction constraint (``solreffriction``), 3.5 steps
+    of the default 1e-4 s timestep: impacts then take the Coulomb tangential
+    impulse (45° on steel keeps 0.824 of the tangential speed) at the price of
+    hops of a lightly loaded sliding particle (first hop ~5 mm at 5 m/s). It
+    does not scale with the step: keep it at ~3.5·``solver.timestep_s``
+    (``docs/contact_calibration.md``)."""
     recovery_timeconst_s: float = 1e-3
     """Time over which a contact's weak stiffness pushes an overlap out (0: none)."""
     solimp_width_m: float = 0.001
@@ -111,9 +116,11 @@ class Solver:
 
     timestep_s: float = 1e-4
     integrator: str = "implicitfast"
-    solver: str = "CG"
+    solver: str = "Newton"
+    """Newton: on a loaded unit (~50 spheres) it converged where CG let a 1.25 mm sphere
+    squeezed by a blade and a 7.5 mm sphere sink past its radius, and cost less."""
     iterations: int = 50
-    max_penetration_ratio: float = 0.9
+    max_penetration_ratio: float = 1.0
     """Guard: stop when a particle sinks deeper than this fraction of its radius."""
     guard_interval_steps: int = 10
     """How often the cheaper guards run (the tunnelling guard runs every step)."""
@@ -181,7 +188,12 @@ class Camera:
     height_m: float = 0.6
     """Height of the camera above the disc centres."""
     fovy_deg: float = 40.0
+    """Vertical field of view; an orthographic view spans 2·distance·tan(fovy/2) metres."""
     orthographic: bool = False
+    lateral_m: float = 0.0
+    """World x of the camera (0: on the central plane between the discs)."""
+    min_dot_px: float = 2.0
+    """Smallest drawn particle diameter in pixels (real particles are often sub-pixel)."""
     width_px: int = 640
     height_px: int = 480
     snapshot_after_s: float = 1.0
@@ -264,7 +276,9 @@ _RANGES: dict[str, dict[str, tuple]] = {
                "outlet_height_m": _POS, "outlet_width_m": _POS, "wall_thickness_m": _POS,
                "baffle_open_time_s": _NONNEG, "fill_time_s": _NONNEG},
     "camera": {"distance_m": _POS, "height_m": (-10.0, 10.0, True, True),
-               "fovy_deg": (1.0, 170.0, True, True), "width_px": (16, 8192, True, True),
+               "fovy_deg": (1.0, 170.0, True, True),
+               "lateral_m": (-100.0, 100.0, True, True), "min_dot_px": (0.0, 100.0, True, True),
+               "width_px": (16, 8192, True, True),
                "height_px": (16, 8192, True, True), "snapshot_after_s": _NONNEG},
     "run": {"duration_s": (0.0, 600.0, False, True), "seed": (0, 2**32 - 1, True, True)},
 }

@@ -138,7 +138,14 @@ class Stepper:
         self.steel_half = model.geom_size[self.steel, :2].copy()
         self.unit_geom = np.zeros(model.ngeom, bool)
         self.unit_geom[self.steel] = True
-        self.prev_side = np.zeros((pool.size, len(self.steel)), np.int8)
+        self.prev_side = np.zeros((pool.size, len(self.steel)), bool)
+        self.prev_pos = np.zeros((pool.size, 3))
+        self.prev_known = np.zeros(pool.size, bool)
+        self._watch = np.zeros(0, int)
+        self._watch_body = np.zeros(0, int)
+        self._w_side = np.zeros((0, len(self.steel)), bool)
+        self._w_pos = np.zeros((0, 3))
+        self._w_known = np.zeros(0, bool)
         self.reach = [(c, self.R + config.flight.handoff_clearance_m) for c in self.centres]
         if config.run.scene == "full":
             h = config.hopper
@@ -205,18 +212,47 @@ class Stepper:
         self.d.qvel[self.vadr[slots, None] + np.arange(6 if self.free else 3)] = 0.0
         self.m.body_gravcomp[self.body[slots]] = 1.0
         self.slot_parcel[slots] = -1
-        self.prev_side[slots] = 0
+        self.prev_known[slots] = False
+        self._w_known[np.isin(self._watch, slots)] = False
         self.slots.give(slots)
 
+    def _clear_to_release(self, pos: np.ndarray, radius: float, others: np.ndarray, other_r: np.ndarray) -> bool:
+        """Whether a sphere at ``pos`` overlaps no particle and keeps clear of every plate.
+
+        The plate clearance covers how far a blade sweeps in one interval at
+        the release point, so a parcel is never released into a blade; the
+        plan already spaced releases, but postponed ones may meet earlier ones.
+        """
+        if len(others) and np.any(np.linalg.norm(others - pos, axis=1) < other_r + radius):
+            return False
+        local = np.einsum("gi,gij->gj", pos - self.d.geom_xpos[self.steel],
+                          self.d.geom_xmat[self.steel].reshape(-1, 3, 3))
+        r_face = np.linalg.norm(pos - self.centres, axis=1).min()
+        sweep = self.omega * r_face * self.interval * self.dt
+        half = np.column_stack([self.steel_half, self.m.geom_size[self.steel, 2]])
+        half[~self.steel_is_box, 1] = half[~self.steel_is_box, 0]  # cylinder: radius in x and y
+        gap = np.linalg.norm(np.maximum(np.abs(local) - half, 0.0), axis=1)
+        return bool(np.all(gap > radius + sweep))
+
     def _release(self, t: float) -> None:
+        """Release the parcels due by ``t``; one that would land in a blade waits an interval."""
         plan = self.plan
+        if self.next_release >= plan.size or plan.time_s[self.next_release] > t:
+            return
+        active = self.active_slots()
+        others, other_r = self._positions(active), self.radius[active]
         while self.next_release < plan.size and plan.time_s[self.next_release] <= t:
             i = self.next_release
+            radius = self.events.diameter_m[i] / 2
+            if not self._clear_to_release(plan.pos_m[i], radius, others, other_r):
+                break
             try:
                 slot = self.slots.take(int(plan.disc[i]), int(plan.size_class[i]))
             except PoolExhausted as exc:
                 raise GuardError("pool", t, str(exc)) from None
             self.place(slot, plan.pos_m[i], plan.vel_mps[i])
+            others = np.vstack([others, plan.pos_m[i]])
+            other_r = np.append(other_r, radius)
             self.slot_parcel[slot] = i
             self.events.feed_time_s[i] = t
             self.events.state[i] = ev.ON_UNIT
@@ -230,28 +266,64 @@ class Stepper:
 
     # -- guards ---------------------------------------------------------------
 
-    def _tunnel_guard(self, t: float) -> None:
+    def _refresh_watch(self) -> None:
+        """Choose the slots the tunnelling guard watches: released and not yet exited.
+
+        Their last position and side of every plate are kept compactly
+        (``_w_*``) between refreshes and written back to the per-slot arrays
+        here; a slot never observed yet is not checked until its first step.
+        """
+        if len(self._watch):
+            self.prev_side[self._watch] = self._w_side
+            self.prev_pos[self._watch] = self._w_pos
+            self.prev_known[self._watch] = self._w_known
         slots = self.active_slots()
-        if not len(slots):
-            return
-        p = self.d.xpos[self.body[slots]]
-        rel = p[:, None, :] - self.d.geom_xpos[self.steel][None]
-        local = np.einsum("agi,gij->agj", rel, self.d.geom_xmat[self.steel].reshape(-1, 3, 3))
-        r = self.radius[slots, None]
-        box_in = (np.abs(local[..., 0]) < self.steel_half[:, 0] + r) & (np.abs(local[..., 1]) < self.steel_half[:, 1] + r)
-        cyl_in = np.hypot(local[..., 0], local[..., 1]) < self.steel_half[:, 0] + r
-        inside = np.where(self.steel_is_box, box_in, cyl_in)
-        side = np.where(inside, np.sign(local[..., 2]).astype(np.int8), 0)
-        prev = self.prev_side[slots]
-        crossed = (side * prev) < 0
-        if crossed.any():
-            a, g = np.argwhere(crossed)[0]
-            slot = slots[a]
+        self._watch = slots[np.isnan(self.events.exit_time_s[self.slot_parcel[slots]])]
+        self._watch_body = self.body[self._watch]
+        self._w_side = self.prev_side[self._watch]
+        self._w_pos = self.prev_pos[self._watch]
+        self._w_known = self.prev_known[self._watch]
+
+    def _tunnel_guard(self, t: float) -> None:
+        # Cheap every step: which side of each steel plate's mid-plane each
+        # watched centre is on (one matmul). Only a side change, rare, pays
+        # for the test that tells tunnelling (the centre's path met the plane
+        # inside the plate's outline) from going round an edge.
+        xmat = self.d.geom_xmat[self.steel]
+        xpos = self.d.geom_xpos[self.steel]
+        if len(self._watch):
+            normals = xmat[:, 2::3]
+            pos = self.d.xpos[self._watch_body]
+            side = pos @ normals.T > np.einsum("gi,gi->g", xpos, normals)
+            flipped = (side != self._w_side) & self._w_known[:, None]
+            if flipped.any():
+                self._check_crossings(t, np.argwhere(flipped), pos, xmat, xpos)
+            self._w_side, self._w_pos = side, pos
+            self._w_known[:] = True
+        self._prev_frames = (xmat, xpos)
+
+    def _check_crossings(self, t: float, pairs: np.ndarray, pos, xmat, xpos) -> None:
+        a, g = pairs[:, 0], pairs[:, 1]
+        prev_mat, prev_xpos = self._prev_frames
+
+        def local(points, mats, origins):
+            return np.einsum("ai,aij->aj", points - origins[g], mats[g].reshape(-1, 3, 3))
+
+        before = local(self._w_pos[a], prev_mat, prev_xpos)
+        after = local(pos[a], xmat, xpos)
+        frac = before[:, 2] / (before[:, 2] - after[:, 2])
+        cross = before + frac[:, None] * (after - before)
+        half = self.steel_half[g]
+        on_box = (np.abs(cross[:, 0]) < half[:, 0]) & (np.abs(cross[:, 1]) < half[:, 1])
+        on_disc = np.hypot(cross[:, 0], cross[:, 1]) < half[:, 0]
+        through = np.where(self.steel_is_box[g], on_box, on_disc)
+        if through.any():
+            k = int(np.argmax(through))
+            slot = self._watch[a[k]]
             raise GuardError("tunnelling", t,
-                             f"particle {self.slot_parcel[slot]} (d = {2e3 * self.radius[slot]:.2f} mm) crossed "
-                             f"{self.m.geom(self.steel[g]).name} at {np.round(p[a], 4).tolist()} m; "
+                             f"particle {self.slot_parcel[slot]} (d = {2e3 * self.radius[slot]:.2f} mm) passed "
+                             f"through {self.m.geom(self.steel[g[k]]).name} near {np.round(pos[a[k]], 4).tolist()} m; "
                              f"lower solver.timestep_s or turn on contact.speculative")
-        self.prev_side[slots] = side
 
     def _state_guards(self, t: float, slots: np.ndarray, vel: np.ndarray) -> None:
         if not (np.isfinite(self.d.qpos).all() and np.isfinite(self.d.qvel).all()):
@@ -403,11 +475,13 @@ class Stepper:
             self._release(t)
             self._record_frame(t)
             steps = min(n, max(1, int(round((t_end - t) / self.dt))))
-            w0 = time.perf_counter()
+            self._refresh_watch()
+            clock = time.perf_counter
             for _ in range(steps):
+                w0 = clock()
                 mujoco.mj_step(m, d)
+                self.wall_mujoco_s += clock() - w0
                 self._tunnel_guard(d.time)
-            self.wall_mujoco_s += time.perf_counter() - w0
             self.steps += steps
             self._bookkeeping(d.time)
             if progress is not None:
