@@ -11,7 +11,9 @@ is the model's own ground plane (``model._add_ground``). The probes are
 * the soil plane and one free sphere.
 
 Impacts are run with gravity off, so that the velocities just before and just
-after the contact are the impact's alone; the sliding probe keeps gravity.
+after the contact are the impact's alone; the sliding probe keeps gravity. Air
+is off in every probe (``option.density = 0``): drag would decelerate a sliding
+3.75 mm sphere at 5 m/s three times harder than its friction.
 
 Options that the :class:`~spreader_mj.params.Config` does not hold (``impratio``,
 ``noslip_iterations``, a pair's ``condim`` …) can be tried through ``options``
@@ -47,8 +49,12 @@ def _spec(config: Config, options: Mapping[str, Any] | None) -> mujoco.MjSpec:
     spec = mujoco.MjSpec()
     spec.modelname = "contact_probe"
     _model._set_options(spec, config)
-    # A probe sphere must not fall asleep between set-up and measurement.
+    # A probe sphere must not fall asleep between set-up and measurement, and
+    # the probes measure the contact alone: no air (the model may give the
+    # particle geoms a fluid model).
     spec.option.enableflags &= ~int(mujoco.mjtEnableBit.mjENBL_SLEEP)
+    spec.option.density = 0.0
+    spec.option.viscosity = 0.0
     for name, value in (options or {}).items():
         if not hasattr(spec.option, name):
             raise AttributeError(f"mjOption has no attribute {name!r}")
@@ -123,7 +129,9 @@ class Impact:
     went through. ``tangential_ratio`` is the centre's tangential velocity after
     over before; ``slip_ratio`` the same for the contact point's velocity
     (centre + ω × r) — both only for oblique impacts. ``max_penetration_m`` is the
-    deepest overlap seen, ``contact_steps`` how many steps had a contact.
+    deepest geometric overlap seen, ``contact_steps`` how many steps had a
+    contact, ``reported_depth_m`` the deepest overlap MuJoCo reported
+    (−``mjContact.dist``; a speculative contact reports a synthetic one).
     """
 
     restitution: float
@@ -132,20 +140,22 @@ class Impact:
     spin_radps: float = math.nan
     max_penetration_m: float = 0.0
     contact_steps: int = 0
+    reported_depth_m: float = 0.0
 
 
 def _run_impact(m, d, normal_of, depth_of, *, max_steps: int):
-    """Step until a contact has come and gone; returns (steps with a contact, deepest overlap).
+    """Step until a contact has come and gone; returns (steps with a contact, deepest overlap, deepest reported).
 
     The overlap is geometric (``depth_of``), not ``mjContact.dist``: a
     speculative contact carries a synthetic distance (−solimp width when the
     contact has no stiffness) long before the geoms touch.
     """
-    touched, free_after, steps_in, depth = False, 0, 0, 0.0
+    touched, free_after, steps_in, depth, reported = False, 0, 0, 0.0, 0.0
     for _ in range(max_steps):
         mujoco.mj_step(m, d)
         depth = max(depth, float(depth_of(d)))
         if d.ncon:
+            reported = max(reported, float(-d.contact.dist[:d.ncon].min()))
             touched = True
             free_after = 0
             steps_in += 1
@@ -153,7 +163,7 @@ def _run_impact(m, d, normal_of, depth_of, *, max_steps: int):
             free_after += 1
             if free_after >= 3 and normal_of(d) > 0:
                 break
-    return steps_in, depth
+    return steps_in, depth, reported
 
 
 def measure_normal_restitution(config: Config, *, pair: str = "steel", speed_mps: float,
@@ -180,15 +190,16 @@ def measure_normal_restitution(config: Config, *, pair: str = "steel", speed_mps
         m, d = _compile(spec)
         d.qvel[0] = speed_mps / 2
         d.qvel[6] = -speed_mps / 2
-        steps, depth = _run_impact(m, d, lambda d: d.qvel[6] - d.qvel[0],
-                                   lambda d: diameter_m - abs(d.qpos[7] - d.qpos[0]), max_steps=max_steps)
+        steps, depth, reported = _run_impact(m, d, lambda d: d.qvel[6] - d.qvel[0],
+                                             lambda d: diameter_m - abs(d.qpos[7] - d.qpos[0]), max_steps=max_steps)
         e = (d.qvel[6] - d.qvel[0]) / speed_mps
-        return Impact(restitution=float(e), max_penetration_m=depth, contact_steps=steps)
+        return Impact(restitution=float(e), max_penetration_m=depth, contact_steps=steps, reported_depth_m=reported)
     m, d, level = _surface_scene(config, pair, diameter_m, gap, options=options, pair_overrides=pair_overrides)
     d.qvel[2] = -speed_mps
-    steps, depth = _run_impact(m, d, lambda d: d.qvel[2], lambda d: level + diameter_m / 2 - d.qpos[2],
-                               max_steps=max_steps)
-    return Impact(restitution=float(d.qvel[2] / speed_mps), max_penetration_m=depth, contact_steps=steps)
+    steps, depth, reported = _run_impact(m, d, lambda d: d.qvel[2], lambda d: level + diameter_m / 2 - d.qpos[2],
+                                         max_steps=max_steps)
+    return Impact(restitution=float(d.qvel[2] / speed_mps), max_penetration_m=depth, contact_steps=steps,
+                  reported_depth_m=reported)
 
 
 def oblique_theory(config: Config, *, angle_deg: float = 45.0, pair: str = "steel") -> dict[str, float]:
@@ -228,14 +239,14 @@ def measure_oblique_impact(config: Config, *, speed_mps: float, angle_deg: float
     gap = (1.0 + phase) * vn * dt
     m, d, level = _surface_scene(config, pair, diameter_m, gap, options=options, pair_overrides=pair_overrides)
     d.qvel[0], d.qvel[2] = vt, -vn
-    steps, depth = _run_impact(m, d, lambda d: d.qvel[2], lambda d: level + diameter_m / 2 - d.qpos[2],
-                               max_steps=200)
+    steps, depth, reported = _run_impact(m, d, lambda d: d.qvel[2], lambda d: level + diameter_m / 2 - d.qpos[2],
+                                         max_steps=200)
     r = diameter_m / 2
     # contact point at -r·z: v_point = v + ω × (−r ẑ); its x component is v_x − r·ω_y
     slip = d.qvel[0] - r * d.qvel[4]
     return Impact(restitution=float(d.qvel[2] / vn), tangential_ratio=float(d.qvel[0] / vt),
                   slip_ratio=float(slip / vt), spin_radps=float(d.qvel[4]),
-                  max_penetration_m=depth, contact_steps=steps)
+                  max_penetration_m=depth, contact_steps=steps, reported_depth_m=reported)
 
 
 def rebound_error(config: Config, *, angle_deg: float, speed_mps: float = 10.0,

@@ -164,3 +164,4 @@ def test_probes_use_the_model_settings():
     np.testing.assert_allclose(m.geom_solimp[g], geom["solimp"])
     assert m.opt.cone == getattr(mujoco.mjtCone, f"mjCONE_{DEFAULTS.contact.cone.upper()}")
     assert m.opt.timestep == DEFAULTS.solver.timestep_s
+    assert m.opt.density == 0.0  # the contact alone: no air drag in the probes

@@ -197,8 +197,8 @@ def section_knobs(config: Config, quick: bool) -> str:
               ("solimp (0.9, 0.995, 1 mm)", config, None, {"solimp": [0.9, config.contact.impedance, 1e-3, 0.5, 2.0]}),
               ("speculative " + ("off" if config.contact.speculative else "on"),
                contact_with(config, speculative=not config.contact.speculative), None, None),
-              ("solver PGS", config.replace(solver={"solver": "PGS"}), None, None),
-              ("solver Newton", config.replace(solver={"solver": "Newton"}), None, None),
+              *[(f"solver {name}", config.replace(solver={"solver": name}), None, None)
+                for name in ("CG", "PGS", "Newton") if name != config.solver.solver],
               ("integrator Euler", config.replace(solver={"integrator": "Euler"}), None, None),
               ("pair margin 0.2 mm", config, None, {"margin": 2e-4})]
     if quick:
@@ -242,12 +242,13 @@ def section_speculative(config: Config, quick: bool) -> str:
                             for p in (0.1, 0.5, 0.9)]
                     es = [i.restitution for i in imps]
                     depth = max(i.max_penetration_m for i in imps) / (dm / 2)
+                    reported = max(i.reported_depth_m for i in imps) / (dm / 2)
                     ok = all(abs(e - 0.6) <= RESTITUTION_TOL for e in es)
-                    cells.append(f"{min(es):.2f}–{max(es):.2f} ({depth:.2f}r)" + mark(ok))
+                    cells.append(f"{min(es):.2f}–{max(es):.2f} ({depth:.2f}r / {reported:.2f}r)" + mark(ok))
                 rows.append([("on" if spec else "off"), f"{rec:g}" if rec0 is not None else "–", pair,
                              f"{dm * 1000:g}"] + cells)
     return ("Speculative contacts × recovery stiffness (restitution min–max over contact phase; "
-            "deepest geometric overlap in radii)\n\n"
+            "deepest overlap in radii: geometric / as reported by mjContact.dist)\n\n"
             + table(["speculative", "recovery_timeconst_s", "pair", "d (mm)"] + [f"{v} m/s" for v in speeds], rows))
 
 
@@ -260,8 +261,8 @@ def section_cost(config: Config, quick: bool) -> str:
               ("speculative " + ("off" if config.contact.speculative else "on"),
                contact_with(config, speculative=not config.contact.speculative), None),
               ("noslip_iterations 3", config, {"noslip_iterations": 3}),
-              ("solver PGS", config.replace(solver={"solver": "PGS"}), None),
-              ("solver Newton", config.replace(solver={"solver": "Newton"}), None)]
+              *[(f"solver {name}", config.replace(solver={"solver": name}), None)
+                for name in ("CG", "PGS", "Newton") if name != config.solver.solver]]
     sizes = (200,) if quick else (200, 1000)
     rows = []
     for label, c, o in trials:
