@@ -81,6 +81,8 @@ DISCS = ("px", "nx")
 MIN_FOREGROUND_PX = 200
 # A region narrower than this cannot hold a fan plus the closing kernel.
 MIN_REGION_SIDE_PX = 16
+# Quantile levels of the slice envelopes matched to the envelope model.
+ENVELOPE_QUANTILES = (0.2, 0.7)
 
 
 class ImageAnalysisError(ValueError):
@@ -90,6 +92,12 @@ class ImageAnalysisError(ValueError):
 # ----------------------------------------------------------------------------
 # result types
 # ----------------------------------------------------------------------------
+
+
+def _json_float(v: float) -> float | None:
+    # NaN is not JSON; a stage that could not run is reported as null.
+    v = float(v)
+    return v if math.isfinite(v) else None
 
 
 @dataclass(frozen=True)
@@ -138,6 +146,8 @@ class FanMeasurement:
     n_foreground_px: int
     contour_inner_edge_deg: float
     contour_outer_edge_deg: float
+    quantile_inner_edge_deg: float
+    quantile_outer_edge_deg: float
     fan_length_px: float
     dot_spacing_px: float
 
@@ -157,8 +167,10 @@ class FanMeasurement:
             "fit_residual_px": {k: float(v) for k, v in self.fit_residual_px.items()},
             "confidence": float(self.confidence),
             "n_foreground_px": int(self.n_foreground_px),
-            "contour_inner_edge_deg": float(self.contour_inner_edge_deg),
-            "contour_outer_edge_deg": float(self.contour_outer_edge_deg),
+            "contour_inner_edge_deg": _json_float(self.contour_inner_edge_deg),
+            "contour_outer_edge_deg": _json_float(self.contour_outer_edge_deg),
+            "quantile_inner_edge_deg": _json_float(self.quantile_inner_edge_deg),
+            "quantile_outer_edge_deg": _json_float(self.quantile_outer_edge_deg),
             "fan_length_px": float(self.fan_length_px),
             "dot_spacing_px": float(self.dot_spacing_px),
         }
@@ -197,8 +209,9 @@ class Preprocessed:
     residual: np.ndarray  # float32, background removed, stream positive, blurred
     threshold: float
     foreground: np.ndarray  # bool, thresholded and cleaned of stray dots
-    spacing_px: float
-    closed: np.ndarray  # bool, foreground closed with a spacing-scaled kernel
+    spacing_px: float  # centre-to-centre dot spacing
+    dot_diameter_px: float
+    closed: np.ndarray  # bool, foreground closed with a kernel scaled to the dot gaps
 
 
 # ----------------------------------------------------------------------------
@@ -326,9 +339,8 @@ def to_gray(image) -> np.ndarray:
 # ----------------------------------------------------------------------------
 
 
-def _poly_design(x: np.ndarray, y: np.ndarray, degree: int) -> np.ndarray:
-    cols = [x**i * y**j for i in range(degree + 1) for j in range(degree + 1 - i)]
-    return np.stack(cols, axis=-1)
+def _poly_terms(degree: int) -> list[tuple[int, int]]:
+    return [(i, j) for i in range(degree + 1) for j in range(degree + 1 - i)]
 
 
 def estimate_background(gray: np.ndarray, *, degree: int = 2, stride: int = 4, n_iter: int = 6,
@@ -346,31 +358,39 @@ def estimate_background(gray: np.ndarray, *, degree: int = 2, stride: int = 4, n
     if degree < 0 or stride < 1 or n_iter < 1:
         raise ValueError("degree must be >= 0, stride and n_iter >= 1")
     h, w = g.shape
-    ys, xs = np.mgrid[0:h:stride, 0:w:stride]
-    xn = (xs.ravel() / max(w - 1, 1)) * 2.0 - 1.0
-    yn = (ys.ravel() / max(h - 1, 1)) * 2.0 - 1.0
-    v = g[ys, xs].ravel().astype(np.float64)
-    A = _poly_design(xn, yn, degree)
+    terms = _poly_terms(degree)
+    xn_full = np.linspace(-1.0, 1.0, w) if w > 1 else np.zeros(1)
+    yn_full = np.linspace(-1.0, 1.0, h) if h > 1 else np.zeros(1)
+    xs, ys = xn_full[::stride], yn_full[::stride]
+    sub = g[::stride, ::stride].astype(np.float64)
+    X, Y = np.meshgrid(xs, ys)
+    A = np.stack([(X**i * Y**j).ravel() for i, j in terms], axis=-1)
+    v = sub.ravel()
     keep = np.ones(v.size, bool)
-    coef = np.zeros(A.shape[1])
+    coef = np.zeros(len(terms))
     for _ in range(n_iter):
-        if keep.sum() < A.shape[1] * 4:
+        if keep.sum() < len(terms) * 4:
             break
-        coef, *_ = np.linalg.lstsq(A[keep], v[keep], rcond=None)
+        Ak = A[keep]
+        # Normal equations: 6 unknowns, well conditioned on [-1, 1] coordinates.
+        coef = np.linalg.solve(Ak.T @ Ak + 1e-9 * np.eye(len(terms)), Ak.T @ v[keep])
         res = v - A @ coef
         med = np.median(res[keep])
         # Floor of half a grey level: a noiseless render has MAD = 0.
         sigma = max(1.4826 * np.median(np.abs(res[keep] - med)), 0.5)
         keep = np.abs(res - med) < clip_sigma * sigma
-    yy, xx = np.mgrid[0:h, 0:w]
-    full = _poly_design((xx / max(w - 1, 1)) * 2.0 - 1.0, (yy / max(h - 1, 1)) * 2.0 - 1.0, degree) @ coef
+    # Separable evaluation on the full grid.
+    full = np.zeros((h, w))
+    for c, (i, j) in zip(coef, terms):
+        full += c * np.outer(yn_full**j, xn_full**i)
     return full.astype(np.float32)
 
 
 def _robust_center_sigma(values: np.ndarray, *, n_iter: int = 4, clip: float = 3.0) -> tuple[float, float]:
     v = np.asarray(values, dtype=np.float64).ravel()
-    if v.size > 200_000:
-        v = v[:: v.size // 200_000 + 1]
+    # A regular subsample is plenty for a median and keeps this cheap.
+    if v.size > 60_000:
+        v = v[:: v.size // 60_000 + 1]
     keep = np.ones(v.size, bool)
     med, sigma = 0.0, 0.0
     for _ in range(n_iter):
@@ -431,56 +451,146 @@ def threshold_foreground(residual: np.ndarray, *, k: float = 4.0, blur_sigma: fl
     return r > t, t, r
 
 
-def remove_stray_components(mask: np.ndarray, *, min_area: int = 3, k_neighbours: int = 3,
-                            isolation_factor: float = 4.0) -> np.ndarray:
+def _component_gaps(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Label the mask's components and measure each one's gap to its nearest neighbour.
+
+    Returns (labels, areas, gaps) with label 0 the background and
+    areas[i] / gaps[i] for label i (index 0 unused).  The gap is found from
+    the Voronoi partition of the distance transform: where two components'
+    cells touch, the two distances add up to the edge-to-edge gap.  Unlike
+    centroid distances it sees the merged dense core as a neighbour.
+    """
+    m = np.asarray(mask, dtype=bool)
+    inv = (~m).astype(np.uint8)
+    dist, vor = cv2.distanceTransformWithLabels(inv, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_CCOMP)
+    n = int(vor.max()) + 1
+    areas = np.bincount(vor[m], minlength=n).astype(np.int64)
+    gaps = np.full(n, np.inf)
+    for a, b, da, db in (
+        (vor[:, :-1], vor[:, 1:], dist[:, :-1], dist[:, 1:]),
+        (vor[:-1, :], vor[1:, :], dist[:-1, :], dist[1:, :]),
+    ):
+        diff = a != b
+        g = (da[diff] + db[diff]).astype(np.float64)
+        np.minimum.at(gaps, a[diff], g)
+        np.minimum.at(gaps, b[diff], g)
+    labels = np.where(m, vor, 0)
+    return labels, areas, gaps
+
+
+def _weighted_percentile(values: np.ndarray, weights: np.ndarray, q: float) -> float:
+    order = np.argsort(values)
+    v, w = values[order], weights[order].astype(np.float64)
+    c = np.cumsum(w)
+    return float(v[min(np.searchsorted(c, q / 100.0 * c[-1]), v.size - 1)])
+
+
+def _dot_stats(mask: np.ndarray, *, min_area: int):
+    """Components (area >= min_area) with their gaps; merged cores (many dots' area) get gap 0.
+
+    Returns (labels, areas, ids, gaps_of_ids, big_of_ids, dot_diameter).
+    """
+    labels, areas, gaps = _component_gaps(mask)
+    ids = np.flatnonzero(areas >= min_area)
+    ids = ids[ids > 0]
+    if ids.size == 0:
+        return labels, areas, ids, np.zeros(0), np.zeros(0, bool), 3.0
+    # Dot size from the typical component; with fewer than three components
+    # the stream is one merged region and a small default stands in.
+    d_eq = 2.0 * math.sqrt(float(np.median(areas[ids])) / math.pi) if ids.size >= 3 else 3.0
+    big = areas[ids] > 20 * (math.pi * d_eq**2 / 4.0)
+    g = np.where(np.isfinite(gaps[ids]), gaps[ids], float(max(mask.shape)))
+    # A merged core is dense stream with no gaps inside, whatever its
+    # distance to the next blob.
+    g = np.where(big, 0.0, g)
+    return labels, areas, ids, g, big, d_eq
+
+
+def _typical_gap(areas: np.ndarray, gaps: np.ndarray, percentile: float) -> float:
+    # Pixel-weighted: stray dots are a minority of the foreground pixels even
+    # when they outnumber the stream's separate dots (dense core merged).
+    if gaps.size == 0:
+        return 0.0
+    return _weighted_percentile(gaps, areas, percentile)
+
+
+def remove_stray_components(mask: np.ndarray, *, min_area: int = 3, isolation_factor: float = 4.0) -> np.ndarray:
     """Drop specks smaller than ``min_area`` and dots that stand isolated from the rest.
 
-    A component is isolated when its k-th nearest neighbouring component is
-    more than ``isolation_factor`` times the median k-th-neighbour distance
-    away.  Stray dots in a photograph are the same size as stream dots, so
-    area alone cannot separate them; the stream's dots have close neighbours
-    even in the sparse far field.
+    A dot is isolated when the gap to its nearest neighbour exceeds
+    ``isolation_factor`` times max(typical gap, dot diameter), the typical gap
+    being the pixel-weighted median.  Stray dots in a photograph are the same
+    size as stream dots, so area alone cannot separate them; the stream's dots
+    have close neighbours even in the sparse far field.
     """
     m = np.asarray(mask, dtype=bool)
-    n, labels, stats, centroids = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=8)
-    if n <= 1:
-        return np.zeros_like(m)
-    areas = stats[1:, cv2.CC_STAT_AREA]
-    cents = centroids[1:]
-    keep = areas >= min_area
-    idx = np.flatnonzero(keep)
-    if idx.size > k_neighbours + 1:
-        tree = cKDTree(cents[idx])
-        d, _ = tree.query(cents[idx], k=k_neighbours + 1)
-        dk = d[:, -1]
-        limit = isolation_factor * max(float(np.median(dk)), 1.0)
-        # Large merged blobs (the dense core) are stream by construction.
-        big = areas[idx] > 20 * max(float(np.median(areas[idx])), 1.0)
-        keep[idx[(dk > limit) & ~big]] = False
-    lut = np.concatenate([[False], keep])
-    return lut[labels]
+    labels, areas, ids, gaps, big, d_eq = _dot_stats(m, min_area=min_area)
+    keep = np.zeros(areas.size, bool)
+    keep[ids] = True
+    typical = _typical_gap(areas[ids], gaps, 50.0)
+    keep[ids[(gaps > isolation_factor * max(typical, d_eq)) & ~big]] = False
+    keep[0] = False
+    return keep[labels]
 
 
-def estimate_dot_spacing(mask: np.ndarray, *, percentile: float = 90.0) -> float:
-    """A high percentile of nearest-neighbour distances between dot components (pixels).
+def estimate_dot_spacing(mask: np.ndarray, *, percentile: float = 50.0, min_area: int = 3) -> tuple[float, float]:
+    """(centre-to-centre dot spacing, dot diameter) of the stream in pixels.
 
-    The high percentile measures the sparse far field, which is what the
-    closing kernel must bridge; the dense core is one merged blob anyway.
+    The spacing is a dot diameter plus the pixel-weighted ``percentile`` of
+    the gaps between neighbouring dots, merged cores counting as gap 0.  The
+    weighting keeps stray dots (a small share of the foreground pixels) from
+    inflating it into a closing kernel that would swallow them.
     """
     m = np.asarray(mask, dtype=bool)
-    n, _, stats, centroids = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=8)
-    if n <= 2:
-        return 1.0
-    d, _ = cKDTree(centroids[1:]).query(centroids[1:], k=2)
-    return float(max(np.percentile(d[:, 1], percentile), 1.0))
+    labels, areas, ids, gaps, big, d_eq = _dot_stats(m, min_area=min_area)
+    if ids.size < 3:
+        return float(d_eq), float(d_eq)
+    return float(d_eq + _typical_gap(areas[ids], gaps, percentile)), float(d_eq)
 
 
-def close_stream(mask: np.ndarray, *, spacing_px: float, factor: float = 2.0) -> np.ndarray:
-    """Morphological closing with an elliptical kernel ~ factor * dot spacing across."""
+def estimate_dot_radius(mask: np.ndarray, *, block: int = 16, min_cover: float = 0.15,
+                        max_cover: float = 0.85) -> float | None:
+    """Apparent dot radius (pixels) from coverage and boundary length, or None if no block qualifies.
+
+    For overlapping discs of radius rho with random centres (a Boolean
+    model) the covered fraction p and the boundary length per area L_A obey
+    rho = 2 (1 - p) ln(1 / (1 - p)) / L_A, whatever the local density.  It is
+    evaluated in blocks that are neither empty nor saturated, so it works on
+    a porous merged stream where no separate dots are left to measure.
+    L_A comes from row/column crossings: L_A = pi / 2 * crossings per length.
+    """
     m = np.asarray(mask, dtype=bool)
-    if spacing_px <= 0:
-        raise ValueError("spacing_px must be positive")
-    ksize = int(round(factor * spacing_px)) | 1
+    h, w = m.shape
+    hb, wb = h // block, w // block
+    if hb == 0 or wb == 0:
+        return None
+    mm = m[: hb * block, : wb * block]
+    cover = mm.reshape(hb, block, wb, block).mean(axis=(1, 3))
+    cross_h = (mm[:, 1:] != mm[:, :-1])
+    cross_v = (mm[1:, :] != mm[:-1, :])
+    ch = np.pad(cross_h, ((0, 0), (0, 1))).reshape(hb, block, wb, block).sum(axis=(1, 3))
+    cv = np.pad(cross_v, ((0, 1), (0, 0))).reshape(hb, block, wb, block).sum(axis=(1, 3))
+    crossings_per_len = (ch + cv) / (2.0 * block * block)
+    ok = (cover >= min_cover) & (cover <= max_cover) & (crossings_per_len > 0)
+    if np.count_nonzero(ok) < 3:
+        return None
+    p = cover[ok]
+    la = 0.5 * np.pi * crossings_per_len[ok]
+    return float(np.median(2.0 * (1.0 - p) * np.log(1.0 / (1.0 - p)) / la))
+
+
+def close_stream(mask: np.ndarray, *, spacing_px: float, dot_diameter_px: float, factor: float = 1.5) -> np.ndarray:
+    """Morphological closing whose elliptical kernel bridges ``factor`` times the gap between dots.
+
+    The gap (spacing - diameter) is what the closing must span; a kernel
+    scaled to the centre spacing would also bridge the (smaller) gaps
+    between large stray dots.
+    """
+    m = np.asarray(mask, dtype=bool)
+    if spacing_px <= 0 or dot_diameter_px <= 0:
+        raise ValueError("spacing_px and dot_diameter_px must be positive")
+    gap = max(spacing_px - dot_diameter_px, 0.0)
+    ksize = int(round(factor * gap + 3)) | 1
     ksize = int(np.clip(ksize, 3, max(3, (min(m.shape) // 4) | 1)))
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (ksize, ksize))
     # Pad so the erosion half of the closing does not eat the region at the border.
@@ -497,10 +607,10 @@ def preprocess(image, *, polarity: str = "auto", k: float = 4.0, blur_sigma: flo
     residual = remove_background(gray, polarity=polarity, degree=background_degree, k=k)
     raw, t, blurred = threshold_foreground(residual, k=k, blur_sigma=blur_sigma, min_contrast=min_contrast)
     fg = remove_stray_components(raw)
-    spacing = estimate_dot_spacing(fg)
-    closed = close_stream(fg, spacing_px=spacing) if fg.any() else fg.copy()
+    spacing, diameter = estimate_dot_spacing(fg)
+    closed = close_stream(fg, spacing_px=spacing, dot_diameter_px=diameter) if fg.any() else fg.copy()
     return Preprocessed(gray=gray, residual=blurred, threshold=t, foreground=fg,
-                        spacing_px=spacing, closed=closed)
+                        spacing_px=spacing, dot_diameter_px=diameter, closed=closed)
 
 
 # ----------------------------------------------------------------------------
@@ -572,12 +682,13 @@ def _polar(xy: np.ndarray, apex: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.hypot(d[:, 0], d[:, 1]), _image_theta_deg(d[:, 0], d[:, 1])
 
 
-def _band_edge_points(fg_xy, apex, *, r_lo, r_hi, n_bands, q, theta_window, min_px):
-    """Per radial band, the q / 1-q angle quantiles of the stream pixels, as edge points.
+def _quantile_edge_points(fg_xy, apex, *, r_lo, r_hi, n_bands, q, theta_window, min_px=30, q_inner=0.3):
+    """Per radial band about the apex, the q / 1-q angle quantiles of the stream pixels, as edge points.
 
-    A uniform angular spread puts the q-quantile q * width inside the true
-    edge; extrapolating by q / (1 - 2q) of the inter-quantile width removes
-    that (exact for uniform, a partial correction for a tapering profile).
+    The q-quantile of a uniform angular spread lies q * width inside the edge;
+    extrapolating the CDF from the q_inner quantile back to 0 removes that
+    (exact for a uniform spread, a partial correction for a tapering one).
+    Returns (left points, right points), each (n, 2).
     """
     r, th = _polar(fg_xy, apex)
     sel = (r >= r_lo) & (r <= r_hi) & (th >= theta_window[0]) & (th <= theta_window[1])
@@ -589,14 +700,93 @@ def _band_edge_points(fg_xy, apex, *, r_lo, r_hi, n_bands, q, theta_window, min_
         in_b = band == b
         if np.count_nonzero(in_b) < min_px:
             continue
-        tb, rb = th[in_b], r[in_b]
-        ql, qh = np.quantile(tb, [q, 1.0 - q])
-        w = (qh - ql) / (1.0 - 2.0 * q)
-        ql, qh = ql - q * w, qh + q * w
-        rm = float(np.median(rb))
+        tb = th[in_b]
+        ql, ql2, qh2, qh = np.quantile(tb, [q, q_inner, 1.0 - q_inner, 1.0 - q])
+        ql -= q * (ql2 - ql) / (q_inner - q)
+        qh += q * (qh - qh2) / (q_inner - q)
+        rm = float(np.median(r[in_b]))
         left.append(apex + rm * _theta_direction(ql))
         right.append(apex + rm * _theta_direction(qh))
     return np.array(left).reshape(-1, 2), np.array(right).reshape(-1, 2)
+
+
+def _unit_cover_area(y: np.ndarray) -> np.ndarray:
+    """Area (unit dot radius) of the dot centres whose dots would reach beyond height y in a slice.
+
+    Centres fill the half-plane below the edge (height 0).  Above the edge
+    (0 < y < 1) only a disc segment of centres reaches; below it (y <= 0)
+    a strip 2 wide from y up to the edge plus a half disc.
+    """
+    y = np.asarray(y, dtype=float)
+    yc = np.clip(y, 0.0, 1.0)
+    seg = np.arccos(yc) - yc * np.sqrt(1.0 - yc * yc)
+    return np.where(y <= 0.0, np.pi / 2.0 - 2.0 * y, seg)
+
+
+def _envelope_edge_offsets(xa: np.ndarray, xb: np.ndarray, *, a: float, b: float, rho: float) -> np.ndarray:
+    """Edge positions from the a- and b-quantiles (a < b) of the slice envelopes.
+
+    Boolean model: dots of radius rho with Poisson centres inside the edge.
+    The outermost stream pixel X of a thin slice across the edge then has
+    P(X <= x) = exp(-lambda rho^2 S((x - e) / rho)), S = _unit_cover_area.
+    Two quantiles fix both the unknown density lambda and the edge e, so the
+    estimate does not drift outward where the stream is dense (the envelope
+    of many dots reaches a full dot radius beyond the edge) and inward where
+    it is sparse, which is what rotates the fitted edges toward the axis.
+    """
+    ratio = math.log(1.0 / a) / math.log(1.0 / b)
+    gap = (np.asarray(xb, float) - np.asarray(xa, float)) / rho
+    lo = np.full(gap.shape, -60.0)
+    hi = np.ones(gap.shape)
+    # S(y - gap) / S(y) rises monotonically from 1 (y -> -inf) to inf (y -> 1).
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        r = _unit_cover_area(mid - gap) / np.maximum(_unit_cover_area(mid), 1e-12)
+        up = r > ratio
+        hi = np.where(up, mid, hi)
+        lo = np.where(up, lo, mid)
+    return np.asarray(xb, float) - rho * 0.5 * (lo + hi)
+
+
+def _envelope_edge_points(fg_xy, *, origin, direction, outward, t_lo, t_hi, n_bands, rho, reach,
+                          q_a=None, q_b=None, min_slices=6):
+    """Edge points of one edge from the envelope of the stream pixels in 1-px slices across it.
+
+    origin / direction: the current estimate of the edge line (direction up
+    the stream), outward: its unit normal pointing out of the stream.
+    Pixels more than ``reach`` outside the current line are ignored (stray
+    dots attached to the stream).  Slices without any pixel are censored.
+    """
+    q_a, q_b = ENVELOPE_QUANTILES if q_a is None else (q_a, q_b)
+    rel = fg_xy - origin
+    t = rel @ direction
+    u = rel @ outward
+    sel = (t >= t_lo) & (t < t_hi) & (u < reach)
+    t, u = t[sel], u[sel]
+    n_sl = int(math.ceil(t_hi - t_lo))
+    if n_sl < n_bands * min_slices or t.size == 0:
+        return np.zeros((0, 2))
+    si = np.minimum((t - t_lo).astype(int), n_sl - 1)
+    env = np.full(n_sl, -np.inf)
+    np.maximum.at(env, si, u)
+    band = np.arange(n_sl) * n_bands // n_sl
+    xa, xb, tm = [], [], []
+    for b in range(n_bands):
+        e = env[band == b]
+        if e.size < min_slices:
+            continue
+        va, vb = np.quantile(np.where(np.isfinite(e), e, -1e9), [q_a, q_b])
+        # Too many empty slices: the band is too sparse for the model.
+        if va < -1e8:
+            continue
+        xa.append(va)
+        xb.append(vb)
+        tm.append(t_lo + (np.flatnonzero(band == b).mean() + 0.5))
+    if not xa:
+        return np.zeros((0, 2))
+    e = _envelope_edge_offsets(np.array(xa), np.array(xb), a=q_a, b=q_b, rho=rho)
+    tm = np.array(tm)
+    return origin + tm[:, None] * direction + e[:, None] * outward
 
 
 def _away_from_boundary(points: np.ndarray, boundary_dist: np.ndarray, margin: float) -> np.ndarray:
@@ -625,11 +815,31 @@ def _lowest_dense_point(region: np.ndarray, spacing: float) -> np.ndarray:
     return np.array([float(np.median(xs[near])), float(y_bot)])
 
 
+@dataclass
+class _Edges:
+    """Working state of the two edge fits (region coordinates)."""
+
+    left: tuple[np.ndarray, np.ndarray]  # (point, direction)
+    right: tuple[np.ndarray, np.ndarray]
+    res_left: float = 0.0
+    res_right: float = 0.0
+    n_left: int = 0
+    n_right: int = 0
+
+    @property
+    def thetas(self) -> tuple[float, float]:
+        return _line_theta(self.left[1]), _line_theta(self.right[1])
+
+
 def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, offset,
                     radial_range: tuple[float, float], n_bands: int, edge_quantile: float) -> FanMeasurement:
     """Measure one fan inside the boolean ``valid`` part of a preprocessed region."""
     ox, oy = offset
     spacing = pre.spacing_px
+    # Apparent dot radius for the envelope model; when the dots all merged
+    # and none could be measured, 2 px stands in (the result is insensitive
+    # to it within about a factor of two).
+    rho = max(pre.dot_diameter_px / 2.0, 2.0)
     closed = pre.closed & valid
     n, labels, stats, _ = cv2.connectedComponentsWithStats(closed.astype(np.uint8), connectivity=8)
     if n <= 1:
@@ -641,6 +851,11 @@ def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, of
     if n_fg < MIN_FOREGROUND_PX:
         raise ImageAnalysisError(
             f"too few foreground pixels in the region ({n_fg} < {MIN_FOREGROUND_PX}): no measurable stream")
+    n_all = int(np.count_nonzero(pre.foreground & valid))
+    if n_fg < 0.25 * n_all:
+        raise ImageAnalysisError(
+            f"no stream found: the foreground is scattered over the frame (the largest region holds "
+            f"{100.0 * n_fg / n_all:.0f}% of it)")
     # A stream is many dots close together; specks scattered over the frame
     # (pure noise) only close into a region with a kernel as large as the frame.
     if spacing > min(valid.shape) / 8:
@@ -655,35 +870,42 @@ def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, of
     # roi border, split between fans).
     vpad = cv2.copyMakeBorder(valid.astype(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     bdist = cv2.distanceTransform(vpad, cv2.DIST_L2, 3)[1:-1, 1:-1]
-    margin = max(3.0, 1.5 * spacing)
+    margin = max(3.0, 1.5 * spacing, 2.0 * rho)
 
     apex_fixed = apex is not None
-    if apex_fixed:
-        a = np.asarray(apex, float).reshape(2) - (ox, oy)
-    else:
-        a = _lowest_dense_point(region, spacing)
+    a = np.asarray(apex, float).reshape(2) - (ox, oy) if apex_fixed else _lowest_dense_point(region, spacing)
 
     def extent(a_):
         r_, _ = _polar(fg_xy, a_)
         return float(np.percentile(r_, 95))
 
+    def radii(length_):
+        return max(radial_range[0] * length_, 2.0 * spacing, 4.0 * rho), radial_range[1] * length_
+
+    def update_apex(a_, edges: _Edges):
+        if apex_fixed:
+            return a_, False
+        x = _intersect(edges.left[0], edges.left[1], edges.right[0], edges.right[1])
+        if x is None or np.hypot(*(x - a_)) > 0.3 * length:
+            return a_, False
+        return x, True
+
     length = extent(a)
     if length < 10 * max(1.0, spacing / 4):
         raise ImageAnalysisError(f"no fan-shaped stream found: the foreground spans only {length:.0f} px")
-
-    def radii(length_):
-        return max(radial_range[0] * length_, 2.0 * spacing), radial_range[1] * length_
-
-    # Initial edges: extreme angle quantiles about the first apex guess.
     r_lo, r_hi = radii(length)
+    if r_hi - r_lo < 10:
+        raise ImageAnalysisError(f"no fan-shaped stream found: the foreground spans only {length:.0f} px")
+
+    # Start: extreme angle quantiles about the first apex guess.
     r, th = _polar(fg_xy, a)
     s = (r >= r_lo) & (r <= r_hi)
     if np.count_nonzero(s) < 50:
         raise ImageAnalysisError("no fan-shaped stream found: too few pixels away from the outlet")
     th_l, th_r = (float(v) for v in np.quantile(th[s], [edge_quantile, 1 - edge_quantile]))
 
-    # (4)-(5) study method: contour points near each edge, Huber line fits.
-    contour_thetas = None
+    # (4)-(5) the study's method: contour points near each edge, Huber line fits.
+    contour_edges = None
     for _ in range(2):
         tol = max(4.0, 0.2 * (th_r - th_l))
         cr, cth = _polar(contour, a)
@@ -692,67 +914,90 @@ def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, of
         pr = _away_from_boundary(contour[cs & (np.abs(cth - th_r) < tol)], bdist, margin)
         if pl.shape[0] < 5 or pr.shape[0] < 5:
             break
-        cl, dl, _ = fit_edge_line(pl)
-        cr_, dr, _ = fit_edge_line(pr)
-        contour_thetas = (_line_theta(dl), _line_theta(dr))
-        th_l, th_r = contour_thetas
-        if not apex_fixed:
-            x = _intersect(cl, dl, cr_, dr)
-            if x is not None and np.hypot(*(x - a)) < 0.3 * length:
-                a = x
-                length = extent(a)
-                r_lo, r_hi = radii(length)
+        cl, dl, rl = fit_edge_line(pl)
+        cr_, dr, rr = fit_edge_line(pr)
+        contour_edges = _Edges((cl, dl), (cr_, dr), rl, rr, pl.shape[0], pr.shape[0])
+        th_l, th_r = contour_edges.thetas
+        a, moved = update_apex(a, contour_edges)
+        if moved:
+            length = extent(a)
+            r_lo, r_hi = radii(length)
 
-    # Quantile refinement in radial bands.
-    best = None
+    # Refinement 1 (the notes): extreme quantiles of pixel angles about the apex.
+    quantile_edges = None
     for _ in range(3):
         window = (th_l - 15.0, th_r + 15.0)
-        pts_l, pts_r = _band_edge_points(fg_xy, a, r_lo=r_lo, r_hi=r_hi, n_bands=n_bands, q=edge_quantile,
-                                         theta_window=window, min_px=30)
-        pts_l = _away_from_boundary(pts_l, bdist, margin)
-        pts_r = _away_from_boundary(pts_r, bdist, margin)
-        if pts_l.shape[0] < 3 or pts_r.shape[0] < 3:
+        pl, pr = _quantile_edge_points(fg_xy, a, r_lo=r_lo, r_hi=r_hi, n_bands=n_bands, q=edge_quantile,
+                                       theta_window=window)
+        pl = _away_from_boundary(pl, bdist, margin)
+        pr = _away_from_boundary(pr, bdist, margin)
+        if pl.shape[0] < 3 or pr.shape[0] < 3:
             break
-        cl, dl, rl = fit_edge_line(pts_l)
-        cr_, dr, rr = fit_edge_line(pts_r)
-        best = (cl, dl, rl, pts_l.shape[0], cr_, dr, rr, pts_r.shape[0])
-        th_l, th_r = _line_theta(dl), _line_theta(dr)
-        if apex_fixed:
+        cl, dl, rl = fit_edge_line(pl)
+        cr_, dr, rr = fit_edge_line(pr)
+        quantile_edges = _Edges((cl, dl), (cr_, dr), rl, rr, pl.shape[0], pr.shape[0])
+        th_l, th_r = quantile_edges.thetas
+        a_new, moved = update_apex(a, quantile_edges)
+        if not moved:
             break
-        x = _intersect(cl, dl, cr_, dr)
-        if x is None or np.hypot(*(x - a)) > 0.3 * length:
-            break
-        moved = np.hypot(*(x - a))
-        a = x
+        step = float(np.hypot(*(a_new - a)))
+        a = a_new
         length = extent(a)
         r_lo, r_hi = radii(length)
-        if moved < 0.25:
+        if step < 0.25:
             break
-    if best is None:
-        if contour_thetas is None:
-            raise ImageAnalysisError("could not fit the stream's edges: too few edge points away from the borders")
-        # Fall back on the study's contour fit alone.
-        best = (cl, dl, 0.0, 0, cr_, dr, 0.0, 0)
-    cl, dl, rl, nl, cr_, dr, rr, nr = best
-    th_l, th_r = _line_theta(dl), _line_theta(dr)
+
+    # Refinement 2: the envelope model, which removes the density-dependent
+    # offset of the outermost pixels that the quantiles leave.
+    start = quantile_edges or contour_edges
+    if start is None:
+        raise ImageAnalysisError("could not fit the stream's edges: too few edge points away from the borders")
+    final = start
+    reach = max(4.0 * rho, 6.0)
+    for _ in range(3):
+        pts = []
+        for (c0, d0), sign in ((final.left, -1.0), (final.right, 1.0)):
+            # Outward normal: image-right of the direction for the right edge.
+            nrm = sign * np.array([-d0[1], d0[0]])
+            org = c0 + float(np.dot(a - c0, d0)) * d0  # foot of the apex on the line
+            p = _envelope_edge_points(fg_xy, origin=org, direction=d0, outward=nrm, t_lo=r_lo, t_hi=r_hi,
+                                      n_bands=n_bands, rho=rho, reach=reach)
+            pts.append(_away_from_boundary(p, bdist, margin))
+        pl, pr = pts
+        if pl.shape[0] < 3 or pr.shape[0] < 3:
+            break
+        cl, dl, rl = fit_edge_line(pl)
+        cr_, dr, rr = fit_edge_line(pr)
+        final = _Edges((cl, dl), (cr_, dr), rl, rr, pl.shape[0], pr.shape[0])
+        a, _ = update_apex(a, final)
+
+    th_l, th_r = final.thetas
     if th_r - th_l < 0.5:
         raise ImageAnalysisError("no fan-shaped stream found: the two edges coincide")
 
-    inner, outer = _edges_to_disc_angles(th_l, th_r, disc)
-    if contour_thetas is None:
-        c_inner, c_outer = inner, outer
-    else:
-        c_inner, c_outer = _edges_to_disc_angles(contour_thetas[0], contour_thetas[1], disc)
+    def disc_angles(edges):
+        if edges is None:
+            return float("nan"), float("nan")
+        return _edges_to_disc_angles(*edges.thetas, disc)
+
+    inner, outer = disc_angles(final)
+    c_inner, c_outer = disc_angles(contour_edges)
+    q_inner, q_outer = disc_angles(quantile_edges)
     if disc == "px":
-        inner_line, outer_line, inner_res, outer_res = (cr_, dr), (cl, dl), rr, rl
+        inner_line, outer_line = final.right, final.left
+        inner_res, outer_res = final.res_right, final.res_left
     else:
-        inner_line, outer_line, inner_res, outer_res = (cl, dl), (cr_, dr), rl, rr
+        inner_line, outer_line = final.left, final.right
+        inner_res, outer_res = final.res_left, final.res_right
 
     span = max(r_hi - r_lo, 1.0)
     c_count = min(1.0, n_fg / 2000.0)
-    c_points = min(1.0, min(nl, nr) / 6.0)
-    c_straight = math.exp(-math.degrees(max(rl, rr) / span) / 1.0)
-    c_agree = math.exp(-0.5 * (abs(c_inner - inner) + abs(c_outer - outer)) / 3.0)
+    c_points = min(1.0, min(final.n_left, final.n_right) / 6.0)
+    c_straight = math.exp(-math.degrees(max(final.res_left, final.res_right) / span) / 1.0)
+    if contour_edges is None:
+        c_agree = 0.5
+    else:
+        c_agree = math.exp(-0.5 * (abs(c_inner - inner) + abs(c_outer - outer)) / 3.0)
     confidence = float(np.clip(c_count * c_points * c_straight * c_agree, 0.0, 1.0))
 
     def to_image(line):
@@ -773,6 +1018,8 @@ def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, of
         n_foreground_px=n_fg,
         contour_inner_edge_deg=float(c_inner),
         contour_outer_edge_deg=float(c_outer),
+        quantile_inner_edge_deg=float(q_inner),
+        quantile_outer_edge_deg=float(q_outer),
         fan_length_px=float(length),
         dot_spacing_px=float(spacing),
     )
@@ -828,7 +1075,10 @@ def _split_column(fg: np.ndarray, spacing: float) -> float:
     right = int(np.argmax(np.where(np.arange(hist.size) >= mid, hist, -1)))
     if right - left < 2 or not (x_lo <= left < right <= x_hi + 1):
         return mid
-    return float(left + np.argmin(hist[left:right + 1]))
+    seg = hist[left:right + 1]
+    # The valley is often a flat empty gap: take its middle, not its first column.
+    low_cols = np.flatnonzero(seg <= seg.min() + 0.05 * (seg.max() - seg.min()))
+    return float(left + 0.5 * (low_cols[0] + low_cols[-1]))
 
 
 def measure_dual(image, *, roi=None, apex_px=None, apex_nx=None, split_x=None,
