@@ -372,8 +372,9 @@ def measure_step_cost(config: Config, *, n_spheres: int = 200, diameter_m: float
     plate, pressed on it with ``load_mps2`` (as the blade presses its
     particles), sliding along it at 5 ± 2 m/s with ±0.5 m/s sideways, so steel
     pairs and particle–particle contacts are active at once — a crude stand-in
-    for the particles on a blade. The best of ``repeats``
-    timings of ``steps`` steps, on one thread.
+    for the particles on a blade. The best of ``repeats`` timings of ``steps``
+    steps, in CPU time of the calling thread (other work on the machine does
+    not count; the Python loop's own overhead, ~1 µs a step, does).
     """
     rng = np.random.default_rng(seed)
     spec = _spec(config, options)
@@ -395,9 +396,9 @@ def measure_step_cost(config: Config, *, n_spheres: int = 200, diameter_m: float
         mujoco.mj_step(m, d)
     best, contacts = math.inf, 0
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         for _ in range(steps):
             mujoco.mj_step(m, d)
             contacts += d.ncon
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.thread_time() - t0)
     return StepCost(us_per_step=best / steps * 1e6, contacts=contacts / (steps * repeats))

@@ -11,6 +11,7 @@ Every probe is built from the model's own contact settings
 ``slide``        a sphere sliding on the plate: deceleration vs μg, hop height
 ``timeconst``    the sweep of ``contact.friction_timeconst_s`` that chose the default
 ``knobs``        everything else that was tried at the chosen time constant
+``layer``        a soft surface layer (solimp d0 < dwidth over a few µm), steel pair only
 ``timestep``     the time constant scaled with the step, and held fixed
 ``speculative``  restitution with speculative contacts and the recovery stiffness
 ``cost``         wall time per step of a layer of spheres on the plate
@@ -38,7 +39,7 @@ HOP_TARGET_MM = 3.0
 BLADE_LOAD_MPS2 = 1000.0
 """Pressing acceleration of a particle on a blade: 2ωv_r is ~1000–2300 m/s² at 700 rpm."""
 
-SECTIONS = ("restitution", "oblique", "slide", "timeconst", "knobs", "timestep", "speculative", "cost")
+SECTIONS = ("restitution", "oblique", "slide", "timeconst", "knobs", "layer", "timestep", "speculative", "cost")
 
 
 def table(headers, rows) -> str:
@@ -207,6 +208,36 @@ def section_knobs(config: Config, quick: bool) -> str:
     return (f"Other settings tried at friction_timeconst_s = {tc:g} s\n\n" + table(["setting"] + TRADE_HEADERS, rows))
 
 
+def section_layer(config: Config, quick: bool) -> str:
+    imp = config.contact.impedance
+    shapes = [("model's (d0 = dwidth)", None)]
+    for d0, w in ((0.1, 2e-5), (0.1, 4e-5), (0.3, 2e-5), (0.5, 2e-5)):
+        shapes.append((f"({d0:g}, {imp:g}, {w * 1e6:g} µm)", {"solimp": [d0, imp, w, 0.5, 2.0]}))
+    if quick:
+        shapes = shapes[:2]
+    phases = [(k + 0.5) / 20 for k in range(20)]
+    speeds = (0.5, 1, 2, 10, 25)
+    rows = []
+    for label, po in shapes:
+        cells = []
+        for v in speeds:
+            es = [cal.measure_normal_restitution(config, speed_mps=v, phase=p, pair_overrides=po).restitution
+                  for p in phases]
+            share = sum(abs(e - config.contact.steel_restitution) <= RESTITUTION_TOL for e in es) / len(es)
+            cells.append(f"{sum(es) / len(es):.2f} / {min(es):.2f} / {share:.0%}")
+        imp45 = cal.measure_oblique_impact(config, speed_mps=10, pair_overrides=po)
+        s5 = cal.measure_slide(config, speed_mps=5, pair_overrides=po)
+        s15 = cal.measure_slide(config, speed_mps=15, pair_overrides=po)
+        rows.append([label] + cells + [f"{imp45.tangential_ratio:.3f}", f"{s5.deceleration_ratio:.3f}",
+                                       f"{s5.first_hop_mm:.2f} / {s5.hop_mm:.2f}", f"{s15.first_hop_mm:.1f} / {s15.hop_mm:.1f}"])
+    return ("A soft surface layer: solimp (d0, dwidth, width) of the steel pair with d0 < dwidth "
+            "(not expressible with the Contact fields, which set d0 = dwidth = impedance). "
+            "Restitution on steel as mean / min / share within ±0.05 over 20 contact phases\n\n"
+            + table(["solimp"] + [f"e {v} m/s" for v in speeds]
+                    + ["45° kept", "slide 5 m/s decel", "hop 5 m/s first / max (mm)", "hop 15 m/s first / max (mm)"],
+                    rows))
+
+
 def section_timestep(config: Config, quick: bool) -> str:
     dt0 = config.solver.timestep_s
     ratio = config.contact.friction_timeconst_s / dt0
@@ -264,15 +295,20 @@ def section_cost(config: Config, quick: bool) -> str:
               *[(f"solver {name}", config.replace(solver={"solver": name}), None)
                 for name in ("CG", "PGS", "Newton") if name != config.solver.solver]]
     sizes = (200,) if quick else (200, 1000)
-    rows = []
-    for label, c, o in trials:
-        cells = []
-        for n in sizes:
-            r = cal.measure_step_cost(c, n_spheres=n, steps=100 if quick else 200, options=o)
-            cells.append(f"{r.us_per_step:.0f} µs ({r.contacts:.0f} contacts)")
-        rows.append([label] + cells)
+    # Other work on the machine makes single timings noisy: interleave the
+    # settings over rounds and keep each one's best.
+    best = {}
+    for _ in range(2 if quick else 3):
+        for label, c, o in trials:
+            for n in sizes:
+                r = cal.measure_step_cost(c, n_spheres=n, steps=100 if quick else 200, repeats=1, options=o)
+                if (label, n) not in best or r.us_per_step < best[label, n].us_per_step:
+                    best[label, n] = r
+    rows = [[label] + [f"{best[label, n].us_per_step:.0f} µs ({best[label, n].contacts:.0f} contacts)" for n in sizes]
+            for label, _, _ in trials]
     return (f"Cost per step, one thread: a layer of 3.75 mm spheres sliding on the plate, pressed at "
-            f"{BLADE_LOAD_MPS2:g} m/s² (best of 3)\n\n" + table(["setting"] + [f"N = {n}" for n in sizes], rows))
+            f"{BLADE_LOAD_MPS2:g} m/s² (thread CPU time, best of interleaved rounds)\n\n"
+            + table(["setting"] + [f"N = {n}" for n in sizes], rows))
 
 
 def main(argv=None) -> int:
