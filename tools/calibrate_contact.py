@@ -241,6 +241,12 @@ def section_layer(config: Config, quick: bool) -> str:
 def section_timestep(config: Config, quick: bool) -> str:
     dt0 = config.solver.timestep_s
     ratio = config.contact.friction_timeconst_s / dt0
+    note = ""
+    if getattr(config.contact, "recovery_timeconst_s", 0.0):
+        # Shows the friction scaling alone; the split of fast impacts by the
+        # stiffness is the speculative section's.
+        config = config.replace(contact={"recovery_timeconst_s": 0.0})
+        note = " (recovery stiffness off here: see the speculative section for it)"
     rows = []
     for dt in ((5e-5, 1e-4, 4e-4) if quick else (2.5e-5, 5e-5, 1e-4, 2e-4, 4e-4)):
         c = contact_with(config, friction_timeconst_s=ratio * dt, solver={"timestep_s": dt})
@@ -249,7 +255,7 @@ def section_timestep(config: Config, quick: bool) -> str:
         if dt != dt0 and fixed >= 2 * dt:
             c = contact_with(config, friction_timeconst_s=fixed, solver={"timestep_s": dt})
             rows.append([f"{dt:g}", f"{fixed:g} (fixed)"] + _row(c, quick))
-    return ("Timestep: friction_timeconst_s scaled with dt vs held fixed\n\n"
+    return (f"Timestep: friction_timeconst_s scaled with dt vs held fixed{note}\n\n"
             + table(["dt (s)", "friction_timeconst_s"] + TRADE_HEADERS, rows))
 
 
