@@ -66,7 +66,7 @@ class FeedPlan:
         return len(self.time_s)
 
 
-def _place_without_overlap(rng, t, radii, centre, radial, tangent, vel, spread, attempts: int = 30):
+def _place_without_overlap(rng, t, radii, centre, radial, tangent, vel, spread, attempts: int = 200):
     """Release points in the inlet patch that clear every parcel still near the inlet.
 
     Parcels released earlier have moved ``vel·Δt`` since; a new one is placed

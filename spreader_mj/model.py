@@ -114,7 +114,14 @@ def steel_pair_settings(config: Config) -> dict:
 
 
 def particle_geom_settings(config: Config) -> dict:
-    """Contact keyword arguments of a particle's sphere geom (particle–particle values)."""
+    """Contact keyword arguments of a particle's sphere geom (particle–particle values).
+
+    Air drag is not MuJoCo's fluid model: its ellipsoid model adds a force
+    ∝ ω × v on a spinning sphere even with Magnus lift off (measured: a
+    1.25 mm sphere at 300 rad/s drifted 7 cm sideways in 0.3 s), and particles
+    leave the blades spinning fast. The stepping core applies the flight
+    model's drag to particles inside MuJoCo instead.
+    """
     c = config.contact
     return dict(friction=[c.particle_friction, 0.005, 0.0001],
                 solref=one_step_damper(c.particle_restitution, config.solver.timestep_s, c.recovery_timeconst_s),
@@ -124,6 +131,8 @@ def particle_geom_settings(config: Config) -> dict:
 def default_pool_sizes(config: Config) -> np.ndarray:
     """Pool bodies per size class for one disc, sized by particles alive at once.
 
+    ``feed.pool_size`` (when non-zero) sets the total per disc instead.
+
     A parcel occupies a body from release until hand-off (about 0.15 s on the
     unit and the first stretch of flight) or, without hand-off, until it lands
     (about 2.5 s); the expected count plus five standard deviations of its
@@ -132,11 +141,12 @@ def default_pool_sizes(config: Config) -> np.ndarray:
     fractions = np.asarray(config.material.mass_fractions, float)
     fractions = fractions / fractions.sum()
     residence_s = 0.15 if config.flight.handoff else 2.5
-    if config.feed.pool_size:
-        alive = np.full(len(fractions), config.feed.pool_size / len(fractions))
-        return np.maximum(np.round(alive).astype(int), 1)
     expected = config.feed.parcels_per_second * residence_s * fractions
-    return np.ceil(expected + 5.0 * np.sqrt(expected) + 2.0).astype(int)
+    sizes = np.ceil(expected + 5.0 * np.sqrt(expected) + 2.0)
+    if config.feed.pool_size:
+        # A set total keeps the classes' proportions, margins included.
+        sizes = np.maximum(np.round(sizes * config.feed.pool_size / sizes.sum()), 1)
+    return sizes.astype(int)
 
 
 def _set_options(spec: mujoco.MjSpec, config: Config) -> None:

@@ -52,6 +52,8 @@ class SimulationResult:
       model, pool: the compiled scene and its pool layout.
       timings_s: wall time of each phase.
       stats: disc speed error, deepest penetration, steps, hand-offs.
+      handoff: (parcel, time_s, pos_m, vel_mps, angvel_radps) of every hand-off
+        to the flight model, in the order they happened.
       stopped: None for a complete run; else {"reason": "guard"|"interrupted",
         "guard", "time_s", "message"} — the result then holds what happened
         up to that time.
@@ -67,6 +69,7 @@ class SimulationResult:
     pool: Pool
     timings_s: dict
     stats: dict
+    handoff: tuple = ()
     stopped: dict | None = None
 
 
@@ -115,7 +118,12 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
     times = sorted({round(f.time_s, 9) for f in stepper.frames})
     flight = FlightModel.from_config(config)
     if len(parcel):
-        result = fly_to_ground(flight, pos, vel, events.diameter_m[parcel],
+        # The flight model lands a point on z = -H; a sphere touches down when
+        # its centre is r above that, as it does inside MuJoCo: fly the lowest
+        # point of each sphere and add r back to positions in the air.
+        lift = np.zeros((len(parcel), 3))
+        lift[:, 2] = events.diameter_m[parcel] / 2
+        result = fly_to_ground(flight, pos - lift, vel, events.diameter_m[parcel],
                                config.material.particle_density_kgpm3, t0=t_hand, dt=FLIGHT_DT_S,
                                t_max=max(data.time - float(t_hand.min()), 0.0) + 1.0,
                                snapshot_times=times, omega=angvel if config.flight.magnus else None)
@@ -124,7 +132,7 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
         events.land_time_s[ids] = result.land_time_s[landed]
         events.land_pos_m[ids] = result.land_pos_m[landed]
         events.state[ids] = ev.LANDED
-        flying = {t: result.snapshots[t] for t in times}
+        flying = {t: result.snapshots[t] + lift for t in times}
     else:
         flying = {}
     t_flight = time.perf_counter()
@@ -148,10 +156,12 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
         frames.append(merged)
     stats = {"disc_speed_max_rel_error": stepper.disc_speed_error,
              "max_penetration_ratio": stepper.max_penetration_ratio,
+             "max_release_delay_s": stepper.max_release_delay_s,
              "mujoco_steps": stepper.steps, "handoffs": int(len(parcel)),
              "pool_size": pool.size}
     timings = {"build_s": t_build - t0, "stepping_s": t_step - t_build, "mujoco_s": stepper.wall_mujoco_s,
                "flight_s": t_flight - t_step}
     return SimulationResult(config=config, events=events, snapshot_time_s=t_snap, snapshot_pos_m=snapshot_pos,
                             frames=frames, snapshot_qpos=snapshot_qpos, model=model, pool=pool,
-                            timings_s=timings, stats=stats, stopped=stopped)
+                            timings_s=timings, stats=stats, handoff=(parcel, t_hand, pos, vel, angvel),
+                            stopped=stopped)

@@ -16,6 +16,8 @@ garbage:
                    ``2.5·ω·R`` (a rebound off the blade tip at e = 1 gives 2ωR)
                    plus its release speed plus free fall from the hopper
 ``pool``           more parcels alive than the pool holds
+``feed``           a parcel's inlet point blocked (by blades or particles) for
+                   longer than ``MAX_RELEASE_DELAY_S``
 =================  =========================================================
 
 The tunnelling guard runs every step (a crossing is invisible a step later);
@@ -42,10 +44,15 @@ import numpy as np
 from . import events as ev
 from . import frames
 from .feeding import FeedPlan, PoolSlots, PoolExhausted, parcel_mass_kg, sphere_mass_kg
+from .flight import FlightModel, acceleration
 from .model import Pool, scene_sides, side_name
 from .params import Config
 
+_UNSTABLE = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+             mujoco.mjtWarning.mjWARN_BADQACC)
 MIN_HANDOFF_SPEED_MPS = 0.5
+MAX_RELEASE_DELAY_S = 0.02
+"""A parcel whose inlet point stays blocked longer than this stops the run (guard ``feed``)."""
 LOST_DISTANCE_M = 200.0
 
 
@@ -156,6 +163,9 @@ class Stepper:
         self.v_max = (2.5 * self.omega * self.R + config.feed.inlet_speed_mps
                       + math.sqrt(2 * config.material.gravity_mps2 * (g.disc_height_m + 2.0)) + 5.0)
         self.ground_z = -g.disc_height_m
+        self.flight = FlightModel.from_config(config)
+        self.mass = model.body_mass[self.body]
+        self.gravity = np.array([0.0, 0.0, -config.material.gravity_mps2])
 
         self.events = ev.Events.allocate(plan.size)
         self.events.disc[:] = plan.disc
@@ -170,6 +180,7 @@ class Stepper:
         self.keep_qpos_at = {round(float(t), 9) for t in keep_qpos_at}
         self._frame_i = 0
         self.disc_speed_error = 0.0
+        self.max_release_delay_s = 0.0
         self.max_penetration_ratio = 0.0
         self.steps = 0
         self.wall_mujoco_s = 0.0
@@ -211,6 +222,7 @@ class Stepper:
         self.d.qpos[q] = self.pool.park_pos_m[slots] if self.free else 0.0
         self.d.qvel[self.vadr[slots, None] + np.arange(6 if self.free else 3)] = 0.0
         self.m.body_gravcomp[self.body[slots]] = 1.0
+        self.d.xfrc_applied[self.body[slots]] = 0.0
         self.slot_parcel[slots] = -1
         self.prev_known[slots] = False
         self._w_known[np.isin(self._watch, slots)] = False
@@ -219,16 +231,17 @@ class Stepper:
     def _clear_to_release(self, pos: np.ndarray, radius: float, others: np.ndarray, other_r: np.ndarray) -> bool:
         """Whether a sphere at ``pos`` overlaps no particle and keeps clear of every plate.
 
-        The plate clearance covers how far a blade sweeps in one interval at
-        the release point, so a parcel is never released into a blade; the
-        plan already spaced releases, but postponed ones may meet earlier ones.
+        The plate clearance covers how far a blade sweeps in one step at the
+        release point, so a parcel is never released inside a blade (a blade
+        that reaches it later is an ordinary collision); the plan already
+        spaced releases, but postponed ones may meet earlier ones.
         """
         if len(others) and np.any(np.linalg.norm(others - pos, axis=1) < other_r + radius):
             return False
         local = np.einsum("gi,gij->gj", pos - self.d.geom_xpos[self.steel],
                           self.d.geom_xmat[self.steel].reshape(-1, 3, 3))
         r_face = np.linalg.norm(pos - self.centres, axis=1).min()
-        sweep = self.omega * r_face * self.interval * self.dt
+        sweep = self.omega * r_face * self.dt
         half = np.column_stack([self.steel_half, self.m.geom_size[self.steel, 2]])
         half[~self.steel_is_box, 1] = half[~self.steel_is_box, 0]  # cylinder: radius in x and y
         gap = np.linalg.norm(np.maximum(np.abs(local) - half, 0.0), axis=1)
@@ -245,7 +258,14 @@ class Stepper:
             i = self.next_release
             radius = self.events.diameter_m[i] / 2
             if not self._clear_to_release(plan.pos_m[i], radius, others, other_r):
+                wait = t - plan.time_s[i]
+                self.max_release_delay_s = max(self.max_release_delay_s, wait)
+                if wait > MAX_RELEASE_DELAY_S:
+                    raise GuardError("feed", t, f"parcel {i} could not be released for {wait:.3f} s: its inlet "
+                                     f"point stays inside a blade or another particle; move the feed "
+                                     f"(feed.inlet_gap_m, feed.feed_radius_m) or widen feed.feed_spread_m")
                 break
+            self.max_release_delay_s = max(self.max_release_delay_s, t - plan.time_s[i])
             try:
                 slot = self.slots.take(int(plan.disc[i]), int(plan.size_class[i]))
             except PoolExhausted as exc:
@@ -326,6 +346,13 @@ class Stepper:
                              f"lower solver.timestep_s or turn on contact.speculative")
 
     def _state_guards(self, t: float, slots: np.ndarray, vel: np.ndarray) -> None:
+        # MuJoCo resets the whole state when it meets a non-finite or huge
+        # value, and says so only in a warning counter: never let that pass.
+        for warning in _UNSTABLE:
+            if self.d.warning[warning].number:
+                raise GuardError("non_finite", t, f"MuJoCo reset the simulation ({warning.name}, "
+                                 f"first at step {self.d.warning[warning].lastinfo}); the step "
+                                 f"{self.dt:g} s is too large for these contacts, or a state was not finite")
         if not (np.isfinite(self.d.qpos).all() and np.isfinite(self.d.qvel).all()):
             bad = np.flatnonzero(~np.isfinite(self.d.qvel))
             raise GuardError("non_finite", t, f"non-finite state (dofs {bad[:5].tolist()}); "
@@ -421,12 +448,22 @@ class Stepper:
             E.exit_angvel_radps[ids] = self._angvel(slots[rows])
             E.exit_vel_blade_mps[ids] = self._blade_frame_velocity(which[rows], p_exit, v, dt_back)
         done = np.zeros(len(slots), bool)
-        # Landing inside MuJoCo (no bounce): on the ground plane.
-        landed = pos[:, 2] - self.radius[slots] <= self.ground_z + 1e-3
+        # Landing inside MuJoCo (no bounce): a sphere that will touch the
+        # ground before the next round lands where its ballistic path meets
+        # z = -H + r (drag changes that path by micrometres in one round).
+        height = pos[:, 2] - self.radius[slots] - self.ground_z
+        g = self.config.material.gravity_mps2
+        horizon = self.interval * self.dt
+        vz = vel[:, 2]
+        reach = height + vz * horizon - 0.5 * g * horizon ** 2
+        landed = (height <= 1e-6) | (reach <= 0)
         if landed.any():
             rows = parcels[landed]
-            E.land_time_s[rows] = t
-            E.land_pos_m[rows] = pos[landed]
+            h, w = np.maximum(height[landed], 0.0), vz[landed]
+            tau = (w + np.sqrt(w * w + 2 * g * h)) / g  # root of h + w·τ - g τ²/2 = 0
+            land = pos[landed] + vel[landed] * tau[:, None]
+            E.land_time_s[rows] = t + tau
+            E.land_pos_m[rows, :2] = land[:, :2]
             E.land_pos_m[rows, 2] = self.ground_z
             E.state[rows] = ev.LANDED
             done |= landed
@@ -452,6 +489,20 @@ class Stepper:
                 done |= away
         if done.any():
             self._park(slots[done])
+        self._apply_air(slots[~done], vel[~done])
+
+    def _apply_air(self, slots: np.ndarray, vel: np.ndarray) -> None:
+        """Drag (and Magnus lift) of the flight model on particles inside MuJoCo, held for one round.
+
+        Held constant over ``guard_interval_steps`` steps: the drag of a 20 m/s
+        particle changes by < 0.5 % in that time.
+        """
+        if not (self.flight.drag or self.flight.magnus) or not len(slots):
+            return
+        omega = self._angvel(slots) if self.flight.magnus else None
+        a = acceleration(self.flight, vel, self.pool.diameter_m[slots], self.config.material.particle_density_kgpm3,
+                         omega) - self.gravity
+        self.d.xfrc_applied[self.body[slots], :3] = self.mass[slots, None] * a
 
     def _record_frame(self, t: float) -> None:
         while self._frame_i < len(self.frame_times) and self.frame_times[self._frame_i] <= t + 1e-12:

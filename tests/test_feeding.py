@@ -1,0 +1,61 @@
+"""What is fed: size classes by mass fraction, equal-mass parcels, release points."""
+
+import math
+
+import numpy as np
+import pytest
+
+from spreader_mj.feeding import class_probabilities, parcel_mass_kg, plan_feed, release_times
+from spreader_mj.params import Config
+
+
+def test_mass_fractions_hold_within_sampling_error():
+    config = Config().replace(run={"scene": "dual"})
+    plan = plan_feed(config, duration_s=10.0, seed=3)
+    n = plan.size
+    assert n == pytest.approx(2 * 10.0 * 1000, rel=1e-3)
+    # Parcels carry equal mass, so the fed mass fraction of a class is its share of parcels.
+    counts = np.bincount(plan.size_class, minlength=5)
+    p = class_probabilities(config)
+    sigma = np.sqrt(p * (1 - p) / n)
+    z = (counts / n - p) / sigma
+    assert np.all(np.abs(z) < 4.0), z  # each class within 4 standard errors
+    chi2 = float(np.sum((counts - n * p) ** 2 / (n * p)))
+    assert chi2 < 18.47  # 4 degrees of freedom, p = 0.001
+    assert np.allclose(p, np.array([41.60, 26.15, 15.15, 14.40, 2.70]) / 100.0)
+
+
+def test_parcel_mass_and_rate():
+    config = Config()
+    # 6 kg/s for both discs, 1000 parcels/s per disc -> 3 g per parcel.
+    assert parcel_mass_kg(config) == pytest.approx(0.003)
+    t = release_times(config, duration_s=2.0, rng=np.random.default_rng(0))
+    assert len(t) == 2000 and np.all(np.diff(t) > 0) and t.max() < 2.0
+
+
+def test_pulsed_feed_releases_in_step_with_the_blades():
+    config = Config().replace(feed={"pulsed": True})
+    t = release_times(config, duration_s=1.0, rng=np.random.default_rng(0))
+    period = 2 * math.pi / (4 * 700 * math.pi / 30)
+    phase = (t % period) / period
+    assert len(t) == 1000 and phase.max() < 0.2 + 1e-9
+
+
+def test_release_points_lie_on_the_far_side_and_do_not_overlap():
+    config = Config().replace(run={"scene": "single"})
+    plan = plan_feed(config, duration_s=0.5, seed=1)
+    assert np.all(plan.disc == 1)
+    # Far side (-y) near mid-height, inlet_gap_m off the face along x'.
+    assert np.all(plan.pos_m[:, 1] < -0.03)
+    assert np.all(np.abs(plan.pos_m[:, 2]) < 0.06)
+    radii = np.asarray(config.material.size_classes_mm)[plan.size_class] / 2000
+    speed = config.feed.inlet_speed_mps
+    for i in range(1, plan.size):
+        j = slice(max(0, i - 30), i)
+        later = plan.pos_m[j] + plan.vel_mps[j] * (plan.time_s[i] - plan.time_s[j])[:, None]
+        assert np.all(np.linalg.norm(later - plan.pos_m[i], axis=1) >= radii[j] + radii[i]), i
+    assert speed > 0
+
+
+def test_nothing_is_fed_at_inlets_in_the_full_scene():
+    assert plan_feed(Config().replace(run={"scene": "full"}), duration_s=1.0, seed=1).size == 0

@@ -1,0 +1,136 @@
+"""A real run end to end, the flight hand-off, and the run command."""
+
+import json
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from spreader_mj import events as ev
+from spreader_mj import metrics
+from spreader_mj.cli import main
+from spreader_mj.events import load_events
+from spreader_mj.flight import FlightModel, fly_to_ground
+from spreader_mj.model import build_model
+from spreader_mj.params import Config, load_config
+from spreader_mj.feeding import plan_feed
+from spreader_mj.simulation import simulate
+from spreader_mj.stepping import Stepper
+
+SHORT = {"run": {"scene": "single", "duration_s": 0.35}}
+
+
+@pytest.fixture(scope="module")
+def short_run():
+    return simulate(Config().replace(**SHORT))
+
+
+def test_every_particle_is_accounted_for(short_run):
+    e = short_run.events
+    assert short_run.stopped is None
+    released = e.state != ev.PENDING
+    assert released.sum() > 300
+    assert not np.any(e.state == ev.LOST)
+    balance = metrics.mass_balance(e.subset(np.flatnonzero(released)))
+    assert balance["lost"] == 0.0
+    assert balance["fed"] == pytest.approx(balance["on_unit"] + balance["airborne"] + balance["landed"])
+    assert short_run.stats["disc_speed_max_rel_error"] < 0.005
+
+
+def test_exit_speeds_are_physical_at_700_rpm(short_run):
+    v = np.linalg.norm(short_run.events.exit_vel_mps, axis=1)
+    v = v[np.isfinite(v)]
+    assert len(v) > 100
+    assert np.all((v > 5) & (v < 40)), (v.min(), v.max())
+    # A particle leaving the rim moves with the blade tip (ωR = 18.3 m/s) plus its slide.
+    assert 18.3 < np.median(v) < 30
+
+
+def test_same_seed_same_numbers(short_run):
+    again = simulate(Config().replace(**SHORT))
+    for field in ("exit_time_s", "exit_vel_mps", "land_pos_m", "feed_time_s", "state"):
+        assert np.array_equal(getattr(again.events, field), getattr(short_run.events, field), equal_nan=True)
+
+
+def test_handoff_changes_landing_and_fan_angles_less_than_stated(short_run):
+    """The first 80 hand-offs of the short run, carried on inside MuJoCo to the ground, against the flight model."""
+    config = short_run.config
+    parcel, t0, pos, vel, angvel = (x[:80] for x in short_run.handoff)
+    diam = short_run.events.diameter_m[parcel]
+    snapshot = float(np.round(t0.max() + 0.1, 3))
+    lift = np.column_stack([np.zeros((len(t0), 2)), diam / 2])
+    flight = fly_to_ground(FlightModel.from_config(config), pos - lift, vel, diam, 800.0, t0=t0, dt=2e-3,
+                           snapshot_times=[snapshot])
+    in_mujoco, snap = _keep_in_mujoco(config, t0, pos, vel, angvel, diam, snapshot=snapshot)
+    assert np.all(in_mujoco.state == ev.LANDED) and np.all(np.isfinite(flight.land_time_s))
+    rel = np.abs(flight.land_pos_m[:, 1] - in_mujoco.land_pos_m[:, 1]) / np.abs(in_mujoco.land_pos_m[:, 1])
+    assert rel.max() < 0.005, rel.max()
+    apex = metrics.outlet_point(short_run.events.exit_pos_m, 1)
+    a = metrics.fan_angles(flight.snapshots[snapshot] + lift, disc=1, apex=apex)
+    b = metrics.fan_angles(snap, disc=1, apex=apex)
+    for key in ("inner_edge_deg", "outer_edge_deg"):
+        assert abs(a[key] - b[key]) < 0.2, (key, a[key], b[key])
+
+
+def _keep_in_mujoco(config, t0, pos, vel, angvel, diam, *, snapshot):
+    """The stepping core with hand-off off: the given states fly and land inside MuJoCo."""
+    kept = config.replace(flight={"handoff": False}, feed={"pool_size": 3 * len(t0)})
+    model, _, pool = build_model(kept)
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, 0)
+    stepper = Stepper(model, data, pool, kept, plan_feed(kept, duration_s=0.0, seed=1), frame_times=[snapshot])
+    stepper.events = ev.Events.allocate(len(t0))
+    stepper.events.disc[:] = 1
+    stepper.events.diameter_m[:] = diam
+    classes = np.searchsorted(np.asarray(config.material.size_classes_mm) / 1000, diam - 1e-9)
+    for when in np.unique(t0):
+        stepper.run_until(float(when))
+        for k in np.flatnonzero(t0 == when):
+            slot = stepper.slots.take(1, int(classes[k]))
+            stepper.place(slot, pos[k], vel[k], angvel[k])
+            stepper.adopt(slot, int(k), float(when))
+    while np.any(stepper.events.state != ev.LANDED) and data.time < t0.max() + 4.0:
+        stepper.run_until(data.time + 0.1)
+    frame = stepper.frames[0]
+    snap = np.full((len(t0), 3), np.nan)
+    snap[frame.parcel] = frame.pos_m
+    return stepper.events, snap
+
+
+def test_run_command_writes_a_complete_directory(tmp_path):
+    out = tmp_path / "runs" / "short"
+    assert main(["run", "--scene", "single", "--duration", "0.2", "--out", str(out), "--json"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["config.toml", "events.npz", "model.xml", "summary.json"]
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("throw_distance_m", "exit_speed_mps", "fan_particles", "mass_balance_kg", "particles_simulated",
+                "wall_time_s", "sim_time_s", "numerical_error"):
+        assert key in summary
+    assert set(summary["mass_balance_kg"]) == {"fed", "landed", "airborne", "on_unit", "lost"}
+    assert summary["mass_balance_kg"]["lost"] == 0.0
+    events = load_events(out / "events.npz")
+    assert (events.state != ev.PENDING).sum() == summary["particles_simulated"]
+    # config.toml repeats the run exactly.
+    assert load_config(out / "config.toml") == Config().replace(run={"scene": "single", "duration_s": 0.2})
+    again = tmp_path / "again"
+    assert main(["run", "--config", str(out / "config.toml"), "--out", str(again)]) == 0
+    assert load_events(again / "events.npz").exit_vel_mps.tobytes() == events.exit_vel_mps.tobytes()
+    assert not list(tmp_path.glob("runs/.*"))  # no staging left behind
+
+
+def test_run_refuses_bad_input_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "bad"
+    assert main(["run", "--rpm", "-700", "--out", str(out)]) == 2
+    assert "operation.speed_rpm" in capsys.readouterr().err
+    assert main(["run", "--duration", "0", "--out", str(out)]) == 2
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_run_stopped_by_a_guard_leaves_no_complete_directory(tmp_path, capsys):
+    out = tmp_path / "tight"
+    code = main(["run", "--duration", "0.1", "--out", str(out), "--set", "solver.max_penetration_ratio=0.02"])
+    assert code == 3
+    assert not out.exists()
+    error = json.loads((tmp_path / "tight.failed" / "error.json").read_text())
+    assert error["guard"] == "penetration"
+    assert "penetration" in capsys.readouterr().err

@@ -1,0 +1,156 @@
+"""The stepping core: guards that fire on cases built to trip them, pool reuse, no tunnelling."""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from spreader_mj import events as ev
+from spreader_mj import frames
+from spreader_mj.feeding import FeedPlan
+from spreader_mj.model import build_model
+from spreader_mj.params import Config
+from spreader_mj.simulation import simulate
+from spreader_mj.stepping import GuardError, Stepper
+
+
+def _empty_plan():
+    return FeedPlan(np.zeros(0), np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)))
+
+
+def _one_particle(config):
+    """A particle-scene stepper with its one parcel placed by hand."""
+    model, _, pool = build_model(config)
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, 0)
+    stepper = Stepper(model, data, pool, config, _empty_plan())
+    stepper.events = ev.Events.allocate(1)
+    stepper.events.disc[:] = 1
+    stepper.events.diameter_m[:] = pool.diameter_m[0]
+    return stepper, model, data
+
+
+def _shoot_at_blade(config, speed):
+    """Fire the particle straight at blade 0's working face, from 2 cm in front of it."""
+    stepper, model, data = _one_particle(config)
+    mujoco.mj_forward(model, data)
+    g = model.geom("disc_px_blade0").id
+    rot = data.geom_xmat[g].reshape(3, 3)
+    normal = rot[:, 2]
+    centre = data.geom_xpos[g]
+    start = centre + normal * 0.02
+    stepper.place(0, start, -normal * speed)
+    stepper.adopt(0, 0, 0.0)
+    return stepper
+
+
+def test_tunnelling_guard_fires_for_a_thin_blade_without_speculative_contacts():
+    config = Config().replace(run={"scene": "particle"}, operation={"speed_rpm": 1.0},
+                              geometry={"blade_thickness_m": 0.0005},
+                              material={"reference_particle_mass_kg": 1e-6},
+                              contact={"speculative": False, "friction_timeconst_s": 8e-4,
+                                       "recovery_timeconst_s": 2e-3}, solver={"timestep_s": 4e-4})
+    stepper = _shoot_at_blade(config, 60.0)
+    with pytest.raises(GuardError) as info:
+        stepper.run_until(0.01)
+    assert info.value.guard == "tunnelling" and "disc_px_blade0" in str(info.value)
+
+
+def test_same_shot_with_speculative_contacts_bounces():
+    config = Config().replace(run={"scene": "particle"}, operation={"speed_rpm": 1.0},
+                              geometry={"blade_thickness_m": 0.0005},
+                              material={"reference_particle_mass_kg": 1e-6}, solver={"timestep_s": 4e-4},
+                              contact={"friction_timeconst_s": 8e-4, "recovery_timeconst_s": 2e-3})
+    stepper = _shoot_at_blade(config, 60.0)
+    stepper.run_until(0.002)
+    assert np.isfinite(stepper.events.first_contact_time_s[0])
+
+
+def test_energy_guard_fires_on_a_particle_faster_than_the_machine_can_make_it():
+    config = Config().replace(run={"scene": "particle"})
+    stepper, model, data = _one_particle(config)
+    stepper.place(0, [0.16, 0.0, 0.6], [0.0, 0.0, 200.0])
+    stepper.adopt(0, 0, 0.0)
+    with pytest.raises(GuardError) as info:
+        stepper.run_until(0.005)
+    assert info.value.guard == "energy" and "m/s" in str(info.value)
+
+
+def test_non_finite_guard_fires():
+    config = Config().replace(run={"scene": "particle"})
+    stepper, model, data = _one_particle(config)
+    stepper.place(0, [0.16, 0.0, 0.6], [np.nan, 0.0, 0.0])
+    stepper.adopt(0, 0, 0.0)
+    with pytest.raises(GuardError) as info:
+        stepper.run_until(0.005)
+    assert info.value.guard == "non_finite"
+
+
+def test_penetration_guard_fires_when_set_tight():
+    config = Config().replace(run={"scene": "single", "duration_s": 0.1},
+                              solver={"max_penetration_ratio": 0.02})
+    result = simulate(config)
+    assert result.stopped["guard"] == "penetration"
+    assert "of its radius" in result.stopped["message"]
+
+
+def test_pool_guard_fires_when_the_pool_is_too_small():
+    config = Config().replace(run={"scene": "single", "duration_s": 0.2}, feed={"pool_size": 5},
+                              flight={"handoff": False})
+    result = simulate(config)
+    assert result.stopped["guard"] == "pool" and "feed.pool_size" in result.stopped["message"]
+
+
+def test_pool_reuse_loses_nothing():
+    config = Config().replace(run={"scene": "single", "duration_s": 0.6}, feed={"pool_size": 100})
+    result = simulate(config)
+    assert result.stopped is None
+    e = result.events
+    released = e.state != ev.PENDING
+    fed = released.sum()
+    assert result.pool.size <= 105 and fed > 4 * result.pool.size  # every body served several parcels
+    assert not np.any(e.state == ev.LOST)
+    assert e.mass_kg[released].sum() == pytest.approx(
+        sum(e.mass_kg[e.state == k].sum() for k in (ev.ON_UNIT, ev.AIRBORNE, ev.LANDED)))
+    # Every released parcel is either still on the unit or has left it with an exit record.
+    left = np.isin(e.state, (ev.AIRBORNE, ev.LANDED))
+    assert np.all(np.isfinite(e.exit_time_s[left]) | np.isnan(e.first_contact_time_s[left]))
+    assert result.stats["disc_speed_max_rel_error"] < 0.005
+
+
+def test_no_tunnelling_of_the_smallest_spheres_at_900_rpm_and_the_largest_supported_step():
+    # 2e-4 s is the largest step at which crowds of 1.25 mm spheres hold the
+    # penetration guard (4e-4 s trips it, measured); the tunnelling guard
+    # watches every step, so a completed run had none.
+    config = Config().replace(run={"scene": "single", "duration_s": 0.12}, operation={"speed_rpm": 900},
+                              material={"size_classes_mm": [1.25], "mass_fractions": [1.0]},
+                              solver={"timestep_s": 2e-4}, feed={"parcels_per_second": 2000},
+                              contact={"recovery_timeconst_s": 1e-3, "friction_timeconst_s": 7e-4})
+    result = simulate(config)
+    assert result.stopped is None, result.stopped
+    assert result.stats["handoffs"] > 100  # the blades really threw them
+
+
+def test_blade_frame_velocity_of_a_frictionless_radial_slide():
+    # τ = 90°, no friction, no gravity: the particle slides out along the blade;
+    # at the rim its velocity relative to the blade is radial, ω·sqrt(R² - r0²).
+    config = Config().replace(run={"scene": "particle"}, geometry={"tau_deg": 90.0},
+                              contact={"steel_friction": 0.0}, material={"gravity_mps2": 0.0})
+    stepper, model, data = _one_particle(config)
+    omega = 700 * math.pi / 30
+    tilt = math.radians(75)
+    phi0 = math.radians(135)
+    data.qpos[model.jnt_qposadr[model.joint("disc_px_spin").id]] = -phi0
+    mujoco.mj_forward(model, data)
+    ax = frames.blade_axes(side=1, tilt_rad=tilt, phi_rad=phi0)
+    centre = frames.disc_centre(side=1, spacing_m=0.32)
+    r = stepper.radius[0]
+    p = centre + ax[2] * 0.08 + ax[0] * 0.03 + ax[1] * (r + 0.002 + 1e-4)
+    stepper.place(0, p, np.cross(frames.spin_vector(side=1, tilt_rad=tilt, omega_radps=omega), p - centre))
+    stepper.adopt(0, 0, 0.0)
+    stepper.run_until(0.05)
+    v = stepper.events.exit_vel_blade_mps[0]
+    radial = omega * math.sqrt(0.25 ** 2 - 0.08 ** 2)
+    assert v[2] == pytest.approx(radial, rel=0.02)
+    assert abs(v[1]) < 0.03 * radial and abs(v[0]) < 0.03 * radial
