@@ -495,9 +495,13 @@ def _dot_stats(mask: np.ndarray, *, min_area: int):
     ids = ids[ids > 0]
     if ids.size == 0:
         return labels, areas, ids, np.zeros(0), np.zeros(0, bool), 3.0
-    # Dot size from the typical component; with fewer than three components
-    # the stream is one merged region and a small default stands in.
-    d_eq = 2.0 * math.sqrt(float(np.median(areas[ids])) / math.pi) if ids.size >= 3 else 3.0
+    # Dot size from the typical component (the smallest when there are only a
+    # few, which may be merged fans); a "dot" larger than a twentieth of the
+    # frame is a merged stream, and a small default stands in.
+    typical_area = float(np.median(areas[ids])) if ids.size >= 5 else float(areas[ids].min())
+    d_eq = 2.0 * math.sqrt(typical_area / math.pi)
+    if d_eq > min(mask.shape) / 20.0:
+        d_eq = 3.0
     big = areas[ids] > 20 * (math.pi * d_eq**2 / 4.0)
     g = np.where(np.isfinite(gaps[ids]), gaps[ids], float(max(mask.shape)))
     # A merged core is dense stream with no gaps inside, whatever its
