@@ -14,7 +14,7 @@ import pytest
 
 from spreader_mj import events as ev
 from spreader_mj.params import Config
-from spreader_mj.recording import edge_lines, write_recording
+from spreader_mj.recording import edge_lines, geom_mesh, write_recording
 from spreader_mj.simulation import simulate
 
 RATE_HZ = 50
@@ -103,6 +103,43 @@ def test_static_geometry_in_body_frames(run):
                       ["Mesh3D:vertex_positions"][0])
     assert np.allclose(ground[:, 2], -result.config.geometry.disc_height_m, atol=1e-6)
     assert np.ptp(ground[:, 1]) >= 20.0
+
+
+def _check_outward(mesh, centre):
+    v, f, n = mesh.vertices, mesh.faces, mesh.normals
+    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    assert np.all(np.linalg.norm(cross, axis=1) > 0)
+    assert np.all(np.einsum("ij,ij->i", cross, n[f].sum(axis=1)) > 0), "winding disagrees with the normals"
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-6)
+    # closed convex solids: every face looks away from the centre
+    assert np.all(np.einsum("ij,ij->i", cross, v[f].mean(axis=1) - centre) > 0)
+
+
+def test_geom_meshes_are_closed_outward_solids():
+    spec = mujoco.MjSpec()
+    body = spec.worldbody.add_body(name="b", pos=[0.3, 0, 0], quat=[0.9, 0.1, 0.3, 0.2])
+    G = mujoco.mjtGeom
+    shapes = {"box": (G.mjGEOM_BOX, [0.1, 0.02, 0.3]), "cyl": (G.mjGEOM_CYLINDER, [0.25, 0.01, 0]),
+              "sphere": (G.mjGEOM_SPHERE, [0.05, 0, 0]), "capsule": (G.mjGEOM_CAPSULE, [0.03, 0.1, 0]),
+              "ellipsoid": (G.mjGEOM_ELLIPSOID, [0.1, 0.05, 0.02])}
+    for name, (kind, size) in shapes.items():
+        body.add_geom(name=name, type=kind, size=size, pos=[0.01, 0.02, 0.03], quat=[0.7, 0.7, 0.1, 0.0])
+    spec.worldbody.add_geom(name="floor", type=G.mjGEOM_PLANE, size=[0, 0, 1])
+    model = spec.compile()
+    for name in shapes:
+        g = model.geom(name).id
+        mesh = geom_mesh(model, g)
+        _check_outward(mesh, model.geom_pos[g])
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, model.geom_quat[g])
+        local = (mesh.vertices - model.geom_pos[g]) @ rot.reshape(3, 3)  # back in the geom's own frame
+        if name == "box":
+            np.testing.assert_allclose(np.abs(local), np.broadcast_to([0.1, 0.02, 0.3], local.shape), atol=1e-12)
+        if name == "cyl":
+            assert np.hypot(local[:, 0], local[:, 1]).max() == pytest.approx(0.25)
+            assert np.abs(local[:, 2]).max() == pytest.approx(0.01)
+    floor = geom_mesh(model, model.geom("floor").id, plane_half_m=(3.0, 4.0))
+    assert np.ptp(floor.vertices, axis=0).tolist() == [6.0, 8.0, 0.0] and np.all(floor.normals[:, 2] == 1)
 
 
 def test_disc_pose_follows_the_hinge_angle(run):
