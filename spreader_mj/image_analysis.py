@@ -379,11 +379,13 @@ def estimate_background(gray: np.ndarray, *, degree: int = 2, stride: int = 4, n
         # Floor of half a grey level: a noiseless render has MAD = 0.
         sigma = max(1.4826 * np.median(np.abs(res[keep] - med)), 0.5)
         keep = np.abs(res - med) < clip_sigma * sigma
-    # Separable evaluation on the full grid.
-    full = np.zeros((h, w))
-    for c, (i, j) in zip(coef, terms):
-        full += c * np.outer(yn_full**j, xn_full**i)
-    return full.astype(np.float32)
+    # Separable evaluation on the full grid: sum_i x^i * (sum_j c_ij y^j).
+    full = np.zeros((h, w), np.float32)
+    xp = {i: (xn_full**i).astype(np.float32) for i in range(degree + 1)}
+    for i in range(degree + 1):
+        col = sum(c * yn_full**jj for c, (ii, jj) in zip(coef, terms) if ii == i)
+        full += np.asarray(col, np.float32)[:, None] * xp[i][None, :]
+    return full
 
 
 def _robust_center_sigma(values: np.ndarray, *, n_iter: int = 4, clip: float = 3.0) -> tuple[float, float]:
