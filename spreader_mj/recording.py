@@ -606,7 +606,8 @@ def _log_status(rec, rr, result, times) -> None:
     rec.log(STATUS, rr.TextLog(_describe(result), level="INFO"))
     stop = result.stopped
     if stop:
-        t = float(stop.get("time_s") or (times[-1] if len(times) else 0.0))
+        t = stop.get("time_s")
+        t = float(t) if t is not None else (float(times[-1]) if len(times) else 0.0)
         level = "ERROR" if stop.get("reason") == "guard" else "WARN"
         what = "run stopped by a guard" if stop.get("reason") == "guard" else "run interrupted"
         rec.set_time(TIMELINE, duration=t)
@@ -637,8 +638,12 @@ def default_blueprint(result, *, has_image: bool):
         bottom.insert(0, rrb.Spatial2DView(origin=IMAGE, name="Snapshot and fitted edges"))
     right = rrb.Vertical(series, rrb.Horizontal(*bottom) if len(bottom) > 1 else bottom[0], row_shares=[3, 2])
     return rrb.Blueprint(
-        rrb.Horizontal(rrb.Spatial3DView(origin="/world", name=f"Spreader ({', '.join(discs)})"), right,
-                       column_shares=[3, 2]),
+        rrb.Horizontal(rrb.Spatial3DView(
+            origin="/world", name=f"Spreader ({', '.join(discs)})",
+            # from behind and beside the machine (x rear, y throw side): the unit and the stream
+            eye_controls=rrb.EyeControls3D(position=[4.0, -3.0, 2.0], look_target=[0.0, 2.5, -0.5],
+                                           eye_up=[0.0, 0.0, 1.0])),
+            right, column_shares=[3, 2]),
         rrb.TimePanel(timeline=TIMELINE, expanded=True),
         collapse_panels=False)
 

@@ -373,6 +373,17 @@ def test_replay_spawns_the_viewer_with_a_display(run, tmp_path, monkeypatch):
     assert calls and calls[0][-1] == str(path) and "rerun" in " ".join(calls[0])
 
 
+def test_replay_finds_the_recording_of_a_failed_run(run, tmp_path, monkeypatch, capsys):
+    from spreader_mj.cli import main
+
+    _, path = run
+    failed = tmp_path / "runs" / "b.failed"
+    failed.mkdir(parents=True)
+    shutil.copy(path, failed / "recording.rrd")
+    assert main(["replay", str(tmp_path / "runs" / "b"), "--print"]) == 0
+    assert f"rerun {(failed / 'recording.rrd').resolve()}" in capsys.readouterr().out.splitlines()
+
+
 def test_replay_missing_recording_is_an_error(tmp_path, capsys):
     from spreader_mj.cli import main
 
