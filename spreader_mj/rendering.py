@@ -67,7 +67,9 @@ SPHERE_SLICES, SPHERE_STACKS = 6, 4
 _HIDDEN_GROUP = 5
 _MACHINE_GROUP = 1
 _STREAM_GROUP = 0
-_MACHINE_RGBA = (0.12, 0.12, 0.14, 1.0)
+_MACHINE_RGBA = (0.22, 0.22, 0.25, 1.0)
+_BLADE_RGBA = (0.3, 0.14, 0.06, 1.0)
+_GROUND_RGBA = (0.07, 0.06, 0.05, 1.0)
 
 # backend -> (shared-library names tried, library as named to users, Debian package)
 _BACKENDS = {
@@ -318,9 +320,13 @@ def _prepare_model(model: mujoco.MjModel, config: Config, *, show_machine: bool)
     m.light_active[:] = 0
     m.geom_group[:] = _HIDDEN_GROUP
     if show_machine:
-        machine = np.array([not model.geom(i).name.startswith("particle_") for i in range(m.ngeom)], bool)
-        m.geom_group[machine] = _MACHINE_GROUP
-        m.geom_rgba[machine] = _MACHINE_RGBA
+        # Dim, flat and distinct: ground, steel, blades.
+        for i in range(m.ngeom):
+            name = model.geom(i).name
+            if not name.startswith("particle_"):
+                m.geom_group[i] = _MACHINE_GROUP
+                m.geom_rgba[i] = (_GROUND_RGBA if name == "ground"
+                                  else _BLADE_RGBA if "_blade" in name else _MACHINE_RGBA)
     m.site_group[:] = _HIDDEN_GROUP
     return m
 

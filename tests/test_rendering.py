@@ -152,6 +152,15 @@ def test_parcels_on_the_unit_and_parked_bodies_are_not_drawn(result):
         assert not lit[ij[:, 1], ij[:, 0]].any(), f"{name} bodies are drawn"
 
 
+def test_show_machine_adds_the_unit_and_ground_dim(result):
+    cfg = result.config.replace(camera={"distance_m": 2.0, "height_m": 0.3, "lateral_m": 0.16})
+    r = dataclasses.replace(result, config=cfg)
+    stream, machine = R.render_snapshot(r), R.render_snapshot(r, show_machine=True)
+    assert (machine.max(axis=2) > 0).sum() > 10 * (stream.max(axis=2) > 0).sum()
+    # Dim: the machine never reaches the particles' brightness.
+    assert machine[stream.max(axis=2) == 0].max() < 100
+
+
 def test_render_run_writes_both_pngs_and_reports_both_measurements(result, tmp_path):
     fan, image = R.render_run(result, tmp_path)
     cfg = result.config
