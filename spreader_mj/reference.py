@@ -124,12 +124,21 @@ Hybrid events (DOP853 with event location; every event ends a segment):
   μ_s N (stick → slip), |c| falls below 1e-8 m/s (slip → stick; the residual
   slip, under 1e-8 m/s, is kept rather than projected away).
 
-With ρ → 0 the sphere keeps its rolling dynamics (a rolling sphere's
-translational inertia is 7/5 m at any size), so it tends to the sliding point
-mass only where it keeps slipping, or without friction. On the spinning
-blade at μ = 0.11 it slips throughout (the Coriolis-borne normal force is too
-small to roll it: rolling would need |F| = (2/7) of the driving force ≈ 0.29
-ω² r against μ N ≈ 0.22 ω² r), and the tests show the O(ρ) convergence.
+A slip that dies away in two dimensions is stiff: the friction direction ĉ
+turns at a rate ~ μ N / (m |c|), which blows up as |c| → 0 and stalls an
+explicit integrator just before the stick. While a slowing slip is below
+``EPS_NEAR`` = 1e-3 m/s the segment is therefore integrated with the implicit
+Radau IIA method (order 5, same tolerances) instead of DOP853; it is a few
+microseconds of simulated time.
+
+The sphere does not simply tend to the point mass as ρ → 0: a rolling
+sphere's translational inertia is 7/5 m at any size, and even a slipping one
+keeps the rolling velocity ρ w × n that friction gives it (ρ ẇ is independent
+of ρ), which turns its slip direction c away from v. Without friction it
+tends to the point mass at O(ρ). On the spinning blade at μ = 0.11 it slips
+throughout (rolling would need |F| = 2/7 of the driving force, ≈ 0.29 ω² r,
+against μ N ≈ 0.22 ω² r), and tends at O(ρ) to a limit within about 1e-3 m/s
+of the point mass (τ = 80°, SPEC §5 start); the tests show both.
 
 Jacobi integral (conservation check)
 ------------------------------------
@@ -170,6 +179,8 @@ blade, their rates, and the sphere's spin relative to the disc projected on x″
 
 EPS_STICK = 1e-8
 """Slip speed (m/s) below which a slipping contact switches to sticking/rolling."""
+EPS_NEAR = 1e-3
+"""Slip speed (m/s) below which a slowing slip is integrated with Radau (see below)."""
 _EPS_SELECT = 2e-8
 _TOL = 1e-12
 
@@ -261,6 +272,7 @@ class BladeResult:
     problem: BladeProblem
     phi0_deg: float
     method: str = "DOP853"
+    """"DOP853", "DOP853+Radau" (a slip came to rest, see the module notes) or "Euler"."""
     mode_changes: tuple = ()
     """(t, description) of the initial contact mode and of every change."""
     n_rhs: int = 0
@@ -295,6 +307,11 @@ class BladeResult:
         pos, vel = zip(*(sys.world_kinematics(ti, sys.state_from_blade(yi))
                          for ti, yi in zip(times, state)))
         return np.array(pos), np.array(vel)
+
+
+def _cross(a, b) -> np.ndarray:
+    """Right-handed cross product of two 3-vectors (np.cross is slow for single vectors)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _rodrigues(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -348,6 +365,8 @@ class _System:
         self.axis = frames.disc_axes(side=1, tilt_rad=alpha)[0]
         self.Omega = frames.spin_vector(side=1, tilt_rad=alpha, omega_radps=self.omega)
         self.g_world = np.array([0.0, 0.0, -problem.gravity_mps2])
+        self._k_x_g = _cross(self.axis, self.g_world)
+        self._k_k_g = self.axis * (self.axis @ self.g_world)
         X0 = frames.blade_axes(side=1, tilt_rad=alpha, phi_rad=math.radians(phi0_deg))
         self.X0 = X0
         self.x, self.y2, self.z = X0[0], X0[1], X0[2]
@@ -356,10 +375,10 @@ class _System:
         self.sin_tau, self.cos_tau = math.sin(tau), math.cos(tau)
         self.s_face = self.rho * math.tan(tau / 2.0)
         rho = self.rho
-        self.c_bz = rho * np.cross(self.n, self.z)
-        self.c_bu = rho * np.cross(self.n, self.u)
-        self.c_fz = rho * np.cross(self.x, self.z)
-        self.c_fy = rho * np.cross(self.x, self.y2)
+        self.c_bz = rho * _cross(self.n, self.z)
+        self.c_bu = rho * _cross(self.n, self.u)
+        self.c_fz = rho * _cross(self.x, self.z)
+        self.c_fy = rho * _cross(self.x, self.y2)
         self.nrhs = 0
         self._cache_key = None
         self._cache_val = None
@@ -369,7 +388,11 @@ class _System:
         return _rodrigues(self.axis, self.omega * t) if self.omega else np.eye(3)
 
     def gravity_B(self, t: float) -> np.ndarray:
-        return self.rotation(t).T @ self.g_world
+        # R(t)ᵀ g: g turned by -ωt about the spin axis k (Rodrigues)
+        if not self.omega:
+            return self.g_world
+        c, s = math.cos(self.omega * t), math.sin(self.omega * t)
+        return c * self.g_world - s * self._k_x_g + (1.0 - c) * self._k_k_g
 
     def position_B(self, y: np.ndarray) -> np.ndarray:
         return y[0] * self.z + y[1] * self.u + (self.rho + y[2]) * self.n
@@ -383,7 +406,7 @@ class _System:
     def world_kinematics(self, t: float, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         R = self.rotation(t)
         p = self.position_B(y)
-        return R @ p, R @ (self.velocity_B(y) + np.cross(self.Omega, p))
+        return R @ p, R @ (self.velocity_B(y) + _cross(self.Omega, p))
 
     def state_to_blade(self, y: np.ndarray) -> np.ndarray:
         out = np.array(y, dtype=float, copy=True)
@@ -398,12 +421,12 @@ class _System:
     def jacobi(self, y: np.ndarray) -> float:
         v = self.velocity_B(y)
         p = self.position_B(y)
-        return 0.5 * v @ v + 0.5 * self.kappa * (y[6:9] @ y[6:9]) - 0.5 * np.sum(np.cross(self.Omega, p) ** 2)
+        return 0.5 * v @ v + 0.5 * self.kappa * (y[6:9] @ y[6:9]) - 0.5 * np.sum(_cross(self.Omega, p) ** 2)
 
     def slips(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         v = self.velocity_B(y)
         w = y[6:9]
-        return v - self.rho * np.cross(w, self.n), v - self.rho * np.cross(w, self.x)
+        return v - self.rho * _cross(w, self.n), v - self.rho * _cross(w, self.x)
 
     # --- contact solve ----------------------------------------------------
     @staticmethod
@@ -432,11 +455,11 @@ class _System:
         A[0:3, 0], A[0:3, 1], A[0:3, 2] = z, u, n
         A[0:3, 6], A[0:3, 7] = -n, -x
         A[0:3, 8], A[0:3, 9], A[0:3, 10], A[0:3, 11] = -z, -u, -z, -y2
-        b[0:3] = self.gravity_B(t) - 2.0 * np.cross(Om, v) - np.cross(Om, np.cross(Om, p))
+        b[0:3] = self.gravity_B(t) - 2.0 * _cross(Om, v) - _cross(Om, _cross(Om, p))
         if self.rho > 0.0:
             A[3:6, 3:6] = self.kappa * np.eye(3)
             A[3:6, 8], A[3:6, 9], A[3:6, 10], A[3:6, 11] = self.c_bz, self.c_bu, self.c_fz, self.c_fy
-            b[3:6] = -self.kappa * np.cross(Om, w)
+            b[3:6] = -self.kappa * _cross(Om, w)
         else:
             A[3:6, 3:6] = np.eye(3)
         if mode.blade:
@@ -497,7 +520,7 @@ class _System:
             out.append(("normal_force", -1, lambda t, y: self.forces(t, y, mode).nb))
         return out
 
-    def mode_functions(self, mode: _Mode) -> list[tuple[str, int, Callable]]:
+    def mode_functions(self, mode: _Mode, stiff: bool = False) -> list[tuple[str, int, Callable]]:
         out = []
         if mode.blade:
             if self.problem.detach == "fly":
@@ -522,11 +545,34 @@ class _System:
                 return np.linalg.norm(self.slips(y)[0 if which == "b" else 1]) - EPS_STICK
             return g
 
+        def near_speed(which, level):
+            def g(t, y):
+                return np.linalg.norm(self.slips(y)[0 if which == "b" else 1]) - level
+            return g
+
         for which, on, stuck in (("b", mode.blade, mode.stick_b), ("f", mode.face, mode.stick_f)):
             if on:
                 out.append((f"slip_{which}" if stuck else f"stick_{which}", -1,
                             stick_margin(which) if stuck else slip_speed(which)))
+                if not stuck and stiff:
+                    out.append((f"far_{which}", 1, near_speed(which, 2.0 * EPS_NEAR)))
+                elif not stuck:
+                    out.append((f"near_{which}", -1, near_speed(which, EPS_NEAR)))
         return out
+
+    def near_stick(self, t: float, y: np.ndarray, mode: _Mode) -> bool:
+        """Whether a slipping contact is slowing down within ``EPS_NEAR`` of sticking."""
+        f = self.forces(t, y, mode)
+        wd = f.acc[3:6]
+        a = f.acc[0] * self.z + f.acc[1] * self.u + f.acc[2] * self.n
+        slip_b, slip_f = self.slips(y)
+        for on, stuck, slip, normal in ((mode.blade, mode.stick_b, slip_b, self.n),
+                                        (mode.face, mode.stick_f, slip_f, self.x)):
+            if on and not stuck and np.linalg.norm(slip) <= EPS_NEAR:
+                rate = a - self.rho * _cross(wd, normal)
+                if slip @ rate < 0.0:
+                    return True
+        return False
 
     # --- contact-set and friction selection -------------------------------
     def snap(self, y: np.ndarray, blade: bool, face: bool) -> np.ndarray:
@@ -542,6 +588,10 @@ class _System:
             Nm = np.array(normals).T
             v = v - Nm @ np.linalg.lstsq(Nm, v, rcond=None)[0]
             y[3], y[4], y[5] = v @ self.z, v @ self.u, v @ self.n
+            if blade:
+                y[5] = 0.0  # exactly, not to round-off
+                if face:
+                    y[4] = 0.0
         return y
 
     def _friction_modes(self, t, y, blade, face):
@@ -652,18 +702,20 @@ def solve_reference(problem: BladeProblem, *, r0_m: float, height0_m: float, phi
     t = 0.0
     ts, ys, sols, changes = [np.array([0.0])], [sys.state_to_blade(y)[None, :]], [], []
     disabled_until: dict[str, float] = {}
-    last_mode = None
+    last_mode, used = None, set()
     for _ in range(max_segments):
         mode, y = sys.choose_mode(t, y, contacts["blade"], contacts["face"])
         contacts = {"blade": mode.blade, "face": mode.face}
-        if mode != last_mode:
+        if last_mode is None or mode.describe() != last_mode.describe():
             changes.append((t, mode.describe()))
         last_mode = mode
         if not mode.blade and problem.detach == "exit":
             reason = "normal_force"
             break
+        stiff = sys.near_stick(t, y, mode)
         exits = sys.exit_functions(mode)
-        active = exits + [e for e in sys.mode_functions(mode) if disabled_until.get(e[0], -1.0) <= t]
+        active = exits + [e for e in sys.mode_functions(mode, stiff)
+                          if disabled_until.get(e[0], -1.0) <= t]
         t_stop = min([t_end_s] + [v for v in disabled_until.values() if v > t])
         fns = []
         for _name, direction, g in active:
@@ -671,7 +723,9 @@ def solve_reference(problem: BladeProblem, *, r0_m: float, height0_m: float, phi
                 return g(tt, yy)
             ev.terminal, ev.direction = True, direction
             fns.append(ev)
-        sol = solve_ivp(lambda tt, yy, m=mode: sys.rhs(tt, yy, m), (t, t_stop), y, method="DOP853",
+        used.add("Radau" if stiff else "DOP853")
+        sol = solve_ivp(lambda tt, yy, m=mode: sys.rhs(tt, yy, m), (t, t_stop), y,
+                        method="Radau" if stiff else "DOP853",
                         rtol=rtol, atol=atol, events=fns, dense_output=True)
         if sol.status < 0:
             raise RuntimeError(f"integration failed at t = {sol.t[-1]}: {sol.message}")
@@ -712,7 +766,7 @@ def solve_reference(problem: BladeProblem, *, r0_m: float, height0_m: float, phi
         return out
 
     return _finish(sys, phi0_deg, t, y, reason, np.concatenate(ts), np.concatenate(ys),
-                   "DOP853", changes, sample if sols else None)
+                   "+".join(sorted(used, reverse=True)) or "DOP853", changes, sample if sols else None)
 
 
 def solve_euler(problem: BladeProblem, *, r0_m: float, height0_m: float, phi0_deg: float,
@@ -775,7 +829,7 @@ def solve_euler(problem: BladeProblem, *, r0_m: float, height0_m: float, phi0_de
                 reselect = True
         if reselect:
             new_mode, y = sys.choose_mode(t, y, blade, face)
-            if new_mode != mode:
+            if new_mode.describe() != mode.describe():
                 changes.append((t, new_mode.describe()))
             mode = new_mode
             if not mode.blade and problem.detach == "exit":
@@ -804,7 +858,7 @@ def _stop_slip(sys: _System, y: np.ndarray, which: int, mode: _Mode) -> np.ndarr
     v = sys.velocity_B(y) + dv
     y[3], y[4], y[5] = v @ sys.z, v @ sys.u, v @ sys.n
     if sys.rho > 0:
-        y[6:9] += -(sys.rho / sys.kappa) * np.cross(normal, P)
+        y[6:9] += -(sys.rho / sys.kappa) * _cross(normal, P)
     return y
 
 
