@@ -98,8 +98,10 @@ class Contact:
     hops of a lightly loaded sliding particle (first hop ~5 mm at 5 m/s). It
     does not scale with the step: keep it at ~3.5·``solver.timestep_s``
     (``docs/contact_calibration.md``)."""
-    recovery_timeconst_s: float = 1e-3
-    """Time over which a contact's weak stiffness pushes an overlap out (0: none)."""
+    recovery_timeconst_s: float = 0.0
+    """Time over which a weak contact stiffness would push an overlap out; 0 (off) by default:
+    with speculative contacts any stiffness splits a fast impact over two steps and its
+    restitution falls anywhere in 0…0.6 (measured, docs/contact_calibration.md)."""
     solimp_width_m: float = 0.001
     impedance: float = 0.995
     """solimp d0 = dwidth: close to 1 makes the one-step damper nearly rigid."""
@@ -120,8 +122,11 @@ class Solver:
     """Newton: on a loaded unit (~50 spheres) it converged where CG let a 1.25 mm sphere
     squeezed by a blade and a 7.5 mm sphere sink past its radius, and cost less."""
     iterations: int = 50
-    max_penetration_ratio: float = 1.0
-    """Guard: stop when a particle sinks deeper than this fraction of its radius."""
+    max_penetration_ratio: float = 1.5
+    """Guard: stop when a particle sinks deeper than this fraction of its radius (true
+    overlap from the geometry). A 1.25 mm sphere squeezed by a 12.5 mm one or pressed on a
+    blade reaches ~0.6–1.0 in default runs (the one-step damper has no positional recovery);
+    a centre past 1.5 radii is on its way through."""
     guard_interval_steps: int = 10
     """How often the cheaper guards run (the tunnelling guard runs every step)."""
 
@@ -264,7 +269,7 @@ _RANGES: dict[str, dict[str, tuple]] = {
                 "friction_timeconst_s": _POS, "solimp_width_m": _POS, "recovery_timeconst_s": _NONNEG,
                 "impedance": (0.0001, 0.9999, True, True)},
     "solver": {"timestep_s": (1e-6, 4e-4, True, True), "iterations": (1, 10000, True, True),
-               "max_penetration_ratio": (0.0, 1.0, False, True),
+               "max_penetration_ratio": (0.0, 3.0, False, True),
                "guard_interval_steps": (1, 10000, True, True)},
     "feed": {"feed_rate_kgps": (0.0, 100.0, False, True),
              "parcels_per_second": (1.0, 1e6, True, True),

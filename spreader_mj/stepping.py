@@ -366,22 +366,51 @@ class Stepper:
         n = self.d.ncon
         if n:
             geom = self.d.contact.geom[:n]
-            dist = self.d.contact.dist[:n]
             slot = np.maximum(self.geom_to_slot[geom[:, 0]], self.geom_to_slot[geom[:, 1]])
             hit = slot >= 0
             if hit.any():
-                ratio = -dist[hit] / self.radius[slot[hit]]
+                depth, ratio, other = self._penetration(geom[hit])
                 k = int(np.argmax(ratio))
                 self.max_penetration_ratio = max(self.max_penetration_ratio, float(ratio[k]))
                 if ratio[k] > self.config.solver.max_penetration_ratio:
                     raise GuardError("penetration", t, f"particle {self.slot_parcel[slot[hit][k]]} sank "
-                                     f"{ratio[k]:.2f} of its radius into "
-                                     f"{self.m.geom(int(geom[hit][k][0])).name or 'a particle'}")
+                                     f"{ratio[k]:.2f} of its radius ({1e3 * depth[k]:.2f} mm) into "
+                                     f"{self.m.geom(int(other[k])).name}")
             unit = self.unit_geom[geom[:, 0]] | self.unit_geom[geom[:, 1]]
             touching = slot[unit & hit]
             parcels = self.slot_parcel[touching]
             fresh = parcels[np.isnan(self.events.first_contact_time_s[parcels])]
             self.events.first_contact_time_s[fresh] = t
+
+    def _penetration(self, pairs: np.ndarray):
+        """True overlap of each contact pair (with at least one particle), from the geometry.
+
+        ``mjContact.dist`` is not the overlap for speculative contacts (they
+        report a negative distance before the bodies touch), so the depth is
+        recomputed from the sphere centre and the other geom's shape: sphere,
+        box, cylinder or plane. Returns (depth_m, depth / particle radius,
+        other geom id); for two particles the smaller radius is used.
+        """
+        swap = self.geom_to_slot[pairs[:, 0]] < 0
+        part = np.where(swap, pairs[:, 1], pairs[:, 0])
+        other = np.where(swap, pairs[:, 0], pairs[:, 1])
+        r = self.m.geom_size[part, 0]
+        centre = self.d.geom_xpos[part]
+        local = np.einsum("ai,aij->aj", centre - self.d.geom_xpos[other],
+                          self.d.geom_xmat[other].reshape(-1, 3, 3))
+        size = self.m.geom_size[other]
+        kind = self.m.geom_type[other]
+        q = np.abs(local) - size
+        q_cyl = np.column_stack([np.hypot(local[:, 0], local[:, 1]) - size[:, 0], np.abs(local[:, 2]) - size[:, 1],
+                                 np.full(len(r), -np.inf)])
+        q = np.where((kind == mujoco.mjtGeom.mjGEOM_CYLINDER)[:, None], q_cyl, q)
+        outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+        sdf = outside + np.minimum(q.max(axis=1), 0.0)
+        sdf = np.where(kind == mujoco.mjtGeom.mjGEOM_PLANE, local[:, 2], sdf)
+        sphere = kind == mujoco.mjtGeom.mjGEOM_SPHERE
+        depth = np.where(sphere, r + size[:, 0] - np.linalg.norm(local, axis=1), r - sdf)
+        scale = np.where(sphere, np.minimum(r, size[:, 0]), r)
+        return depth, depth / scale, other
 
     # -- bookkeeping ----------------------------------------------------------
 

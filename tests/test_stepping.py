@@ -49,8 +49,8 @@ def test_tunnelling_guard_fires_for_a_thin_blade_without_speculative_contacts():
     config = Config().replace(run={"scene": "particle"}, operation={"speed_rpm": 1.0},
                               geometry={"blade_thickness_m": 0.0005},
                               material={"reference_particle_mass_kg": 1e-6},
-                              contact={"speculative": False, "friction_timeconst_s": 8e-4,
-                                       "recovery_timeconst_s": 2e-3}, solver={"timestep_s": 4e-4})
+                              contact={"speculative": False, "friction_timeconst_s": 8e-4},
+                              solver={"timestep_s": 4e-4})
     stepper = _shoot_at_blade(config, 60.0)
     with pytest.raises(GuardError) as info:
         stepper.run_until(0.01)
@@ -61,7 +61,7 @@ def test_same_shot_with_speculative_contacts_bounces():
     config = Config().replace(run={"scene": "particle"}, operation={"speed_rpm": 1.0},
                               geometry={"blade_thickness_m": 0.0005},
                               material={"reference_particle_mass_kg": 1e-6}, solver={"timestep_s": 4e-4},
-                              contact={"friction_timeconst_s": 8e-4, "recovery_timeconst_s": 2e-3})
+                              contact={"friction_timeconst_s": 8e-4})
     stepper = _shoot_at_blade(config, 60.0)
     stepper.run_until(0.002)
     assert np.isfinite(stepper.events.first_contact_time_s[0])
@@ -122,11 +122,12 @@ def test_pool_reuse_loses_nothing():
 def test_no_tunnelling_of_the_smallest_spheres_at_900_rpm_and_the_largest_supported_step():
     # 2e-4 s is the largest step at which crowds of 1.25 mm spheres hold the
     # penetration guard (4e-4 s trips it, measured); the tunnelling guard
-    # watches every step, so a completed run had none.
+    # watches every step, so a completed run had none. The friction time
+    # constant is kept at 3.5 steps, as calibrated.
     config = Config().replace(run={"scene": "single", "duration_s": 0.12}, operation={"speed_rpm": 900},
                               material={"size_classes_mm": [1.25], "mass_fractions": [1.0]},
                               solver={"timestep_s": 2e-4}, feed={"parcels_per_second": 2000},
-                              contact={"recovery_timeconst_s": 1e-3, "friction_timeconst_s": 7e-4})
+                              contact={"friction_timeconst_s": 7e-4})
     result = simulate(config)
     assert result.stopped is None, result.stopped
     assert result.stats["handoffs"] > 100  # the blades really threw them
