@@ -1,6 +1,7 @@
 """Headless renders of the study's view: projection, what is drawn, PNGs, and image vs particle angles."""
 
 import dataclasses
+import json
 import math
 
 import cv2
@@ -176,6 +177,14 @@ def test_render_run_writes_both_pngs_and_reports_both_measurements(result, tmp_p
     pp = fan["particle_projected"]
     assert {"inner_edge_deg", "outer_edge_deg", "scattering_angle_deg", "particles"} <= pp.keys()
     assert fan["camera"]["pos_m"] == [0.0, cfg.camera.distance_m, cfg.camera.height_m]
+    json.dumps(fan, allow_nan=False)  # goes into summary.json as it is
+
+
+def test_render_run_without_a_snapshot_reports_why(result, tmp_path):
+    fan, image = R.render_run(dataclasses.replace(result, snapshot_qpos=None, snapshot_pos_m=None), tmp_path)
+    assert image is None and set(fan) == {"error"} and "no snapshot" in fan["error"]
+    with pytest.raises(ValueError, match="no snapshot"):
+        R.render_snapshot(dataclasses.replace(result, snapshot_qpos=None))
 
 
 def test_render_run_of_a_dual_scene(result, tmp_path):
