@@ -11,16 +11,25 @@ to get within a degree of the truth:
   subtracted (uneven lighting), the residual is blurred and thresholded at a
   noise-based level (median + k * MAD, never Otsu, which fails on sparse noisy
   frames), isolated stray dots are removed, and the dots are closed into one
-  region with a kernel scaled to the *measured* dot spacing (a fixed kernel
-  fails on sparse far fields);
+  region with a kernel scaled to the *measured* gaps between dots (a fixed
+  kernel fails on sparse far fields);
 * the contour edges are fitted with ``cv2.fitLine(DIST_HUBER)`` (robust fits
   beat least squares by ~0.8 degrees);
 * because the closed outline of a sparse stream sits inside the true edges,
   each edge is then refined with extreme quantiles (1 % / 99 %) of
-  foreground-pixel angles about the apex.  Here the quantiles are taken in
-  radial bands, turned back into edge points and fitted by a line again, so a
-  constant outward offset (dot radius, blur) shifts the line but does not
-  rotate it, and the apex is re-estimated as the two lines' intersection.
+  foreground-pixel angles about the apex, taken in radial bands, turned back
+  into edge points and fitted by a line again; the apex is re-estimated as
+  the two lines' intersection.
+* that still leaves the edges rotated toward the axis by about half a degree
+  each: where the stream is dense the outermost pixels reach a full dot
+  radius beyond the edge, where it is sparse much less, and the density falls
+  along the stream.  A last step models the envelope of overlapping dots
+  (random centres inside the edge, a Boolean model) in thin slices across
+  each edge and solves for the edge and the local density together, which
+  removes most of that drift (see ``_envelope_edge_offsets``).
+
+Every stage's angles are kept in the result (``contour_*``, ``quantile_*``)
+so the study-style numbers can still be compared.
 
 Conventions (SPEC section 2 and 4.3): the camera on the throw side looks along
 -y; image vertical is world z (up in the image is up in the world) and image
@@ -124,13 +133,20 @@ class FanMeasurement:
     * ``exp(-e / 1 deg)`` where ``e`` is the angle that the worse edge's RMS
       point-to-line residual subtends over the fitted radial span (straightness);
     * ``exp(-d / 3 deg)`` where ``d`` is the mean disagreement between the
-      contour fit (study method) and the quantile refinement.
+      contour fit (the study's method) and the final edges (0.5 if the
+      contour fit failed).
 
-    ``contour_inner_edge_deg`` / ``contour_outer_edge_deg`` are the study-style
-    values (Canny -> contours -> Huber line fits) before the quantile
-    refinement; the headline angles are the refined ones.
-    ``*_fit_residual_px`` are RMS perpendicular distances of the band edge
-    points from the final edge lines.
+    On the synthetic test fans it falls below ~0.2 mainly for sparse, noisy
+    streams, where errors of 1-3 degrees occur.
+
+    ``contour_inner_edge_deg`` / ``contour_outer_edge_deg`` are the
+    study-style values (Canny -> contours -> Huber line fits),
+    ``quantile_*`` those after the quantile refinement (NaN, null in JSON,
+    where a stage could not run); the headline angles are the final ones.
+    ``*_fit_residual_px`` are RMS perpendicular distances of the edge points
+    of the last stage from the final edge lines.  ``dot_spacing_px`` is the
+    measured centre-to-centre dot spacing, ``fan_length_px`` the 95th
+    percentile distance of stream pixels from the apex.
     """
 
     disc: str
@@ -259,6 +275,19 @@ def _intersect(p1, d1, p2, d2, *, min_angle_deg: float = 2.0) -> np.ndarray | No
     diff = p2 - p1
     t = (diff[0] * d2[1] - diff[1] * d2[0]) / cross
     return p1 + t * d1
+
+
+def _check_fit_args(image, radial_range, n_bands, edge_quantile) -> np.ndarray:
+    if len(radial_range) != 2 or not (0.0 <= radial_range[0] < radial_range[1] <= 1.0):
+        raise ValueError(f"radial_range must satisfy 0 <= lo < hi <= 1, got {radial_range}")
+    if not (0.0 < edge_quantile < 0.2):
+        raise ValueError(f"edge_quantile must be in (0, 0.2), got {edge_quantile}")
+    if n_bands < 3:
+        raise ValueError("n_bands must be >= 3")
+    arr = np.asarray(image)
+    if arr.ndim not in (2, 3) or arr.size == 0:
+        raise ValueError(f"image must be HxW or HxWxC, got shape {arr.shape}")
+    return arr
 
 
 def _validate_roi(roi, shape) -> tuple[int, int, int, int]:
@@ -1043,18 +1072,20 @@ def measure_fan(image, *, disc: str = "px", roi=None, apex=None, polarity: str =
     lines are still fitted freely (a dot-radius offset must not rotate them);
     the apex only anchors the radial bands.  radial_range: the part of the
     stream, as fractions of its length from the apex, whose edges are fitted
-    ("near the outlet", before gravity bends the trajectories).
+    ("near the outlet", before gravity bends the trajectories).  polarity:
+    "bright" stream on a dark background (renders), "dark" particles against
+    the sky, or "auto".  edge_quantile: the extreme angle quantile of the
+    refinement (0.01 = the 1 % / 99 % of the notes); n_bands: radial bands
+    per edge.
+
+    Raises:
+      ImageAnalysisError: no stream stands out, too few stream pixels in the
+        region, no fan shape (the edges cannot be fitted or coincide), or a
+        roi that is empty, too small or outside the image.
+      ValueError: malformed arguments (disc, image shape, ranges).
     """
     _check_disc(disc)
-    if not (0.0 <= radial_range[0] < radial_range[1] <= 1.0):
-        raise ValueError(f"radial_range must satisfy 0 <= lo < hi <= 1, got {radial_range}")
-    if not (0.0 < edge_quantile < 0.2):
-        raise ValueError(f"edge_quantile must be in (0, 0.2), got {edge_quantile}")
-    if n_bands < 3:
-        raise ValueError("n_bands must be >= 3")
-    arr = np.asarray(image)
-    if arr.ndim not in (2, 3) or arr.size == 0:
-        raise ValueError(f"image must be HxW or HxWxC, got shape {arr.shape}")
+    arr = _check_fit_args(image, radial_range, n_bands, edge_quantile)
     x0, y0, x1, y1 = _validate_roi(roi, arr.shape)
     pre = preprocess(arr[y0:y1, x0:x1], polarity=polarity)
     if not pre.foreground.any():
@@ -1096,11 +1127,15 @@ def measure_dual(image, *, roi=None, apex_px=None, apex_nx=None, split_x=None,
     midpoint of the two given apexes, or at the valley of the column
     foreground histogram near the outlets.  Edge points that touch the split
     are dropped, so where the streams overlap higher up only the part of each
-    inner edge below the crossing is fitted.
+    inner edge below the crossing is fitted.  apex_px / apex_nx: outlet
+    points (full-image pixels) or None; other arguments as in
+    :func:`measure_fan`.
+
+    Raises:
+      ImageAnalysisError: as :func:`measure_fan`, for either fan, or a split
+        column that leaves no room for one of them.
     """
-    arr = np.asarray(image)
-    if arr.ndim not in (2, 3) or arr.size == 0:
-        raise ValueError(f"image must be HxW or HxWxC, got shape {arr.shape}")
+    arr = _check_fit_args(image, radial_range, n_bands, edge_quantile)
     x0, y0, x1, y1 = _validate_roi(roi, arr.shape)
     pre = preprocess(arr[y0:y1, x0:x1], polarity=polarity)
     if np.count_nonzero(pre.foreground) < 2 * MIN_FOREGROUND_PX:
@@ -1147,13 +1182,11 @@ def mirror_single(m: FanMeasurement) -> dict[str, float]:
 
 def _to_bgr8(image) -> np.ndarray:
     a = np.asarray(image)
-    if a.dtype != np.uint8 or a.ndim == 2 or a.shape[2] != 3:
-        g = to_gray(image)
-        g8 = np.clip(g, 0, 255).astype(np.uint8)
-        if a.ndim == 3 and a.shape[2] >= 3 and a.dtype == np.uint8:
-            return np.ascontiguousarray(a[:, :, :3])
-        return cv2.cvtColor(g8, cv2.COLOR_GRAY2BGR)
-    return a.copy()
+    if a.dtype == np.uint8 and a.ndim == 3 and a.shape[2] in (3, 4):
+        return np.ascontiguousarray(a[:, :, :3]).copy()
+    # Anything else is drawn on its grey version, on the same 0..255 scale.
+    g8 = np.clip(np.round(to_gray(image)), 0, 255).astype(np.uint8)
+    return cv2.cvtColor(g8, cv2.COLOR_GRAY2BGR)
 
 
 def _draw_fan(out: np.ndarray, m: FanMeasurement, text_origin: tuple[int, int]) -> None:
