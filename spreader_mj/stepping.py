@@ -14,7 +14,7 @@ garbage:
                    the particle radius
 ``energy``         a particle faster than the machine can make it: more than
                    ``2.5·ω·R`` (a rebound off the blade tip at e = 1 gives 2ωR)
-                   plus its release speed plus free fall from the hopper
+                   plus the fastest release speed plus free fall from the hopper
 ``pool``           more parcels alive than the pool holds
 ``feed``           a parcel's inlet point blocked (by blades or particles) for
                    longer than ``MAX_RELEASE_DELAY_S``
@@ -160,8 +160,9 @@ class Stepper:
             half_diag = math.sqrt((h.width_m / 2) ** 2 + (h.depth_m / 2) ** 2 + (h.height_m / 2 + 0.03) ** 2)
             self.reach.append((centre, half_diag + config.flight.handoff_clearance_m))
 
-        self.v_max = (2.5 * self.omega * self.R + config.feed.inlet_speed_mps
-                      + math.sqrt(2 * config.material.gravity_mps2 * (g.disc_height_m + 2.0)) + 5.0)
+        self._v_machine = (2.5 * self.omega * self.R
+                           + math.sqrt(2 * config.material.gravity_mps2 * (g.disc_height_m + 2.0)) + 5.0)
+        self.v_max = self._v_machine + config.feed.inlet_speed_mps
         self.ground_z = -g.disc_height_m
         self.flight = FlightModel.from_config(config)
         self.mass = model.body_mass[self.body]
@@ -207,6 +208,8 @@ class Stepper:
     def place(self, slot: int, pos, vel, angvel=(0.0, 0.0, 0.0)) -> None:
         """Put a pool body in the scene with the given state (world frame)."""
         q, v = self.qadr[slot], self.vadr[slot]
+        # A particle brings its own energy: the bound covers it plus the machine's.
+        self.v_max = max(self.v_max, self._v_machine + float(np.linalg.norm(vel)))
         self.m.body_gravcomp[self.body[slot]] = 0.0
         if self.free:
             self.d.qpos[q:q + 3] = pos
