@@ -66,7 +66,9 @@ def viewer_command(path: Path, *, web: bool = False) -> list[str]:
     return [*base, *(["--web-viewer"] if web else []), str(path)]
 
 
-def print_commands(path: Path, *, reason: str | None = None, stream=sys.stdout) -> None:
+def print_commands(path: Path, *, reason: str | None = None, stream=None) -> None:
+    """The commands on ``stream`` (stdout), what they are for on stderr."""
+    stream = sys.stdout if stream is None else stream
     version = _sdk_version()
     shown = shlex.quote(str(path.resolve()))
     if reason:
