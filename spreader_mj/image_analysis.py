@@ -583,37 +583,6 @@ def estimate_dot_spacing(mask: np.ndarray, *, percentile: float = 50.0, min_area
     return float(d_eq + _typical_gap(areas[ids], gaps, percentile)), float(d_eq)
 
 
-def estimate_dot_radius(mask: np.ndarray, *, block: int = 16, min_cover: float = 0.15,
-                        max_cover: float = 0.85) -> float | None:
-    """Apparent dot radius (pixels) from coverage and boundary length, or None if no block qualifies.
-
-    For overlapping discs of radius rho with random centres (a Boolean
-    model) the covered fraction p and the boundary length per area L_A obey
-    rho = 2 (1 - p) ln(1 / (1 - p)) / L_A, whatever the local density.  It is
-    evaluated in blocks that are neither empty nor saturated, so it works on
-    a porous merged stream where no separate dots are left to measure.
-    L_A comes from row/column crossings: L_A = pi / 2 * crossings per length.
-    """
-    m = np.asarray(mask, dtype=bool)
-    h, w = m.shape
-    hb, wb = h // block, w // block
-    if hb == 0 or wb == 0:
-        return None
-    mm = m[: hb * block, : wb * block]
-    cover = mm.reshape(hb, block, wb, block).mean(axis=(1, 3))
-    cross_h = (mm[:, 1:] != mm[:, :-1])
-    cross_v = (mm[1:, :] != mm[:-1, :])
-    ch = np.pad(cross_h, ((0, 0), (0, 1))).reshape(hb, block, wb, block).sum(axis=(1, 3))
-    cv = np.pad(cross_v, ((0, 1), (0, 0))).reshape(hb, block, wb, block).sum(axis=(1, 3))
-    crossings_per_len = (ch + cv) / (2.0 * block * block)
-    ok = (cover >= min_cover) & (cover <= max_cover) & (crossings_per_len > 0)
-    if np.count_nonzero(ok) < 3:
-        return None
-    p = cover[ok]
-    la = 0.5 * np.pi * crossings_per_len[ok]
-    return float(np.median(2.0 * (1.0 - p) * np.log(1.0 / (1.0 - p)) / la))
-
-
 def close_stream(mask: np.ndarray, *, spacing_px: float, dot_diameter_px: float, factor: float = 1.5) -> np.ndarray:
     """Morphological closing whose elliptical kernel bridges ``factor`` times the gap between dots.
 
