@@ -23,7 +23,11 @@ garbage:
 The tunnelling guard runs every step (a crossing is invisible a step later);
 the others, the bookkeeping and the feed run every ``solver.guard_interval_steps``
 steps, so event times have that resolution (1 ms by default) except the exit,
-which is interpolated back to the rim. A violated guard raises
+which is interpolated back to the rim, and landings, extrapolated to the
+ground. The exit is the first time a parcel that has been within the rim's
+sphere (radius R about its disc centre) is found beyond it; the first contact
+is the first round at which it touches the unit, so a single impact shorter
+than a round between two rounds leaves it unset. A violated guard raises
 :class:`GuardError` naming the guard, the time and what tripped it.
 
 Hand-off: a particle farther than ``R + flight.handoff_clearance_m`` from every
@@ -148,6 +152,7 @@ class Stepper:
         self.prev_side = np.zeros((pool.size, len(self.steel)), bool)
         self.prev_pos = np.zeros((pool.size, 3))
         self.prev_known = np.zeros(pool.size, bool)
+        self.was_inside = np.zeros(pool.size, bool)
         self._watch = np.zeros(0, int)
         self._watch_body = np.zeros(0, int)
         self._w_side = np.zeros((0, len(self.steel)), bool)
@@ -228,6 +233,7 @@ class Stepper:
         self.d.xfrc_applied[self.body[slots]] = 0.0
         self.slot_parcel[slots] = -1
         self.prev_known[slots] = False
+        self.was_inside[slots] = False
         self._w_known[np.isin(self._watch, slots)] = False
         self.slots.give(slots)
 
@@ -460,8 +466,9 @@ class Stepper:
         else:
             which = (E.disc[parcels] == -1).astype(int) if len(self.sides) > 1 else np.zeros(len(slots), int)
         rel = pos - self.centres[which]
-        exiting = ((np.einsum("ij,ij->i", rel, rel) > self.R ** 2) & np.isnan(E.exit_time_s[parcels])
-                   & ~np.isnan(E.first_contact_time_s[parcels]))
+        beyond = np.einsum("ij,ij->i", rel, rel) > self.R ** 2
+        self.was_inside[slots[~beyond]] = True
+        exiting = beyond & np.isnan(E.exit_time_s[parcels]) & self.was_inside[slots]
         if exiting.any():
             rows = np.flatnonzero(exiting)
             r, v = rel[rows], vel[rows]

@@ -63,15 +63,19 @@ def test_same_shot_with_speculative_contacts_bounces():
                               material={"reference_particle_mass_kg": 1e-6}, solver={"timestep_s": 4e-4},
                               contact={"friction_timeconst_s": 8e-4})
     stepper = _shoot_at_blade(config, 60.0)
+    model, data = stepper.m, stepper.d
+    normal = data.geom_xmat[model.geom("disc_px_blade0").id].reshape(3, 3)[:, 2]
     stepper.run_until(0.002)
-    assert np.isfinite(stepper.events.first_contact_time_s[0])
+    rebound = float(stepper._velocities(np.array([0]))[0] @ normal)
+    assert rebound == pytest.approx(0.6 * 60.0, rel=0.1)
 
 
 def test_energy_guard_fires_on_a_particle_faster_than_the_machine_can_make_it():
     config = Config().replace(run={"scene": "particle"})
     stepper, model, data = _one_particle(config)
-    stepper.place(0, [0.16, 0.0, 0.6], [0.0, 0.0, 200.0])
+    stepper.place(0, [0.16, 0.0, 0.6], [0.0, 0.0, 1.0])
     stepper.adopt(0, 0, 0.0)
+    data.qvel[stepper.vadr[0] + 2] = 200.0  # energy from nowhere
     with pytest.raises(GuardError) as info:
         stepper.run_until(0.005)
     assert info.value.guard == "energy" and "m/s" in str(info.value)
