@@ -596,9 +596,11 @@ def _log_image(rec, rr, image, fan_image, t_snap: float) -> None:
 def _describe(result) -> str:
     c = result.config
     n = int(np.count_nonzero(np.isfinite(result.events.feed_time_s)))
+    names = ("yellow", "green", "blue", "purple", "red")
+    legend = ", ".join(f"{d:g} mm {names[k % len(names)]}" for k, d in enumerate(c.material.size_classes_mm))
     return (f"spreader-mj run: scene {c.run.scene}, τ = {c.geometry.tau_deg:g}°, {c.operation.speed_rpm:g} rpm, "
             f"{c.run.duration_s:g} s simulated, seed {c.run.seed}, dt = {c.solver.timestep_s:g} s; "
-            f"{n} parcels fed, {len(result.frames)} frames recorded")
+            f"{n} parcels fed, {len(result.frames)} frames recorded; particle colours by diameter: {legend}")
 
 
 def _log_status(rec, rr, result, times) -> None:
@@ -699,10 +701,9 @@ def write_recording(result, path, *, image=None, fan_image=None, tagged: int = 5
         _log_geometry(rec, rr, result.model, plane_half_m=(half, half))
         _log_bodies(rec, rr, result, times)
 
-        labels = [f"{d:g} mm" for d in c.material.size_classes_mm]
-        rec.log("/world", rr.AnnotationContext([rr.ClassDescription(info=rr.AnnotationInfo(
-            id=k, label=labels[k], color=tuple(int(x) for x in colors[k]))) for k in range(n_classes)]),
-            static=True)
+        # No AnnotationContext for the classes: building one imports pyarrow.compute
+        # (~0.1 s, a fifth of the recording's cost); colours are explicit, the
+        # legend is in the first /status entry.
         if len(times):
             _log_particles(rec, rr, result, times, cls, colors)
             _log_tracks(rec, rr, result, times, choose_tagged(result, tagged), colors, cls)
