@@ -91,9 +91,9 @@ class Contact:
     soil_restitution: float = 0.4
     particle_collisions: bool = True
     """Particle–particle contacts; they shape the stream, so on by default."""
-    friction_timeconst_s: float = 3.5e-4
+    friction_timeconst_s: float = 1.75e-4
     """Time constant of the friction constraint (``solreffriction``), 3.5 steps
-    of the default 1e-4 s timestep: impacts then take the Coulomb tangential
+    of the default timestep (calibrated at 1e-4 s, 3.5e-4 s): impacts then take the Coulomb tangential
     impulse (45° on steel keeps 0.824 of the tangential speed) at the price of
     hops of a lightly loaded sliding particle (first hop ~5 mm at 5 m/s). It
     does not scale with the step: keep it at ~3.5·``solver.timestep_s``
@@ -116,18 +116,20 @@ class Contact:
 class Solver:
     """MuJoCo integration settings."""
 
-    timestep_s: float = 1e-4
+    timestep_s: float = 5e-5
+    """At 1e-4 s a 1.25 mm sphere met by a blade at ~11 m/s sank 1.6 radii into it (measured,
+    speculative contacts on); at 5e-5 s the deepest overlap of a default run was 0.31 radii,
+    for 1.5x the cost. See docs/accuracy.md for the error against run time."""
     integrator: str = "implicitfast"
     solver: str = "Newton"
-    """Newton: on a loaded unit (~50 spheres) it converged where CG let a 1.25 mm sphere
-    squeezed by a blade and a 7.5 mm sphere sink past its radius, and cost less."""
+    """Newton: on a loaded unit (~50 spheres) it cost less than CG and PGS per simulated
+    second (measured); avoid it at thousands of spheres with elliptic cones (notes)."""
     iterations: int = 50
-    max_penetration_ratio: float = 1.5
+    max_penetration_ratio: float = 1.0
     """Guard: stop when a particle sinks deeper than this fraction of its radius (true
-    overlap from the geometry). A 1.25 mm sphere squeezed by a 12.5 mm one or pressed on a
-    blade reaches ~0.6–1.0 in default runs (the one-step damper has no positional recovery);
-    a centre past 1.5 radii is on its way through."""
-    guard_interval_steps: int = 10
+    overlap from the geometry); a centre that reaches the other surface is garbage. Default
+    runs stay below ~0.3 (measured)."""
+    guard_interval_steps: int = 20
     """How often the cheaper guards run (the tunnelling guard runs every step)."""
 
 

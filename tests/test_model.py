@@ -160,7 +160,7 @@ def test_model_command_writes_a_loadable_spinning_model(tmp_path):
     (["model", "--rpm", "-5"], "operation.speed_rpm"),
     (["model", "--set", "geometry.blade_root_radius_m=0.3"], "blade_root_radius_m"),
     (["model", "--set", "solver.timestep_s=0.01"], "solver.timestep_s"),
-    (["model", "--set", "contact.friction_timeconst_s=0.0001"], "friction_timeconst_s"),
+    (["model", "--set", "contact.friction_timeconst_s=0.00005"], "friction_timeconst_s"),
     (["model", "--set", "nosuch.thing=1"], "unknown section"),
     (["model", "--set", "geometry.bogus=1"], "unknown parameter geometry.bogus"),
 ])
