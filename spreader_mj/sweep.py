@@ -614,7 +614,9 @@ def _series(header: list[str], rows: list[dict], sweep: Sweep, metric: str):
         parts = []
         for k, v in zip(others, combo):
             parts.append(f"{format_value(v)} rpm" if k == RPM else f"{axis_label(k)} = {format_value(v)}")
-        out.append((", ".join(parts), xs, ys, es, min((r.get(f"{metric}.n", 0) for r in group), default=0)))
+        ns = [r.get(f"{metric}.n", 0) for r in group if r.get(f"{metric}.n")]
+        n = "" if not ns else f"n = {min(ns)}" if min(ns) == max(ns) else f"n = {min(ns)}–{max(ns)}"
+        out.append((", ".join(parts), xs, ys, es, n))
     return out
 
 
@@ -661,6 +663,7 @@ def write_plots(results: Results) -> list[Path]:
                 if not xs:
                     continue
                 name = f"{what}, {label}" if len(metrics) > 1 else label
+                name += f" ({n} per point)" if n else ""
                 ax.errorbar(xs, ys, yerr=es, fmt=style, marker="o", capsize=3,
                             color=colours[si % len(colours)], label=name)
                 drawn += 1
@@ -668,7 +671,8 @@ def write_plots(results: Results) -> list[Path]:
             ax.text(0.5, 0.5, "no data (no run produced this metric)", ha="center", va="center",
                     transform=ax.transAxes)
         else:
-            ax.legend(fontsize=8, title=ERRORBAR_NOTE, title_fontsize=7)
+            ax.legend(fontsize=8, title="no error bar: a single run and no numerical error",
+                      title_fontsize=7)
         ax.set_xlabel("blade–disc angle τ (deg)")
         ax.set_ylabel(ylabel)
         ax.set_title(f"{title}\n{subtitle}", fontsize=9)
@@ -737,6 +741,9 @@ def run_sweep(sweep: Sweep, *, executor: str = "local", jobs: int | None = None,
                 results.load_complete(spec)
             else:
                 todo.append(spec)
+        for leftover in [*sweep.out.glob("*.tmp"), *sweep.out.glob(f"{PLOTS_DIR}/.*.tmp")]:
+            if leftover.is_file():  # half-written CSV/JSON/PNG of a killed sweep
+                leftover.unlink()
         for spec in todo:  # stale staging of killed runs; run_job replaces .failed itself
             for stale in stale_staging_dirs(sweep.runs_dir, spec.name):
                 shutil.rmtree(stale, ignore_errors=True)

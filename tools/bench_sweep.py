@@ -1,0 +1,135 @@
+#!/usr/bin/env python
+"""Benchmark the study sweep: ``spreader-mj sweep --preset study`` over τ = 65…90 × 500/700/900 rpm.
+
+Runs the sweep as the command line does (a fresh directory, the local process
+pool, plots included) and prints the total wall time, the per-run time and, if
+the run was shrunk with ``--duration`` or ``--repeats``, a linear extrapolation
+to the whole study (6 τ × 3 speeds × 3 repeats × 2.0 s). The project's goal is
+the whole study in under 10 minutes on a 2-core machine.
+
+    python tools/bench_sweep.py                      # the whole study
+    python tools/bench_sweep.py --duration 0.5 --repeats 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+STUDY_DURATION_S, STUDY_REPEATS, STUDY_POINTS = 2.0, 3, 18
+GOAL_S = 600.0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--duration", type=float, default=STUDY_DURATION_S, help="simulated s per run (study: 2.0)")
+    p.add_argument("--repeats", type=int, default=STUDY_REPEATS, help="repeats per point (study: 3)")
+    p.add_argument("--tau", default="65:90:5")
+    p.add_argument("--rpm", default="500,700,900")
+    p.add_argument("--jobs", type=int, default=os.cpu_count())
+    p.add_argument("--set", action="append", default=[], help="extra --set for the sweep")
+    p.add_argument("--out", help="keep the sweep here (default: a temporary directory, deleted)")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    args = p.parse_args(argv)
+
+    tmp = None
+    if args.out:
+        out = Path(args.out)
+        if out.exists():
+            p.error(f"--out {out} exists; the benchmark needs a fresh sweep")
+    else:
+        tmp = tempfile.mkdtemp(prefix="bench_sweep_")
+        out = Path(tmp) / "sweep"
+    cmd = [sys.executable, "-m", "spreader_mj.cli", "sweep", "--preset", "study", "--tau", args.tau,
+           "--rpm", args.rpm, "--repeats", str(args.repeats), "--duration", str(args.duration),
+           "--jobs", str(args.jobs), "--out", str(out)]
+    for s in args.set:
+        cmd += ["--set", s]
+    print("running:", " ".join(cmd[1:]), file=sys.stderr)
+    t0 = time.perf_counter()
+    rc = subprocess.call(cmd, cwd=ROOT)
+    total = time.perf_counter() - t0
+    try:
+        rows = list(csv.DictReader(open(out / "summary.csv", newline="")))
+        meta = json.loads((out / "sweep.json").read_text())
+    finally:
+        if tmp:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    walls = [float(r["wall_time_s"]) for r in rows if r.get("wall_time_s")]
+    ok_walls = [float(r["wall_time_s"]) for r in rows if r.get("wall_time_s") and r["status"] == "ok"]
+    ok = sum(r["status"] == "ok" for r in rows)
+    failed = [r for r in rows if r["status"] == "failed"]
+    runs = len(rows)
+    busy = sum(walls)
+    figures = {
+        "machine": {"cpus": os.cpu_count(), "jobs": args.jobs, "load_avg_1min_after": os.getloadavg()[0]},
+        "sweep": {"tau": args.tau, "rpm": args.rpm, "repeats": args.repeats, "duration_s": args.duration,
+                  "runs": runs, "ok": ok, "failed": len(failed), "exit_code": rc,
+                  "failure_reasons": sorted({r["reason"] for r in failed})},
+        "total_wall_s": total,
+        "sweep_wall_s": meta.get("wall_time_s"),
+        "per_run_wall_s": {"mean": statistics.fmean(walls) if walls else None,
+                           "median": statistics.median(walls) if walls else None,
+                           "max": max(walls) if walls else None},
+        "per_ok_run_wall_s": statistics.fmean(ok_walls) if ok_walls else None,
+        "sim_s_per_wall_s_per_worker": (args.duration * len(ok_walls) / sum(ok_walls)) if ok_walls else None,
+        "parallel_efficiency": busy / (total * min(args.jobs, runs)) if total and runs else None,
+    }
+    # Linear extrapolation to the whole study: the fixed cost (start-up, plots) stays,
+    # the busy time scales with simulated seconds and with the number of runs.
+    scale = (STUDY_DURATION_S / args.duration) * (STUDY_POINTS * STUDY_REPEATS) / max(runs, 1)
+    fixed = max(total - (meta.get("wall_time_s") or total), 0.0)
+    if abs(scale - 1.0) > 1e-9:
+        figures["extrapolated_study_wall_s"] = fixed + (total - fixed) * scale
+        figures["extrapolation"] = (f"linear in simulated time and run count from {runs} runs of "
+                                    f"{args.duration:g} s to 54 runs of 2.0 s (x{scale:.2f} on the sweep's own time)")
+    if ok_walls and figures["parallel_efficiency"]:
+        # Failed runs stop early and cost less; this is the time had every run gone to the end.
+        per = statistics.fmean(ok_walls) * STUDY_DURATION_S / args.duration
+        figures["study_wall_s_if_all_complete"] = fixed + per * STUDY_POINTS * STUDY_REPEATS / (
+            min(args.jobs, STUDY_POINTS * STUDY_REPEATS) * figures["parallel_efficiency"])
+    study = figures.get("extrapolated_study_wall_s", total)
+    if failed and "study_wall_s_if_all_complete" in figures:
+        study = figures["study_wall_s_if_all_complete"]  # failed runs stopped early: they flatter the total
+    figures["goal"] = {"limit_s": GOAL_S, "study_wall_s": study, "met": study < GOAL_S and not failed,
+                       "note": "" if not failed else f"{len(failed)} of {runs} runs failed; "
+                               "judged on the time had every run gone to the end"}
+    if args.json:
+        print(json.dumps(figures, indent=2))
+        return 0
+    pr = figures["per_run_wall_s"]
+    print(f"study sweep on {os.cpu_count()} CPUs, {args.jobs} workers: {runs} runs "
+          f"({ok} ok, {len(failed)} failed{': ' + ', '.join(figures['sweep']['failure_reasons']) if failed else ''}) "
+          f"of {args.duration:g} s simulated")
+    print(f"  total wall {total:.1f} s (sweep itself {figures['sweep_wall_s'] or float('nan'):.1f} s); per run "
+          f"mean {pr['mean'] or float('nan'):.2f} s, median {pr['median'] or float('nan'):.2f} s, max {pr['max'] or float('nan'):.2f} s")
+    if figures["sim_s_per_wall_s_per_worker"]:
+        print(f"  {figures['sim_s_per_wall_s_per_worker']:.3f} simulated s per wall s per worker; "
+              f"parallel efficiency {figures['parallel_efficiency']:.0%}")
+    if "extrapolated_study_wall_s" in figures:
+        print(f"  whole study (54 runs x 2.0 s) extrapolated: {figures['extrapolated_study_wall_s']:.0f} s "
+              f"({figures['extrapolation']})")
+    if "study_wall_s_if_all_complete" in figures:
+        print(f"  whole study had every run gone to the end (mean ok run {figures['per_ok_run_wall_s']:.2f} s, "
+              f"scaled to 2.0 s): {figures['study_wall_s_if_all_complete']:.0f} s")
+    print(f"  load average (1 min) after the sweep: {figures['machine']['load_avg_1min_after']:.2f} "
+          f"on {os.cpu_count()} CPUs (other work on the machine slows the figures)")
+    verdict = "met" if figures["goal"]["met"] else "NOT met"
+    note = f"; {figures['goal']['note']}" if figures["goal"]["note"] else ""
+    print(f"  goal: the whole study < {GOAL_S:.0f} s: {verdict} ({study:.0f} s{note})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
