@@ -5,40 +5,39 @@ it runs) and writes one ``.rrd`` file, to a temporary name renamed into place
 when the stream is closed. ``spreader-mj replay RUN_DIR`` opens it.
 
 Entity tree (world frame of SPEC §2: x rear, y throw side, z up; metres; the
-``sim_time`` timeline is the run's clock in seconds):
+``sim_time`` timeline is the run's clock, a duration in seconds):
 
-=================================  ==================================================
-``/world``                         static view coordinates (right-handed, z up)
-``/world/<body>``                  a body's pose: discs on ``sim_time`` (hinge angle of
-                                   each frame), other bodies static
-``/world/<body>/<geom>``           static ``Mesh3D`` of each geom in its body's frame
-                                   (plates, blades, hopper walls, baffle, housing);
-                                   world geoms such as ``/world/ground`` (a finite
-                                   quad covering the landings) under ``/world``
-``/world/particles``               ``Points3D`` of every parcel on the unit or in the air,
-                                   one row per frame: positions, true radii, colour and
-                                   class id by size class, and an ``parcel`` column with
-                                   each point's row in the event table
-``/world/tracks/<parcel>``         ``LineStrips3D``: a tagged parcel's path so far
-                                   (frame positions, exit point, landing point)
-``/world/landings``                ``Points3D``: every landing so far (cumulative per frame)
-``/scalars/particles/{on_unit,airborne}``      parcels on the unit / in the air
-``/scalars/mass_kg/{fed,on_unit,airborne,landed,unaccounted}``  mass balance so far
-``/scalars/exit_speed_mean_mps``   mean exit speed of the parcels that left so far
-``/scalars/disc_speed_rpm/<disc>`` disc speed from the hinge angle between frames
-``/scalars/wall_per_step_us``      mean wall time per MuJoCo step (the run's mean:
-                                   stepping keeps no per-interval timings)
-``/image``                         the rendered snapshot at its time, with
-                                   ``/image/edges`` (fitted edge lines) and
-                                   ``/image/apex``
-``/status``                        ``TextLog``: the run's settings at t = 0, and
-                                   "complete", or the guard / interruption message
-                                   at the stop time
-``/config``                        static ``TextDocument``: the run's config.toml
-=================================  ==================================================
+- ``/world``: static view coordinates (right-handed, z up).
+- ``/world/<body>``: each body's pose, nested as in the model
+  (``/world/hopper/baffle``): discs on ``sim_time`` from each frame's hinge
+  angle, other bodies static at their initial pose (the baffle stays closed:
+  frames carry no qpos to move it).
+- ``/world/<body>/<geom>``: static ``Mesh3D`` of each geom in its body's frame
+  (plates, blades, hopper walls, baffle, housing); world geoms under
+  ``/world`` itself, e.g. ``/world/ground``, a finite quad covering the
+  landings. Pool particles are not geometry.
+- ``/world/particles``: ``Points3D`` of every parcel on the unit or in the air,
+  one row per frame: positions, true radii, colour and class id by size
+  class, and a ``parcel`` column with each point's row in the event table.
+- ``/world/tracks/<parcel>``: ``LineStrips3D``, a tagged parcel's path so far
+  (frame positions, exit point, landing point).
+- ``/world/landings``: ``Points3D``, every landing so far (cumulative per frame).
+- ``/scalars/particles/{on_unit,airborne}``: parcels on the unit / in the air.
+- ``/scalars/mass_kg/{fed,on_unit,airborne,landed,unaccounted}``: mass balance so far.
+- ``/scalars/exit_speed_mean_mps``: mean exit speed of the parcels that left so far.
+- ``/scalars/disc_speed_rpm/<disc>``: disc speed from the hinge angle between frames.
+- ``/scalars/wall_per_step_us``: wall time per MuJoCo step, the run's mean
+  (stepping keeps no per-interval timings).
+- ``/image``: the rendered snapshot (PNG) at the snapshot time, with
+  ``/image/edges`` (the image measurement's edge lines, labelled with their
+  angles), ``/image/particle_edges`` (the same edges from the projected
+  particles) and ``/image/apex``.
+- ``/status``: ``TextLog``, the run's settings (and the colour legend) at
+  t = 0, then "complete", or the guard / interruption message at the stop time.
+- ``/config``: static ``TextDocument``, the run's config.toml.
 
-A default blueprint lays out the 3-D view, the time series, the snapshot and
-the status log.
+A default blueprint lays out the 3-D view beside tabs of time series, the
+snapshot and the status log.
 """
 
 from __future__ import annotations
