@@ -119,8 +119,8 @@ def plan_feed(config: Config, *, duration_s: float, seed: int) -> FeedPlan:
 
     Release points are spread uniformly over a square patch of half-width
     ``feed_spread_m`` in the disc plane around the feed point (φ_f, r_f),
-    ``inlet_gap_m`` off the face; parcels move toward the face at
-    ``inlet_speed_mps``.
+    with a gap of ``inlet_gap_m`` between each sphere and the face; parcels
+    move toward the face at ``inlet_speed_mps``.
     """
     rng = np.random.default_rng(seed)
     g, f = config.geometry, config.feed
@@ -140,7 +140,7 @@ def plan_feed(config: Config, *, duration_s: float, seed: int) -> FeedPlan:
         classes = rng.choice(len(probs), size=n, p=probs)
         radii = np.asarray(config.material.size_classes_mm)[classes] / 2000
         pos = _place_without_overlap(rng, t, radii, centre, radial, tangent, vel[0] if n else None,
-                                     f.feed_spread_m)
+                                     f.feed_spread_m) + radii[:, None] * axes[0]
         parts.append((t, np.full(n, side), classes, pos, vel))
     if not parts:
         empty = np.zeros(0)

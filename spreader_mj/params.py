@@ -148,7 +148,7 @@ class Feed:
     feed_spread_m: float = 0.03
     """Half-width of the square inlet patch around the feed point."""
     inlet_gap_m: float = 0.03
-    """How far off the face (along x') parcels are released."""
+    """Gap between a released sphere and the face (along x′)."""
     inlet_speed_mps: float = 2.5
     """Speed of released parcels toward the face (≈ a fall of 0.3 m from the hopper)."""
     pulsed: bool = False

@@ -150,7 +150,7 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
         merged = Frame(time_s=f.time_s, parcel=ids, pos_m=p, disc_angle_rad=f.disc_angle_rad, qpos=f.qpos)
         if has_snapshot and math.isclose(f.time_s, t_snap, abs_tol=1e-9) and snapshot_pos is None:
             snapshot_pos = np.full((len(events), 3), np.nan)
-            airborne = ~np.isnan(events.exit_time_s[ids])
+            airborne = events.exit_time_s[ids] <= t_snap + 1e-12  # left the unit by the snapshot
             snapshot_pos[ids[airborne]] = p[airborne]
             snapshot_qpos = f.qpos
         frames.append(merged)
