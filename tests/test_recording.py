@@ -224,17 +224,24 @@ def test_tracks_scalars_and_status(run):
 def test_landings_accumulate(run):
     result, path = run
     e = result.events.copy()
-    # the short run lands nothing yet: give four parcels landings to see them accumulate
-    ids = np.flatnonzero(np.isfinite(e.exit_time_s))[:4]
+    # give four parcels that left the unit landings, to see them accumulate
+    # (whatever the short run itself landed stays)
+    ids = np.flatnonzero(np.isfinite(e.exit_time_s) & ~np.isfinite(e.land_time_s))[:4]
     e.land_time_s[ids] = [0.05, 0.05, 0.15, 0.25]
     e.land_pos_m[ids] = [[0, 5, -1], [1, 6, -1], [0, 7, -1], [2, 8, -1]]
     e.state[ids] = ev.LANDED
     out = path.with_name("landings.rrd")
     write_recording(dataclasses.replace(result, events=e), out, tagged=0)
     rows = _rows(out, "/world/landings", ["Points3D:positions", "parcel"])
+    assert rows["sim_time"] == [_ns(f.time_s) for f in result.frames]
+    landed = np.flatnonzero(np.isfinite(e.land_time_s))
+    for t, parcels, pos in zip(rows["sim_time"], rows["parcel"], rows["Points3D:positions"]):
+        expect = landed[e.land_time_s[landed] <= t / 1e9 + 1e-9]
+        assert sorted(parcels) == sorted(expect.tolist()), t
+        np.testing.assert_allclose(np.array(pos).reshape(-1, 3), e.land_pos_m[parcels], atol=1e-5)
     by_time = dict(zip(rows["sim_time"], rows["parcel"]))
-    assert by_time[_ns(0.04)] == [] and by_time[_ns(0.06)] == [int(ids[0]), int(ids[1])]
-    assert by_time[_ns(0.3)] == [int(i) for i in ids]
+    assert set(ids[:2]) <= set(by_time[_ns(0.06)]) and not set(ids[2:]) & set(by_time[_ns(0.06)])
+    assert set(ids) <= set(by_time[_ns(0.3)])
     assert _verify(out).returncode == 0
 
 
