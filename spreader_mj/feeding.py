@@ -66,13 +66,14 @@ class FeedPlan:
         return len(self.time_s)
 
 
-def _place_without_overlap(rng, t, radii, centre, radial, tangent, vel, spread, attempts: int = 200):
+def _place_without_overlap(rng, t, radii, centre, radial, tangent, vel, spread, lift, attempts: int = 200):
     """Release points in the inlet patch that clear every parcel still near the inlet.
 
     Parcels released earlier have moved ``vel·Δt`` since; a new one is placed
     by rejection sampling so that it overlaps none of them (spawning overlapped
     spheres would start a contact deep inside the other sphere). Runs once,
-    before stepping.
+    before stepping. ``lift`` (n, 3) moves each sphere's centre off the face
+    by its radius.
     """
     n = len(t)
     pos = np.zeros((n, 3))
@@ -86,7 +87,7 @@ def _place_without_overlap(rng, t, radii, centre, radial, tangent, vel, spread, 
         earlier = pos[near] + vel * (t[i] - t[near])[:, None]
         for _ in range(attempts):
             du, dv = rng.uniform(-spread, spread, 2)
-            p = centre + du * radial + dv * tangent
+            p = centre + du * radial + dv * tangent + lift[i]
             if not len(earlier) or np.all(np.linalg.norm(earlier - p, axis=1) > radii[near] + radii[i] + 1e-4):
                 break
         else:
@@ -140,7 +141,7 @@ def plan_feed(config: Config, *, duration_s: float, seed: int) -> FeedPlan:
         classes = rng.choice(len(probs), size=n, p=probs)
         radii = np.asarray(config.material.size_classes_mm)[classes] / 2000
         pos = _place_without_overlap(rng, t, radii, centre, radial, tangent, vel[0] if n else None,
-                                     f.feed_spread_m) + radii[:, None] * axes[0]
+                                     f.feed_spread_m, radii[:, None] * axes[0])
         parts.append((t, np.full(n, side), classes, pos, vel))
     if not parts:
         empty = np.zeros(0)

@@ -83,7 +83,8 @@ def build_summary(result: SimulationResult, *, wall_time_s: float) -> dict:
     e = result.events
     released = e.state != PENDING
     landed = np.isfinite(e.land_time_s)
-    exited = np.all(np.isfinite(e.exit_vel_mps), axis=1)
+    # Thrown: left the unit after touching it (a parcel that only falls past is not thrown).
+    exited = np.all(np.isfinite(e.exit_vel_mps), axis=1) & np.isfinite(e.first_contact_time_s)
     try:
         throw = metrics.throw_distance(e.land_pos_m[landed, 1], e.mass_kg[landed])
     except ValueError:
@@ -114,6 +115,8 @@ def build_summary(result: SimulationResult, *, wall_time_s: float) -> dict:
         "definitions": dict(metrics.DEFINITIONS, particles_simulated=(
             "Number of parcels released; every figure rests on the parcels named in its own 'parcels' "
             "or 'particles' field. Each parcel stands for parcel_mass_kg of real material."),
-            mass_balance_fed_kg="Mass of the parcels released up to the end of the run."),
+            mass_balance_fed_kg="Mass of the parcels released up to the end of the run.",
+            exit_speed_population=("Exit speeds are over thrown parcels: those that left the rim's sphere "
+                                   "after touching the unit at a bookkeeping round.")),
     }
     return _clean(summary)

@@ -39,8 +39,9 @@ def test_every_particle_is_accounted_for(short_run):
 
 
 def test_exit_speeds_are_physical_at_700_rpm(short_run):
-    v = np.linalg.norm(short_run.events.exit_vel_mps, axis=1)
-    v = v[np.isfinite(v)]
+    e = short_run.events
+    thrown = np.isfinite(e.exit_time_s) & np.isfinite(e.first_contact_time_s)
+    v = np.linalg.norm(e.exit_vel_mps[thrown], axis=1)
     assert len(v) > 100
     assert np.all((v > 5) & (v < 40)), (v.min(), v.max())
     # A particle leaving the rim moves with the blade tip (ωR = 18.3 m/s) plus its slide.
