@@ -106,96 +106,49 @@ class Mesh:
         return Mesh(self.vertices @ rotation.T + translation, self.faces, self.normals @ rotation.T)
 
 
-def box_mesh(half) -> Mesh:
-    """A box of half extents ``half``: four vertices per face, so its faces shade flat."""
-    hx, hy, hz = (float(v) for v in half[:3])
-    verts, norms, faces = [], [], []
-    for axis in range(3):
-        for sign in (1.0, -1.0):
-            n = np.zeros(3)
-            n[axis] = sign
-            u, w = np.zeros(3), np.zeros(3)
-            u[(axis + 1) % 3], w[(axis + 2) % 3] = 1.0, 1.0  # u × w = +axis
-            if sign < 0:
-                u, w = w, u
-            base = len(verts)
-            for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
-                verts.append((n + a * u + b * w) * (hx, hy, hz))
-                norms.append(n)
-            faces += [[base, base + 1, base + 2], [base, base + 2, base + 3]]
-    return Mesh(np.array(verts), np.array(faces, np.int64), np.array(norms))
+def _primitive(model: mujoco.MjModel, geom: int, plane_half_m):
+    """The trimesh of one geom in its own frame, or None for a type it cannot draw."""
+    import trimesh  # about a second to import: only recordings pay for it
 
-
-def cylinder_mesh(radius: float, half_height: float, sections: int = 64) -> Mesh:
-    """A cylinder about z: smooth side, flat caps."""
-    phi = 2 * np.pi * np.arange(sections) / sections
-    ring = np.column_stack([radius * np.cos(phi), radius * np.sin(phi), np.zeros(sections)])
-    radial = np.column_stack([np.cos(phi), np.sin(phi), np.zeros(sections)])
-    bottom, top = ring - (0, 0, half_height), ring + (0, 0, half_height)
-    k = np.arange(sections)
-    k1 = (k + 1) % sections
-    # side: bottom ring 0..n-1, top ring n..2n-1
-    side_f = np.concatenate([np.column_stack([k, k1, sections + k1]), np.column_stack([k, sections + k1, sections + k])])
-    # caps: centre then ring, per cap
-    o_top, o_bot = 2 * sections, 3 * sections + 1
-    top_f = np.column_stack([np.full(sections, o_top), o_top + 1 + k, o_top + 1 + k1])
-    bot_f = np.column_stack([np.full(sections, o_bot), o_bot + 1 + k1, o_bot + 1 + k])
-    verts = np.concatenate([bottom, top, [(0, 0, half_height)], top, [(0, 0, -half_height)], bottom])
-    up, down = np.tile((0.0, 0.0, 1.0), (sections + 1, 1)), np.tile((0.0, 0.0, -1.0), (sections + 1, 1))
-    norms = np.concatenate([radial, radial, up, down])
-    return Mesh(verts, np.concatenate([side_f, top_f, bot_f]).astype(np.int64), norms)
-
-
-def quad_mesh(hx: float, hy: float) -> Mesh:
-    v = np.array([[-hx, -hy, 0], [hx, -hy, 0], [hx, hy, 0], [-hx, hy, 0]], float)
-    return Mesh(v, np.array([[0, 1, 2], [0, 2, 3]], np.int64), np.tile((0.0, 0.0, 1.0), (4, 1)))
-
-
-def _trimesh_mesh(model: mujoco.MjModel, geom: int) -> Mesh | None:
-    """Spheres, capsules, ellipsoids and mesh geoms, built with trimesh (imported only for these)."""
-    import trimesh
-
-    t, s = model.geom_type[geom], model.geom_size[geom]
-    G = mujoco.mjtGeom
-    if t == G.mjGEOM_SPHERE:
-        m = trimesh.creation.icosphere(subdivisions=2, radius=s[0])
-    elif t == G.mjGEOM_CAPSULE:
-        m = trimesh.creation.capsule(height=2 * s[1], radius=s[0], count=[24, 24])
-    elif t == G.mjGEOM_ELLIPSOID:
-        m = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
-        m.apply_scale(s[:3])
-    elif t == G.mjGEOM_MESH:
-        k = int(model.geom_dataid[geom])
-        va, vn = model.mesh_vertadr[k], model.mesh_vertnum[k]
-        fa, fn = model.mesh_faceadr[k], model.mesh_facenum[k]
-        m = trimesh.Trimesh(vertices=model.mesh_vert[va:va + vn], faces=model.mesh_face[fa:fa + fn])
-    else:
-        return None
-    m = m.smooth_shaded  # split vertices at sharp edges
-    return Mesh(np.asarray(m.vertices, float), np.asarray(m.faces, np.int64), np.asarray(m.vertex_normals, float))
-
-
-def geom_mesh(model: mujoco.MjModel, geom: int, *, plane_half_m=(10.0, 10.0)) -> Mesh | None:
-    """The mesh of one geom in its body's frame (None for a type it cannot draw).
-
-    Boxes, cylinders and planes (the spreader's parts) are built here with
-    numpy: trimesh's import alone costs about a second, as much as the rest of
-    the recording. A plane becomes a finite quad of its own size or, when
-    MuJoCo's plane is infinite (size 0), of ``plane_half_m`` half extents.
-    Other primitives and mesh geoms come from trimesh.
-    """
     t, s = model.geom_type[geom], model.geom_size[geom]
     G = mujoco.mjtGeom
     if t == G.mjGEOM_BOX:
-        mesh = box_mesh(s)
-    elif t == G.mjGEOM_CYLINDER:
-        mesh = cylinder_mesh(s[0], s[1])
-    elif t == G.mjGEOM_PLANE:
-        mesh = quad_mesh(s[0] if s[0] > 0 else plane_half_m[0], s[1] if s[1] > 0 else plane_half_m[1])
-    else:
-        mesh = _trimesh_mesh(model, geom)
-        if mesh is None:
-            return None
+        return trimesh.creation.box(extents=2 * s[:3])
+    if t == G.mjGEOM_CYLINDER:
+        return trimesh.creation.cylinder(radius=s[0], height=2 * s[1], sections=64)
+    if t == G.mjGEOM_PLANE:
+        hx, hy = (s[0] if s[0] > 0 else plane_half_m[0]), (s[1] if s[1] > 0 else plane_half_m[1])
+        return trimesh.Trimesh(vertices=[[-hx, -hy, 0], [hx, -hy, 0], [hx, hy, 0], [-hx, hy, 0]],
+                               faces=[[0, 1, 2], [0, 2, 3]], process=False)
+    if t == G.mjGEOM_SPHERE:
+        return trimesh.creation.icosphere(subdivisions=2, radius=s[0])
+    if t == G.mjGEOM_CAPSULE:
+        return trimesh.creation.capsule(height=2 * s[1], radius=s[0], count=[24, 24])
+    if t == G.mjGEOM_ELLIPSOID:
+        m = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+        m.apply_scale(s[:3])
+        return m
+    if t == G.mjGEOM_MESH:
+        k = int(model.geom_dataid[geom])
+        va, vn = model.mesh_vertadr[k], model.mesh_vertnum[k]
+        fa, fn = model.mesh_faceadr[k], model.mesh_facenum[k]
+        return trimesh.Trimesh(vertices=model.mesh_vert[va:va + vn], faces=model.mesh_face[fa:fa + fn])
+    return None
+
+
+def geom_mesh(model: mujoco.MjModel, geom: int, *, plane_half_m=(10.0, 10.0)) -> Mesh | None:
+    """The mesh of one geom in its body's frame, built with trimesh (None for a type it cannot draw).
+
+    A plane becomes a finite quad of its own size or, when MuJoCo's plane is
+    infinite (size 0), of ``plane_half_m`` half extents. Vertices are split at
+    sharp edges so boxes and cylinder caps shade flat.
+    """
+    m = _primitive(model, geom, plane_half_m)
+    if m is None:
+        return None
+    if len(m.faces) > 2:
+        m = m.smooth_shaded
+    mesh = Mesh(np.asarray(m.vertices, float), np.asarray(m.faces, np.int64), np.asarray(m.vertex_normals, float))
     return mesh.transformed(_quat_wxyz_to_mat(model.geom_quat[geom]), np.asarray(model.geom_pos[geom], float))
 
 
