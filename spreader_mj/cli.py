@@ -8,7 +8,7 @@ import sys
 
 from .params import ParameterError
 
-COMMANDS = ("model", "run", "reference", "accuracy", "angle", "replay", "sweep", "params")
+COMMANDS = ("model", "run", "reference", "accuracy", "angle", "replay", "sweep", "feed", "params")
 
 
 def build_parser() -> argparse.ArgumentParser:
