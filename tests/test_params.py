@@ -1,0 +1,44 @@
+"""Parameters: TOML round trip, overrides, value lists and ranges."""
+
+import pytest
+
+from spreader_mj.cli import main
+from spreader_mj.commands.common import parse_values
+from spreader_mj.params import Config, ParameterError, load_config, to_toml
+
+
+def test_params_command_prints_toml_that_reads_back(tmp_path, capsys):
+    assert main(["params", "--set", "geometry.tau_deg=65", "--set", "flight.drag=false"]) == 0
+    path = tmp_path / "p.toml"
+    path.write_text(capsys.readouterr().out)
+    config = load_config(path)
+    assert config == Config().replace(geometry={"tau_deg": 65.0}, flight={"drag": False})
+    assert load_config(path) == load_config(None, overrides={"geometry": {"tau_deg": 65}, "flight": {"drag": False}})
+
+
+def test_to_toml_round_trips_every_field(tmp_path):
+    config = Config().replace(material={"size_classes_mm": [2.0, 4.0], "mass_fractions": [0.5, 0.5]},
+                              run={"scene": "dual", "seed": 7})
+    path = tmp_path / "c.toml"
+    path.write_text(to_toml(config))
+    assert load_config(path) == config
+
+
+@pytest.mark.parametrize("text, values", [("80", [80.0]), ("65,80", [65.0, 80.0]),
+                                          ("65:90:5", [65.0, 70.0, 75.0, 80.0, 85.0, 90.0]),
+                                          ("500:900:200", [500.0, 700.0, 900.0])])
+def test_lists_and_ranges(text, values):
+    assert parse_values(text, name="tau") == values
+
+
+@pytest.mark.parametrize("text", ["", "a,b", "90:65:5", "65:90:0", "65:90", "200"])
+def test_bad_lists_and_ranges_name_the_parameter(text):
+    with pytest.raises(ParameterError, match="tau"):
+        parse_values(text, name="tau", lo=0, hi=180)
+
+
+def test_wrong_types_are_refused():
+    with pytest.raises(ParameterError, match="geometry.blades_per_disc"):
+        load_config(None, overrides={"geometry": {"blades_per_disc": 2.5}})
+    with pytest.raises(ParameterError, match="flight.drag"):
+        load_config(None, overrides={"flight": {"drag": "maybe"}})
