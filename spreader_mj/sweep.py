@@ -7,7 +7,8 @@ Layout of ``sweeps/NAME/``:
 ``runs/RUN/``      one ordinary run directory per run (:mod:`spreader_mj.jobs`),
                    named ``tau80_rpm700_r0`` (grid values, then the repeat)
 ``summary.csv``    one row per run: the varied parameters, every numeric
-                   figure of its summary.json (dotted names), status and reason
+                   figure of its summary.json (dotted names), status and reason,
+                   and the worker's wall and CPU time for runs made this time
 ``curves.csv``     one row per grid point: ``METRIC.mean``, ``.std``, ``.n``
                    over the repeats and ``.numerical_error`` when measured
 ``failures.json``  every failed run with its reason (an empty list if none)
@@ -79,6 +80,9 @@ PLOTS_DIR = "plots"
 _SKIP_SUMMARY_KEYS = {"scene", "tau_deg", "speed_rpm", "seed", "definitions", "stopped", "numerical_error"}
 """Top-level summary.json keys that are not metrics (parameters, texts, or reported elsewhere)."""
 _TIMING_PREFIXES = ("wall_time_s", "timings_s.")
+WORKER_COLUMNS = {"worker_wall_s": "wall_time_s", "worker_cpu_s": "cpu_time_s"}
+"""summary.csv columns measured around each run by its worker process in this invocation
+(empty for runs completed earlier, failed runs included); ``wall_time_s`` is summary.json's."""
 
 
 # --------------------------------------------------------------------- grid
@@ -276,7 +280,7 @@ def execute_run(task: Mapping[str, Any]) -> dict:
 
     ``task``: ``{"name", "out", "config": to_dict(config), "render", "rerun"}``.
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     record: dict[str, Any] = {"name": task["name"], "status": "ok", "reason": "", "message": ""}
     try:
         from .jobs import RunFailed, run_job
@@ -293,6 +297,7 @@ def execute_run(task: Mapping[str, Any]) -> dict:
         record.update(status="failed", reason=f"exception:{type(exc).__name__}", message=str(exc),
                       traceback=traceback.format_exc())
     record["wall_time_s"] = time.perf_counter() - t0
+    record["cpu_time_s"] = time.process_time() - c0
     return record
 
 
@@ -474,8 +479,10 @@ class Results:
     def load_complete(self, spec: RunSpec, record: Mapping[str, Any] | None = None) -> None:
         summary = json.loads((self.sweep.run_dir(spec) / COMPLETE_MARKER).read_text())
         self.summaries[spec.name] = summary
-        self.records[spec.name] = {"name": spec.name, "status": "ok", "reason": "", "message": "",
-                                   "wall_time_s": (record or {}).get("wall_time_s", summary.get("wall_time_s"))}
+        self.records[spec.name] = {"name": spec.name, "status": "ok", "reason": "", "message": ""}
+        for key in ("wall_time_s", "cpu_time_s"):
+            if record and key in record:
+                self.records[spec.name][key] = record[key]
 
     def add(self, record: dict) -> None:
         spec = next(s for s in self.sweep.runs if s.name == record["name"])
@@ -505,7 +512,7 @@ class Results:
     def summary_rows(self) -> tuple[list[str], list[dict]]:
         metrics = self.metric_names()
         params = [axis_column(k) for k in self.sweep.axes] + ["repeat", "seed"]
-        header = ["run", "status", "reason"] + params + metrics + ["message"]
+        header = ["run", "status", "reason"] + params + metrics + list(WORKER_COLUMNS) + ["message"]
         rows = []
         for spec in self.sweep.runs:
             rec = self.records.get(spec.name, {"status": "pending", "reason": "", "message": ""})
@@ -513,8 +520,8 @@ class Results:
                    "message": rec.get("message", ""), **self._params(spec)}
             if spec.name in self.summaries:
                 row.update(summary_metrics(self.summaries[spec.name]))
-            elif "wall_time_s" in rec:
-                row["wall_time_s"] = rec["wall_time_s"]
+            for column, key in WORKER_COLUMNS.items():
+                row[column] = rec.get(key)
             rows.append(row)
         return header, rows
 
@@ -570,7 +577,8 @@ def numerical_errors(entry: Any) -> dict[str, float]:
 
     The entry's keys may be the dotted names of summary.csv
     (``throw_distance_m.p95``), the same with underscores
-    (``throw_distance_m_p95``), or nested tables; non-numeric entries (notes) are ignored.
+    (``throw_distance_m_p95``), or nested tables, the error itself or under ``abs``/``error``/
+    ``abs_error`` (:func:`_lookup_error`); non-numeric entries (notes) are ignored.
     """
     if not isinstance(entry, Mapping):
         return {}
@@ -582,11 +590,16 @@ def numerical_errors(entry: Any) -> dict[str, float]:
     return out
 
 
+_ERROR_SUFFIXES = ("", ".abs", ".error", ".abs_error")
+
+
 def _lookup_error(errors: Mapping[str, float], metric: str) -> float | None:
-    if metric in errors:
-        return errors[metric]
-    alt = metric.replace(".", "_")
-    return errors.get(alt)
+    """The error of ``metric``: keyed by its dotted or underscored name, bare or as ``.abs``/``.error``."""
+    for name in (metric, metric.replace(".", "_")):
+        for suffix in _ERROR_SUFFIXES:
+            if name + suffix in errors:
+                return errors[name + suffix]
+    return None
 
 
 # -------------------------------------------------------------------- plots

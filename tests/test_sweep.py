@@ -33,7 +33,8 @@ def _rows(path: Path) -> list[dict]:
 
 def _results(out: Path) -> list[dict]:
     """summary.csv without the wall-clock columns: what must not depend on how the sweep ran."""
-    return [{k: v for k, v in r.items() if k != "wall_time_s" and not k.startswith("timings_s.")}
+    return [{k: v for k, v in r.items() if k not in ("wall_time_s", "worker_wall_s", "worker_cpu_s")
+             and not k.startswith("timings_s.")}
             for r in _rows(out / "summary.csv")]
 
 
@@ -105,6 +106,7 @@ def test_tiny_sweep_writes_every_file(reference):
         assert float(row["exit_speed_mps.mean"]) == flat["exit_speed_mps.mean"]
         assert float(row["mass_balance_kg.fed"]) == flat["mass_balance_kg.fed"]
         assert float(row["wall_time_s"]) == summary["wall_time_s"]
+        assert float(row["worker_wall_s"]) >= summary["wall_time_s"] and float(row["worker_cpu_s"]) > 0
         assert "fan_particles.mirrored.overall_scattering_angle_deg" in row or \
             summary["fan_particles"].get("mirrored") is None
     # Repeats differ (distinct seeds); the curves average them.
@@ -202,3 +204,14 @@ def test_dask_executor_gives_the_same_results(reference, tmp_path):
     assert rc == 0
     assert _run_dirs(out) == RUNS
     assert _results(out) == _results(ref)
+
+
+def test_numerical_error_lookup():
+    from spreader_mj.sweep import _lookup_error, numerical_errors
+    errors = numerical_errors({"throw_distance_m": {"p95": 0.3}, "exit_speed_mps_mean": 0.05,
+                               "fan_particles.inner_edge_deg": {"abs": 1.5, "rel": 0.1}, "note": "text"})
+    assert _lookup_error(errors, "throw_distance_m.p95") == 0.3
+    assert _lookup_error(errors, "exit_speed_mps.mean") == 0.05
+    assert _lookup_error(errors, "fan_particles.inner_edge_deg") == 1.5
+    assert _lookup_error(errors, "throw_distance_m.p50") is None
+    assert numerical_errors(None) == {} and numerical_errors({"note": "not studied"}) == {}

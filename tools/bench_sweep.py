@@ -72,6 +72,8 @@ def main(argv=None) -> int:
     failed = [r for r in rows if r["status"] == "failed"]
     runs = len(rows)
     busy = sum(walls)
+    cpus = [float(r["worker_cpu_s"]) for r in rows if r.get("worker_cpu_s")]
+    ok_cpus = [float(r["worker_cpu_s"]) for r in rows if r.get("worker_cpu_s") and r["status"] == "ok"]
     figures = {
         "machine": {"cpus": os.cpu_count(), "jobs": args.jobs, "load_avg_1min_after": os.getloadavg()[0]},
         "sweep": {"tau": args.tau, "rpm": args.rpm, "repeats": args.repeats, "duration_s": args.duration,
@@ -83,6 +85,9 @@ def main(argv=None) -> int:
                            "median": statistics.median(walls) if walls else None,
                            "max": max(walls) if walls else None},
         "per_ok_run_wall_s": statistics.fmean(ok_walls) if ok_walls else None,
+        "per_run_cpu_s": statistics.fmean(cpus) if cpus else None,
+        "per_ok_run_cpu_s": statistics.fmean(ok_cpus) if ok_cpus else None,
+        "cpu_bound_sweep_s": sum(cpus) / min(args.jobs, runs) if cpus else None,
         "sim_s_per_wall_s_per_worker": (args.duration * len(ok_walls) / sum(ok_walls)) if ok_walls else None,
         "parallel_efficiency": busy / (total * min(args.jobs, runs)) if total and runs else None,
     }
@@ -99,6 +104,11 @@ def main(argv=None) -> int:
         per = statistics.fmean(ok_walls) * STUDY_DURATION_S / args.duration
         figures["study_wall_s_if_all_complete"] = fixed + per * STUDY_POINTS * STUDY_REPEATS / (
             min(args.jobs, STUDY_POINTS * STUDY_REPEATS) * figures["parallel_efficiency"])
+    if ok_cpus:
+        # What an otherwise idle machine would take: the workers' CPU time, spread over the cores.
+        per = statistics.fmean(ok_cpus) * STUDY_DURATION_S / args.duration
+        figures["study_wall_s_idle_machine_estimate"] = fixed + per * STUDY_POINTS * STUDY_REPEATS / min(
+            args.jobs, os.cpu_count() or 1)
     study = figures.get("extrapolated_study_wall_s", total)
     if failed and "study_wall_s_if_all_complete" in figures:
         study = figures["study_wall_s_if_all_complete"]  # failed runs stopped early: they flatter the total
@@ -120,9 +130,15 @@ def main(argv=None) -> int:
     if "extrapolated_study_wall_s" in figures:
         print(f"  whole study (54 runs x 2.0 s) extrapolated: {figures['extrapolated_study_wall_s']:.0f} s "
               f"({figures['extrapolation']})")
+    if figures["per_run_cpu_s"]:
+        print(f"  worker CPU per run: mean {figures['per_run_cpu_s']:.2f} s (ok runs {figures['per_ok_run_cpu_s'] or float('nan'):.2f} s); "
+              f"CPU-bound sweep time {figures['cpu_bound_sweep_s']:.1f} s on {min(args.jobs, runs)} workers")
     if "study_wall_s_if_all_complete" in figures:
         print(f"  whole study had every run gone to the end (mean ok run {figures['per_ok_run_wall_s']:.2f} s, "
               f"scaled to 2.0 s): {figures['study_wall_s_if_all_complete']:.0f} s")
+    if "study_wall_s_idle_machine_estimate" in figures:
+        print(f"  whole study on an otherwise idle machine (workers' CPU time of ok runs, scaled, over "
+              f"{min(args.jobs, os.cpu_count() or 1)} cores): {figures['study_wall_s_idle_machine_estimate']:.0f} s")
     print(f"  load average (1 min) after the sweep: {figures['machine']['load_avg_1min_after']:.2f} "
           f"on {os.cpu_count()} CPUs (other work on the machine slows the figures)")
     verdict = "met" if figures["goal"]["met"] else "NOT met"
