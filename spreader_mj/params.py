@@ -130,8 +130,9 @@ class Solver:
     overlap from the geometry). Default 2 s runs reach 0.7–1.1 (measured, seeds 1–3): a
     1.25 mm sphere squeezed by a 12.5–25 mm one drifts in, since the one-step damper has no
     positional recovery; past 1.5 radii a centre is well inside the other body."""
-    guard_interval_steps: int = 20
-    """How often the cheaper guards run (the tunnelling guard runs every step)."""
+    guard_interval_steps: int = 40
+    """Steps between bookkeeping rounds (feed, events, hand-off, drag, the cheaper guards):
+    2 ms at the default step. The tunnelling guard looks every 0.1 ms."""
 
 
 @dataclass(frozen=True)

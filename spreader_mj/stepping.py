@@ -20,7 +20,8 @@ garbage:
                    longer than ``MAX_RELEASE_DELAY_S``
 =================  =========================================================
 
-The tunnelling guard runs every step (a crossing is invisible a step later);
+The tunnelling guard runs every step, or every few steps at small steps
+(``TUNNEL_CHECK_S``: a crossing cannot be mistaken for going round an edge);
 the others, the bookkeeping and the feed run every ``solver.guard_interval_steps``
 steps, so event times have that resolution (1 ms by default) except the exit,
 which is interpolated back to the rim, and landings, extrapolated to the
@@ -54,6 +55,13 @@ from .params import Config
 
 _UNSTABLE = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
              mujoco.mjtWarning.mjWARN_BADQACC)
+TUNNEL_CHECK_S = 1e-4
+"""The tunnelling guard looks at least this often. Going round a plate's edge
+from one face to the other takes a path of at least the plate's thickness plus
+twice the sphere's diameter (> 6.5 mm for the 4 mm blades and 1.25 mm spheres),
+more than 0.2 ms even at 30 m/s relative speed: a side change between two
+looks 0.1 ms apart whose chord meets the plate inside its outline is
+tunnelling, not an edge."""
 MIN_HANDOFF_SPEED_MPS = 0.5
 MAX_RELEASE_DELAY_S = 0.02
 """A parcel whose inlet point stays blocked longer than this stops the run (guard ``feed``)."""
@@ -114,6 +122,7 @@ class Stepper:
         g = config.geometry
         self.dt = model.opt.timestep
         self.interval = config.solver.guard_interval_steps
+        self.tunnel_every = max(1, int(math.floor(TUNNEL_CHECK_S / self.dt + 1e-9)))
         self.sides = scene_sides(config.run.scene)
         self.omega = config.operation.speed_rpm * math.pi / 30
         self.tilt = math.radians(g.disc_tilt_deg)
@@ -567,11 +576,13 @@ class Stepper:
             steps = min(n, max(1, int(round((t_end - t) / self.dt))))
             self._refresh_watch()
             clock = time.perf_counter
-            for _ in range(steps):
+            every = self.tunnel_every
+            for k in range(1, steps + 1):
                 w0 = clock()
                 mujoco.mj_step(m, d)
                 self.wall_mujoco_s += clock() - w0
-                self._tunnel_guard(d.time)
+                if k % every == 0 or k == steps:
+                    self._tunnel_guard(d.time)
             self.steps += steps
             self._bookkeeping(d.time)
             if progress is not None:

@@ -130,7 +130,7 @@ def test_no_tunnelling_of_the_smallest_spheres_at_900_rpm_and_the_largest_suppor
     # constant is kept at 3.5 steps, as calibrated.
     config = Config().replace(run={"scene": "single", "duration_s": 0.12}, operation={"speed_rpm": 900},
                               material={"size_classes_mm": [1.25], "mass_fractions": [1.0]},
-                              solver={"timestep_s": 2e-4}, feed={"parcels_per_second": 2000},
+                              solver={"timestep_s": 2e-4, "guard_interval_steps": 10}, feed={"parcels_per_second": 2000},
                               contact={"friction_timeconst_s": 7e-4})
     result = simulate(config)
     assert result.stopped is None, result.stopped
