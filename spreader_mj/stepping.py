@@ -199,6 +199,10 @@ class Stepper:
         self.max_penetration_ratio = 0.0
         self.steps = 0
         self.wall_mujoco_s = 0.0
+        self.round_hooks: list = []
+        """Callables ``hook(t)`` run at the start of every bookkeeping round, before the
+        feed (the full scene's hopper, :mod:`spreader_mj.hopper`, drives its fill,
+        baffle and outlet from here)."""
 
     # -- state access ---------------------------------------------------------
 
@@ -571,6 +575,8 @@ class Stepper:
         n = self.interval
         while d.time < t_end - 0.5 * self.dt:
             t = d.time
+            for hook in self.round_hooks:
+                hook(t)
             self._release(t)
             self._record_frame(t)
             steps = min(n, max(1, int(round((t_end - t) / self.dt))))
