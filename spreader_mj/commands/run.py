@@ -38,8 +38,8 @@ def register(subparsers) -> None:
 class Progress:
     """A one-line progress bar on stderr (a line per 10 % when stderr is not a terminal)."""
 
-    def __init__(self, total_s: float, *, stream=sys.stderr):
-        self.total, self.stream = total_s, stream
+    def __init__(self, total_s: float, *, stream=None):
+        self.total, self.stream = total_s, stream if stream is not None else sys.stderr
         self.tty = stream.isatty()
         self.start = time.perf_counter()
         self.last_print = 0.0
