@@ -40,7 +40,7 @@ class Progress:
 
     def __init__(self, total_s: float, *, stream=None):
         self.total, self.stream = total_s, stream if stream is not None else sys.stderr
-        self.tty = stream.isatty()
+        self.tty = self.stream.isatty()
         self.start = time.perf_counter()
         self.last_print = 0.0
         self.last_decile = -1
