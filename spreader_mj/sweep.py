@@ -341,12 +341,14 @@ def _mp_context():
     return mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
 
 
-def run_local(tasks: list[dict], on_result: Callable[[dict], None], *, jobs: int) -> None:
-    """Run ``tasks`` in a process pool of ``jobs`` workers, calling ``on_result`` as each finishes.
+def run_local(tasks: list[dict], on_result: Callable[[dict], None], *, jobs: int,
+              fn: Callable[[Mapping[str, Any]], dict] = execute_run) -> None:
+    """Run ``fn(task)`` (:func:`execute_run`) for every task in a process pool of ``jobs`` workers,
+    calling ``on_result`` with each record as it finishes.
 
     A worker that dies (a crash, out of memory) breaks the pool and every run in
-    flight: those runs are retried once, one at a time, so only the culprit is
-    recorded as failed.
+    flight or queued: those runs are retried once, one at a time in a fresh
+    single-worker pool, so only the culprit is recorded as failed.
     """
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
@@ -354,31 +356,47 @@ def run_local(tasks: list[dict], on_result: Callable[[dict], None], *, jobs: int
     # One thread per worker: the workers already fill the cores.
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
-    pending, workers, retry = list(tasks), max(1, min(jobs, len(tasks))), False
-    while pending:
-        broken = []
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context())
-        try:
-            futures = {pool.submit(execute_run, t): t for t in pending}
-            for fut in as_completed(futures):
-                task = futures[fut]
-                try:
-                    record = fut.result()
-                except BrokenProcessPool:
-                    if not retry:
-                        broken.append(task)
-                        continue
-                    record = {"name": task["name"], "status": "failed", "reason": "worker-died",
-                              "message": "the worker process died (crash, or killed for memory)"}
-                except Exception as exc:  # e.g. the task could not be sent to the worker
-                    record = {"name": task["name"], "status": "failed", "reason": f"executor:{type(exc).__name__}",
-                              "message": str(exc)}
-                on_result(record)
-        except BaseException:
+    context = _mp_context()
+    broken: list[dict] = []
+    pool = ProcessPoolExecutor(max_workers=max(1, min(jobs, len(tasks))), mp_context=context)
+    try:
+        futures = {pool.submit(fn, t): t for t in tasks}
+        for fut in as_completed(futures):
+            try:
+                record = fut.result()
+            except BrokenProcessPool:
+                broken.append(futures[fut])
+                continue
+            except Exception as exc:  # e.g. the task could not be sent to the worker
+                record = _executor_failure(futures[fut], exc)
+            on_result(record)
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
+    # Runs caught in a broken pool: again, one at a time, so a crash is pinned on its own run.
+    pool = None
+    try:
+        for task in sorted(broken, key=lambda t: tasks.index(t)):
+            pool = pool or ProcessPoolExecutor(max_workers=1, mp_context=context)
+            try:
+                record = pool.submit(fn, task).result()
+            except BrokenProcessPool:
+                pool.shutdown(wait=True)
+                pool = None
+                record = {"name": task["name"], "status": "failed", "reason": "worker-died",
+                          "message": "the worker process died (a crash, or killed for memory)"}
+            except Exception as exc:
+                record = _executor_failure(task, exc)
+            on_result(record)
+    finally:
+        if pool is not None:
             pool.shutdown(wait=False, cancel_futures=True)
-            raise
-        pool.shutdown(wait=True)
-        pending, workers, retry = broken, 1, True
+
+
+def _executor_failure(task: Mapping[str, Any], exc: BaseException) -> dict:
+    return {"name": task["name"], "status": "failed", "reason": f"executor:{type(exc).__name__}",
+            "message": str(exc)}
 
 
 def run_dask(tasks: list[dict], on_result: Callable[[dict], None], *, scheduler: str) -> None:
@@ -402,8 +420,7 @@ def run_dask(tasks: list[dict], on_result: Callable[[dict], None], *, scheduler:
             try:
                 record = fut.result()
             except Exception as exc:  # KilledWorker, lost connection...
-                record = {"name": task["name"], "status": "failed", "reason": f"executor:{type(exc).__name__}",
-                          "message": str(exc)}
+                record = _executor_failure(task, exc)
             on_result(record)
     except BaseException:
         if futures:
@@ -726,7 +743,7 @@ class _Lock:
 
 
 def run_sweep(sweep: Sweep, *, executor: str = "local", jobs: int | None = None, scheduler: str | None = None,
-              plots: bool = True, stream=None, argv: Sequence[str] | None = None) -> Results:
+              plots: bool = True, stream=None, arguments: Mapping[str, Any] | None = None) -> Results:
     """Run every incomplete run of ``sweep`` and write its files; returns the results.
 
     Raises:
@@ -763,7 +780,7 @@ def run_sweep(sweep: Sweep, *, executor: str = "local", jobs: int | None = None,
             if sweep.run_dir(spec).exists():  # a directory without its summary is not a run
                 shutil.rmtree(sweep.run_dir(spec))
         description = sweep.description()
-        description.update(executor=executor, scheduler=scheduler, command=list(argv) if argv else None,
+        description.update(executor=executor, scheduler=scheduler, arguments=dict(arguments or {}),
                            started=time.strftime("%Y-%m-%dT%H:%M:%S%z"), finished=None)
         write_json(sweep.out / SWEEP_JSON, description)
         results.write()

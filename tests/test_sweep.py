@@ -215,3 +215,20 @@ def test_numerical_error_lookup():
     assert _lookup_error(errors, "fan_particles.inner_edge_deg") == 1.5
     assert _lookup_error(errors, "throw_distance_m.p50") is None
     assert numerical_errors(None) == {} and numerical_errors({"note": "not studied"}) == {}
+
+
+def _crash_or_succeed(task):
+    """A worker function for the pool test: the task named 'crash' kills its worker process."""
+    if task["name"] == "crash":
+        os._exit(3)
+    time.sleep(0.2)
+    return {"name": task["name"], "status": "ok", "reason": "", "message": ""}
+
+
+def test_a_dead_worker_fails_only_its_own_run():
+    from spreader_mj.sweep import run_local
+    records = []
+    run_local([{"name": n} for n in ("a", "crash", "b", "c")], records.append, jobs=2, fn=_crash_or_succeed)
+    status = {r["name"]: (r["status"], r["reason"]) for r in records}
+    assert len(records) == 4
+    assert status == {"a": ("ok", ""), "b": ("ok", ""), "c": ("ok", ""), "crash": ("failed", "worker-died")}

@@ -66,8 +66,9 @@ def main(argv=None) -> int:
         if tmp:
             shutil.rmtree(tmp, ignore_errors=True)
 
-    walls = [float(r["wall_time_s"]) for r in rows if r.get("wall_time_s")]
-    ok_walls = [float(r["wall_time_s"]) for r in rows if r.get("wall_time_s") and r["status"] == "ok"]
+    # The worker's own clock around each run (failed runs included; they stop early).
+    walls = [float(r["worker_wall_s"]) for r in rows if r.get("worker_wall_s")]
+    ok_walls = [float(r["worker_wall_s"]) for r in rows if r.get("worker_wall_s") and r["status"] == "ok"]
     ok = sum(r["status"] == "ok" for r in rows)
     failed = [r for r in rows if r["status"] == "failed"]
     runs = len(rows)

@@ -72,7 +72,8 @@ def run_sweep_command(args: argparse.Namespace) -> int:
     sweep = Sweep.plan(args.out, base, axes_from_args(args), repeats=args.repeats, preset=args.preset,
                        render=args.render, rerun=args.rerun)
     results = run_sweep(sweep, executor=args.executor, jobs=args.jobs, scheduler=args.scheduler,
-                        plots=not args.no_plots, argv=sys.argv)
+                        plots=not args.no_plots,
+                        arguments={k: v for k, v in vars(args).items() if k != "func"})
     counts = results.counts()
     print(f"sweep written to {sweep.out}/: {counts['ok']} ok, {counts['failed']} failed "
           f"of {len(sweep.runs)} runs (summary.csv, curves.csv, failures.json, sweep.json"
