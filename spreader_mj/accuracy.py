@@ -123,9 +123,20 @@ class Setting:
         return key
 
     def apply(self, config: Config) -> Config:
-        """``config`` with these settings; ``contact.friction_timeconst_s = friction_steps · dt``."""
+        """``config`` with these settings; ``contact.friction_timeconst_s = friction_steps · dt``.
+
+        The bookkeeping round (``guard_interval_steps`` steps: feed, exits, drag
+        updates, hand-off) is held at the base config's duration (2 ms by
+        default), so that the study varies the integration step and not the
+        bookkeeping: 40 steps at 4e-4 s would be a 16 ms round, in which the
+        feed guard trips and the drag is held for 16 ms.
+        """
+        s = config.solver
+        round_s = s.guard_interval_steps * s.timestep_s
+        interval = max(1, int(round(round_s / self.timestep_s)))
         return config.replace(
-            solver={"timestep_s": self.timestep_s, "integrator": self.integrator, "solver": self.solver},
+            solver={"timestep_s": self.timestep_s, "integrator": self.integrator, "solver": self.solver,
+                    "guard_interval_steps": interval},
             contact={"cone": self.cone, "speculative": self.speculative,
                      "friction_timeconst_s": self.friction_steps * self.timestep_s})
 
@@ -566,8 +577,9 @@ CONES = ("elliptic", "pyramidal")
 SOLVERS = ("CG", "PGS", "Newton")
 FRICTION_STEPS = (FRICTION_TIMECONST_STEPS, 100.0)
 """The calibrated friction time constant and a soft one (100 steps) that removes the hop."""
-REFINED = Setting(2.5e-5, "implicitfast")
-"""The jet's yardstick: the finest step of the study with the default integrator."""
+REFINED = Setting(1.25e-5, "implicitfast")
+"""The jet's yardstick: half the finest step of the sweep, with the default integrator (RK4 is
+no yardstick: with the one-step damper its impacts are plastic, docs/accuracy.md)."""
 
 
 def particle_grid(quick: bool) -> list[Setting]:
@@ -624,6 +636,10 @@ def jet_errors(summary: dict, refined: dict, noise: dict, n_refined: int) -> dic
     return out
 
 
+COST_TIE = 0.2
+"""Relative CPU-time difference below which two settings count as equally cheap."""
+
+
 def choose_default(particle_rows: list[dict], jet_rows: dict[str, dict], *,
                    friction_steps: float = FRICTION_TIMECONST_STEPS) -> dict | None:
     """The cheapest jet setting (CPU per simulated second) that meets both targets.
@@ -633,18 +649,31 @@ def choose_default(particle_rows: list[dict], jet_rows: dict[str, dict], *,
     jet: every figure within target or unresolved (:func:`jet_errors`). None if
     no setting qualifies.
     """
-    best = None
+    qualifying = []
     for key, jet in jet_rows.items():
         s = jet["setting"]
         p = next((r for r in particle_rows if r["point_mass"] and r["timestep_s"] == s.timestep_s
                   and r["integrator"] == s.integrator and r["cone"] == s.cone and r["solver"] == s.solver
                   and r["speculative"] == s.speculative and math.isclose(r["friction_steps"], friction_steps)),
                  None)
-        if p is None or not p["meets"] or not jet.get("jet_within"):
+        if p is None or not p["meets"] or not jet.get("jet_within") or s == REFINED:
             continue
-        if best is None or jet["cpu_s_per_sim_s"] < best["cpu_s_per_sim_s"]:
-            best = {"setting": s, "key": key, "cpu_s_per_sim_s": jet["cpu_s_per_sim_s"], "particle": p, "jet": jet}
-    return best
+        qualifying.append({"setting": s, "key": key, "cpu_s_per_sim_s": jet["cpu_s_per_sim_s"],
+                           "particle": p, "jet": jet})
+    if not qualifying:
+        return None
+    # CPU times within COST_TIE of the cheapest are a tie on this shared machine: the tie goes
+    # to the setting with the most of the present defaults' choices (then the cheaper).
+    cheapest = min(q["cpu_s_per_sim_s"] for q in qualifying)
+    ties = [q for q in qualifying if q["cpu_s_per_sim_s"] <= (1 + COST_TIE) * cheapest]
+    default = Setting()
+
+    def familiarity(q):
+        s = q["setting"]
+        return -sum((s.integrator == default.integrator, s.cone == default.cone, s.solver == default.solver,
+                     s.speculative == default.speculative))
+
+    return min(ties, key=lambda q: (familiarity(q), q["cpu_s_per_sim_s"]))
 
 
 @dataclass
@@ -805,7 +834,8 @@ def plot(study: Study, path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, 2, figsize=(12, 9))
-    colours = dict(zip(TIMESTEPS_S, ("tab:red", "tab:orange", "tab:green", "tab:blue", "tab:purple")))
+    colours = dict(zip(TIMESTEPS_S + (REFINED.timestep_s,),
+                       ("tab:red", "tab:orange", "tab:green", "tab:blue", "tab:purple", "k")))
     markers = {"Euler": "s", "implicitfast": "o", "RK4": "^"}
 
     def scatter(ax, rows, x, y, scale=1.0):
@@ -923,4 +953,62 @@ def markdown(study: Study) -> str:
     lines += ["", f"Chosen default (calibrated friction, 3.5·dt): {study.chosen['key'] if study.chosen else 'none qualifies'}",
               f"Chosen default with soft friction (100·dt) for the particle criterion: "
               f"{study.chosen_soft['key'] if study.chosen_soft else 'none qualifies'}"]
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------- the same figures, side by side
+
+def reference_comparison(config: Config, start: dict | None = None) -> list[dict[str, Any]]:
+    """The reference's exit figures beside MuJoCo's at ``config``'s settings, SPEC §5's start.
+
+    Rows: the reference point mass and sphere; MuJoCo's point mass with the
+    blades aligned (``plane``) and as built (``none``); the free sphere aligned
+    (``face``) and as built — each at the configured friction time constant and
+    at the soft one (100 steps).
+    """
+    start = dict(start or REFERENCE_START)
+    base = particle_config(config)
+    radius = particle_radius_m(base)
+    ref_point = reference_for(base, start)
+    ref_sphere = reference_for(base, start, point_mass=False, radius_m=radius)
+    rows = []
+
+    def add(label, res, ref=None, run=None):
+        row = {"model": label, "t_s": res.t_s, "exit_reason": res.exit_reason,
+               "v_abs_world_mps": np.asarray(res.v_abs_world_mps, float),
+               "v_abs_speed_mps": float(np.linalg.norm(res.v_abs_world_mps)),
+               "v_rel_blade_mps": np.asarray(res.v_rel_blade_mps, float),
+               "radius_m": res.radius_m, "height_m": res.height_m}
+        if ref is not None:
+            row.update({f"err_{k}": v for k, v in particle_errors(run, ref).items()})
+        rows.append(row)
+
+    add(f"reference point mass ({ref_point.method})", ref_point)
+    add(f"reference sphere r = {1e3 * radius:.2f} mm, detach=fly", ref_sphere)
+    own = Setting.of(base)
+    for steps in (own.friction_steps, FRICTION_STEPS[1]):
+        cfg = dataclasses.replace(own, friction_steps=steps).apply(base)
+        for point_mass, align, ref in ((True, "plane", ref_point), (True, "none", ref_point),
+                                       (False, "face", ref_sphere), (False, "none", ref_sphere)):
+            run = run_particle(cfg, point_mass=point_mass, align=align, **start)
+            what = "point mass" if point_mass else "free sphere"
+            add(f"MuJoCo {what}, blades {align}, tc {steps:g}·dt", run, ref, run)
+    return rows
+
+
+def markdown_comparison(rows: list[dict], config: Config) -> str:
+    s = Setting.of(config)
+    lines = [f"### Exit figures at {s.label()} (SPEC §5 start: r0 = 0.08 m, height0 = 0.02 m, φ0 = 95°)", "",
+             "World axes with the +x disc centre at the origin; v_rel along the blade axes x″ y″ z″; errors of "
+             "MuJoCo rows against the reference on the same kind of particle (point mass / sphere).", "",
+             "| model | exit | t (ms) | v_abs world (m/s) | speed (m/s) | v_rel x″ y″ z″ (m/s) | r (m) | s (m) | "
+             "speed err % | direction ° | Δv_rel m/s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        v = ", ".join(f"{x:.3f}" for x in r["v_abs_world_mps"])
+        w = ", ".join(f"{x:.3f}" for x in r["v_rel_blade_mps"])
+        err = ("| {:.2f} | {:.2f} | {:.3f} |".format(100 * r["err_speed_rel"], r["err_direction_deg"],
+                                                     r["err_v_rel_blade_mps"]) if "err_speed_rel" in r else "| | | |")
+        lines.append(f"| {r['model']} | {r['exit_reason']} | {1e3 * r['t_s']:.3f} | {v} | {r['v_abs_speed_mps']:.3f} | "
+                     f"{w} | {r['radius_m']:.4f} | {r['height_m']:.4f} {err}")
     return "\n".join(lines) + "\n"

@@ -60,6 +60,9 @@ def numerical_error(config) -> dict | None:
     table = json.loads(NUMERICAL_ERROR_FILE.read_text())
     s, c = config.solver, config.contact
     key = f"dt={s.timestep_s:g},integrator={s.integrator},cone={c.cone},solver={s.solver},speculative={c.speculative}"
+    steps = c.friction_timeconst_s / s.timestep_s  # the study's entries hold for this ratio only
+    if not math.isclose(steps, 3.5, rel_tol=1e-6):
+        key += f",friction_timeconst_steps={round(steps, 6):g}"
     entry = table.get("settings", {}).get(key)
     if entry is None:
         return {"note": f"settings {key} were not part of the accuracy study", "study": table.get("source")}

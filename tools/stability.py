@@ -62,9 +62,18 @@ in five a 25 mm sphere; the inlet patch is widened to release them without overl
 WIDE_INLET = {"feed_spread_m": 0.06}
 
 
-def _dt(dt: float, **solver) -> dict:
-    """A time step with the friction time constant kept at 3.5 steps (docs/contact_calibration.md)."""
-    return {"solver": {"timestep_s": dt, **solver}, "contact": {"friction_timeconst_s": 3.5 * dt}}
+def _dt(dt: float, *, keep_round: bool = True) -> dict:
+    """A time step with the friction time constant kept at 3.5 steps (docs/contact_calibration.md).
+
+    ``keep_round``: hold the bookkeeping round at the default's duration (2 ms) by
+    scaling ``guard_interval_steps``; otherwise the default 40 steps make a 16 ms round
+    at 4e-4 s, and the feed guard (a parcel blocked for 20 ms) trips on one blade pass.
+    """
+    solver = {"timestep_s": dt}
+    if keep_round:
+        d = Config().solver
+        solver["guard_interval_steps"] = max(1, int(round(d.guard_interval_steps * d.timestep_s / dt)))
+    return {"solver": solver, "contact": {"friction_timeconst_s": 3.5 * dt}}
 
 
 def _merge(*parts: dict) -> dict:
@@ -90,9 +99,11 @@ QUICK_DURATION_S = 0.12
 CASES = (
     Case("defaults", "the defaults", {}, quick=True),
     Case("rpm300", "disc at 300 rpm", {"operation": {"speed_rpm": 300}}),
+    Case("rpm300_wide", "300 rpm, inlet patch widened to 6 cm", {"operation": {"speed_rpm": 300}, "feed": {"feed_spread_m": 0.06}}),
     Case("rpm1500", "disc at 1500 rpm", {"operation": {"speed_rpm": 1500}}, quick=True),
     Case("dt2e-4", "time step 2e-4 s", _dt(2e-4)),
     Case("dt4e-4", "time step 4e-4 s (the largest allowed)", _dt(4e-4), quick=True),
+    Case("dt4e-4_steps", "4e-4 s with the default 40-step bookkeeping round (16 ms)", _dt(4e-4, keep_round=False)),
     Case("dt4e-4_nospec", "4e-4 s without speculative contacts", _merge(_dt(4e-4), {"contact": {"speculative": False}})),
     Case("dt4e-4_rpm1500", "4e-4 s at 1500 rpm", _merge(_dt(4e-4), {"operation": {"speed_rpm": 1500}})),
     Case("sizes8000", "1.25 and 25 mm spheres together (mass ratio 8000)", {"material": BIG_SMALL, "feed": WIDE_INLET}, quick=True),

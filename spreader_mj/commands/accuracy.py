@@ -60,7 +60,7 @@ def run_accuracy(args: argparse.Namespace) -> int:
                                timesteps=timesteps, integrators=integrators, jet_duration_s=duration)
     out = Path(args.out)
     accuracy.write_outputs(study, out)
-    text = accuracy.markdown(study)
+    text = accuracy.markdown_comparison(accuracy.reference_comparison(config), config) + "\n" + accuracy.markdown(study)
     (out / "accuracy.md").write_text(text)
     print(text)
     if args.install:
