@@ -215,6 +215,10 @@ def test_numerical_error_lookup():
     assert _lookup_error(errors, "fan_particles.inner_edge_deg") == 1.5
     assert _lookup_error(errors, "throw_distance_m.p50") is None
     assert numerical_errors(None) == {} and numerical_errors({"note": "not studied"}) == {}
+    # The shape `spreader-mj accuracy` writes: tables like summary.json's, plus bookkeeping.
+    accuracy = numerical_errors({"friction_timeconst_steps": 3.5, "exit_speed_mps": {"mean": 0.2, "p5": 0.4},
+                                 "jet_resolution_1sigma": {"exit_speed_mps.mean": 0.1}, "jet_stopped": None})
+    assert _lookup_error(accuracy, "exit_speed_mps.mean") == 0.2
 
 
 def _crash_or_succeed(task):

@@ -59,6 +59,11 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     rc = subprocess.call(cmd, cwd=ROOT)
     total = time.perf_counter() - t0
+    if not (out / "summary.csv").is_file():
+        print(f"the sweep wrote no summary.csv (exit code {rc}); nothing to report", file=sys.stderr)
+        if tmp:
+            shutil.rmtree(tmp, ignore_errors=True)
+        return rc or 1
     try:
         rows = list(csv.DictReader(open(out / "summary.csv", newline="")))
         meta = json.loads((out / "sweep.json").read_text())
