@@ -16,8 +16,8 @@ garbage:
                    ``2.5·ω·R`` (a rebound off the blade tip at e = 1 gives 2ωR)
                    plus the fastest release speed plus free fall from the hopper
 ``pool``           more parcels alive than the pool holds
-``feed``           a parcel's inlet point blocked (by blades or particles) for
-                   longer than ``MAX_RELEASE_DELAY_S``
+``feed``           a parcel's inlet patch blocked (by blades or particles) for
+                   longer than ``FEED_BLOCK_PERIODS`` blade passings
 =================  =========================================================
 
 The tunnelling guard runs every step, or every few steps at small steps
@@ -62,9 +62,12 @@ twice the sphere's diameter (> 6.5 mm for the 4 mm blades and 1.25 mm spheres),
 more than 0.2 ms even at 30 m/s relative speed: a side change between two
 looks 0.1 ms apart whose chord meets the plate inside its outline is
 tunnelling, not an edge."""
+RELEASE_TRIES = 12
 MIN_HANDOFF_SPEED_MPS = 0.5
-MAX_RELEASE_DELAY_S = 0.02
-"""A parcel whose inlet point stays blocked longer than this stops the run (guard ``feed``)."""
+FEED_BLOCK_PERIODS = 2.0
+"""A parcel whose whole inlet patch stays blocked for this many blade-passing
+periods (plus 10 ms) stops the run (guard ``feed``): a blade crossing the
+patch alone blocks it for up to half a period."""
 LOST_DISTANCE_M = 200.0
 
 
@@ -177,6 +180,17 @@ class Stepper:
         self._v_machine = (2.5 * self.omega * self.R
                            + math.sqrt(2 * config.material.gravity_mps2 * (g.disc_height_m + 2.0)) + 5.0)
         self.v_max = self._v_machine + config.feed.inlet_speed_mps
+        # Inlet patch of each disc (feeding.plan_feed's), for re-drawing blocked release points.
+        f = config.feed
+        self._patch_axes, self._patch_centre, self._face_normal = [], [], []
+        for s in self.sides:
+            axes = frames.disc_axes(side=s, tilt_rad=self.tilt)
+            radial = frames.face_direction(side=s, tilt_rad=self.tilt, phi_rad=math.radians(f.feed_phi_deg))
+            self._patch_axes.append((radial, np.cross(axes[0], radial)))
+            self._patch_centre.append(frames.disc_centre(side=s, spacing_m=g.disc_spacing_m) + radial * f.feed_radius_m)
+            self._face_normal.append(axes[0])
+        self._release_rng = np.random.default_rng(config.run.seed + 7919)
+        self.max_release_delay_allowed_s = FEED_BLOCK_PERIODS * 2 * math.pi / (g.blades_per_disc * self.omega) + 0.01
         self.ground_z = -g.disc_height_m
         self.flight = FlightModel.from_config(config)
         self.mass = model.body_mass[self.body]
@@ -269,8 +283,28 @@ class Stepper:
         gap = np.linalg.norm(np.maximum(np.abs(local) - half, 0.0), axis=1)
         return bool(np.all(gap > radius + sweep))
 
+    def _free_release_point(self, i: int, radius: float, others, other_r) -> np.ndarray | None:
+        """The planned release point of parcel ``i``, or, when that is blocked, another
+        point of its inlet patch (at most ``RELEASE_TRIES`` tries); None if all are blocked.
+
+        The patch's point is random anyway; drawing again keeps material flowing
+        when a blade or earlier parcels sit on the planned point.
+        """
+        pos = self.plan.pos_m[i]
+        if self._clear_to_release(pos, radius, others, other_r):
+            return pos
+        j = self.sides.index(int(self.plan.disc[i]))
+        radial, tangent = self._patch_axes[j]
+        centre = self._patch_centre[j] + (pos - self._patch_centre[j]) @ self._face_normal[j] * self._face_normal[j]
+        spread = self.config.feed.feed_spread_m
+        for du, dv in self._release_rng.uniform(-spread, spread, (RELEASE_TRIES, 2)):
+            candidate = centre + du * radial + dv * tangent
+            if self._clear_to_release(candidate, radius, others, other_r):
+                return candidate
+        return None
+
     def _release(self, t: float) -> None:
-        """Release the parcels due by ``t``; one that would land in a blade waits an interval."""
+        """Release the parcels due by ``t``; one whose whole inlet patch is blocked waits a round."""
         plan = self.plan
         if self.next_release >= plan.size or plan.time_s[self.next_release] > t:
             return
@@ -279,10 +313,11 @@ class Stepper:
         while self.next_release < plan.size and plan.time_s[self.next_release] <= t:
             i = self.next_release
             radius = self.events.diameter_m[i] / 2
-            if not self._clear_to_release(plan.pos_m[i], radius, others, other_r):
+            pos = self._free_release_point(i, radius, others, other_r)
+            if pos is None:
                 wait = t - plan.time_s[i]
                 self.max_release_delay_s = max(self.max_release_delay_s, wait)
-                if wait > MAX_RELEASE_DELAY_S:
+                if wait > self.max_release_delay_allowed_s:
                     raise GuardError("feed", t, f"parcel {i} could not be released for {wait:.3f} s: its inlet "
                                      f"point stays inside a blade or another particle; move the feed "
                                      f"(feed.inlet_gap_m, feed.feed_radius_m) or widen feed.feed_spread_m")
@@ -292,8 +327,8 @@ class Stepper:
                 slot = self.slots.take(int(plan.disc[i]), int(plan.size_class[i]))
             except PoolExhausted as exc:
                 raise GuardError("pool", t, str(exc)) from None
-            self.place(slot, plan.pos_m[i], plan.vel_mps[i])
-            others = np.vstack([others, plan.pos_m[i]])
+            self.place(slot, pos, plan.vel_mps[i])
+            others = np.vstack([others, pos])
             other_r = np.append(other_r, radius)
             self.slot_parcel[slot] = i
             self.events.feed_time_s[i] = t
