@@ -12,6 +12,9 @@ Layout of ``runs/NAME/`` (it appears only when complete):
 ``recording.rrd`` with ``--rerun``: the Rerun recording
 ================  ==========================================================
 
+Scene ``full`` adds ``feed_measured.json``: the hopper's outlet flow and where
+the feed lands on the discs (:mod:`spreader_mj.hopper`).
+
 A run stopped by a guard or interrupted leaves ``runs/NAME.failed/`` with
 ``error.json`` (and the recording, if asked for) and never ``runs/NAME``.
 """
@@ -55,8 +58,16 @@ def run_job(config: Config, out: str | Path, *, render: bool = False, rerun: boo
     failed: dict | None = None
     try:
         with staged_directory(out) as tmp:
+            hopper = None
+            if config.run.scene == "full":  # the hopper fills, opens and feeds (spreader_mj.hopper)
+                from .hopper import HopperRun
+                hopper = HopperRun(config)
             result = simulate(config, frame_rate_hz=recording_rate_hz if rerun else 0.0,
-                              keep_snapshot_qpos=render, progress=progress)
+                              keep_snapshot_qpos=render, progress=progress,
+                              stepper_hook=hopper.attach if hopper is not None else None)
+            if hopper is not None:
+                measured = hopper.measurement(result)
+                write_json(tmp / "feed_measured.json", measured)
             (tmp / "config.toml").write_text(to_toml(config))
             spec, _ = build_spec(config)
             (tmp / "model.xml").write_text(spec.to_xml())
@@ -75,6 +86,9 @@ def run_job(config: Config, out: str | Path, *, render: bool = False, rerun: boo
             summary = build_summary(result, wall_time_s=time.perf_counter() - t0)
             if render:
                 summary["fan_image"] = fan_image
+            if hopper is not None:
+                from .hopper import feed_summary
+                summary["feed_measured"] = feed_summary(measured)
             write_json(tmp / "summary.json", summary)
     except RunFailed:
         raise

@@ -141,7 +141,13 @@ def default_pool_sizes(config: Config) -> np.ndarray:
     fractions = np.asarray(config.material.mass_fractions, float)
     fractions = fractions / fractions.sum()
     residence_s = 0.15 if config.flight.handoff else 2.5
-    expected = config.feed.parcels_per_second * residence_s * fractions
+    rate = config.feed.parcels_per_second
+    if config.run.scene == "full":
+        # The hopper's outlet, not an inlet, feeds the full scene (the pile
+        # itself lives in the hopper's own model, sized for the whole fill).
+        from .hopper import unit_pool_demand
+        rate, residence_s = unit_pool_demand(config, residence_s)
+    expected = rate * residence_s * fractions
     sizes = np.ceil(expected + 5.0 * np.sqrt(expected) + 2.0)
     if config.feed.pool_size:
         # A set total keeps the classes' proportions, margins included.
@@ -254,28 +260,38 @@ def _box(body, name, centre, half, config: Config):
 
 
 def _add_hopper(spec: mujoco.MjSpec, config: Config) -> None:
-    """Hopper over the gap between the discs, its outlet slot and the feed baffle.
+    """Hopper over the gap between the discs, its outlet slots and the feed baffle.
 
     The hopper is a box of ``width`` (x) × ``depth`` (y) × ``height`` whose
-    floor has a slot ``outlet_width`` wide (x) over the gap; the baffle is a
-    plate under the slot that slides along +y on ``baffle_slide`` to open it.
+    floor has two slots ``outlet_width`` wide (x), centred ``outlet_offset``
+    either side of the central plane over the discs' faces (one central slot
+    over the gap when the offset is 0); the baffle is a plate under the slots
+    that slides along +y on ``baffle_slide`` to open them.
     """
     h = config.hopper
     t = h.wall_thickness_m
     body = spec.worldbody.add_body(name="hopper", pos=[0, 0, h.outlet_height_m])
     wx, wy, hz = h.width_m / 2, h.depth_m / 2, h.height_m / 2
+    outer = h.outlet_offset_m + h.outlet_width_m / 2   # slots span |x| in [offset - w/2, outer]
+    inner = h.outlet_offset_m - h.outlet_width_m / 2
+    if outer > wx + 1e-12 or (h.outlet_offset_m > 0 and inner < 0):
+        raise ParameterError(f"hopper.outlet_offset_m = {h.outlet_offset_m} with outlet_width_m = "
+                             f"{h.outlet_width_m}: the slots must fit the floor (offset + width/2 <= "
+                             f"width_m/2 = {wx:g}) without merging (offset 0 or >= width/2)")
     _box(body, "hopper_wall_px", (wx + t, 0, hz), (t, wy + 2 * t, hz), config)
     _box(body, "hopper_wall_nx", (-wx - t, 0, hz), (t, wy + 2 * t, hz), config)
     _box(body, "hopper_wall_py", (0, wy + t, hz), (wx, t, hz), config)
     _box(body, "hopper_wall_ny", (0, -wy - t, hz), (wx, t, hz), config)
-    floor_half = (h.width_m - h.outlet_width_m) / 4
-    for sign, tag in ((1, "px"), (-1, "nx")):
-        _box(body, f"hopper_floor_{tag}", (sign * (h.outlet_width_m / 2 + floor_half), 0, -t),
-             (floor_half, wy, t), config)
+    floor_half = (wx - outer) / 2
+    if floor_half > 1e-9:
+        for sign, tag in ((1, "px"), (-1, "nx")):
+            _box(body, f"hopper_floor_{tag}", (sign * (outer + floor_half), 0, -t), (floor_half, wy, t), config)
+    if h.outlet_offset_m > 0 and inner > 1e-9:
+        _box(body, "hopper_floor_mid", (0, 0, -t), (inner, wy, t), config)
     baffle = body.add_body(name="baffle", pos=[0, 0, -3 * t])
     baffle.add_joint(name="baffle_slide", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 1, 0],
                      range=[0, h.depth_m + 0.02])
-    _box(baffle, "baffle_plate", (0, 0, 0), (h.outlet_width_m / 2 + t, wy, t), config)
+    _box(baffle, "baffle_plate", (0, 0, 0), (outer + t, wy, t), config)
     act = spec.add_actuator(name="baffle_motor", target="baffle_slide", trntype=mujoco.mjtTrn.mjTRN_JOINT)
     act.set_to_position(kp=2000.0, kv=200.0)
     # The baffle plate is thin and light; give it a real mass so the pile's

@@ -174,19 +174,50 @@ class Flight:
 
 @dataclass(frozen=True)
 class Hopper:
-    """Assumption: hopper over the gap between the discs (scene ``full``)."""
+    """Assumption: hopper over the gap between the discs (scene ``full``).
+
+    The study gives no hopper dimension: every one is an assumption, drawn in
+    ``docs/full_machine.md``. The pile is simulated by :mod:`spreader_mj.hopper`.
+    """
 
     width_m: float = 0.30
-    """Along x."""
+    """Inside length along x."""
     depth_m: float = 0.25
-    """Along y."""
+    """Inside length along y."""
     height_m: float = 0.40
     outlet_height_m: float = 0.35
-    """Height of the hopper's bottom above the disc centres."""
+    """Height of the hopper's floor (its top face) above the disc centres."""
     outlet_width_m: float = 0.12
+    """Width (along x) of each outlet slot in the floor; a slot runs the hopper's depth."""
+    outlet_offset_m: float = 0.09
+    """Distance of each of two outlet slots' centre lines from the central plane x = 0,
+    one slot over each disc's bladed face; 0 makes one central slot over the gap (most of
+    whose material falls between the discs' lower edges)."""
     wall_thickness_m: float = 0.005
     baffle_open_time_s: float = 2.0
+    """When the baffle starts to open: the spreading starts (study: 2 s)."""
+    baffle_opening_m: float = 0.10
+    """How far the baffle slides along +y: it uncovers the slots from their far (-y) end
+    over this length (at most depth_m); it sets the outlet's flow."""
+    baffle_open_duration_s: float = 0.05
+    """Time the baffle takes to slide open (at constant speed)."""
     fill_time_s: float = 2.0
+    """Parcels are generated in the hopper from t = 0 until this time at feed.feed_rate_kgps
+    (study: 0-2 s at 6 kg/s); generation goes on after the baffle opens if this is later."""
+    parcel_diameter_m: float = 0.02
+    """Requested diameter of the coarse parcels the pile is made of; rounded so that one
+    carries a whole number k >= 1 of the unit's parcels (k · parcel mass = its sphere's mass)."""
+    timestep_s: float = 5e-4
+    """Step of the hopper's own MuJoCo model (the pile needs no blade-sized step)."""
+    contact_timeconst_s: float = 2e-3
+    """Time constant of the pile's soft contacts (solref, critically damped); >= 2 timestep_s."""
+    solver_tolerance: float = 1e-4
+    """Constraint solver tolerance of the hopper model (CG); 1e-8 costs ~2x for the same pile."""
+    sleep_tolerance_mps: float = 0.01
+    """Speed below which a settled island of the pile may sleep (MuJoCo sleeping)."""
+    conveyor_speed_mps: float = 0.0
+    """v_cs of a moving floor: the floor plates drag the bottom layer toward the slots at this
+    speed (belt friction, steel μ); 0: no conveyor, the outlet alone meters the flow."""
 
 
 @dataclass(frozen=True)
@@ -282,8 +313,12 @@ _RANGES: dict[str, dict[str, tuple]] = {
              "pool_size": (0, 1_000_000, True, True)},
     "flight": {"drag_coefficient": _NONNEG, "handoff_clearance_m": _NONNEG},
     "hopper": {"width_m": _POS, "depth_m": _POS, "height_m": _POS,
-               "outlet_height_m": _POS, "outlet_width_m": _POS, "wall_thickness_m": _POS,
-               "baffle_open_time_s": _NONNEG, "fill_time_s": _NONNEG},
+               "outlet_height_m": _POS, "outlet_width_m": _POS, "outlet_offset_m": _NONNEG,
+               "wall_thickness_m": _POS, "baffle_open_time_s": _NONNEG, "baffle_opening_m": _POS,
+               "baffle_open_duration_s": _NONNEG, "fill_time_s": _NONNEG,
+               "parcel_diameter_m": (0.001, 0.2, True, True), "timestep_s": (1e-5, 2e-3, True, True),
+               "contact_timeconst_s": _POS, "solver_tolerance": (1e-12, 0.1, True, True),
+               "sleep_tolerance_mps": _NONNEG, "conveyor_speed_mps": (0.0, 5.0, True, True)},
     "camera": {"distance_m": _POS, "height_m": (-10.0, 10.0, True, True),
                "fovy_deg": (1.0, 170.0, True, True),
                "lateral_m": (-100.0, 100.0, True, True), "min_dot_px": (0.0, 100.0, True, True),
