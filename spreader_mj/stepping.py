@@ -189,6 +189,7 @@ class Stepper:
             self._patch_axes.append((radial, np.cross(axes[0], radial)))
             self._patch_centre.append(frames.disc_centre(side=s, spacing_m=g.disc_spacing_m) + radial * f.feed_radius_m)
             self._face_normal.append(axes[0])
+        self._face_normal_arr = np.array(self._face_normal)
         self._release_rng = np.random.default_rng(config.run.seed + 7919)
         self.max_release_delay_allowed_s = FEED_BLOCK_PERIODS * 2 * math.pi / (g.blades_per_disc * self.omega) + 0.01
         self.ground_z = -g.disc_height_m
@@ -514,18 +515,30 @@ class Stepper:
         else:
             which = (E.disc[parcels] == -1).astype(int) if len(self.sides) > 1 else np.zeros(len(slots), int)
         rel = pos - self.centres[which]
-        beyond = np.einsum("ij,ij->i", rel, rel) > self.R ** 2
+        # The unit is left off the rim (the radius in the disc plane passes R)
+        # or over the blades' free edge (the height above the face passes the
+        # blade height plus the sphere's radius), whichever comes first.
+        normal = self._face_normal_arr[which]
+        height = np.einsum("ij,ij->i", rel, normal)
+        rel_face = rel - height[:, None] * normal
+        top = self.config.geometry.blade_height_m + self.radius[slots]
+        beyond = (np.einsum("ij,ij->i", rel_face, rel_face) > self.R ** 2) | (height > top)
         self.was_inside[slots[~beyond]] = True
         exiting = beyond & np.isnan(E.exit_time_s[parcels]) & self.was_inside[slots]
         if exiting.any():
             rows = np.flatnonzero(exiting)
-            r, v = rel[rows], vel[rows]
-            # Solve |r - v·Δt| = R for the most recent crossing (Δt >= 0).
+            n = normal[rows]
+            v_h = np.einsum("ij,ij->i", vel[rows], n)
+            r, v = rel_face[rows], vel[rows] - v_h[:, None] * n
+            # Time since |r - v·Δt| = R in the face plane (the most recent root)...
             a = np.einsum("ij,ij->i", v, v)
             b = -2 * np.einsum("ij,ij->i", r, v)
             c = np.einsum("ij,ij->i", r, r) - self.R ** 2
-            root = np.sqrt(np.maximum(b * b - 4 * a * c, 0))
-            dt_back = np.clip((-b - root) / (2 * np.maximum(a, 1e-12)), 0, self.interval * self.dt)
+            rim = np.where(c > 0, (-b - np.sqrt(np.maximum(b * b - 4 * a * c, 0))) / (2 * np.maximum(a, 1e-12)), 0)
+            # ... and since the height passed the free edge; the earlier crossing is the exit.
+            edge = np.where(height[rows] > top[rows], (height[rows] - top[rows]) / np.maximum(v_h, 1e-9), 0)
+            dt_back = np.clip(np.maximum(rim, edge), 0, self.interval * self.dt)
+            v = vel[rows]
             p_exit = pos[rows] - v * dt_back[:, None]
             ids = parcels[rows]
             E.disc[ids] = np.asarray(self.sides)[which[rows]]

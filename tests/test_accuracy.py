@@ -98,11 +98,6 @@ def test_the_recorded_exit_speed_is_the_ballistic_one():
     assert A._angle_deg(rec["v_abs_world_mps"], run.v_abs_world_mps) < 0.1
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "Stepper exit event: its blade-frame velocity is taken where the straight line back from the next "
-    "bookkeeping round meets the sphere |p - c| = R, up to ~6 mm before the contact point reaches the "
-    "tip; in the rotating frame that point's relative velocity differs by ~2*omega*v_r*dt_back "
-    "(measured 0.8-1.1 m/s along y'', 5-7 % of |v_rel|). Fix in stepping (exit at r = p.z'' >= R)."))
 def test_the_recorded_blade_frame_velocity_matches():
     run = A.run_particle(_defaults(friction_steps=SOFT).apply(A.particle_config(Config())))
     d = np.linalg.norm(run.recorded["v_rel_blade_mps"] - run.v_rel_blade_mps)
