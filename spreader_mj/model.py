@@ -110,7 +110,8 @@ def steel_pair_settings(config: Config) -> dict:
     c = config.contact
     return dict(condim=3, friction=[c.steel_friction, c.steel_friction, 0.005, 0.0001, 0.0001],
                 solref=one_step_damper(c.steel_restitution, config.solver.timestep_s, c.recovery_timeconst_s),
-                solimp=_solimp(config), solreffriction=[c.friction_timeconst_s, 1.0])
+                solimp=[c.steel_layer_impedance, c.impedance, c.steel_layer_width_m, 0.5, 2.0],
+                solreffriction=[c.friction_timeconst_s, 1.0])
 
 
 def particle_geom_settings(config: Config) -> dict:

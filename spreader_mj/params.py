@@ -102,6 +102,13 @@ class Contact:
     """Time over which a weak contact stiffness would push an overlap out; 0 (off) by default:
     with speculative contacts any stiffness splits a fast impact over two steps and its
     restitution falls anywhere in 0…0.6 (measured, docs/contact_calibration.md)."""
+    steel_layer_impedance: float = 0.1
+    """solimp d0 of particle–steel contacts: with a thin soft layer (impedance rising from
+    this value to ``impedance`` over ``steel_layer_width_m``) a particle sliding on a blade
+    stops hopping (0.05 mm at 5 m/s instead of 4.7 mm) while impacts keep their Coulomb
+    impulse (45°: 0.825); slow (< 2 m/s) impacts on steel lose some restitution. Set it
+    equal to ``impedance`` to remove the layer."""
+    steel_layer_width_m: float = 1e-5
     solimp_width_m: float = 0.001
     impedance: float = 0.995
     """solimp d0 = dwidth: close to 1 makes the one-step damper nearly rigid."""
@@ -222,20 +229,35 @@ class Hopper:
 
 @dataclass(frozen=True)
 class Camera:
-    """The study's view: on the throw side, looking along -y."""
+    """The study's view: on the throw side, looking along -y.
 
-    distance_m: float = 4.0
-    height_m: float = 0.6
-    """Height of the camera above the disc centres."""
+    The default is orthographic (the x-z cross-section, undistorted) and frames
+    the fan's near-outlet band (``metrics.FAN_BAND_M``, 0.5-2 m from the outlet)
+    with the outlet 0.3 m above the frame's bottom; a perspective photograph
+    is ``orthographic = false`` with its own ``distance_m`` and ``fovy_deg``
+    (for example 4 m and 40 deg: the stream then passes the camera).
+    """
+
+    distance_m: float = 50.0
+    """Distance along +y from the discs; 50 m stands beyond every parcel of a 1-2 s run."""
+    height_m: float = 1.25
+    """Height of the camera above the disc centres (orthographic: the view's centre)."""
     fovy_deg: float = 40.0
-    """Vertical field of view; an orthographic view spans 2·distance·tan(fovy/2) metres."""
-    orthographic: bool = False
+    """Vertical field of view of a perspective camera."""
+    orthographic: bool = True
+    view_height_m: float = 2.6
+    """Height of an orthographic view in metres (fovy_deg is then unused)."""
     lateral_m: float = 0.0
     """World x of the camera (0: on the central plane between the discs)."""
-    min_dot_px: float = 2.0
-    """Smallest drawn particle diameter in pixels (real particles are often sub-pixel)."""
-    width_px: int = 640
-    height_px: int = 480
+    min_dot_px: float = 3.0
+    """Smallest drawn particle diameter in pixels (real particles are often sub-pixel); 3 px dots
+    give the image's fan within 1 deg of the particles' (2 px: 1.4 deg, the pixels per dot vary more)."""
+    equal_dots: bool = True
+    """Draw every parcel min_dot_px across whatever its size: parcels carry equal mass, so the
+    image's brightness follows mass density (true sizes would weight the few 25 mm parcels
+    ~20x by area); False: true diameter, at least min_dot_px."""
+    width_px: int = 1280
+    height_px: int = 960
     snapshot_after_s: float = 1.0
     """Snapshot time after spreading starts."""
 
@@ -302,7 +324,8 @@ _RANGES: dict[str, dict[str, tuple]] = {
                 "particle_friction": (0.0, 5.0, True, True), "particle_restitution": _UNIT,
                 "soil_friction": (0.0, 5.0, True, True), "soil_restitution": _UNIT,
                 "friction_timeconst_s": _POS, "solimp_width_m": _POS, "recovery_timeconst_s": _NONNEG,
-                "impedance": (0.0001, 0.9999, True, True)},
+                "impedance": (0.0001, 0.9999, True, True),
+                "steel_layer_impedance": (0.0001, 0.9999, True, True), "steel_layer_width_m": _POS},
     "solver": {"timestep_s": (1e-6, 4e-4, True, True), "iterations": (1, 10000, True, True),
                "max_penetration_ratio": (0.0, 3.0, False, True),
                "guard_interval_steps": (1, 10000, True, True)},
@@ -320,7 +343,7 @@ _RANGES: dict[str, dict[str, tuple]] = {
                "contact_timeconst_s": _POS, "solver_tolerance": (1e-12, 0.1, True, True),
                "sleep_tolerance_mps": _NONNEG, "conveyor_speed_mps": (0.0, 5.0, True, True)},
     "camera": {"distance_m": _POS, "height_m": (-10.0, 10.0, True, True),
-               "fovy_deg": (1.0, 170.0, True, True),
+               "fovy_deg": (1.0, 170.0, True, True), "view_height_m": _POS,
                "lateral_m": (-100.0, 100.0, True, True), "min_dot_px": (0.0, 100.0, True, True),
                "width_px": (16, 8192, True, True),
                "height_px": (16, 8192, True, True), "snapshot_after_s": _NONNEG},

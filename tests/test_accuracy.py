@@ -28,13 +28,6 @@ def _defaults(**setting) -> A.Setting:
 # ----------------------------------------------------------------------------- the comparison
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "Blocked by the contact calibration, not the step: with contact.friction_timeconst_s = 3.5·dt the "
-    "elliptic cone lifts a sliding contact by mu*(2dt/tc)*v_slip (0.9 m/s at 15 m/s slip) every contact "
-    "step, so the particle hops along the blade (~20 contacts in 26 ms, 0.8 mm high) and the exit "
-    "depends on the phase of its last bounce. Measured worst over these three starts: speed 4.2-4.5 %, "
-    "direction 2.2-2.4 deg at dt = 1e-4 and 5e-5 (8-12 % of the blade-frame velocity); no dt, "
-    "integrator or solver meets 1 % / 0.5 deg (docs/accuracy.md)."))
 def test_point_mass_matches_the_reference_at_the_default_settings():
     config = Config()
     row = A.particle_study(config, A.Setting.of(config), A.STARTS_QUICK)
@@ -54,16 +47,17 @@ def test_point_mass_matches_the_reference_when_the_friction_does_not_hop():
     assert row["t_s_max"] < 2e-4  # exit time within 0.2 ms of 26 ms
 
 
-def test_the_hop_is_what_the_defaults_get_wrong():
+def test_the_steel_layer_is_what_stops_the_hop():
     config = A.particle_config(Config())
-    hard = A.run_particle(A.Setting.of(config).apply(config))
-    soft = A.run_particle(_defaults(friction_steps=SOFT).apply(config))
-    assert hard.ok and soft.ok
+    layered = A.run_particle(A.Setting.of(config).apply(config))
+    bare_config = config.replace(contact={"steel_layer_impedance": config.contact.impedance})
+    bare = A.run_particle(A.Setting.of(bare_config).apply(bare_config))
+    assert layered.ok and bare.ok
     on_blade = lambda run: run.t_s / config.solver.timestep_s  # noqa: E731
-    # calibrated friction: airborne most of the way, bouncing up to ~1 mm off the blade
-    assert hard.contacts < 0.2 * on_blade(hard) and hard.max_gap_m > 0.4e-3
-    # soft friction: in contact nearly every step, within 0.2 mm of the blade
-    assert soft.contacts > 0.8 * on_blade(soft) and soft.max_gap_m < 0.2e-3
+    # without the layer: airborne most of the way, bouncing up to ~1 mm off the blade
+    assert bare.contacts < 0.2 * on_blade(bare) and bare.max_gap_m > 0.4e-3
+    # with it (the default): in contact nearly every step, within 0.2 mm of the blade
+    assert layered.contacts > 0.8 * on_blade(layered) and layered.max_gap_m < 0.2e-3
 
 
 def test_free_sphere_matches_the_reference_sphere_when_the_friction_does_not_hop():

@@ -24,7 +24,7 @@ DEFAULTS = Config()
 PHASES = (0.1, 0.5, 0.9)
 E_TOL = 0.05
 
-HOP_MM = {5: (4.7, 14.9), 15: (41.8, 123.2)}
+HOP_MM = {5: (0.068, 0.112), 15: (0.615, 93.8)}  # first / highest, measured with the steel layer
 """(first, highest) hop in mm measured at the defaults (docs/contact_calibration.md)."""
 
 
@@ -130,9 +130,8 @@ def test_hop_stays_at_its_documented_value(speed):
     assert s.hop_mm <= _hop_bound(highest)
 
 
-@pytest.mark.xfail(strict=True, reason="the hop target (≤ 3 mm at 5 m/s) loses to the impact targets; "
-                                       "see docs/contact_calibration.md")
 def test_hop_target_at_5_mps():
+    # Met by the thin soft layer of the steel contacts (contact.steel_layer_*).
     assert _slide(5).hop_mm <= 3.0
 
 
