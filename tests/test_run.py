@@ -135,3 +135,11 @@ def test_run_stopped_by_a_guard_leaves_no_complete_directory(tmp_path, capsys):
     error = json.loads((tmp_path / "tight.failed" / "error.json").read_text())
     assert error["guard"] == "penetration"
     assert "penetration" in capsys.readouterr().err
+
+
+def test_run_takes_lists_of_tau_and_speed_like_every_command(tmp_path):
+    out = tmp_path / "grid"
+    assert main(["run", "--tau", "70,90", "--rpm", "700", "--duration", "0.05", "--out", str(out),
+                 "--set", "feed.parcels_per_second=200"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["tau70_rpm700", "tau90_rpm700"]
+    assert all((out / name / "summary.json").is_file() for name in ("tau70_rpm700", "tau90_rpm700"))

@@ -11,7 +11,7 @@ from pathlib import Path
 from ..jobs import RunFailed, run_job
 from ..params import SCENES, ParameterError
 from ..rundir import is_complete
-from .common import add_config_arguments, config_from_args
+from .common import add_config_arguments, config_from_args, parse_values
 
 
 def register(subparsers) -> None:
@@ -21,8 +21,10 @@ def register(subparsers) -> None:
                     "model.xml, and with --render/--rerun the images and recording.rrd). The directory "
                     "appears only when the run is complete.")
     p.add_argument("--scene", choices=SCENES[1:], default=None, help="single (default), dual or full")
-    p.add_argument("--tau", type=float, default=None, help="blade–disc angle τ in degrees (default 80)")
-    p.add_argument("--rpm", type=float, default=None, help="disc speed (default 700)")
+    p.add_argument("--tau", default=None,
+                   help="blade–disc angle τ in degrees (default 80); a list 65,80 or range 65:90:5 runs each "
+                        "into OUT/tau<τ>_rpm<rpm>/")
+    p.add_argument("--rpm", default=None, help="disc speed (default 700); a list or range as for --tau")
     p.add_argument("--duration", type=float, default=None, help="simulated seconds (default 2.0)")
     p.add_argument("--seed", type=int, default=None, help="random seed of the feed (default 1)")
     p.add_argument("--out", required=True, help="run directory to create, e.g. runs/NAME")
@@ -65,28 +67,38 @@ class Progress:
 
 
 def run_run(args: argparse.Namespace) -> int:
-    config = config_from_args(
+    taus = parse_values(args.tau, name="--tau") if args.tau is not None else [None]
+    rpms = parse_values(args.rpm, name="--rpm") if args.rpm is not None else [None]
+    configs = [config_from_args(
         args, run={"scene": args.scene, "duration_s": args.duration, "seed": args.seed},
-        geometry={"tau_deg": args.tau}, operation={"speed_rpm": args.rpm},
-        flight={"drag": False} if args.no_drag else {})
-    if config.run.scene == "particle":
+        geometry={"tau_deg": tau}, operation={"speed_rpm": rpm},
+        flight={"drag": False} if args.no_drag else {}) for tau in taus for rpm in rpms]
+    if configs[0].run.scene == "particle":
         raise ParameterError("run.scene = 'particle' is for `spreader-mj reference`/accuracy; "
                              "allowed here: single, dual, full")
-    out = Path(args.out)
-    if out.exists() and not args.force:
-        state = "a complete run" if is_complete(out) else "something"
-        raise ParameterError(f"--out {out} already holds {state}; pass --force to replace it")
-    try:
-        summary = run_job(config, out, render=args.render, rerun=args.rerun,
-                          progress=Progress(config.run.duration_s))
-    except RunFailed as exc:
-        print(f"spreader-mj run: stopped: {exc}", file=sys.stderr)
-        return 3
-    if args.json:
-        print(json.dumps(summary, indent=2))
-    else:
-        _print_summary(summary, out)
-    return 0
+    base = Path(args.out)
+    outs = ([base] if len(configs) == 1 else
+            [base / f"tau{c.geometry.tau_deg:g}_rpm{c.operation.speed_rpm:g}" for c in configs])
+    for out in outs:
+        if out.exists() and not args.force:
+            state = "a complete run" if is_complete(out) else "something"
+            raise ParameterError(f"--out {out} already holds {state}; pass --force to replace it")
+    code = 0
+    for config, out in zip(configs, outs):
+        if len(configs) > 1:
+            print(f"τ = {config.geometry.tau_deg:g}°, {config.operation.speed_rpm:g} rpm → {out}", file=sys.stderr)
+        try:
+            summary = run_job(config, out, render=args.render, rerun=args.rerun,
+                              progress=Progress(config.run.duration_s))
+        except RunFailed as exc:
+            print(f"spreader-mj run: stopped: {exc}", file=sys.stderr)
+            code = 3
+            continue
+        if args.json:
+            print(json.dumps(summary, indent=2))
+        else:
+            _print_summary(summary, out)
+    return code
 
 
 def _fmt(value, unit="") -> str:
