@@ -132,11 +132,10 @@ class Solver:
     """Newton: on a loaded unit (~50 spheres) it cost less than CG and PGS per simulated
     second (measured); avoid it at thousands of spheres with elliptic cones (notes)."""
     iterations: int = 50
-    max_penetration_ratio: float = 1.5
+    max_penetration_ratio: float = 1.0
     """Guard: stop when a particle sinks deeper than this fraction of its radius (true
-    overlap from the geometry). Default 2 s runs reach 0.7–1.1 (measured, seeds 1–3): a
-    1.25 mm sphere squeezed by a 12.5–25 mm one drifts in, since the one-step damper has no
-    positional recovery; past 1.5 radii a centre is well inside the other body."""
+    overlap from the geometry): its centre would reach the other surface. Default 2 s runs
+    reach 0.44–0.48 (measured, single and dual scenes, seeds 1–2)."""
     guard_interval_steps: int = 40
     """Steps between bookkeeping rounds (feed, events, hand-off, drag, the cheaper guards):
     2 ms at the default step. The tunnelling guard looks every 0.1 ms."""
