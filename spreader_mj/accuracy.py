@@ -76,6 +76,7 @@ from .model import build_spec
 from .params import Config, to_dict
 from .reference import BladeProblem, BladeResult, solve_reference
 from .stepping import GuardError, Stepper
+from .summary import contact_fingerprint
 
 REFERENCE_START = {"r0_m": 0.08, "height0_m": 0.02, "phi0_deg": 95.0}
 """SPEC §5's start: 0.08 m out, 0.02 m up the blade, at the default feed angle."""
@@ -822,8 +823,10 @@ def numerical_error_table(study: Study) -> dict[str, Any]:
         "friction_timeconst_rule": "contact.friction_timeconst_s = friction_timeconst_steps * solver.timestep_s",
         "chosen_default": study.chosen["key"] if study.chosen else None,
         "chosen_default_soft_friction": study.chosen_soft["key"] if study.chosen_soft else None,
+        "contact": contact_fingerprint(study.config),
         "settings": settings,
     }
+
 
 
 def plot(study: Study, path) -> None:

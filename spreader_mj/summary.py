@@ -11,6 +11,7 @@ import numpy as np
 from . import metrics
 from .events import PENDING
 from .model import scene_sides
+from .params import to_dict
 from .simulation import SimulationResult
 
 NUMERICAL_ERROR_FILE = Path(__file__).resolve().parent / "numerical_error.json"
@@ -21,20 +22,31 @@ def _fan(result: SimulationResult, side: int) -> dict | None:
     if result.snapshot_pos_m is None:
         return None
     try:
-        return metrics.stream_fan_angles(result.events, result.snapshot_pos_m, side=side)
+        fan = metrics.stream_fan_angles(result.events, result.snapshot_pos_m, side=side)
     except ValueError:
         return None
+    if fan["particles"] < metrics.RELIABLE_FAN_PARTICLES:
+        fan["note"] = (f"only {fan['particles']} particles in the band (fewer than "
+                       f"{metrics.RELIABLE_FAN_PARTICLES}): the edges are uncertain by degrees")
+    return fan
 
 
 def fan_particles(result: SimulationResult) -> dict:
-    """Particle-based fan angles at the snapshot; two-disc angles direct and mirrored."""
+    """Particle-based fan angles at the snapshot (``metrics.fan_angles``); two-disc angles direct and mirrored.
+
+    Every figure rests on the parcels in the near-outlet band (``particles``);
+    with fewer than ``metrics.RELIABLE_FAN_PARTICLES`` a ``note`` says so, with
+    fewer than ``metrics.MIN_FAN_PARTICLES`` the angles are null.
+    """
     sides = scene_sides(result.config.run.scene)
     px = _fan(result, 1)
     out: dict = {"snapshot_time_s": result.snapshot_time_s}
     if px is None:
         out.update(inner_edge_deg=None, outer_edge_deg=None, scattering_angle_deg=None, particles=0,
                    overall_scattering_angle_deg=None, overlap_separation_deg=None,
-                   note="no snapshot: the run ended before it, or too few airborne particles")
+                   note=("no snapshot: the run ended before it" if result.snapshot_pos_m is None else
+                         f"fewer than {metrics.MIN_FAN_PARTICLES} airborne particles in the band "
+                         f"{metrics.FAN_BAND_M[0]:g}-{metrics.FAN_BAND_M[1]:g} m from the outlet"))
         return out
     out.update(px)
     mirrored = metrics.mirrored_fan_angles(px)
@@ -53,6 +65,15 @@ def fan_particles(result: SimulationResult) -> dict:
     return out
 
 
+def contact_fingerprint(config) -> dict:
+    """The contact parameters the accuracy study holds fixed (those it varies make the key).
+
+    A run whose fingerprint differs from the study's was not part of it.
+    """
+    varied = {"cone", "speculative", "friction_timeconst_s"}
+    return {k: v for k, v in to_dict(config)["contact"].items() if k not in varied}
+
+
 def numerical_error(config) -> dict | None:
     """Measured numerical error of each metric at this run's solver settings, if studied."""
     if not NUMERICAL_ERROR_FILE.exists():
@@ -63,6 +84,9 @@ def numerical_error(config) -> dict | None:
     steps = c.friction_timeconst_s / s.timestep_s  # the study's entries hold for this ratio only
     if not math.isclose(steps, 3.5, rel_tol=1e-6):
         key += f",friction_timeconst_steps={round(steps, 6):g}"
+    if table.get("contact") != contact_fingerprint(config):
+        return {"note": "the contact model differs from the one the accuracy study measured "
+                        "(rerun `spreader-mj accuracy --install`)", "study": table.get("source")}
     entry = table.get("settings", {}).get(key)
     if entry is None:
         return {"note": f"settings {key} were not part of the accuracy study", "study": table.get("source")}
