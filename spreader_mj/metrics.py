@@ -17,11 +17,26 @@ import numpy as np
 
 from .events import AIRBORNE, LANDED, ON_UNIT, PENDING, Events
 
-MIN_FAN_PARTICLES = 10
-"""Fewest particles a fan-angle estimate may rest on (else ValueError; callers report null)."""
+FAN_BAND_M = (0.5, 2.0)
+"""Near-outlet band of the fan: x-z distance from the apex (m) of the particles whose angles count.
 
-DEFAULT_MIN_RISE_M = 0.1
-"""Default height above the apex below which particles are left out of fan angles."""
+The outlet has a size (the middle 90 % of exit points spans about 0.1 m), which
+widens angles about its median point by up to ~7 deg at 0.5 m and ~2 deg at 2 m;
+up to 2 m (~0.1 s of flight) gravity has barely bent the young stream, while
+farther out slowed and falling parcels spread across every angle."""
+FAN_BAND_RAMP_M = 0.1
+"""Width of the ramps that soften the band's two limits: a particle's weight goes from 0 to 1 over
+±0.05 m about each limit (1/2 on it), so the angles change continuously as particles move."""
+FAN_BANDWIDTH_DEG = 3.0
+"""Width (Gaussian sigma, deg) of the kernel that smooths the angular density of the fan."""
+FAN_EDGE_FRACTION = 0.5
+"""An edge is where the smoothed angular density has fallen to this fraction of its peak."""
+MIN_FAN_PARTICLES = 20
+"""Fewest particles in the band a fan-angle estimate may rest on (else ValueError; callers report null)."""
+RELIABLE_FAN_PARTICLES = 150
+"""Particles in the band needed for a reliable fan (measured on real runs, resampled: from 150 on the
+image-based and particle-based edges agreed within 1.3 deg in every case; with 100-150 a few edges
+differed by more than 1.5 deg, below 100 the density's peak jumped between lobes by up to 19 deg)."""
 
 DEFINITIONS: dict[str, str] = {
     "weighted_percentile": (
@@ -46,14 +61,27 @@ DEFINITIONS: dict[str, str] = {
     "fan_angle": (
         "Angle of an airborne particle about its disc's apex in the x-z plane (the camera view along -y), "
         "from the vertical: atan2(side*(x - x_apex), z - z_apex), positive when leaning away from the "
-        "central plane x = 0 (side = +1 for disc_px, -1 for disc_nx); only particles at least min_rise_m "
-        "above the apex count."),
+        "central plane x = 0 (side = +1 for disc_px, -1 for disc_nx)."),
+    "fan_band": (
+        "The part of the stream the fan is measured on, near the outlet: the disc's parcels airborne at the "
+        "snapshot, above the apex (z > z_apex), whose x-z distance from the apex sqrt((x - x_apex)^2 + "
+        "(z - z_apex)^2) lies in band_m (default 0.5 m to 2.0 m); 'particles' counts them. Each limit is "
+        "softened by a linear ramp 0.1 m wide centred on it (weight 1/2 on the limit) so that the angles "
+        "change continuously as particles move. Every parcel weighs the same otherwise (parcels carry equal "
+        "mass, so this is also the mass-weighted fan)."),
+    "fan_density": (
+        "Angular density of the fan: the fan angles of the particles in the band, each smoothed by a Gaussian "
+        "of bandwidth_deg (default 3 deg), summed. Its maximum is the fan's axis (axis_deg)."),
     "inner_edge_deg": (
-        "Lower (default 2 %) quantile of the fan angles of one disc's airborne particles at the snapshot time: "
-        "the stream edge nearer the central plane, positive when it leans away from it."),
+        "Edge of one disc's stream nearer the central plane, at the snapshot: going from the axis toward "
+        "the central plane, the first angle at which the fan density has fallen to edge_fraction (default "
+        "0.5, i.e. half) of its peak (linear interpolation on a 0.05 deg grid); positive when it leans "
+        "away from the central plane. For a fan of uniform density it is the fan's true edge whatever the "
+        "bandwidth; isolated or slowed parcels outside the dense stream do not move it."),
     "outer_edge_deg": (
-        "Upper (default 98 %) quantile of the fan angles of one disc's airborne particles at the snapshot time: "
-        "the stream edge farther from the central plane."),
+        "Edge of one disc's stream farther from the central plane: going from the axis away from the "
+        "central plane, the first angle at which the fan density has fallen to edge_fraction of its peak."),
+    "axis_deg": "Angle of the fan density's maximum: the direction in which the stream is densest.",
     "scattering_angle_deg": "Single-disc scattering angle: outer edge angle minus inner edge angle.",
     "overall_scattering_angle_deg": (
         "Angle spanned by the two-disc stream from one outer edge to the other: outer_px + outer_nx "
@@ -175,10 +203,70 @@ def outlet_point(exit_pos, disc, side=None) -> np.ndarray:
     return np.median(p[rows], axis=0)
 
 
-def fan_angles(positions, *, disc, apex, lower_q: float = 0.02, upper_q: float = 0.98,
-               min_rise_m: float = DEFAULT_MIN_RISE_M, weights=None,
+_GRID_STEP_DEG = 0.05
+
+
+def band_weights(distance_m, band_m=FAN_BAND_M, ramp_m: float = FAN_BAND_RAMP_M) -> np.ndarray:
+    """Weight in the fan band of points at x–z distance ``distance_m`` from the apex (``DEFINITIONS``).
+
+    1 inside, 0 outside, linear over ``ramp_m`` centred on each limit (1/2 on it).
+    """
+    r = np.asarray(distance_m, dtype=float)
+    lo, hi = band_m
+    if ramp_m <= 0:
+        return ((r >= lo) & (r <= hi)).astype(float)
+    return np.clip((r - lo) / ramp_m + 0.5, 0.0, 1.0) * np.clip((hi - r) / ramp_m + 0.5, 0.0, 1.0)
+
+
+
+def density_edges(theta_deg, weights=None, *, bandwidth_deg: float = FAN_BANDWIDTH_DEG,
+                  edge_fraction: float = FAN_EDGE_FRACTION) -> dict:
+    """Axis and edges of a fan from its particles' (or pixels') angles (``DEFINITIONS``).
+
+    ``theta_deg`` (N,) angles in (-90, 90), positive leaning away from the
+    central plane; ``weights`` (N,) or None (each counts once). The angular
+    density is the weighted histogram on a 0.05 deg grid convolved with a
+    Gaussian of sigma ``bandwidth_deg``; the axis is its maximum; each edge is
+    the first angle, going outward from the axis, at which the density falls
+    to ``edge_fraction`` of the peak (linear interpolation between grid
+    points; the grid's end, ±90 deg, if it never does). For a fan of uniform
+    density with sharp edges and ``edge_fraction`` 0.5 the edges are the true
+    ones whatever the bandwidth. Returns ``{"inner_edge_deg", "outer_edge_deg",
+    "axis_deg"}``; raises ``ValueError`` with no positive weight.
+    """
+    th = np.asarray(theta_deg, dtype=float).reshape(-1)
+    w = np.ones(th.shape) if weights is None else np.broadcast_to(np.asarray(weights, float), th.shape)
+    ok = np.isfinite(th) & np.isfinite(w) & (w > 0) & (np.abs(th) <= 90.0)
+    if not np.any(ok):
+        raise ValueError("no angles with positive weight")
+    if not (bandwidth_deg > 0 and 0.0 < edge_fraction < 1.0):
+        raise ValueError("need bandwidth_deg > 0 and 0 < edge_fraction < 1")
+    n_bins = int(round(180.0 / _GRID_STEP_DEG))
+    hist, _ = np.histogram(th[ok], bins=n_bins, range=(-90.0, 90.0), weights=w[ok])
+    centres = -90.0 + _GRID_STEP_DEG * (np.arange(n_bins) + 0.5)
+    half = int(math.ceil(4.0 * bandwidth_deg / _GRID_STEP_DEG))
+    k = np.arange(-half, half + 1) * _GRID_STEP_DEG
+    dens = np.convolve(hist, np.exp(-0.5 * (k / bandwidth_deg) ** 2), mode="same")
+    i_max = int(np.argmax(dens))
+    level = edge_fraction * dens[i_max]
+
+    def crossing(step: int) -> float:
+        i = i_max
+        while 0 <= i + step < n_bins and dens[i + step] > level:
+            i += step
+        j = i + step
+        if not 0 <= j < n_bins:
+            return float(np.clip(centres[i] + 0.5 * step * _GRID_STEP_DEG, -90.0, 90.0))
+        # dens[i] > level >= dens[j]: interpolate between the two grid points.
+        return float(centres[i] + step * _GRID_STEP_DEG * (dens[i] - level) / (dens[i] - dens[j]))
+
+    return {"inner_edge_deg": crossing(-1), "outer_edge_deg": crossing(+1), "axis_deg": float(centres[i_max])}
+
+
+def fan_angles(positions, *, disc, apex, band_m=FAN_BAND_M, bandwidth_deg: float = FAN_BANDWIDTH_DEG,
+               edge_fraction: float = FAN_EDGE_FRACTION, weights=None,
                min_particles: int = MIN_FAN_PARTICLES) -> dict:
-    """Inner and outer edge angles of ONE disc's stream seen from the throw side.
+    """Inner and outer edge angles of ONE disc's stream near the outlet, seen from the throw side.
 
     ``positions`` (M,3): that disc's particles at the snapshot time (NaN rows,
     i.e. not airborne, are skipped); ``disc`` its side (+1 disc_px, -1
@@ -186,36 +274,48 @@ def fan_angles(positions, *, disc, apex, lower_q: float = 0.02, upper_q: float =
     particle's angle is θ = atan2(side·(x − x_apex), z − z_apex) in degrees:
     from the vertical, positive when it leans away from the central plane.
 
-    Only particles at least ``min_rise_m`` above the apex count: the photograph
-    measures the rising fan near the outlet, whose edges are straight lines
-    through the apex; particles level with or below the apex (falling back, or
-    just leaving) have angles near or beyond ±90° that describe the trajectory's
-    curvature, not the fan, and very near the apex the angle is dominated by
-    the outlet's finite size.
+    Only the near-outlet band counts (``DEFINITIONS["fan_band"]``): particles
+    above the apex whose x–z distance from it lies in ``band_m``, the limits
+    softened by :func:`band_weights` (``particles`` counts those inside the
+    hard limits, which ``min_particles`` applies to). Nearer,
+    the angle is dominated by the outlet's size; farther, by parcels that
+    drag has slowed and gravity turns back, which the x–z view puts at
+    every angle around the outlet.
 
-    Inner edge = ``lower_q`` quantile of θ, outer edge = ``upper_q`` quantile
-    (mass-weighted when ``weights`` are given, else every particle weighs
-    the same; both by the inverse cumulative distribution of
-    :func:`weighted_percentile`); scattering = outer − inner. Returns
-    ``{"inner_edge_deg", "outer_edge_deg", "scattering_angle_deg", "particles"}``.
-    Raises ``ValueError`` with fewer than ``min_particles`` usable particles.
+    The edges are where the angular density of those particles (Gaussian
+    kernel of ``bandwidth_deg``; mass-weighted with ``weights``, else every
+    particle counts once) falls to ``edge_fraction`` of its peak, going
+    outward from the peak (:func:`density_edges`): the edges of the dense
+    stream, not of its sparse fringe, so that they are what an image of the
+    stream shows and do not depend on how many parcels stand for it.
+    Scattering = outer − inner. Returns ``{"inner_edge_deg",
+    "outer_edge_deg", "scattering_angle_deg", "axis_deg", "particles",
+    "band_m", "bandwidth_deg", "edge_fraction"}``. Raises ``ValueError`` with
+    fewer than ``min_particles`` particles in the band.
     """
     s = _side(disc)
-    if not 0.0 <= lower_q <= upper_q <= 1.0:
-        raise ValueError("need 0 <= lower_q <= upper_q <= 1")
+    lo, hi = (float(v) for v in band_m)
+    if not 0.0 <= lo < hi:
+        raise ValueError(f"band_m must satisfy 0 <= lo < hi, got {band_m}")
     p = np.asarray(positions, dtype=float).reshape(-1, 3)
     a = np.asarray(apex, dtype=float).reshape(3)
     w = np.ones(len(p)) if weights is None else np.broadcast_to(np.asarray(weights, dtype=float), (len(p),))
-    dz = p[:, 2] - a[2]
-    ok = np.all(np.isfinite(p), axis=1) & np.isfinite(w) & (dz >= min_rise_m)
-    n = int(ok.sum())
-    if n < min_particles:
-        raise ValueError(f"only {n} particles at least {min_rise_m} m above the apex "
+    dx, dz = s * (p[:, 0] - a[0]), p[:, 2] - a[2]
+    with np.errstate(invalid="ignore"):
+        r = np.hypot(dx, dz)
+        ok = np.all(np.isfinite(p), axis=1) & np.isfinite(w) & (dz > 0)
+    n = int(np.count_nonzero(ok & (r >= lo) & (r <= hi)))
+    if n < max(1, min_particles):
+        raise ValueError(f"only {n} particles above the apex between {lo:g} and {hi:g} m from it "
                          f"(need {min_particles})")
-    theta = np.degrees(np.arctan2(s * (p[ok, 0] - a[0]), dz[ok]))
-    inner, outer = weighted_percentile(theta, w[ok], [100.0 * lower_q, 100.0 * upper_q])
-    return {"inner_edge_deg": float(inner), "outer_edge_deg": float(outer),
-            "scattering_angle_deg": float(outer - inner), "particles": n}
+    wb = w[ok] * band_weights(r[ok], (lo, hi))
+    keep = wb > 0
+    edges = density_edges(np.degrees(np.arctan2(dx[ok][keep], dz[ok][keep])), wb[keep],
+                          bandwidth_deg=bandwidth_deg, edge_fraction=edge_fraction)
+    return {"inner_edge_deg": edges["inner_edge_deg"], "outer_edge_deg": edges["outer_edge_deg"],
+            "scattering_angle_deg": edges["outer_edge_deg"] - edges["inner_edge_deg"],
+            "axis_deg": edges["axis_deg"], "particles": n, "band_m": [lo, hi],
+            "bandwidth_deg": float(bandwidth_deg), "edge_fraction": float(edge_fraction)}
 
 
 def stream_fan_angles(events: Events, positions, *, side, mass_weighted: bool = False, **kwargs) -> dict:
@@ -223,8 +323,10 @@ def stream_fan_angles(events: Events, positions, *, side, mass_weighted: bool = 
 
     ``positions`` (N,3) are snapshot positions aligned with the table's rows
     (NaN for parcels not airborne, as :func:`spreader_mj.flight.fly_to_ground`
-    gives them); the apex is :func:`outlet_point` of that disc. The result
-    also carries ``"apex_m"``.
+    gives them); the apex is :func:`outlet_point` of that disc. Every parcel
+    counts once unless ``mass_weighted`` (the simulator's parcels carry equal
+    mass, so both agree; an image, too, shows every parcel as one dot). The
+    result also carries ``"apex_m"``.
     """
     s = _side(side)
     rows = events.disc == s

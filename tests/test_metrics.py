@@ -4,12 +4,13 @@ import math
 
 import numpy as np
 import pytest
+from scipy.special import erfinv
 
 from spreader_mj import events as ev
 from spreader_mj.events import Events, load_events, mirror_events, save_events
 from spreader_mj.flight import FlightModel, fly_to_ground
-from spreader_mj.metrics import (DEFINITIONS, dual_fan_angles, exit_speed_stats, fan_angles,
-                                 mass_balance, mirrored_fan_angles, outlet_point,
+from spreader_mj.metrics import (DEFINITIONS, density_edges, dual_fan_angles, exit_speed_stats,
+                                 fan_angles, mass_balance, mirrored_fan_angles, outlet_point,
                                  stream_fan_angles, throw_distance, weighted_percentile)
 
 # ---------------------------------------------------------------- event table
@@ -143,65 +144,97 @@ def test_exit_speed_stats_unweighted():
 # ---------------------------------------------------------------- fan angles
 
 
-def _fan(side, apex, inner, outer, n_edge=10, n_mid=80, seed=0):
-    """Particles on rays from the apex: n_edge at each edge angle, n_mid between, plus noise rows."""
+def _fan(side, apex, inner, outer, n=1200, seed=0, fringe=0):
+    """A fan of uniform density: n particles evenly spread in angle over [inner, outer] and in x-z
+    distance over the band, at random depths; ``fringe`` sparse extra ones at any angle in the band;
+    and rows the band leaves out."""
     rng = np.random.default_rng(seed)
-    theta = np.radians(np.r_[np.full(n_edge, inner), np.full(n_edge, outer),
-                             rng.uniform(inner, outer, n_mid)])
-    r = rng.uniform(0.3, 3.0, theta.size)
+    theta = np.radians(np.r_[np.linspace(inner, outer, n), rng.uniform(-85.0, 85.0, fringe)])
+    r = rng.uniform(0.5, 2.0, theta.size)
     p = np.c_[apex[0] + side * r * np.sin(theta), apex[1] + rng.uniform(0.5, 8.0, theta.size),
               apex[2] + r * np.cos(theta)]
-    junk = np.array([[apex[0] + 5.0 * side, 4.0, apex[2] - 0.5],   # below the apex
-                     [apex[0] - 2.0 * side, 4.0, apex[2] + 0.05],  # too close above it
-                     [np.nan, np.nan, np.nan]])                    # not airborne
+    out = rng.uniform(-80.0, 80.0, 40)  # at angles far outside the fan, but outside the band
+    junk = np.r_[np.c_[apex[0] + side * 0.3 * np.sin(np.radians(out[:20])), np.full(20, 4.0),
+                       apex[2] + 0.3 * np.cos(np.radians(out[:20]))],    # nearer than 0.5 m
+                 np.c_[apex[0] + side * 3.0 * np.sin(np.radians(out[20:])), np.full(20, 4.0),
+                       apex[2] + 3.0 * np.cos(np.radians(out[20:]))],    # farther than 2 m
+                 [[apex[0] + side * 1.0, 4.0, apex[2] - 0.5],            # below the apex
+                  [np.nan, np.nan, np.nan]]]                             # not airborne
     return rng.permutation(np.vstack([p, junk]))
 
 
 @pytest.mark.parametrize("side", [1, -1])
 @pytest.mark.parametrize("inner,outer", [(5.0, 30.0), (-12.0, 18.0), (-25.0, -5.0)])
 def test_fan_angles_known_edges(side, inner, outer):
+    # A uniform fan wide next to the kernel: its half-density edges are its true edges.
     apex = np.array([side * 0.2, 0.15, 0.3])
-    p = _fan(side, apex, inner, outer)
-    f = fan_angles(p, disc=side, apex=apex, min_rise_m=0.1)
-    assert f["inner_edge_deg"] == pytest.approx(inner, abs=1e-9)
-    assert f["outer_edge_deg"] == pytest.approx(outer, abs=1e-9)
-    assert f["scattering_angle_deg"] == pytest.approx(outer - inner, abs=1e-9)
-    assert f["particles"] == 100
+    f = fan_angles(_fan(side, apex, inner, outer), disc=side, apex=apex)
+    assert f["inner_edge_deg"] == pytest.approx(inner, abs=0.1)
+    assert f["outer_edge_deg"] == pytest.approx(outer, abs=0.1)
+    assert f["scattering_angle_deg"] == pytest.approx(outer - inner, abs=0.2)
+    assert f["particles"] == 1200  # the band's only
+    assert f["band_m"] == [0.5, 2.0] and f["edge_fraction"] == 0.5 and f["bandwidth_deg"] == 3.0
+
+
+def test_fan_edges_ignore_a_sparse_fringe():
+    # 8 % of the particles spread thinly over every angle (slowed or scattered parcels): the edges of
+    # the dense stream stay where they are, where 2 % / 98 % quantiles would sit in the fringe.
+    apex = np.array([0.2, 0.0, 0.3])
+    f = fan_angles(_fan(1, apex, -10.0, 15.0, fringe=100), disc=1, apex=apex)
+    assert f["inner_edge_deg"] == pytest.approx(-10.0, abs=0.5)
+    assert f["outer_edge_deg"] == pytest.approx(15.0, abs=0.5)
+    assert f["particles"] == 1300
+
+
+def test_density_edges_of_a_peaked_fan():
+    # A Gaussian fan (sigma 5 deg) smoothed by the 3 deg kernel: half maximum at 1.1774 * sqrt(5^2 + 3^2).
+    theta = 4.0 + 5.0 * math.sqrt(2.0) * erfinv(np.linspace(-0.9998, 0.9998, 20001))
+    e = density_edges(theta)
+    half = 1.1774 * math.hypot(5.0, 3.0)
+    assert e["axis_deg"] == pytest.approx(4.0, abs=0.05)
+    assert e["inner_edge_deg"] == pytest.approx(4.0 - half, abs=0.05)
+    assert e["outer_edge_deg"] == pytest.approx(4.0 + half, abs=0.05)
+    with pytest.raises(ValueError):
+        density_edges([np.nan, 120.0])
 
 
 def test_fan_angle_sign_convention():
-    # disc_px: a particle straight above the apex but at larger x leans away (+)
+    # disc_px: particles above the apex at larger x lean away (+); as disc_nx's they lean across (-).
     apex = np.array([0.16, 0.0, 0.3])
-    up_right = np.tile([0.16 + 1.0, 2.0, 1.3], (10, 1))
-    assert fan_angles(up_right, disc=1, apex=apex)["outer_edge_deg"] == pytest.approx(45.0)
-    # the same point seen as disc_nx's stream leans across the central plane (-)
-    assert fan_angles(up_right, disc=-1, apex=apex)["outer_edge_deg"] == pytest.approx(-45.0)
-    assert fan_angles(up_right, disc="px", apex=apex)["inner_edge_deg"] == pytest.approx(45.0)
+    up_right = np.tile([0.16 + 1.0, 2.0, 1.3], (30, 1))
+    f_px, f_nx = fan_angles(up_right, disc=1, apex=apex), fan_angles(up_right, disc=-1, apex=apex)
+    assert f_px["axis_deg"] == pytest.approx(45.0, abs=0.03)
+    assert f_nx["axis_deg"] == pytest.approx(-45.0, abs=0.03)
+    assert fan_angles(up_right, disc="px", apex=apex)["axis_deg"] == f_px["axis_deg"]
+    # One ray: the edges are the kernel's half width about it.
+    assert f_px["outer_edge_deg"] - 45.0 == pytest.approx(1.1774 * 3.0, abs=0.05)
+    assert 45.0 - f_px["inner_edge_deg"] == pytest.approx(1.1774 * 3.0, abs=0.05)
 
 
 def test_fan_angles_too_few_particles():
     apex = np.zeros(3)
-    p = np.tile([0.1, 1.0, 1.0], (9, 1))
-    with pytest.raises(ValueError):
+    p = np.tile([0.1, 1.0, 1.0], (19, 1))
+    with pytest.raises(ValueError, match="only 19 particles"):
         fan_angles(p, disc=1, apex=apex)
-    assert fan_angles(p, disc=1, apex=apex, min_particles=9)["particles"] == 9
+    assert fan_angles(p, disc=1, apex=apex, min_particles=19)["particles"] == 19
     with pytest.raises(ValueError):
-        fan_angles(np.tile([0.1, 1.0, 0.05], (50, 1)), disc=1, apex=apex)  # all below min_rise
+        fan_angles(np.tile([0.1, 1.0, -0.5], (50, 1)), disc=1, apex=apex)  # all below the apex
+    with pytest.raises(ValueError):
+        fan_angles(np.tile([0.1, 1.0, 5.0], (50, 1)), disc=1, apex=apex)  # all beyond the band
 
 
 def test_fan_angles_mass_weighted():
+    # Two rays: by count the first is the axis, by mass the second.
     apex = np.zeros(3)
-    th = np.radians([0.0, 10.0, 20.0])
-    p = np.c_[np.sin(th), np.ones(3), np.cos(th)]
-    p = np.repeat(p, 5, axis=0)
-    w = np.repeat([1.0, 1.0, 98.0], 5)
-    f = fan_angles(p, disc=1, apex=apex, weights=w, lower_q=0.05)
-    assert f["inner_edge_deg"] == pytest.approx(20.0)  # 98 % of the mass at 20°
-    assert fan_angles(p, disc=1, apex=apex, lower_q=0.05)["inner_edge_deg"] == pytest.approx(0.0)
+    th = np.radians(np.r_[np.zeros(30), np.full(20, 20.0)])
+    p = np.c_[np.sin(th), np.ones(50), np.cos(th)]
+    w = np.r_[np.ones(30), np.full(20, 10.0)]
+    assert fan_angles(p, disc=1, apex=apex)["axis_deg"] == pytest.approx(0.0, abs=0.03)
+    assert fan_angles(p, disc=1, apex=apex, weights=w)["axis_deg"] == pytest.approx(20.0, abs=0.03)
 
 
-def _stream_events(side, inner, outer, n=60, seed=0):
-    """One disc's parcels leaving one apex with velocities at chosen fan angles (no gravity)."""
+def _stream_events(side, inner, outer, n=1500, seed=0):
+    """One disc's parcels leaving one apex with velocities evenly spread over chosen fan angles (no gravity)."""
     rng = np.random.default_rng(seed)
     apex = np.array([side * 0.25, 0.2, 0.35])
     e = Events.allocate(n)
@@ -211,12 +244,15 @@ def _stream_events(side, inner, outer, n=60, seed=0):
     e.count[:] = 2.5
     e.exit_time_s[:] = rng.uniform(0.0, 0.4, n)
     e.exit_pos_m[:] = apex
-    theta = np.radians(np.r_[[inner] * 6, [outer] * 6, rng.uniform(inner, outer, n - 12)])
+    theta = np.radians(rng.permutation(np.linspace(inner, outer, n)))
     speed, climb = rng.uniform(10, 20, n), np.radians(rng.uniform(20, 60, n))
     vxz = speed * np.sin(climb)  # component in the x-z plane
     e.exit_vel_mps[:] = np.c_[side * vxz * np.sin(theta), speed * np.cos(climb), vxz * np.cos(theta)]
     e.state[:] = ev.AIRBORNE
     return e
+
+
+WIDE_BAND = (0.0, 100.0)  # every flown parcel: the test fans are straight lines from one point
 
 
 @pytest.mark.parametrize("side", [1, -1])
@@ -225,10 +261,15 @@ def test_fan_angles_from_flown_velocities(side):
     model = FlightModel(gravity_mps2=0.0, drag=False, ground_z_m=-1.0)  # straight lines
     res = fly_to_ground(model, e.exit_pos_m, e.exit_vel_mps, e.diameter_m, 800.0,
                         t0=e.exit_time_s, t_max=0.5, snapshot_times=[0.45])
-    f = stream_fan_angles(e, res.snapshots[0.45], side=side, min_rise_m=0.1)
-    assert f["inner_edge_deg"] == pytest.approx(-8.0, abs=1e-9)
-    assert f["outer_edge_deg"] == pytest.approx(22.0, abs=1e-9)
+    f = stream_fan_angles(e, res.snapshots[0.45], side=side, band_m=WIDE_BAND)
+    assert f["inner_edge_deg"] == pytest.approx(-8.0, abs=0.15)
+    assert f["outer_edge_deg"] == pytest.approx(22.0, abs=0.15)
+    assert f["particles"] == len(e)
     assert np.allclose(f["apex_m"], e.exit_pos_m[0])
+    near = stream_fan_angles(e, res.snapshots[0.45], side=side)  # the default band: fewer, same fan
+    assert 50 < near["particles"] < len(e)
+    assert near["inner_edge_deg"] == pytest.approx(-8.0, abs=1.5)
+    assert near["outer_edge_deg"] == pytest.approx(22.0, abs=1.5)
 
 
 def test_mirrored_single_equals_dual_of_symmetric_pair():
@@ -239,14 +280,16 @@ def test_mirrored_single_equals_dual_of_symmetric_pair():
     res = fly_to_ground(model, both.exit_pos_m, both.exit_vel_mps, both.diameter_m, 800.0,
                         t0=both.exit_time_s, t_max=0.5, snapshot_times=[0.45])
     snap = res.snapshots[0.45]
-    f_px = stream_fan_angles(both, snap, side=1)
-    f_nx = stream_fan_angles(both, snap, side=-1)
+    f_px = stream_fan_angles(both, snap, side=1, band_m=WIDE_BAND)
+    f_nx = stream_fan_angles(both, snap, side=-1, band_m=WIDE_BAND)
     for k in ("inner_edge_deg", "outer_edge_deg", "scattering_angle_deg"):
         assert f_nx[k] == pytest.approx(f_px[k], abs=1e-9)
+    assert f_px["outer_edge_deg"] == pytest.approx(19.0, abs=0.15)
     mir = mirrored_fan_angles(f_px)
     dual = dual_fan_angles(f_px, f_nx)
-    assert mir["overall_scattering_angle_deg"] == pytest.approx(2 * 19.0)
-    assert mir["overlap_separation_deg"] == pytest.approx(2 * -6.0)  # negative: overlap
+    assert mir["overall_scattering_angle_deg"] == pytest.approx(2 * f_px["outer_edge_deg"])
+    assert mir["overlap_separation_deg"] == pytest.approx(2 * f_px["inner_edge_deg"])  # negative: overlap
+    assert mir["overlap_separation_deg"] == pytest.approx(2 * -6.0, abs=0.3)
     assert dual["overall_scattering_angle_deg"] == pytest.approx(mir["overall_scattering_angle_deg"])
     assert dual["overlap_separation_deg"] == pytest.approx(mir["overlap_separation_deg"])
     assert dual["particles"] == 2 * mir["particles"]
@@ -291,5 +334,6 @@ def test_mass_balance_sums():
 def test_definitions_cover_reported_metrics():
     for key in ("throw_distance_p95_m", "exit_speed_mean_mps", "inner_edge_deg", "outer_edge_deg",
                 "scattering_angle_deg", "overall_scattering_angle_deg", "overlap_separation_deg",
-                "outlet_point_m", "mass_lost_kg", "weighted_percentile"):
+                "outlet_point_m", "mass_lost_kg", "weighted_percentile", "fan_band", "fan_density",
+                "axis_deg"):
         assert isinstance(DEFINITIONS[key], str) and DEFINITIONS[key].endswith(".")
