@@ -1,11 +1,20 @@
-"""Headless renders of the study's view, and the scattering angles measured on them.
+"""Headless renders of the study's view, and the fan measured on them.
 
 The study photographed the stream in the air 1 s after spreading started,
 from the throw side looking along -y (SPEC §4.3): image vertical = world z,
 image right = world -x. :func:`render_snapshot` draws that view of a run's
-snapshot with ``mujoco.Renderer``; :func:`render_run` also measures the
-image with :mod:`spreader_mj.image_analysis` and, through the same camera,
-the projected particles, so the two are compared in one projection.
+snapshot with ``mujoco.Renderer``; :func:`render_run` measures on the image
+the fan that summary.json's ``fan_particles`` reports
+(:func:`spreader_mj.metrics.fan_angles`: the near-outlet band, the angular
+density's half-peak edges) and, through the same camera, the same fan of the
+projected particles, so the two are compared in one projection; the study's
+own edge-line method (:mod:`spreader_mj.image_analysis`) is reported too.
+
+The default camera (``params.Camera``) is orthographic, 50 m out along +y
+(beyond every parcel of a 1-2 s run, so the whole stream is in front of it),
+2.6 m tall and 1280 x 960 px, with the outlet 0.3 m above the frame's bottom:
+the band 0.5-2 m from the outlet fills the frame, undistorted, and the
+projected angles are the world x-z angles.
 
 What is drawn, and why (the measurement must see the stream and nothing else):
 
@@ -22,9 +31,12 @@ What is drawn, and why (the measurement must see the stream and nothing else):
   stream next to the outlet, where the edges are fitted. The discs and the
   ground are hidden in the measured image (``show_machine=True`` draws them,
   dim, for a picture that is not measured);
-* particles keep their true diameter but are drawn at least
-  ``camera.min_dot_px`` pixels across: at 4 m a 1.25 mm sphere covers 0.2 px
-  and, without multisampling, would fall between pixel centres and vanish.
+* every parcel is drawn as a dot ``camera.min_dot_px`` (3) pixels across
+  (``camera.equal_dots``): parcels carry equal mass, so the image's
+  brightness follows mass density, as the particles' fan counts them; true
+  sizes (``equal_dots = false``, at least ``min_dot_px``) would give the few
+  25 mm parcels ~20 times the pixels of the others. A 1.25 mm sphere would
+  also cover well under a pixel and vanish without multisampling.
 
 GL backend: ``MUJOCO_GL`` if the user set it; else EGL (the GPU if there is
 one, Mesa's software EGL otherwise), else OSMesa; :class:`RenderingUnavailable`
@@ -54,7 +66,7 @@ from .params import Config
 
 __all__ = ["RenderingUnavailable", "select_backend", "choose_backend", "camera_matrix", "project_points",
            "visible", "render_snapshot", "render_points", "render_run", "particle_projected_angles",
-           "NEAR_M", "FAR_M"]
+           "image_band_angles", "foreground_pixels", "central_column", "NEAR_M", "FAR_M"]
 
 NEAR_M = 0.05
 """Near clipping distance of the render camera (points closer are not drawn)."""
@@ -199,8 +211,8 @@ def _renderer(model: mujoco.MjModel, render_model: mujoco.MjModel, width: int, h
 
 
 def _view_height_m(config: Config) -> float:
-    c = config.camera
-    return 2.0 * c.distance_m * math.tan(math.radians(c.fovy_deg) / 2)
+    """Height of an orthographic view (``camera.view_height_m``)."""
+    return float(config.camera.view_height_m)
 
 
 def camera_matrix(config: Config) -> tuple[np.ndarray, np.ndarray, float]:
@@ -212,8 +224,7 @@ def camera_matrix(config: Config) -> tuple[np.ndarray, np.ndarray, float]:
     and image right = world -x. ``cam_xmat`` has MuJoCo's camera axes as
     columns (right, up, backward). ``fovy`` is in degrees for a perspective
     camera; for an orthographic one it is the view's height in metres,
-    2·distance·tan(fovy_deg/2) (MuJoCo's convention for orthographic fovy),
-    so both framings cover the same height at the discs' plane.
+    ``camera.view_height_m`` (MuJoCo's convention for orthographic fovy).
     """
     c = config.camera
     pos = np.array([c.lateral_m, c.distance_m, c.height_m], float)
@@ -282,11 +293,12 @@ def visible(config: Config, points_world) -> np.ndarray:
 
 
 def _drawn_radius(config: Config, points_world, radius_m) -> np.ndarray:
-    """True radius, or the radius that spans ``camera.min_dot_px`` pixels, whichever is larger."""
+    """Drawn radius: ``camera.min_dot_px`` pixels across (``equal_dots``), else the true radius but at least that."""
     xc = _camera_coords(config, points_world)
     s = _pixels_per_metre(config, np.maximum(-xc[:, 2], NEAR_M))
-    r = np.asarray(radius_m, float).reshape(-1)
-    return np.maximum(r, 0.5 * config.camera.min_dot_px / s)
+    r = np.broadcast_to(np.asarray(radius_m, float).reshape(-1), s.shape)
+    dot = 0.5 * config.camera.min_dot_px / s
+    return dot.copy() if config.camera.equal_dots else np.maximum(r, dot)
 
 
 # ----------------------------------------------------------------------------
@@ -477,34 +489,70 @@ def render_snapshot(result, *, show_machine: bool = False) -> np.ndarray:
 # ----------------------------------------------------------------------------
 
 RADIAL_RANGE = (0.12, 0.75)
-"""Part of the fan (fractions of its length from the apex) whose edges are measured, image and particles alike."""
+"""Part of the fan (fractions of its length in the image) whose edge lines the study's method fits (``edge_fit``)."""
 EDGE_QUANTILE = 0.01
-"""Edge quantile of the image pipeline and of the particle-based edges."""
+"""Edge quantile of the study's method's refinement (``edge_fit``)."""
+
+MIN_BAND_INNER_PX = 75.0
+"""Least image distance of the band's inner limit from the apex: a dot (3 px, grown by the threshold's
+blur) reaches ~2 px beyond its particle, which widens each edge by about atan(2 px / r); on uniform
+synthetic fans the image's edges were 1-1.5 deg wide of the particles' at 40 px, 0.2-0.5 deg at 80 px."""
 
 _DISC = {1: "px", -1: "nx"}
 
 
+def _apex_scale(config: Config, apex_world) -> float:
+    """Pixels per metre in the image plane at the apex's depth (exact everywhere for an orthographic view)."""
+    depth = -_camera_coords(config, np.asarray(apex_world, float).reshape(1, 3))[:, 2]
+    return float(_pixels_per_metre(config, depth)[0])
+
+
+def central_column(config: Config) -> float:
+    """Image column u of the central plane x = 0 at the discs' depth (where a dual image is split)."""
+    return float(project_points(config, np.array([[0.0, 0.0, config.camera.height_m]]))[0, 0])
+
+
+def _band_angles(uv, apex_uv, scale, *, side: int, band_m, split_u=None, what: str) -> dict:
+    """The fan (``metrics.DEFINITIONS``) of image points ``uv`` (N, 2) about ``apex_uv``.
+
+    Distances are image-plane metres (pixels / ``scale``); an angle is
+    atan2(side·Δx, Δz) with Δx = -Δu (image right is world -x) and Δz = -Δv,
+    so for an orthographic view this is exactly :func:`metrics.fan_angles`
+    of the world points. ``split_u``: keep only points on ``side``'s side of
+    that column (a dual image, where the discs' streams cannot be told apart).
+    """
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    du, dv = uv[:, 0] - apex_uv[0], uv[:, 1] - apex_uv[1]
+    dx, dz = -side * du / scale, -dv / scale
+    keep = dz > 0
+    if split_u is not None:
+        keep &= -side * (uv[:, 0] - split_u) > 0
+    r = np.hypot(dx, dz)
+    lo, hi = band_m
+    n = int(np.count_nonzero(keep & (r >= lo) & (r <= hi)))
+    if n < metrics.MIN_FAN_PARTICLES:
+        raise ValueError(f"only {n} {what} in the band {lo:g}-{hi:g} m from the apex")
+    w = metrics.band_weights(r[keep], band_m)
+    e = metrics.density_edges(np.degrees(np.arctan2(dx[keep][w > 0], dz[keep][w > 0])), w[w > 0])
+    return {"inner_edge_deg": e["inner_edge_deg"], "outer_edge_deg": e["outer_edge_deg"],
+            "scattering_angle_deg": e["outer_edge_deg"] - e["inner_edge_deg"], "axis_deg": e["axis_deg"],
+            what: n, "band_m": [float(lo), float(hi)], "bandwidth_deg": metrics.FAN_BANDWIDTH_DEG,
+            "edge_fraction": metrics.FAN_EDGE_FRACTION, "apex_px": [float(v) for v in apex_uv],
+            "px_per_m": float(scale)}
+
+
 def particle_projected_angles(config: Config, points_world, apex_world, *, side: int,
-                              radial_range=RADIAL_RANGE, edge_quantile: float = EDGE_QUANTILE,
-                              min_rise_m: float = metrics.DEFAULT_MIN_RISE_M) -> dict:
-    """Edge angles of one disc's airborne particles projected through the render camera.
+                              band_m=metrics.FAN_BAND_M, split_u=None) -> dict:
+    """The fan of ``points_world`` as the render camera sees it: projected, then the fan's definition.
 
-    The particles the camera sees (in the frame, between the clipping planes)
-    are projected. The fan length L is the 95th percentile of their pixel
-    distance from the projected apex (the image pipeline's definition, on
-    its foreground pixels); of those at least ``min_rise_m`` above the apex
-    in the world (:func:`spreader_mj.metrics.fan_angles`' cut) and above it in
-    the image, the ones
-    between ``radial_range[0]*L`` and ``radial_range[1]*L`` from the apex
-    count — the part of the fan the image pipeline fits. The edges are the
-    ``edge_quantile`` / ``1 - edge_quantile`` quantiles of their angles about
-    the apex (:func:`spreader_mj.image_analysis.edge_angles_from_points`).
-
-    These are angles *about the apex*; the image pipeline fits *edge lines*.
-    The two agree for a fan from a point; for a stream from a wide outlet,
-    or one with a few stray parcels, they measure different things.
-
-    Raises ValueError with fewer than ``metrics.MIN_FAN_PARTICLES``.
+    Only particles in the frame (and between the clipping planes) count;
+    they are projected and measured in the image plane (:func:`_band_angles`):
+    the near-outlet band ``band_m`` about the projected apex, the angular
+    density's half-peak edges. With an orthographic camera this equals
+    :func:`spreader_mj.metrics.fan_angles` of the same particles wherever the
+    band is in the frame; under perspective, distances and angles are those
+    of the image scaled at the apex's depth. Raises ValueError with fewer
+    than ``metrics.MIN_FAN_PARTICLES`` in the band, or an apex out of view.
     """
     p = np.asarray(points_world, float).reshape(-1, 3)
     p = p[np.all(np.isfinite(p), axis=1)]
@@ -513,72 +561,167 @@ def particle_projected_angles(config: Config, points_world, apex_world, *, side:
     if not np.all(np.isfinite(apex_uv)):
         raise ValueError("the apex is behind the camera")
     seen = visible(config, p)
-    uv = project_points(config, p[seen])
-    r = np.hypot(*(uv - apex_uv).T)
-    if len(r) < metrics.MIN_FAN_PARTICLES:
-        raise ValueError(f"only {len(r)} particles in view")
-    length = float(np.percentile(r, 95))
-    lo, hi = radial_range[0] * length, radial_range[1] * length
-    # Above the apex in the world and in the image (under perspective a
-    # parcel near the camera can rise in the world yet project below the apex).
-    sel = (r >= lo) & (r <= hi) & (p[seen, 2] - apex[2] >= min_rise_m) & (uv[:, 1] < apex_uv[1])
-    n = int(sel.sum())
-    if n < metrics.MIN_FAN_PARTICLES:
-        raise ValueError(f"only {n} particles in the measured part of the fan")
-    inner, outer = ia.edge_angles_from_points(uv[sel], apex_xy=apex_uv, disc=_DISC[side],
-                                              lower_q=edge_quantile, upper_q=1 - edge_quantile)
-    return {"inner_edge_deg": float(inner), "outer_edge_deg": float(outer),
-            "scattering_angle_deg": float(outer - inner), "particles": n, "in_view": int(seen.sum()),
-            "apex_px": [float(v) for v in apex_uv], "radial_range_px": [lo, hi],
-            "edge_quantile": edge_quantile, "min_rise_m": min_rise_m}
+    out = _band_angles(project_points(config, p[seen]), apex_uv, _apex_scale(config, apex), side=side,
+                       band_m=band_m, split_u=split_u, what="particles")
+    out["in_view"] = int(seen.sum())
+    return out
 
 
-def _particle_projected(result, sides) -> dict:
+def foreground_pixels(image_bgr) -> np.ndarray:
+    """(N, 2) (u, v) of the stream's pixels: image_analysis's grayscale, background removal and noise threshold.
+
+    Isolated dots are kept (the stray-dot removal of the study's method
+    would drop the sparse fringe that the particles keep).
+    """
+    gray = ia.to_gray(image_bgr)
+    raw, _, _ = ia.threshold_foreground(ia.remove_background(gray, polarity="bright"))
+    v, u = np.nonzero(raw)
+    return np.column_stack([u, v]).astype(float)
+
+
+def image_band_angles(image_bgr, config: Config, apex_world, *, side: int, band_m=metrics.FAN_BAND_M,
+                      split_u=None, pixels=None) -> dict:
+    """The fan measured on an image: the definition of :func:`metrics.fan_angles` on its stream pixels.
+
+    Every foreground pixel (:func:`foreground_pixels`) counts once, as a
+    particle does: band about the projected apex, angular density, edges at
+    half its peak. Raises ValueError (an apex out of view, too few pixels, a
+    band too small in the image: :data:`MIN_BAND_INNER_PX`).
+    """
+    apex = np.asarray(apex_world, float).reshape(3)
+    apex_uv = project_points(config, apex.reshape(1, 3))[0]
+    if not np.all(np.isfinite(apex_uv)):
+        raise ValueError("the apex is behind the camera")
+    scale = _apex_scale(config, apex)
+    if band_m[0] * scale < MIN_BAND_INNER_PX:
+        raise ValueError(f"the band's inner limit is only {band_m[0] * scale:.0f} px from the apex (at least "
+                         f"{MIN_BAND_INNER_PX:g} px needed: the dots' own size would widen the edges)")
+    px = foreground_pixels(image_bgr) if pixels is None else pixels
+    return _band_angles(px, apex_uv, scale, side=side, band_m=band_m, split_u=split_u, what="pixels")
+
+
+def _apexes(result, sides) -> dict:
+    out = {}
+    for s in sides:
+        try:
+            out[s] = metrics.outlet_point(result.events.exit_pos_m, result.events.disc, side=s)
+        except ValueError:
+            out[s] = None
+    return out
+
+
+def _particle_projected(result, sides, apexes, split_u) -> dict:
     ev = result.events
     air = airborne_at_snapshot(result)
     out = {}
     for s in sides:
-        rows = air & (ev.disc == s)
+        # One disc: its own parcels. Two: every parcel on that disc's side of the split, as the image shows.
+        rows = air & (ev.disc == s) if len(sides) == 1 else air
         try:
-            apex = metrics.outlet_point(ev.exit_pos_m, ev.disc, side=s)
-            out[_DISC[s]] = particle_projected_angles(result.config, result.snapshot_pos_m[rows], apex, side=s)
+            if apexes[s] is None:
+                raise ValueError("no parcel of that disc has left the unit")
+            out[_DISC[s]] = particle_projected_angles(result.config, result.snapshot_pos_m[rows], apexes[s],
+                                                      side=s, split_u=split_u)
         except ValueError as exc:
             out[_DISC[s]] = {"error": str(exc)}
     if len(sides) == 1:
         return out[_DISC[sides[0]]]
-    px, nx = out["px"], out["nx"]
-    if "error" not in px and "error" not in nx:
-        out.update(metrics.dual_fan_angles(px, nx))
+    if "error" not in out["px"] and "error" not in out["nx"]:
+        out.update(metrics.dual_fan_angles(out["px"], out["nx"]))
     return out
 
 
-def _draw_particle_edges(image_bgr: np.ndarray, pp: dict, disc: str) -> None:
-    """Dashed grey lines of the particle-projected edges, for the overlay."""
-    if "error" in pp:
+def _image_fan(bgr, result, sides, apexes, split_u, pp) -> dict:
+    """The image's fan per disc, or why it is not measured (too few particles in the band included)."""
+    pixels = foreground_pixels(bgr)
+    out = {}
+    for s in sides:
+        ppi = pp if len(sides) == 1 else pp[_DISC[s]]
+        n = ppi.get("particles", 0)
+        if "error" in ppi:
+            out[_DISC[s]] = {"error": f"no fan: {ppi['error']}"}
+        elif n < metrics.RELIABLE_FAN_PARTICLES:
+            out[_DISC[s]] = {"error": (
+                f"only {n} particles in the band {metrics.FAN_BAND_M[0]:g}-{metrics.FAN_BAND_M[1]:g} m from the "
+                f"apex; the image measurement needs at least {metrics.RELIABLE_FAN_PARTICLES} "
+                "(metrics.RELIABLE_FAN_PARTICLES): with fewer its edges and the particles' can differ by "
+                "more than 1.5 deg"), "particles": n}
+        else:
+            try:
+                out[_DISC[s]] = image_band_angles(bgr, result.config, apexes[s], side=s, split_u=split_u,
+                                                  pixels=pixels)
+                out[_DISC[s]]["particles"] = n
+            except ValueError as exc:
+                out[_DISC[s]] = {"error": str(exc), "particles": n}
+    if len(sides) == 1:
+        return out[_DISC[sides[0]]]
+    if "error" not in out["px"] and "error" not in out["nx"]:
+        out.update(metrics.dual_fan_angles(out["px"], out["nx"]))
+        out["particles"] = out["px"]["particles"] + out["nx"]["particles"]
+    return out
+
+
+def _edge_fit(bgr, sides, apex_uv):
+    """The study's method (:func:`image_analysis.measure_fan` / ``measure_dual``): (dict, measurement or None)."""
+    try:
+        if len(sides) == 1:
+            if apex_uv[sides[0]] is None:
+                raise ia.ImageAnalysisError("no outlet point in view to measure the fan about")
+            m = ia.measure_fan(bgr, disc=_DISC[sides[0]], apex=apex_uv[sides[0]],
+                               radial_range=RADIAL_RANGE, edge_quantile=EDGE_QUANTILE)
+        else:
+            m = ia.measure_dual(bgr, apex_px=apex_uv.get(1), apex_nx=apex_uv.get(-1),
+                                radial_range=RADIAL_RANGE, edge_quantile=EDGE_QUANTILE)
+        return m.to_dict(), m
+    except ia.ImageAnalysisError as exc:
+        return {"error": str(exc)}, None
+
+
+def _draw_fan_edges(image_bgr: np.ndarray, fan: dict, disc: str, colour, dashed: bool) -> None:
+    """The band's edges about the apex, solid (the image's) or dashed (the particles')."""
+    if "error" in fan:
         return
-    a = np.array(pp["apex_px"])
-    length = pp["radial_range_px"][1]
-    for angle in (pp["inner_edge_deg"], pp["outer_edge_deg"]):
+    a = np.array(fan["apex_px"])
+    lo, hi = (v * fan["px_per_m"] for v in fan["band_m"])
+    for angle in (fan["inner_edge_deg"], fan["outer_edge_deg"]):
         theta = -angle if disc == "px" else angle  # image angle from image-up, positive to the right
         d = np.array([math.sin(math.radians(theta)), -math.cos(math.radians(theta))])
-        for t in np.arange(0.0, length, 12.0):
-            p0, p1 = a + t * d, a + min(t + 6.0, length) * d
+        step = 14.0 if dashed else hi - lo
+        for t in np.arange(lo, hi, step):
+            p0, p1 = a + t * d, a + min(t + (7.0 if dashed else step), hi) * d
             cv2.line(image_bgr, tuple(int(round(v)) for v in p0), tuple(int(round(v)) for v in p1),
-                     (200, 200, 200), 1, cv2.LINE_AA)
+                     colour, 1, cv2.LINE_AA)
+    for r in (lo, hi):
+        cv2.ellipse(image_bgr, tuple(int(round(v)) for v in a), (int(round(r)), int(round(r))), 0, 180, 360,
+                    (90, 90, 90), 1, cv2.LINE_AA)
 
 
 def render_run(result, out_dir) -> tuple[dict, np.ndarray | None]:
-    """Render the snapshot, write ``snapshot.png`` and ``snapshot_angles.png``, measure the angles.
+    """Render the snapshot, write ``snapshot.png`` and ``snapshot_angles.png``, measure the fan on the image.
 
     Returns ``(fan_image, image)``: ``image`` the RGB render (None when the
-    run has no snapshot), ``fan_image`` the image measurement's ``to_dict()``
-    (single scene: :func:`~spreader_mj.image_analysis.measure_fan` of the px
-    stream with the apex fixed at the projected outlet point; dual scenes:
-    :func:`~spreader_mj.image_analysis.measure_dual` with both apexes) plus
-    ``"particle_projected"`` (:func:`particle_projected_angles`, the same
-    angles from the projected particles, per disc for dual scenes) and
-    ``"camera"`` (the projection used). If the image cannot be measured,
-    ``fan_image["error"]`` says why and no image angle is reported.
+    run has no snapshot); ``fan_image`` the fan of :func:`metrics.fan_angles`
+    measured on the image's pixels (:func:`image_band_angles`: the same band,
+    density and half-peak edges as summary.json's ``fan_particles``), with
+    ``"particles"`` (parcels in the band, which it rests on) and ``"pixels"``;
+    per disc (``"px"``, ``"nx"``) and two-disc angles for dual scenes, whose
+    image is split at the central plane. Alongside:
+
+    * ``"particle_projected"``: the same definition on the projected
+      particles (:func:`particle_projected_angles`); for the default
+      orthographic camera it equals ``fan_particles`` of a single scene;
+    * ``"edge_fit"``: the study's own method (Canny, contours, edge-line
+      fits: :func:`image_analysis.measure_fan` / ``measure_dual``). On a
+      fan of uniform density it finds the same edges; on the simulated
+      streams, which are densest at the axis and fade out, its edges move
+      with how many parcels stand for the stream, so it is reported, not
+      compared;
+    * ``"camera"``: the projection used.
+
+    If the fan cannot be measured on the image — fewer than
+    ``metrics.RELIABLE_FAN_PARTICLES`` particles in the band, the apex out of
+    view — ``fan_image["error"]`` (per disc in dual scenes) says why and no
+    image angle is reported.
     """
     out_dir = Path(out_dir)
     if result.snapshot_qpos is None or result.snapshot_pos_m is None:
@@ -593,37 +736,34 @@ def render_run(result, out_dir) -> tuple[dict, np.ndarray | None]:
     camera = {"pos_m": pos.tolist(), "xmat": xmat.tolist(), "fovy": fovy,
               "orthographic": bool(config.camera.orthographic),
               "width_px": config.camera.width_px, "height_px": config.camera.height_px}
+    apexes = _apexes(result, sides)
     apex_uv = {}
     for s in sides:
-        try:
-            a = metrics.outlet_point(result.events.exit_pos_m, result.events.disc, side=s)
-            uv = project_points(config, a.reshape(1, 3))[0]
-            apex_uv[s] = tuple(float(v) for v in uv) if np.all(np.isfinite(uv)) else None
-        except ValueError:
-            apex_uv[s] = None
-    pp = _particle_projected(result, sides)
-    try:
-        if len(sides) == 1:
-            if apex_uv[sides[0]] is None:
-                raise ia.ImageAnalysisError("no outlet point in view to measure the fan about")
-            m = ia.measure_fan(bgr, disc=_DISC[sides[0]], apex=apex_uv[sides[0]],
-                               radial_range=RADIAL_RANGE, edge_quantile=EDGE_QUANTILE)
-        else:
-            m = ia.measure_dual(bgr, apex_px=apex_uv.get(1), apex_nx=apex_uv.get(-1),
-                                radial_range=RADIAL_RANGE, edge_quantile=EDGE_QUANTILE)
-        fan_image = m.to_dict()
-        overlay = ia.draw_overlay(bgr, m)
-    except ia.ImageAnalysisError as exc:
-        fan_image = {"error": str(exc)}
-        overlay = bgr.copy()
-        cv2.putText(overlay, f"not measured: {exc}"[:90], (10, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                    (0, 0, 255), 1, cv2.LINE_AA)
-    if len(sides) == 1:
-        _draw_particle_edges(overlay, pp, _DISC[sides[0]])
-    else:
-        for s in sides:
-            _draw_particle_edges(overlay, pp[_DISC[s]], _DISC[s])
+        uv = project_points(config, apexes[s].reshape(1, 3))[0] if apexes[s] is not None else None
+        apex_uv[s] = tuple(float(v) for v in uv) if uv is not None and np.all(np.isfinite(uv)) else None
+    split_u = central_column(config) if len(sides) == 2 else None
+    pp = _particle_projected(result, sides, apexes, split_u)
+    fan_image = _image_fan(bgr, result, sides, apexes, split_u, pp)
+    edge_fit, m = _edge_fit(bgr, sides, apex_uv)
+
+    overlay = ia.draw_overlay(bgr, m) if m is not None else bgr.copy()
+    for s in sides:
+        d = _DISC[s]
+        img_fan = fan_image if len(sides) == 1 else fan_image[d]
+        pp_fan = pp if len(sides) == 1 else pp[d]
+        _draw_fan_edges(overlay, img_fan, d, (255, 255, 0), dashed=False)
+        _draw_fan_edges(overlay, pp_fan, d, (200, 200, 200), dashed=True)
+    errors = [f.get("error") for f in ([fan_image] if len(sides) == 1 else [fan_image["px"], fan_image["nx"]])]
+    note = next((e for e in errors if e), None)
+    text = (f"not measured: {note}" if note else
+            "band fan (cyan: image, dashed: particles): " + ", ".join(
+                f"{d} {f['inner_edge_deg']:+.1f}/{f['outer_edge_deg']:+.1f} deg"
+                for d, f in ([("px" if sides[0] == 1 else "nx", fan_image)] if len(sides) == 1
+                             else [("px", fan_image["px"]), ("nx", fan_image["nx"])])))
+    cv2.putText(overlay, text[:110], (10, overlay.shape[0] - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                (0, 0, 255) if note else (255, 255, 0), 1, cv2.LINE_AA)
     cv2.imwrite(str(out_dir / "snapshot_angles.png"), overlay)
     fan_image["particle_projected"] = pp
+    fan_image["edge_fit"] = edge_fit
     fan_image["camera"] = camera
     return fan_image, image

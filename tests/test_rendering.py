@@ -10,16 +10,16 @@ import numpy as np
 import pytest
 
 from spreader_mj import events as ev
+from spreader_mj import metrics
 from spreader_mj import rendering as R
 from spreader_mj import image_analysis as ia
 from spreader_mj.params import Config
 from spreader_mj.simulation import simulate
+from spreader_mj.summary import fan_particles
 
-# An orthographic view from beyond the landing range: the x-z cross-section
-# of the whole stream near the outlet (the default camera, 4 m away, has most
-# of the stream behind it or above the frame).
-ORTHO_CAMERA = {"orthographic": True, "distance_m": 20.0, "height_m": 2.0,
-                "fovy_deg": math.degrees(2 * math.atan(3.0 / 20.0))}  # 6 m tall view
+# A wider orthographic view than the default (6 m tall): the synthetic 3 m fans whole.
+ORTHO_CAMERA = {"orthographic": True, "distance_m": 20.0, "height_m": 2.0, "view_height_m": 6.0}
+PERSPECTIVE = {"orthographic": False, "distance_m": 4.0, "height_m": 0.6, "fovy_deg": 40.0}
 
 
 def _tiny_model() -> mujoco.MjModel:
@@ -40,22 +40,39 @@ def _centroid(gray: np.ndarray, uv, radius_px: float = 25.0):
 
 
 def test_camera_looks_along_minus_y_from_the_throw_side():
-    cfg = Config().replace(camera={"distance_m": 6.0, "height_m": 0.8, "lateral_m": 0.3})
+    cfg = Config().replace(camera={"orthographic": False, "distance_m": 6.0, "height_m": 0.8, "lateral_m": 0.3})
     pos, xmat, fovy = R.camera_matrix(cfg)
     np.testing.assert_allclose(pos, [0.3, 6.0, 0.8])
     np.testing.assert_allclose(xmat[:, 0], [-1, 0, 0])  # image right = world -x
     np.testing.assert_allclose(xmat[:, 1], [0, 0, 1])  # image up = world z
     np.testing.assert_allclose(-xmat[:, 2], [0, -1, 0])  # looking along -y
     assert fovy == 40.0
-    ortho = Config().replace(camera={"orthographic": True, "distance_m": 6.0})
-    assert R.camera_matrix(ortho)[2] == pytest.approx(2 * 6.0 * math.tan(math.radians(20.0)))
+    ortho = Config().replace(camera={"orthographic": True, "distance_m": 6.0, "view_height_m": 3.5})
+    assert R.camera_matrix(ortho)[2] == 3.5  # MuJoCo's orthographic fovy: the view's height in metres
     # Behind the camera: not projected.
     assert np.isnan(R.project_points(cfg, [[0.0, 7.0, 0.0]])).all()
 
 
+def test_default_camera_frames_the_fan_band_undistorted():
+    """Orthographic, beyond the whole stream, the band 0.5-2 m above the outlet in the frame."""
+    cfg = Config()
+    c = cfg.camera
+    assert c.orthographic and c.distance_m >= 40.0
+    apex = np.array([0.16, -0.03, 0.23])
+    band = np.array([apex + r * np.array([math.sin(a), 0.0, math.cos(a)])
+                     for r in metrics.FAN_BAND_M for a in np.radians(np.linspace(-50, 50, 11))])
+    assert R.visible(cfg, band).all()
+    # Undistorted: the same scale at any depth, so the image angles are the world x-z angles.
+    near, far = R.project_points(cfg, [[0.0, 10.0, 1.0], [0.0, -5.0, 1.0]])
+    np.testing.assert_allclose(near, far)
+    uv = R.project_points(cfg, [apex, apex + [0.0, 0.0, 1.0]])
+    assert uv[0, 1] - uv[1, 1] == pytest.approx(c.height_px / c.view_height_m)
+
+
 @pytest.mark.parametrize("orthographic, size", [(False, (640, 480)), (True, (640, 480)), (False, (800, 500))])
 def test_projection_matches_rendered_spheres(orthographic, size):
-    cfg = Config().replace(camera={"orthographic": orthographic, "lateral_m": 0.3, "min_dot_px": 0,
+    cfg = Config().replace(camera={**PERSPECTIVE, "orthographic": orthographic, "lateral_m": 0.3, "min_dot_px": 0,
+                                   "equal_dots": False, "view_height_m": 2 * 4.0 * math.tan(math.radians(20.0)),
                                    "width_px": size[0], "height_px": size[1]})
     pts = np.array([[0.4, 0.5, 1.0], [-0.5, -1.0, 0.2], [0.16, 0.0, 0.24]])
     img = R.render_points(cfg, _tiny_model(), pts, [0.04, 0.04, 0.03])
@@ -118,12 +135,15 @@ def test_snapshot_draws_every_airborne_parcel_where_projected(result):
     assert held.any() and (~held).sum() >= 20
     ij = np.round(uv).astype(int)
     assert lit[ij[:, 1], ij[:, 0]].all(), "an airborne parcel is missing from the render"
-    # Nothing else is drawn: every lit pixel lies on a projected airborne parcel.
+    # Nothing else is drawn: every lit pixel lies on a projected airborne parcel
+    # (those just outside the frame included: their dots can reach into it).
     drawn = np.zeros(lit.shape, np.uint8)
-    r_px = R._drawn_radius(cfg, pos[seen], result.events.diameter_m[rows][seen] / 2) \
-        * R._pixels_per_metre(cfg, -R._camera_coords(cfg, pos[seen])[:, 2])
-    for (u, v), rad in zip(uv, r_px):
-        cv2.circle(drawn, (int(round(u)), int(round(v))), int(math.ceil(rad + 1.5)), 1, -1)
+    ahead = np.all(np.isfinite(R.project_points(cfg, pos)), axis=1)
+    r_px = R._drawn_radius(cfg, pos[ahead], result.events.diameter_m[rows][ahead] / 2) \
+        * R._pixels_per_metre(cfg, -R._camera_coords(cfg, pos[ahead])[:, 2])
+    for (u, v), rad in zip(R.project_points(cfg, pos[ahead]), r_px):
+        if abs(u) < 1e5 and abs(v) < 1e5:
+            cv2.circle(drawn, (int(round(u)), int(round(v))), int(math.ceil(rad + 1.5)), 1, -1)
     assert not (lit & (drawn == 0)).any(), "something other than the airborne parcels is drawn"
 
 
@@ -133,11 +153,13 @@ def test_parcels_on_the_unit_and_parked_bodies_are_not_drawn(result):
     data.qpos[:] = result.snapshot_qpos
     mujoco.mj_kinematics(result.model, data)
     views = {
-        # The parking slots (z = 50 m) in a very wide view from farther away.
-        "parked": ({"distance_m": 10.0, "fovy_deg": 170.0, "min_dot_px": 3.0}, result.pool.park_pos_m),
+        # The parking slots (z = 50 m) in a very wide view from beyond the stream (a parcel
+        # passing through the near clipping plane would be drawn as a huge disc).
+        "parked": ({"orthographic": False, "distance_m": 30.0, "height_m": 0.6, "fovy_deg": 170.0,
+                    "min_dot_px": 3.0, "width_px": 640, "height_px": 480}, result.pool.park_pos_m),
         # The unit close up: a 1 m tall orthographic view of the disc.
         "on-unit": ({"orthographic": True, "distance_m": 20.0, "height_m": 0.0, "lateral_m": 0.16,
-                     "fovy_deg": math.degrees(2 * math.atan(0.5 / 20.0))}, data.geom_xpos[who["on_unit_geoms"]]),
+                     "view_height_m": 1.0, "width_px": 640, "height_px": 480}, data.geom_xpos[who["on_unit_geoms"]]),
     }
     for name, (camera, pts) in views.items():
         cfg = result.config.replace(camera=camera)
@@ -154,7 +176,8 @@ def test_parcels_on_the_unit_and_parked_bodies_are_not_drawn(result):
 
 
 def test_show_machine_adds_the_unit_and_ground_dim(result):
-    cfg = result.config.replace(camera={"distance_m": 2.0, "height_m": 0.3, "lateral_m": 0.16})
+    cfg = result.config.replace(camera={**PERSPECTIVE, "distance_m": 2.0, "height_m": 0.3, "lateral_m": 0.16,
+                                        "width_px": 640, "height_px": 480})
     r = dataclasses.replace(result, config=cfg)
     stream, machine = R.render_snapshot(r), R.render_snapshot(r, show_machine=True)
     assert (machine.max(axis=2) > 0).sum() > 10 * (stream.max(axis=2) > 0).sum()
@@ -169,15 +192,39 @@ def test_render_run_writes_both_pngs_and_reports_both_measurements(result, tmp_p
         png = cv2.imread(str(tmp_path / name))
         assert png is not None and png.shape == (cfg.camera.height_px, cfg.camera.width_px, 3)
     np.testing.assert_array_equal(cv2.imread(str(tmp_path / "snapshot.png"))[:, :, ::-1], image)
-    # The image measurement or, if it cannot be made, the reason - never a made-up number.
-    if "error" in fan:
-        assert isinstance(fan["error"], str) and "inner_edge_deg" not in fan
-    else:
-        assert {"inner_edge_deg", "outer_edge_deg", "scattering_angle_deg"} <= fan.keys()
+    assert "error" not in fan, fan.get("error")
+    keys = {"inner_edge_deg", "outer_edge_deg", "scattering_angle_deg", "axis_deg", "band_m"}
+    assert keys | {"pixels", "particles"} <= fan.keys()
     pp = fan["particle_projected"]
-    assert {"inner_edge_deg", "outer_edge_deg", "scattering_angle_deg", "particles"} <= pp.keys()
+    assert keys | {"particles", "in_view"} <= pp.keys()
+    assert fan["particles"] == pp["particles"] >= metrics.RELIABLE_FAN_PARTICLES
+    # The study's method is reported beside it: its angles, or why it could not measure.
+    assert "error" in fan["edge_fit"] or {"inner_edge_deg", "outer_edge_deg"} <= fan["edge_fit"].keys()
     assert fan["camera"]["pos_m"] == [0.0, cfg.camera.distance_m, cfg.camera.height_m]
     json.dumps(fan, allow_nan=False)  # goes into summary.json as it is
+
+
+def test_particle_projected_fan_is_fan_particles_for_the_default_camera(result):
+    """Orthographic and framing the whole band: the projection changes nothing."""
+    fp = fan_particles(result)
+    apex = metrics.outlet_point(result.events.exit_pos_m, result.events.disc, side=1)
+    air = R.airborne_at_snapshot(result) & (result.events.disc == 1)
+    pp = R.particle_projected_angles(result.config, result.snapshot_pos_m[air], apex, side=1)
+    assert pp["particles"] == fp["particles"] >= metrics.RELIABLE_FAN_PARTICLES
+    for key in ("inner_edge_deg", "outer_edge_deg", "axis_deg"):
+        assert pp[key] == pytest.approx(fp[key], abs=1e-6)
+
+
+def test_render_run_reports_too_sparse_a_band_as_an_error(result, tmp_path):
+    # Keep ~1/3 of the airborne parcels: the band then holds fewer than the image measurement needs.
+    pos = result.snapshot_pos_m.copy()
+    pos[np.random.default_rng(0).random(len(pos)) > 0.35] = np.nan
+    fan, image = R.render_run(dataclasses.replace(result, snapshot_pos_m=pos), tmp_path)
+    assert image is not None
+    assert "inner_edge_deg" not in fan and str(metrics.RELIABLE_FAN_PARTICLES) in fan["error"]
+    assert 0 < fan["particles"] < metrics.RELIABLE_FAN_PARTICLES
+    assert "inner_edge_deg" in fan["particle_projected"]  # the particles' own fan is still reported
+    json.dumps(fan, allow_nan=False)
 
 
 def test_render_run_without_a_snapshot_reports_why(result, tmp_path):
@@ -189,11 +236,12 @@ def test_render_run_without_a_snapshot_reports_why(result, tmp_path):
 
 def test_render_run_of_a_dual_scene(result, tmp_path):
     # Two mirror-image streams from the one-disc run; the mirrored parcels
-    # have no MuJoCo bodies, so they are drawn as flight spheres.
+    # have no MuJoCo bodies, so they are drawn as flight spheres. The image
+    # is split at the central plane, and so are the particles compared with it.
     events = ev.concatenate([result.events, ev.mirror_events(result.events)])
     pos = result.snapshot_pos_m
     mirrored = pos * np.array([-1.0, 1.0, 1.0])
-    config = result.config.replace(run={"scene": "dual"}, camera=ORTHO_CAMERA)
+    config = result.config.replace(run={"scene": "dual"})
     dual = dataclasses.replace(result, config=config, events=events, snapshot_pos_m=np.vstack([pos, mirrored]))
     fan, image = R.render_run(dual, tmp_path)
     assert (tmp_path / "snapshot_angles.png").is_file() and image.max() == 255
@@ -202,8 +250,12 @@ def test_render_run_of_a_dual_scene(result, tmp_path):
     # The mirror image has the same angles, so the dual ones are twice the single ones.
     assert pp["px"]["inner_edge_deg"] == pytest.approx(pp["nx"]["inner_edge_deg"], abs=1e-6)
     assert pp["overlap_separation_deg"] == pytest.approx(2 * pp["px"]["inner_edge_deg"])
-    if "error" not in fan:
-        assert {"overall_scattering_angle_deg", "overlap_separation_deg", "px", "nx"} <= fan.keys()
+    assert "error" not in fan["px"] and "error" not in fan["nx"]
+    for d in ("px", "nx"):
+        for key in ("inner_edge_deg", "outer_edge_deg"):
+            assert fan[d][key] == pytest.approx(pp[d][key], abs=1.5)
+    assert fan["overlap_separation_deg"] == pytest.approx(fan["px"]["inner_edge_deg"] + fan["nx"]["inner_edge_deg"])
+    json.dumps(fan, allow_nan=False)
 
 
 # ---------------------------------------------------------------- image vs particles
@@ -219,31 +271,56 @@ def _world_fan(n, inner, outer, apex, length, depth, seed):
 
 @pytest.mark.parametrize("camera, depth_m", [
     (ORTHO_CAMERA, 0.3),
-    ({"distance_m": 8.0, "height_m": 1.8, "fovy_deg": 30.0}, 0.0),
+    ({"orthographic": False, "distance_m": 8.0, "height_m": 1.8, "fovy_deg": 30.0}, 0.0),
 ])
 @pytest.mark.parametrize("inner, outer", [(-5.0, 20.0), (5.0, 35.0)])
 def test_image_edges_agree_with_projected_particles_on_a_fan(camera, depth_m, inner, outer):
-    """A fan from a point, 3000 parcels of 4 mm: render, measure, compare in one projection."""
+    """A uniform fan from a point, 3000 parcels: render, measure, compare in one projection.
+
+    On a fan of uniform density the study's edge-line method, the band fan
+    of the image and that of the particles all find the true edges.
+    """
     cfg = Config().replace(camera=camera)
     apex = np.array([0.16, 0.0, 0.24])
     pts = _world_fan(3000, inner, outer, apex, 3.0, depth_m, seed=int(inner + 100))
     img = R.render_points(cfg, _tiny_model(), pts, np.full(len(pts), 0.004))
+    bgr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
     a = R.project_points(cfg, apex[None])[0]
-    m = ia.measure_fan(cv2.cvtColor(img, cv2.COLOR_RGB2BGR), disc="px", apex=tuple(a),
-                       radial_range=R.RADIAL_RANGE, edge_quantile=R.EDGE_QUANTILE)
+    m = ia.measure_fan(bgr, disc="px", apex=tuple(a), radial_range=R.RADIAL_RANGE, edge_quantile=R.EDGE_QUANTILE)
     pp = R.particle_projected_angles(cfg, pts, apex, side=1)
-    assert m.inner_edge_deg == pytest.approx(pp["inner_edge_deg"], abs=1.5)
-    assert m.outer_edge_deg == pytest.approx(pp["outer_edge_deg"], abs=1.5)
+    band = R.image_band_angles(bgr, cfg, apex, side=1)
+    for key, true in (("inner_edge_deg", inner), ("outer_edge_deg", outer)):
+        assert getattr(m, key) == pytest.approx(pp[key], abs=1.5)
+        assert band[key] == pytest.approx(pp[key], abs=1.5)
+        assert pp[key] == pytest.approx(true, abs=1.0)
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "measured: on the 1.05 s run the stream is a ~0.5 m wide column with stray parcels, ~300 parcels in "
-    "view; the particles' 1 %/99 % angle quantiles about the apex put the inner edge at -70..-85 deg, "
-    "while the image's edge-line fit gives -28..+4 deg or no fan at all, depending on framing"))
-def test_real_run_image_edges_agree_with_projected_particles(result, tmp_path):
-    r = dataclasses.replace(result, config=result.config.replace(camera=ORTHO_CAMERA))
-    fan, _ = R.render_run(r, tmp_path)
+def _image_vs_particles(run, tmp_path):
+    fan, _ = R.render_run(run, tmp_path)
     assert "error" not in fan, fan.get("error")
     pp = fan["particle_projected"]
+    assert fan["particles"] == pp["particles"] >= metrics.RELIABLE_FAN_PARTICLES
     assert fan["inner_edge_deg"] == pytest.approx(pp["inner_edge_deg"], abs=1.5)
     assert fan["outer_edge_deg"] == pytest.approx(pp["outer_edge_deg"], abs=1.5)
+    # ... and, the default camera being orthographic, summary.json's fan_particles.
+    fp = fan_particles(run)
+    assert pp["inner_edge_deg"] == pytest.approx(fp["inner_edge_deg"], abs=1e-6)
+    assert pp["outer_edge_deg"] == pytest.approx(fp["outer_edge_deg"], abs=1e-6)
+    return fan
+
+
+def test_real_run_image_edges_agree_with_projected_particles(result, tmp_path):
+    """The default run (tau 80, seed 1): the image's fan and the particles' within 1.5 deg."""
+    _image_vs_particles(result, tmp_path)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("tau", [65.0, 90.0])
+@pytest.mark.parametrize("seed", [2, 3])
+def test_real_runs_image_edges_agree_with_projected_particles(tau, seed, tmp_path):
+    """Other blade angles and seeds (~15 s each on 2 cores)."""
+    r = simulate(Config().replace(run={"scene": "single", "duration_s": 1.05, "seed": seed},
+                                  geometry={"tau_deg": tau}), keep_snapshot_qpos=True)
+    if r.stopped is not None:
+        pytest.fail(f"the run did not complete: {r.stopped['message']}")
+    _image_vs_particles(r, tmp_path)
