@@ -43,11 +43,14 @@ The baffle of both models follows the same schedule (closed until
 ``baffle_open_time_s``, then sliding ``baffle_opening_m`` along +y in
 ``baffle_open_duration_s``): prescribed position and speed in the hopper
 model, the position servo in the full scene. The conveyor (``conveyor_speed_mps``
-> 0) is a moving floor: the floor plates lose their own friction and drag
-each parcel on them toward the nearer slot with belt friction μ_steel·N
-(regularised below :data:`BELT_SLIP_MPS`), using the previous step's contact
-forces. With 0 there is no conveyor: a hopper that holds enough material keeps
-the outlet supplied by gravity, and the baffle opening meters the flow.
+> 0) is a moving floor: the floor plates and the baffle lose their own
+friction and drag each parcel on them along −y, toward the end the baffle
+opens, with belt friction μ_steel·N (regularised below :data:`BELT_SLIP_MPS`),
+using the previous step's contact forces; the pile above follows by its own
+friction, so the conveyor, not the opening, meters a steady flow. With 0 there
+is no conveyor: the outlet drains what lies above it by gravity and the flow
+falls as the pile's slope recedes from the opening (measured: ~8.5 kg/s for
+0.25 s, then down to ~2 kg/s within a second for a 6 kg pile).
 
 Measured feed
 -------------
@@ -261,7 +264,7 @@ def build_hopper_spec(config: Config) -> tuple[mujoco.MjSpec, HopperLayout]:
     contact = hopper_contact(config)
     for geom in spec.geoms:
         geom.solref, geom.solimp = contact["solref"], contact["solimp"]
-        if h.conveyor_speed_mps > 0 and geom.name.startswith("hopper_floor"):
+        if h.conveyor_speed_mps > 0 and geom.name.startswith(("hopper_floor", "baffle_plate")):
             geom.friction = [0.0, 0.0, 0.0]  # the belt's friction replaces the floor's
     # The baffle carries the pile; let it sleep with it (its servo is woken by hand).
     spec.body("baffle").sleep = mujoco.mjtSleepPolicy.mjSLEEP_ALLOWED
@@ -386,7 +389,7 @@ class HopperRun:
         self.slide_v = m.jnt_dofadr[m.joint("baffle_slide").id]
         self.baffle_act = m.actuator("baffle_motor").id
         self.baffle_body = m.body("baffle").id
-        floor = [i for i in range(m.ngeom) if (m.geom(i).name or "").startswith("hopper_floor")]
+        floor = [i for i in range(m.ngeom) if (m.geom(i).name or "").startswith(("hopper_floor", "baffle_plate"))]
         self.floor_geom = np.zeros(m.ngeom, bool)
         self.floor_geom[floor] = True
         self.geom_to_parcel = np.full(m.ngeom, -1, int)
@@ -458,7 +461,7 @@ class HopperRun:
         if not self._skipped:
             self._skipped = True
             t = self._fill_alone(t)
-        if "open" not in self.phase_marks and t >= self.config.hopper.baffle_open_time_s - 1e-12:
+        if "open" not in self.phase_marks and t >= self.config.hopper.baffle_open_time_s - 1e-9:
             self.phase_marks["open"] = self._marks()
         self._detect_landings(t)
         w0 = time.perf_counter()
@@ -489,7 +492,7 @@ class HopperRun:
         """
         s, h = self.stepper, self.config.hopper
         t_open = min(h.baffle_open_time_s, self.config.run.duration_s)
-        rounds = int(math.floor((t_open - t) / (s.interval * s.dt) + 1e-9))
+        rounds = int(math.floor((t_open - t) / (s.interval * s.dt) + 1e-6))
         if rounds <= 0:
             return t
         t_new = t + rounds * s.interval * s.dt
@@ -569,7 +572,7 @@ class HopperRun:
             self.n_generated += 1
 
     def _belt(self) -> None:
-        """Conveyor: belt friction μ·N toward the nearer slot on parcels touching a floor plate."""
+        """Conveyor: belt friction μ·N along −y (toward the baffle's open end) on parcels on the floor or baffle."""
         m, d, h = self.model, self.data, self.config.hopper
         d.xfrc_applied[self.body, :2] = 0.0
         n = d.ncon
@@ -583,12 +586,7 @@ class HopperRun:
             return
         i = part[sel]
         fn = np.maximum(d.efc_force[d.contact.efc_address[:n][sel]], 0.0)
-        x = d.qpos[self.qadr[i]]
-        if h.outlet_offset_m > 0:
-            toward = np.where(np.abs(x) > h.outlet_offset_m, -np.sign(x), np.sign(x))
-        else:
-            toward = -np.sign(x)
-        v_belt = np.column_stack([toward * h.conveyor_speed_mps, np.zeros(len(i))])
+        v_belt = np.array([0.0, -h.conveyor_speed_mps])
         slip = v_belt - d.qvel[self.vadr[i, None] + np.arange(2)]
         mag = np.maximum(np.linalg.norm(slip, axis=1), BELT_SLIP_MPS)
         force = (self.config.contact.steel_friction * fn / mag)[:, None] * slip

@@ -1,0 +1,219 @@
+"""The full machine's hopper: geometry, fill and settling, outlet flow, mass accounting, measured feed.
+
+The figures these tests hold are measured (docs/full_machine.md); the CI tests
+use small fills so the whole file stays well under a minute, the ``slow`` ones
+the study's setting.
+"""
+
+import json
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from spreader_mj import events as ev
+from spreader_mj.cli import main
+from spreader_mj.hopper import (HopperRun, baffle_schedule, build_hopper_model, check_hopper, feed_settings,
+                                hopper_layout, landing_stats)
+from spreader_mj.model import build_model
+from spreader_mj.params import Config, ParameterError, load_config
+from spreader_mj.simulation import simulate
+
+SETTLED_KE_J = 1e-3
+"""A settled pile: kinetic energy below this (the fill brings ~2 J of falling parcels)."""
+
+# A coarse unit step for the CI tests (the default 5e-5 s doubles their cost; the
+# friction time constant follows the step as params requires).
+COARSE = {"solver": {"timestep_s": 1e-4}, "contact": {"friction_timeconst_s": 3.5e-4}}
+
+
+def _full(hopper, duration, **sections):
+    return Config().replace(run={"scene": "full", "duration_s": duration}, hopper=hopper, **sections)
+
+
+def test_layout_mass_and_outlet_geometry():
+    config = _full({}, 6.5)
+    lay = hopper_layout(config)
+    # 6 kg/s for 2 s in parcels of k unit parcels each; the sphere carries exactly that mass.
+    assert lay.generated * lay.parcel_mass_kg == pytest.approx(12.0, abs=lay.parcel_mass_kg)
+    assert lay.parcel_mass_kg == pytest.approx(lay.fine_per_parcel * lay.unit_parcel_mass_kg)
+    assert 800 * math.pi / 6 * lay.parcel_diameter_m ** 3 == pytest.approx(lay.parcel_mass_kg, rel=1e-9)
+    coarse = hopper_layout(config.replace(hopper={"parcel_diameter_m": 0.03}))
+    assert coarse.fine_per_parcel == 4 and coarse.generated == lay.generated // 4
+    # The full scene: twin slots over the discs' faces, the baffle under both.
+    model, _, _ = build_model(config.replace(feed={"pool_size": 10}))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    mid = model.geom("hopper_floor_mid").id
+    h = config.hopper
+    assert data.geom_xpos[mid][0] == pytest.approx(0.0)
+    assert model.geom_size[mid][0] == pytest.approx(h.outlet_offset_m - h.outlet_width_m / 2)
+    assert model.geom_size[model.geom("baffle_plate").id][0] >= h.outlet_offset_m + h.outlet_width_m / 2
+    # The hopper's own model holds the same walls and one body per hopper parcel, no steel pairs.
+    hm, hl = build_hopper_model(config.replace(run={"duration_s": 0.1}))
+    assert hm.npair == 0 and hm.nbody == model.body("baffle").id - model.body("hopper").id + 2 + hl.generated
+    assert hm.geom("hopper_floor_mid").id >= 0 and hm.opt.timestep == h.timestep_s
+
+
+@pytest.mark.parametrize("hopper, needle", [
+    ({"baffle_opening_m": 0.3}, "baffle_opening_m"),
+    ({"outlet_offset_m": 0.12}, "outlet_offset_m"),
+    ({"outlet_offset_m": 0.03}, "outlet_offset_m"),
+    ({"contact_timeconst_s": 5e-4}, "contact_timeconst_s"),
+    ({"parcel_diameter_m": 0.15}, "parcel_diameter_m"),
+])
+def test_bad_hopper_parameters_are_refused(hopper, needle):
+    with pytest.raises(ParameterError, match=needle):
+        check_hopper(_full(hopper, 1.0))
+
+
+def test_baffle_schedule():
+    config = _full({"baffle_open_time_s": 1.0, "baffle_opening_m": 0.1, "baffle_open_duration_s": 0.05}, 2.0)
+    assert baffle_schedule(config, 0.99) == (0.0, 0.0)
+    q, v = baffle_schedule(config, 1.025)
+    assert q == pytest.approx(0.05) and v == pytest.approx(2.0)
+    assert baffle_schedule(config, 1.2) == (pytest.approx(0.1), 0.0)
+
+
+@pytest.fixture(scope="module")
+def settled():
+    """500 hopper parcels generated over 0.25 s behind a baffle closed until 1 s; the hopper alone to 0.95 s."""
+    config = _full({"fill_time_s": 0.25, "baffle_open_time_s": 1.0}, 1.0)
+    run = HopperRun(config)
+    return run, run.run_alone(0.95)
+
+
+def test_pile_settles_and_stays_put(settled):
+    run, m = settled
+    assert m["generated_kg"] == pytest.approx(1.5) and run.n_generated == 500
+    # Nothing leaves while the baffle is closed ...
+    assert m["settle"]["left_while_closed"] == 0 and m["escaped_kg"] == 0 and m["through_outlet_kg"] == 0
+    assert m["in_hopper_kg"] == pytest.approx(m["generated_kg"])
+    # ... every parcel rests inside the hopper, on or above the floor and baffle ...
+    pos = run.data.qpos[run.qadr[:, None] + np.arange(3)]
+    h, lay = run.config.hopper, run.layout
+    r = lay.parcel_diameter_m / 2
+    assert np.all(np.abs(pos[:, 0]) < h.width_m / 2) and np.all(np.abs(pos[:, 1]) < h.depth_m / 2)
+    baffle_top = lay.floor_z_m - 2 * h.wall_thickness_m
+    assert pos[:, 2].min() > baffle_top + 0.9 * r
+    # ... and the kinetic energy decays from the fill's to below the set level.
+    t = np.asarray(m["hopper_records"]["time_s"])
+    ke = np.asarray(m["hopper_records"]["kinetic_energy_J"])
+    assert ke.max() > 1.0
+    assert ke[t > 0.85].max() < SETTLED_KE_J
+    assert ke[-1] < 1e-3 * ke.max()
+
+
+def test_conveyor_belt_drags_a_parcel_toward_the_opening():
+    # One parcel set on the floor's middle plate: belt friction μ_steel·g accelerates it
+    # toward -y up to the belt speed, and no faster.
+    config = _full({"fill_time_s": 0.0006, "baffle_open_time_s": 5.0, "conveyor_speed_mps": 0.2}, 1.0)
+    run = HopperRun(config)
+    run.run_alone(0.001)
+    i = int(np.flatnonzero(run.in_hopper)[0])
+    r = run.layout.parcel_diameter_m / 2
+    q, v = run.qadr[i], run.vadr[i]
+    run.data.qpos[q:q + 3] = (0.0, 0.05, run.layout.floor_z_m + r)
+    run.data.qvel[v:v + 6] = 0.0
+    run.run_alone(0.101)
+    vy = run.data.qvel[v + 1]
+    mu_g = config.contact.steel_friction * config.material.gravity_mps2
+    assert vy == pytest.approx(-mu_g * 0.1, rel=0.25)
+    run.run_alone(0.5)
+    assert run.data.qvel[v + 1] == pytest.approx(-0.2, abs=0.02)
+
+
+def test_outlet_flow_settles_to_a_steady_value():
+    # A narrow hopper (the opening spans most of its depth) fed at 6 kg/s, opened at 0.5 s:
+    # after the first burst the flow holds at the outlet's capacity while the pile lasts.
+    config = _full({"depth_m": 0.12, "parcel_diameter_m": 0.025, "fill_time_s": 1.3,
+                    "baffle_open_time_s": 0.5}, 1.3)
+    run = HopperRun(config)
+    m = run.run_alone(1.3)
+    steady = m["steady"]
+    assert steady["start_s"] == pytest.approx(0.75) and steady["bins"] >= 10
+    mean = steady["flow_kgps_mean"]
+    assert steady["flow_kgps_std"] < 0.2 * mean
+    assert steady["flow_kgps_first_half"] == pytest.approx(steady["flow_kgps_second_half"], rel=0.15)
+    # Of the order of Beverloo's estimate (4.8 kg/s for this slot; measured 7.7 kg/s).
+    assert 0.5 * m["expected_outlet_flow_kgps_beverloo"] < mean < 2.0 * m["expected_outlet_flow_kgps_beverloo"]
+    # Every kilogram generated is in the hopper or went through the outlet.
+    assert m["in_hopper_kg"] + m["through_outlet_kg"] + m["escaped_kg"] == pytest.approx(m["generated_kg"])
+    assert m["escaped_kg"] == 0 and m["settle"]["left_while_closed"] == 0
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    """A short full-scene run through the command line: 0.15 s of fill, open at 0.15 s, to 0.45 s."""
+    out = tmp_path_factory.mktemp("full") / "run"
+    argv = ["run", "--scene", "full", "--duration", "0.45", "--out", str(out),
+            "--set", "hopper.fill_time_s=0.15", "--set", "hopper.baffle_open_time_s=0.15",
+            "--set", "solver.timestep_s=1e-4", "--set", "contact.friction_timeconst_s=3.5e-4"]
+    assert main(argv) == 0
+    return out
+
+
+def test_full_run_accounts_for_every_kilogram(full_run):
+    measured = json.loads((full_run / "feed_measured.json").read_text())
+    summary = json.loads((full_run / "summary.json").read_text())
+    b = measured["mass_balance_kg"]
+    parts = ("in_hopper", "falling", "on_unit", "thrown", "missed_unit", "dropped_off_unit", "lost")
+    assert b["generated"] == pytest.approx(0.15 * 6.0, abs=0.003)
+    assert sum(b[k] for k in parts) == pytest.approx(b["generated"], abs=1e-9)
+    assert b["lost"] == 0 and b["thrown"] > 0.1 and b["in_hopper"] > 0
+    # The event table agrees: one row per unit parcel the fill stands for, released ones left the outlet.
+    events = ev.load_events(full_run / "events.npz")
+    lay = measured["layout"]
+    assert len(events) == lay["generated"] * lay["fine_per_parcel"]
+    left = np.sum(events.state != ev.PENDING) * lay["unit_parcel_mass_kg"]
+    assert left == pytest.approx(b["generated"] - b["in_hopper"])
+    assert summary["feed_measured"]["mass_balance_kg"] == b
+    assert measured["settle"]["left_while_closed"] == 0
+    # Landings were measured on both discs, on the bladed face, falling.
+    for disc in ("px", "nx"):
+        stats = measured["landing"][disc]
+        assert stats["parcels"] >= 10
+        assert 0 < stats["radius_m_mean"] < 0.25 and 0 <= stats["phi_deg_mean"] < 360
+        assert stats["vel_disc_mps_mean"][2] < 0  # moving down the face
+    # The unit idles through the fill: at most the one round that straddles the opening.
+    assert measured["cost"]["phases"]["fill"]["unit_steps"] <= Config().solver.guard_interval_steps
+
+
+def test_feed_command_writes_inlet_settings(full_run, tmp_path, capsys):
+    out = tmp_path / "feed.toml"
+    assert main(["feed", str(full_run), "--out", str(out)]) == 0
+    config = load_config(out, overrides={"run": {"scene": "dual"}})
+    measured = json.loads((full_run / "feed_measured.json").read_text())
+    both = measured["landing"]["both"]
+    assert config.feed.feed_phi_deg == pytest.approx(both["phi_deg_mean"], abs=1e-3)
+    assert config.feed.feed_radius_m == pytest.approx(both["radius_m_mean"], abs=1e-5)
+    assert 0 < config.feed.feed_spread_m <= 0.25 - both["radius_m_mean"]
+    assert config.feed.inlet_speed_mps == pytest.approx(both["normal_speed_mps_mean"], abs=1e-3)
+    parcel = config.feed.feed_rate_kgps / 2 / config.feed.parcels_per_second
+    assert parcel == pytest.approx(measured["layout"]["unit_parcel_mass_kg"], rel=1e-3)
+    assert main(["feed", str(full_run), "--out", str(out)]) == 2  # no silent overwrite
+    assert main(["feed", str(tmp_path)]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_landing_statistics_of_a_known_arc():
+    # Landings spread uniformly over phi in [60, 120] deg at r in [0.10, 0.14] m.
+    rng = np.random.default_rng(3)
+    n = 4000
+    phi = rng.uniform(60, 120, n)
+    r = rng.uniform(0.10, 0.14, n)
+    rec = {"face_zprime_m": r * np.cos(np.radians(phi)), "face_negyprime_m": r * np.sin(np.radians(phi)),
+           "phi_deg": phi, "radius_m": r, "mass_kg": np.full(n, 0.003), "height_m": np.full(n, 0.05),
+           "diameter_m": np.full(n, 0.004), "vel_mps": np.tile([0.0, 0.0, -2.5], (n, 1)),
+           "vel_disc_mps": np.tile([-0.65, 0.0, -2.4], (n, 1))}
+    s = landing_stats(rec, np.arange(n))
+    assert s["phi_deg_mean"] == pytest.approx(90, abs=1) and s["radius_m_mean"] == pytest.approx(0.12, abs=1e-3)
+    assert s["spread_radial_m_std"] == pytest.approx(0.04 / math.sqrt(12), rel=0.05)
+    assert s["spread_tangential_m_std"] == pytest.approx(0.12 * math.radians(60) / math.sqrt(12), rel=0.05)
+    measured = {"landing": {"both": s}, "layout": {"unit_parcel_mass_kg": 0.003}, "onto_unit_kgps": 4.0}
+    f = feed_settings(measured, Config())
+    # A square patch with the same second moments: half-width √3 σ (rms of the two directions).
+    assert f["feed_spread_m"] == pytest.approx(
+        math.sqrt(3 * (s["spread_radial_m_std"] ** 2 + s["spread_tangential_m_std"] ** 2) / 2), rel=1e-3)
+    assert f["inlet_speed_mps"] == pytest.approx(0.65) and f["parcels_per_second"] == pytest.approx(4.0 / 2 / 0.003)
