@@ -13,7 +13,6 @@ a real run (default) and for synthetic clouds of N spheres; then the time of
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path
@@ -30,8 +29,7 @@ from spreader_mj import rendering as R  # noqa: E402
 from spreader_mj.model import build_model  # noqa: E402
 from spreader_mj.params import Config  # noqa: E402
 
-ORTHO = {"orthographic": True, "distance_m": 20.0, "height_m": 2.0,
-         "fovy_deg": math.degrees(2 * math.atan(3.0 / 20.0))}
+ORTHO = {"orthographic": True, "distance_m": 20.0, "height_m": 2.0, "view_height_m": 6.0}
 
 
 def _times(fn, frames: int) -> tuple[float, list[float]]:
