@@ -217,3 +217,30 @@ def test_landing_statistics_of_a_known_arc():
     assert f["feed_spread_m"] == pytest.approx(
         math.sqrt(3 * (s["spread_radial_m_std"] ** 2 + s["spread_tangential_m_std"] ** 2) / 2), rel=1e-3)
     assert f["inlet_speed_mps"] == pytest.approx(0.65) and f["parcels_per_second"] == pytest.approx(4.0 / 2 / 0.003)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="measured (docs/full_machine.md): the dual scene fed from the measurement throws faster "
+                          "(17.5 vs 14.6 m/s mean) with fan edges 2-5 deg wider; the inlet cannot take the landings' "
+                          "arc shape or in-plane speed, and the Stepper's round-end first contact leaves out the "
+                          "dual's blade-struck parcels that the hopper's impulse check counts in the full run",
+                   strict=False)
+def test_dual_fed_from_the_measurement_reproduces_the_full_run(tmp_path):
+    from spreader_mj.jobs import run_job
+
+    base = Config().replace(camera={"snapshot_after_s": 0.6})
+    full_cfg = base.replace(run={"scene": "full", "duration_s": 1.5},
+                            hopper={"fill_time_s": 0.8, "baffle_open_time_s": 0.5, "depth_m": 0.12,
+                                    "parcel_diameter_m": 0.025})
+    full = run_job(full_cfg, tmp_path / "full")
+    measured = json.loads((tmp_path / "full" / "feed_measured.json").read_text())
+    dual = run_job(base.replace(run={"scene": "dual", "duration_s": 1.0}, feed=feed_settings(measured, full_cfg)),
+                   tmp_path / "dual")
+    a, b = full["exit_speed_mps"], dual["exit_speed_mps"]
+    # Spread of a mean of n parcels whose speeds span p5..p95 (≈ 3.3 standard deviations).
+    se = math.hypot((a["p95"] - a["p5"]) / 3.3 / math.sqrt(a["parcels"]),
+                    (b["p95"] - b["p5"]) / 3.3 / math.sqrt(b["parcels"]))
+    assert abs(a["mean"] - b["mean"]) < 3 * se + 0.5
+    for key in ("inner_edge_deg", "outer_edge_deg"):
+        assert abs(full["fan_particles"][key] - dual["fan_particles"][key]) < 2.0
+        assert abs(full["fan_particles"]["nx"][key] - dual["fan_particles"]["nx"][key]) < 2.0
