@@ -496,11 +496,12 @@ class HopperRun:
         if rounds <= 0:
             return t
         t_new = t + rounds * s.interval * s.dt
-        w0 = time.perf_counter()
         next_record = t
         while self.data.time < t_new - 0.5 * self.model.opt.timestep:
-            t_h = min(self.data.time + s.interval * s.dt, t_new)
+            t_h = min(self.data.time + max(s.interval * s.dt, self.model.opt.timestep), t_new)
+            w0 = time.perf_counter()
             self._advance_hopper(t_h)
+            self.wall["hopper_step_s"] += time.perf_counter() - w0
             self._outlet(t_h)
             if self.left_while_closed:
                 from .stepping import GuardError
@@ -510,7 +511,6 @@ class HopperRun:
                 self._record(t_h)
                 next_record += RECORD_INTERVAL_S
         self._next_record = next_record
-        self.wall["hopper_step_s"] += time.perf_counter() - w0
         d = s.d
         for side, q, dof in zip(s.sides, s.spin_qpos, s.spin_dof):
             d.qpos[q] = math.remainder(d.qpos[q] + d.qvel[dof] * (t_new - d.time), 2 * math.pi)
@@ -874,16 +874,18 @@ class HopperRun:
         """
         if self.stepper is not None:
             raise RuntimeError("this hopper is attached to a full-scene run")
-        w0 = time.perf_counter()
         t = float(self.data.time)
         while t < t_end - 1e-12:
             t = min(t + round_s, t_end)
+            w0 = time.perf_counter()
             self._advance_hopper(t)
+            w1 = time.perf_counter()
             self._outlet(t)
+            self.wall["hopper_step_s"] += w1 - w0
+            self.wall["hopper_other_s"] += time.perf_counter() - w1
             if t >= self._next_record - 1e-12:
                 self._record(t)
                 self._next_record += RECORD_INTERVAL_S
-        self.wall["hopper_step_s"] += time.perf_counter() - w0
         return _clean(self.hopper_measurement(t_end))
 
     def hopper_measurement(self, t_end: float) -> dict:
