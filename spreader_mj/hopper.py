@@ -31,8 +31,9 @@ mass (``k = round(ρ·πd³/6 / parcel mass)``, at least 1; its diameter is
 rounded to make the mass exact). When its centre falls below the
 *conversion plane*, one radius under the baffle, it leaves the hopper model
 and becomes ``k`` unit parcels with size classes drawn by mass fraction (as
-:mod:`spreader_mj.feeding` does), at its position (spread within its volume
-for k > 1, nudged apart where two would overlap) and with its velocity. These
+:mod:`spreader_mj.feeding` does), at its position (for k > 1 one behind the
+other along its fall, just clear of each other; nudged apart where two would
+overlap) and with its velocity. These
 fall ballistically (gravity and the flight model's drag, no contacts: the
 falling stream is dilute) until they come within :data:`INSERT_MARGIN_M` of a
 disc's bladed volume, and only then enter MuJoCo (``Stepper.place`` +
@@ -428,6 +429,7 @@ class HopperRun:
         self.phase_marks: dict = {}
         self.hopper_steps = 0
         self.max_insert_nudge_m = 0.0
+        self.insert_overlaps = 0
         self.stepper = None
         self._skipped = False
         self.skipped_s = 0.0
@@ -639,22 +641,24 @@ class HopperRun:
         new_rows, new_pos, new_vel = [], [], []
         for i, p, v in zip(ids, pos, vel):
             rows = self._rows(i)
+            # k > 1: the siblings follow one another along the fall, just clear of each other
+            speed = np.linalg.norm(v)
+            back = -v / speed if speed > 1e-9 else np.array([0.0, 0.0, 1.0])
+            radii = self.row_diameter[rows] / 2
+            along = np.concatenate([[0.0], np.cumsum(radii[:-1] + radii[1:] + 2e-4)])
+            along -= along.mean()
             for j, row in enumerate(rows):
-                offset = np.zeros(3)
-                if k > 1:  # spread within the parcel's volume
-                    u = self.rng.normal(size=3)
-                    offset = u / np.linalg.norm(u) * self.r_h * self.rng.random() ** (1 / 3)
                 new_rows.append(row)
-                new_pos.append(p + offset)
+                new_pos.append(p + back * along[j])
                 new_vel.append(v)
         rows = np.asarray(new_rows, int)
         p = np.asarray(new_pos, float).reshape(-1, 3)
         r = self.row_diameter[rows] / 2
         others = np.vstack([self.fall_pos, p])
         others_r = np.concatenate([self.row_diameter[self.fall_row] / 2, r])
-        for a in range(len(rows)):  # nudge new ones clear of every falling parcel
+        for a in range(len(rows)):  # nudge new ones clear of every falling parcel (best effort)
             me = len(self.fall_row) + a
-            p[a] = self._clear(p[a], r[a], np.delete(others, me, axis=0), np.delete(others_r, me))
+            p[a], _ = self._clear(p[a], r[a], np.delete(others, me, axis=0), np.delete(others_r, me))
             others[me] = p[a]
         E.state[rows] = ev.ON_UNIT
         E.feed_time_s[rows] = t
@@ -663,20 +667,26 @@ class HopperRun:
         self.fall_vel = np.vstack([self.fall_vel, np.asarray(new_vel, float).reshape(-1, 3)])
 
     @staticmethod
-    def _clear(p: np.ndarray, r: float, others: np.ndarray, others_r: np.ndarray, iters: int = 8) -> np.ndarray:
-        """``p`` moved (by the least overlap, repeatedly) until the sphere overlaps none of ``others``."""
+    def _clear(p: np.ndarray, r: float, others: np.ndarray, others_r: np.ndarray,
+               iters: int = 8) -> tuple[np.ndarray, bool]:
+        """``p`` moved (by the least overlap, repeatedly) until the sphere overlaps none of ``others``.
+
+        Returns (position, cleared); ``cleared`` is False when ``iters`` moves did not suffice.
+        """
         for _ in range(iters):
             if not len(others):
-                return p
+                return p, True
             gap = np.linalg.norm(others - p, axis=1) - (others_r + r + 2e-4)
             j = int(np.argmin(gap))
             if gap[j] >= 0:
-                return p
+                return p, True
             away = p - others[j]
             norm = np.linalg.norm(away)
             away = away / norm if norm > 1e-12 else np.array([0.0, 1.0, 0.0])
             p = p + away * (-gap[j] + 1e-4)
-        return p
+        if not len(others):
+            return p, True
+        return p, bool(np.all(np.linalg.norm(others - p, axis=1) >= others_r + r))
 
     def _distance_to_unit(self, pos: np.ndarray, radius: np.ndarray) -> np.ndarray:
         """Distance from each sphere to the nearer disc's bladed volume (a cylinder R × blade height)."""
@@ -707,7 +717,8 @@ class HopperRun:
                                omega[moving] if omega is not None else None)
             self.fall_pos[moving], self.fall_vel[moving] = p, v
         r = diam / 2
-        near = self._distance_to_unit(self.fall_pos, r) < INSERT_MARGIN_M
+        dist = self._distance_to_unit(self.fall_pos, r)
+        near = dist < INSERT_MARGIN_M
         down = (self.fall_pos[:, 2] - r <= self.ground_z) & ~near
         if down.any():
             rows = self.fall_row[down]
@@ -722,7 +733,12 @@ class HopperRun:
             for a in np.flatnonzero(near):
                 row = int(self.fall_row[a])
                 p0 = self.fall_pos[a]
-                p = self._clear(p0, r[a], others, others_r)
+                p, cleared = self._clear(p0, r[a], others, others_r)
+                if not cleared:
+                    if dist[a] > INSERT_MARGIN_M / 3:
+                        near[a] = False  # no room yet: fall on one more round outside MuJoCo
+                        continue
+                    self.insert_overlaps += 1  # about to reach the unit: in it goes, overlapping
                 self.max_insert_nudge_m = max(self.max_insert_nudge_m, float(np.linalg.norm(p - p0)))
                 try:
                     slot = s.slots.take(0, int(self.row_class[row]))
@@ -967,6 +983,7 @@ class HopperRun:
             "landing_records": {k: np.asarray(v).tolist() for k, v in rec.items()},
             "mass_balance_kg": self.mass_balance(),
             "max_insert_nudge_m": self.max_insert_nudge_m,
+            "insert_overlaps": self.insert_overlaps,
             "unit_idle_skipped_s": self.skipped_s,
         })
         try:
