@@ -31,8 +31,8 @@ mass (``k = round(ρ·πd³/6 / parcel mass)``, at least 1; its diameter is
 rounded to make the mass exact). When its centre falls below the
 *conversion plane*, one radius under the baffle, it leaves the hopper model
 and becomes ``k`` unit parcels with size classes drawn by mass fraction (as
-:mod:`spreader_mj.feeding` does), at its position (for k > 1 one behind the
-other along its fall, just clear of each other; nudged apart where two would
+:mod:`spreader_mj.feeding` does), at its position (for k > 1 side by side
+across its fall, just clear of each other; nudged apart where two would
 overlap) and with its velocity. These
 fall ballistically (gravity and the flight model's drag, no contacts: the
 falling stream is dilute) until they come within :data:`INSERT_MARGIN_M` of a
@@ -641,15 +641,18 @@ class HopperRun:
         new_rows, new_pos, new_vel = [], [], []
         for i, p, v in zip(ids, pos, vel):
             rows = self._rows(i)
-            # k > 1: the siblings follow one another along the fall, just clear of each other
+            # k > 1: the siblings side by side across the fall, just clear of each other (along
+            # it, drag that differs with size would drive one into the other while no contact acts)
             speed = np.linalg.norm(v)
-            back = -v / speed if speed > 1e-9 else np.array([0.0, 0.0, 1.0])
+            fall = v / speed if speed > 1e-9 else np.array([0.0, 0.0, -1.0])
+            side = np.cross(fall, self.rng.normal(size=3))
+            side /= max(np.linalg.norm(side), 1e-12)
             radii = self.row_diameter[rows] / 2
-            along = np.concatenate([[0.0], np.cumsum(radii[:-1] + radii[1:] + 2e-4)])
-            along -= along.mean()
+            across = np.concatenate([[0.0], np.cumsum(radii[:-1] + radii[1:] + 2e-4)])
+            across -= across.mean()
             for j, row in enumerate(rows):
                 new_rows.append(row)
-                new_pos.append(p + back * along[j])
+                new_pos.append(p + side * across[j])
                 new_vel.append(v)
         rows = np.asarray(new_rows, int)
         p = np.asarray(new_pos, float).reshape(-1, 3)
