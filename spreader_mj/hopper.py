@@ -32,7 +32,7 @@ rounded to make the mass exact). When its centre falls below the
 *conversion plane*, one radius under the baffle, it leaves the hopper model
 and becomes ``k`` unit parcels with size classes drawn by mass fraction (as
 :mod:`spreader_mj.feeding` does), at its position (for k > 1 side by side
-across its fall, just clear of each other; nudged apart where two would
+across its fall, a hopper-parcel radius apart; nudged apart where two would
 overlap) and with its velocity. These
 fall ballistically (gravity and the flight model's drag, no contacts: the
 falling stream is dilute) until they come within :data:`INSERT_MARGIN_M` of a
@@ -648,7 +648,9 @@ class HopperRun:
             side = np.cross(fall, self.rng.normal(size=3))
             side /= max(np.linalg.norm(side), 1e-12)
             radii = self.row_diameter[rows] / 2
-            across = np.concatenate([[0.0], np.cumsum(radii[:-1] + radii[1:] + 2e-4)])
+            # (a parcel radius apart: touching siblings of very different sizes entered MuJoCo in
+            # contact and flung the small one off at 60-90 m/s, measured)
+            across = np.concatenate([[0.0], np.cumsum(radii[:-1] + radii[1:] + self.r_h)])
             across -= across.mean()
             for j, row in enumerate(rows):
                 new_rows.append(row)
