@@ -27,8 +27,9 @@ steps, so event times have that resolution (1 ms by default) except the exit,
 which is interpolated back to the rim, and landings, extrapolated to the
 ground. The exit is the first time a parcel that has been within the rim's
 sphere (radius R about its disc centre) is found beyond it; the first contact
-is the first round at which it touches the unit, so a single impact shorter
-than a round between two rounds leaves it unset. A violated guard raises
+is the first round at which it touches the unit, or at which it is found
+kicked (a velocity change beyond gravity's) within the unit's reach: a blade
+strike between two rounds is not missed. A violated guard raises
 :class:`GuardError` naming the guard, the time and what tripped it.
 
 Hand-off: a particle farther than ``R + flight.handoff_clearance_m`` from every
@@ -63,6 +64,7 @@ more than 0.2 ms even at 30 m/s relative speed: a side change between two
 looks 0.1 ms apart whose chord meets the plate inside its outline is
 tunnelling, not an edge."""
 RELEASE_TRIES = 12
+KICK_MPS = 0.5
 MIN_HANDOFF_SPEED_MPS = 0.5
 FEED_BLOCK_PERIODS = 2.0
 """A parcel whose whole inlet patch stays blocked for this many blade-passing
@@ -165,6 +167,8 @@ class Stepper:
         self.prev_pos = np.zeros((pool.size, 3))
         self.prev_known = np.zeros(pool.size, bool)
         self.was_inside = np.zeros(pool.size, bool)
+        self.round_vel = np.zeros((pool.size, 3))
+        self.round_time = np.zeros(pool.size)
         self._watch = np.zeros(0, int)
         self._watch_body = np.zeros(0, int)
         self._w_side = np.zeros((0, len(self.steel)), bool)
@@ -243,6 +247,8 @@ class Stepper:
         q, v = self.qadr[slot], self.vadr[slot]
         # A particle brings its own energy: the bound covers it plus the machine's.
         self.v_max = max(self.v_max, self._v_machine + float(np.linalg.norm(vel)))
+        self.round_vel[slot] = vel
+        self.round_time[slot] = self.d.time
         self.m.body_gravcomp[self.body[slot]] = 0.0
         if self.free:
             self.d.qpos[q:q + 3] = pos
@@ -524,6 +530,7 @@ class Stepper:
         top = self.config.geometry.blade_height_m + self.radius[slots]
         beyond = (np.einsum("ij,ij->i", rel_face, rel_face) > self.R ** 2) | (height > top)
         self.was_inside[slots[~beyond]] = True
+        self._kinematic_contacts(t, slots, parcels, vel, rel_face, height)
         exiting = beyond & np.isnan(E.exit_time_s[parcels]) & self.was_inside[slots]
         if exiting.any():
             rows = np.flatnonzero(exiting)
@@ -590,6 +597,25 @@ class Stepper:
         if done.any():
             self._park(slots[done])
         self._apply_air(slots[~done], vel[~done])
+
+    def _kinematic_contacts(self, t, slots, parcels, vel, rel_face, height) -> None:
+        """First contact of parcels the unit struck between two rounds.
+
+        Contacts are read from MuJoCo only at rounds, and a blade strike lasts
+        a step or two: a velocity change since the last round of more than
+        ``KICK_MPS`` beyond gravity's (drag gives < 0.1 m/s in a round) by a
+        parcel inside the unit's reach (within the rim and the blade height,
+        plus 1 cm) marks its first contact at this round.
+        """
+        dt = t - self.round_time[slots]
+        kick = vel - self.round_vel[slots] - self.gravity * dt[:, None]
+        near = ((np.einsum("ij,ij->i", rel_face, rel_face) < (self.R + 0.01) ** 2)
+                & (height < self.config.geometry.blade_height_m + self.radius[slots] + 0.01))
+        struck = near & (np.einsum("ij,ij->i", kick, kick) > KICK_MPS ** 2)
+        fresh = parcels[struck & np.isnan(self.events.first_contact_time_s[parcels])]
+        self.events.first_contact_time_s[fresh] = t
+        self.round_vel[slots] = vel
+        self.round_time[slots] = t
 
     def _apply_air(self, slots: np.ndarray, vel: np.ndarray) -> None:
         """Drag (and Magnus lift) of the flight model on particles inside MuJoCo, held for one round.
