@@ -255,7 +255,7 @@ def run_particle(config: Config, *, point_mass: bool = True, align: str = "plane
     """
     config = config.replace(run={"scene": "particle"})
     g = config.geometry
-    tilt, tau = math.radians(g.disc_tilt_deg), math.radians(g.tau_deg)
+    tilt = math.radians(g.disc_tilt_deg)
     model, pool, shift = build_particle_scene(config, point_mass=point_mass, align=align)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, model.key("spinning").id)

@@ -102,10 +102,6 @@ STEADY_MIN_HOLD = 0.15
 """...and ends when the hopper holds less than this fraction of its fullest mass."""
 INSERT_MARGIN_M = 0.03
 """A falling unit parcel enters MuJoCo this close to a disc's bladed volume."""
-IMPULSE_MPS = 0.5
-"""A velocity jump beyond gravity and drag over one round that counts as a contact (see _detect_landings)."""
-IMPULSE_NEAR_M = 0.01
-"""...when the parcel is this close to a disc's bladed volume."""
 BELT_SLIP_MPS = 0.05
 """Slip speed below which the conveyor's belt friction is proportional to the slip."""
 MAX_GENERATION_DELAY_S = 0.05
@@ -372,8 +368,8 @@ class HopperRun:
         self.model, self.layout = build_hopper_model(config)
         self.data = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, self.data)
-        lay, h, g = self.layout, config.hopper, config.geometry
-        m, d = self.model, self.data
+        lay, g = self.layout, config.geometry
+        m = self.model
         self.rng = np.random.default_rng([config.run.seed, 8])
         n = lay.generated
         self.body = np.array([m.body(f"hopper_parcel_{i}").id for i in range(n)], int)
@@ -575,7 +571,7 @@ class HopperRun:
 
     def _belt(self) -> None:
         """Conveyor: belt friction μ·N along −y (toward the baffle's open end) on parcels on the floor or baffle."""
-        m, d, h = self.model, self.data, self.config.hopper
+        d, h = self.data, self.config.hopper
         d.xfrc_applied[self.body, :2] = 0.0
         n = d.ncon
         if not n:
@@ -637,7 +633,6 @@ class HopperRun:
 
     def _convert(self, t: float, ids: np.ndarray, pos: np.ndarray, vel: np.ndarray) -> None:
         E = self.stepper.events
-        k = self.layout.fine_per_parcel
         new_rows, new_pos, new_vel = [], [], []
         for i, p, v in zip(ids, pos, vel):
             rows = self._rows(i)
@@ -763,37 +758,14 @@ class HopperRun:
     def _detect_landings(self, t: float) -> None:
         """First contacts with the unit since the last round, recorded with the state before them.
 
-        A contact counts when the Stepper saw one at the round's end, or when
-        the parcel's velocity jumped by more than :data:`IMPULSE_MPS` beyond what
-        gravity and drag explain while it was within :data:`IMPULSE_NEAR_M` of a
-        disc's bladed volume: a blade that strikes a falling parcel and flings
-        it off is in contact for less than a round, which the round-end check
-        misses. Such contacts are written into ``first_contact_time_s`` too.
+        The Stepper sets ``first_contact_time_s`` (from MuJoCo's contacts at a
+        round, or from a kick within the unit's reach between rounds); this
+        records where and how fast each parcel was one round before it.
         """
         if not len(self.prev_rows):
             return
-        s, E = self.stepper, self.stepper.events
+        E = self.stepper.events
         rows = self.prev_rows
-        slot_of = np.full(len(E), -1, int)
-        active = s.active_slots()
-        slot_of[s.slot_parcel[active]] = active
-        slots = slot_of[rows]
-        alive = slots >= 0
-        jolt = np.zeros(len(rows), bool)
-        if alive.any():
-            dt = s.interval * s.dt
-            v0 = self.prev_vel[alive]
-            diam = self.row_diameter[rows[alive]]
-            omega = np.zeros_like(v0) if self.flight.magnus else None
-            _, v_free = flight_step(self.flight, self.prev_pos[alive], v0, diam,
-                                    self.config.material.particle_density_kgpm3, dt, omega)
-            pos = s._positions(slots[alive])
-            dv = np.linalg.norm(s._velocities(slots[alive]) - v_free, axis=1)
-            near = np.minimum(self._distance_to_unit(pos, diam / 2),
-                              self._distance_to_unit(self.prev_pos[alive], diam / 2)) < IMPULSE_NEAR_M
-            jolt[alive] = (dv > IMPULSE_MPS) & near
-        unset = np.isnan(E.first_contact_time_s[rows])
-        E.first_contact_time_s[rows[jolt & unset]] = t
         fresh = np.isfinite(E.first_contact_time_s[rows]) & ~self.landed_row[rows]
         if not fresh.any():
             return

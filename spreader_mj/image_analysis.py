@@ -54,7 +54,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 __all__ = [
     "ImageAnalysisError",

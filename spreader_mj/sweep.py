@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from .params import Config, ParameterError, from_dict, load_config, to_dict, validate
-from .rundir import COMPLETE_MARKER, FAILED_SUFFIX, is_complete, write_json
+from .rundir import COMPLETE_MARKER, is_complete, write_json
 
 TAU = "geometry.tau_deg"
 RPM = "operation.speed_rpm"

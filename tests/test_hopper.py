@@ -18,7 +18,6 @@ from spreader_mj.hopper import (HopperRun, baffle_schedule, build_hopper_model, 
                                 hopper_layout, landing_stats)
 from spreader_mj.model import build_model
 from spreader_mj.params import Config, ParameterError, load_config
-from spreader_mj.simulation import simulate
 
 SETTLED_KE_J = 1e-3
 """A settled pile: kinetic energy below this (the fill brings ~2 J of falling parcels)."""

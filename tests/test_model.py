@@ -53,7 +53,7 @@ def test_tilt_and_blade_angles(dual):
         for k in range(4):
             g = model.geom(f"{name}_blade{k}").id
             rot = data.geom_xmat[g].reshape(3, 3)
-            radial, up, normal = rot[:, 0], rot[:, 1], rot[:, 2]
+            radial, up = rot[:, 0], rot[:, 1]
             assert abs(np.dot(radial, axis)) < 1e-9  # the root line lies in the disc plane
             # τ: from the face, on the side toward which the blade moves, to the blade plane.
             motion = _motion(model, data, name, radial)

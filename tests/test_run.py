@@ -1,7 +1,6 @@
 """A real run end to end, the flight hand-off, and the run command."""
 
 import json
-import math
 
 import mujoco
 import numpy as np

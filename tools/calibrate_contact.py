@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import sys
 import time
 
@@ -127,7 +126,7 @@ def section_slide(config: Config, quick: bool) -> str:
     rows = []
     for v in ((5, 15) if quick else (1, 2, 5, 10, 15)):
         s = cal.measure_slide(config, speed_mps=v)
-        rows.append([f"g", v, f"{s.deceleration_ratio:.3f}" + mark(abs(s.deceleration_ratio - 1) <= SLIDE_TOL),
+        rows.append(["g", v, f"{s.deceleration_ratio:.3f}" + mark(abs(s.deceleration_ratio - 1) <= SLIDE_TOL),
                      f"{s.first_hop_mm:.2f}", f"{s.hop_mm:.2f}" + mark(s.hop_mm <= HOP_TARGET_MM),
                      f"{s.contact_fraction:.3f}", f"{s.window_s:.3f}"])
     for v in ((2, 15) if quick else (2, 5, 15)):

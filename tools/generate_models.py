@@ -12,7 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from spreader_mj.model import build_spec, model_filename, write_model
+from spreader_mj.model import build_spec, model_filename
 from spreader_mj.params import Config
 
 STUDY_TAUS_DEG = (65, 70, 75, 80, 85, 90)

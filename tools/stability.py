@@ -47,7 +47,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from spreader_mj import events as ev  # noqa: E402
 from spreader_mj import metrics  # noqa: E402
-from spreader_mj.flight import FlightModel, acceleration  # noqa: E402
 from spreader_mj.params import Config  # noqa: E402
 from spreader_mj.simulation import simulate  # noqa: E402
 

@@ -63,7 +63,6 @@ def register(subparsers) -> None:
 
 
 def _solve_all(args: argparse.Namespace) -> list[dict]:
-    inf = math.inf
     overrides: dict[str, dict] = {}
     rpm = _one(args.rpm, name="--rpm", lo=0.0, hi=5000.0, lo_inclusive=False)
     friction = _one(args.friction, name="--friction", lo=0.0, hi=5.0)
