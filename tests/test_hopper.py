@@ -219,10 +219,10 @@ def test_landing_statistics_of_a_known_arc():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="measured (docs/full_machine.md): the dual scene fed from the measurement throws faster "
-                          "(17.5 vs 14.6 m/s mean) with fan edges 2-5 deg wider; the inlet cannot take the landings' "
-                          "arc shape or in-plane speed, and the Stepper's round-end first contact leaves out the "
-                          "dual's blade-struck parcels that the hopper's impulse check counts in the full run",
+@pytest.mark.xfail(reason="measured (docs/full_machine.md; rerun after the stepper's first-contact fix): the dual "
+                          "scene fed from the measurement throws faster (17.6 vs 14.3 m/s mean) with inner edges "
+                          "about 6 deg further out (+2.5 vs -3.4 deg); the inlet cannot take the landings' arc "
+                          "shape or their in-plane speed down the face",
                    strict=False)
 def test_dual_fed_from_the_measurement_reproduces_the_full_run(tmp_path):
     from spreader_mj.jobs import run_job
