@@ -17,13 +17,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Simulate side-throwing centrifugal fertilizer spreaders with MuJoCo.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMANDS:
-        try:
-            module = importlib.import_module(f".commands.{name}", __package__)
-        except ModuleNotFoundError as exc:
-            if exc.name != f"{__package__}.commands.{name}":
-                raise
-            continue  # a command still being written is simply not offered
-        module.register(sub)
+        importlib.import_module(f".commands.{name}", __package__).register(sub)
     return parser
 
 
