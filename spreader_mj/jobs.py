@@ -26,7 +26,6 @@ from pathlib import Path
 from typing import Callable
 
 from .events import save_events
-from .model import build_spec
 from .params import Config, to_toml
 from .rundir import staged_directory, write_json
 from .simulation import simulate
@@ -55,41 +54,35 @@ def run_job(config: Config, out: str | Path, *, render: bool = False, rerun: boo
     """
     out = Path(out)
     t0 = time.perf_counter()
-    failed: dict | None = None
-    try:
-        with staged_directory(out) as tmp:
-            hopper = None
-            if config.run.scene == "full":  # the hopper fills, opens and feeds (spreader_mj.hopper)
-                from .hopper import HopperRun
-                hopper = HopperRun(config)
-            result = simulate(config, frame_rate_hz=recording_rate_hz if rerun else 0.0,
-                              keep_snapshot_qpos=render, progress=progress,
-                              stepper_hook=hopper.attach if hopper is not None else None)
-            if hopper is not None:
-                measured = hopper.measurement(result)
-                write_json(tmp / "feed_measured.json", measured)
-            (tmp / "config.toml").write_text(to_toml(config))
-            spec, _ = build_spec(config)
-            (tmp / "model.xml").write_text(spec.to_xml())
-            save_events(tmp / "events.npz", result.events)
-            fan_image = image = None
-            if render and result.stopped is None:
-                from .rendering import render_run
-                fan_image, image = render_run(result, tmp)
-            if rerun:
-                from .recording import write_recording
-                write_recording(result, tmp / "recording.rrd", image=image, fan_image=fan_image)
-            if result.stopped is not None:
-                failed = result.stopped
-                write_json(tmp / "error.json", failed)
-                raise RunFailed(failed, out.with_name(out.name + ".failed"))
-            summary = build_summary(result, wall_time_s=time.perf_counter() - t0)
-            if render:
-                summary["fan_image"] = fan_image
-            if hopper is not None:
-                from .hopper import feed_summary
-                summary["feed_measured"] = feed_summary(measured)
-            write_json(tmp / "summary.json", summary)
-    except RunFailed:
-        raise
+    with staged_directory(out) as tmp:
+        hopper = None
+        if config.run.scene == "full":  # the hopper fills, opens and feeds (spreader_mj.hopper)
+            from .hopper import HopperRun
+            hopper = HopperRun(config)
+        result = simulate(config, frame_rate_hz=recording_rate_hz if rerun else 0.0,
+                          keep_snapshot_qpos=render, progress=progress,
+                          stepper_hook=hopper.attach if hopper is not None else None)
+        if hopper is not None:
+            measured = hopper.measurement(result)
+            write_json(tmp / "feed_measured.json", measured)
+        (tmp / "config.toml").write_text(to_toml(config))
+        (tmp / "model.xml").write_text(result.spec.to_xml())
+        save_events(tmp / "events.npz", result.events)
+        fan_image = image = None
+        if render and result.stopped is None:
+            from .rendering import render_run
+            fan_image, image = render_run(result, tmp)
+        if rerun:
+            from .recording import write_recording
+            write_recording(result, tmp / "recording.rrd", image=image, fan_image=fan_image)
+        if result.stopped is not None:
+            write_json(tmp / "error.json", result.stopped)
+            raise RunFailed(result.stopped, out.with_name(out.name + ".failed"))
+        summary = build_summary(result, wall_time_s=time.perf_counter() - t0)
+        if render:
+            summary["fan_image"] = fan_image
+        if hopper is not None:
+            from .hopper import feed_summary
+            summary["feed_measured"] = feed_summary(measured)
+        write_json(tmp / "summary.json", summary)
     return summary

@@ -49,7 +49,7 @@ class SimulationResult:
       frames: recorded frames; each holds every airborne or on-unit parcel,
         whether inside MuJoCo or carried by the flight model.
       snapshot_qpos: MuJoCo's qpos at the snapshot (for renders), or None.
-      model, pool: the compiled scene and its pool layout.
+      model, spec, pool: the compiled scene, the spec it was compiled from, its pool layout.
       timings_s: wall time of each phase.
       stats: disc speed error, deepest penetration, steps, hand-offs.
       handoff: (parcel, time_s, pos_m, vel_mps, angvel_radps) of every hand-off
@@ -66,6 +66,7 @@ class SimulationResult:
     frames: list[Frame]
     snapshot_qpos: np.ndarray | None
     model: mujoco.MjModel
+    spec: mujoco.MjSpec
     pool: Pool
     timings_s: dict
     stats: dict
@@ -162,6 +163,6 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
     timings = {"build_s": t_build - t0, "stepping_s": t_step - t_build, "mujoco_s": stepper.wall_mujoco_s,
                "flight_s": t_flight - t_step}
     return SimulationResult(config=config, events=events, snapshot_time_s=t_snap, snapshot_pos_m=snapshot_pos,
-                            frames=frames, snapshot_qpos=snapshot_qpos, model=model, pool=pool,
+                            frames=frames, snapshot_qpos=snapshot_qpos, model=model, spec=spec, pool=pool,
                             timings_s=timings, stats=stats, handoff=(parcel, t_hand, pos, vel, angvel),
                             stopped=stopped)

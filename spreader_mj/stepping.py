@@ -186,14 +186,12 @@ class Stepper:
         self.v_max = self._v_machine + config.feed.inlet_speed_mps
         # Inlet patch of each disc (feeding.plan_feed's), for re-drawing blocked release points.
         f = config.feed
-        self._patch_axes, self._patch_centre, self._face_normal = [], [], []
-        for s in self.sides:
-            axes = frames.disc_axes(side=s, tilt_rad=self.tilt)
+        self.disc_axes = np.stack([frames.disc_axes(side=s, tilt_rad=self.tilt) for s in self.sides])
+        self._patch_axes, self._patch_centre = [], []
+        for j, s in enumerate(self.sides):
             radial = frames.face_direction(side=s, tilt_rad=self.tilt, phi_rad=math.radians(f.feed_phi_deg))
-            self._patch_axes.append((radial, np.cross(axes[0], radial)))
+            self._patch_axes.append((radial, np.cross(self.disc_axes[j, 0], radial)))
             self._patch_centre.append(frames.disc_centre(side=s, spacing_m=g.disc_spacing_m) + radial * f.feed_radius_m)
-            self._face_normal.append(axes[0])
-        self._face_normal_arr = np.array(self._face_normal)
         self._release_rng = np.random.default_rng(config.run.seed + 7919)
         self.max_release_delay_allowed_s = FEED_BLOCK_PERIODS * 2 * math.pi / (g.blades_per_disc * self.omega) + 0.01
         self.ground_z = -g.disc_height_m
@@ -302,7 +300,8 @@ class Stepper:
             return pos
         j = self.sides.index(int(self.plan.disc[i]))
         radial, tangent = self._patch_axes[j]
-        centre = self._patch_centre[j] + (pos - self._patch_centre[j]) @ self._face_normal[j] * self._face_normal[j]
+        normal = self.disc_axes[j, 0]
+        centre = self._patch_centre[j] + (pos - self._patch_centre[j]) @ normal * normal
         spread = self.config.feed.feed_spread_m
         for du, dv in self._release_rng.uniform(-spread, spread, (RELEASE_TRIES, 2)):
             candidate = centre + du * radial + dv * tangent
@@ -490,7 +489,7 @@ class Stepper:
         """
         sides = np.asarray(self.sides)[which]
         rel = pos - self.centres[which]
-        axes = np.stack([frames.disc_axes(side=s, tilt_rad=self.tilt) for s in self.sides])[which]
+        axes = self.disc_axes[which]
         omega = self.d.qvel[self.spin_dof][which] * sides  # φ-rate of each particle's disc, ~ω
         spin = sides[:, None] * omega[:, None] * axes[:, 0]
         v_rel = vel - np.cross(spin, rel)
@@ -524,7 +523,7 @@ class Stepper:
         # The unit is left off the rim (the radius in the disc plane passes R)
         # or over the blades' free edge (the height above the face passes the
         # blade height plus the sphere's radius), whichever comes first.
-        normal = self._face_normal_arr[which]
+        normal = self.disc_axes[which, 0]
         height = np.einsum("ij,ij->i", rel, normal)
         rel_face = rel - height[:, None] * normal
         top = self.config.geometry.blade_height_m + self.radius[slots]

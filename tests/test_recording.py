@@ -301,9 +301,9 @@ def test_full_scene_geometry(tmp_path):
     from spreader_mj.simulation import SimulationResult
 
     config = Config().replace(run={"scene": "full", "duration_s": 0.1}, geometry={"housing": True})
-    model, _, pool = build_model(config)
+    model, spec, pool = build_model(config)
     result = SimulationResult(config=config, events=ev.Events.allocate(0), snapshot_time_s=3.0,
-                              snapshot_pos_m=None, frames=[], snapshot_qpos=None, model=model, pool=pool,
+                              snapshot_pos_m=None, frames=[], snapshot_qpos=None, model=model, spec=spec, pool=pool,
                               timings_s={}, stats={})
     path = tmp_path / "full.rrd"
     write_recording(result, path)

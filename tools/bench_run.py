@@ -19,7 +19,6 @@ from pathlib import Path
 
 from spreader_mj.events import save_events
 from spreader_mj.jobs import run_job
-from spreader_mj.model import build_spec
 from spreader_mj.params import Config, to_toml
 from spreader_mj.simulation import simulate
 from spreader_mj.summary import build_summary
@@ -47,7 +46,7 @@ def main() -> None:
         out = Path(tmp) / "io"
         out.mkdir()
         (out / "config.toml").write_text(to_toml(config))
-        (out / "model.xml").write_text(build_spec(config)[0].to_xml())
+        (out / "model.xml").write_text(result.spec.to_xml())
         save_events(out / "events.npz", result.events)
         io = time.perf_counter() - w0
     t = result.timings_s
