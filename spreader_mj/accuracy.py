@@ -196,9 +196,6 @@ class ParticleRun:
         return self.exit_reason in ("tip", "top_edge")
 
 
-def _empty_plan() -> FeedPlan:
-    return FeedPlan(np.zeros(0), np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)))
-
 
 def _disc_body_axes(tilt: float) -> np.ndarray:
     da = frames.disc_axes(side=1, tilt_rad=tilt)
@@ -259,7 +256,7 @@ def run_particle(config: Config, *, point_mass: bool = True, align: str = "plane
     model, pool, shift = build_particle_scene(config, point_mass=point_mass, align=align)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, model.key("spinning").id)
-    stepper = Stepper(model, data, pool, config, _empty_plan())
+    stepper = Stepper(model, data, pool, config, FeedPlan.empty())
     stepper.events = ev.Events.allocate(1)
     stepper.events.disc[:] = 1
     stepper.events.diameter_m[:] = pool.diameter_m[0]

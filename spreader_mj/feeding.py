@@ -53,6 +53,9 @@ class FeedPlan:
       size_class: index into the SPEC size classes.
       pos_m: (F, 3) release position (world).
       vel_mps: (F, 3) release velocity (world).
+      alt_pos_m: (F, K, 3) other points of the parcel's inlet patch, at the
+        same height, tried in order when a blade or an earlier parcel sits on
+        ``pos_m`` at release time (K = 0: none).
     """
 
     time_s: np.ndarray
@@ -60,10 +63,17 @@ class FeedPlan:
     size_class: np.ndarray
     pos_m: np.ndarray
     vel_mps: np.ndarray
+    alt_pos_m: np.ndarray
 
     @property
     def size(self) -> int:
         return len(self.time_s)
+
+    @classmethod
+    def empty(cls) -> "FeedPlan":
+        """A plan that feeds nothing (scenes fed some other way)."""
+        return cls(np.zeros(0), np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)),
+                   np.zeros((0, 0, 3)))
 
 
 def _place_without_overlap(rng, t, radii, centre, radial, tangent, vel, spread, lift, attempts: int = 200):
@@ -115,15 +125,23 @@ def release_times(config: Config, *, duration_s: float, rng: np.random.Generator
     return t
 
 
+RELEASE_ALTERNATIVES = 12
+"""Other points of the patch planned per parcel, for releases that find their point blocked."""
+
+
 def plan_feed(config: Config, *, duration_s: float, seed: int) -> FeedPlan:
     """Parcels released at each fed disc's inlet, sorted by time.
 
     Release points are spread uniformly over a square patch of half-width
     ``feed_spread_m`` in the disc plane around the feed point (φ_f, r_f),
     with a gap of ``inlet_gap_m`` between each sphere and the face; parcels
-    move toward the face at ``inlet_speed_mps``.
+    move toward the face at ``inlet_speed_mps``. Each parcel also gets
+    ``RELEASE_ALTERNATIVES`` other uniform points of its patch (``alt_pos_m``):
+    the patch's point is random anyway, and drawing again keeps material
+    flowing when a blade or earlier parcels sit on the planned one.
     """
     rng = np.random.default_rng(seed)
+    alt_rng = np.random.default_rng(seed + 7919)
     g, f = config.geometry, config.feed
     tilt = math.radians(g.disc_tilt_deg)
     probs = class_probabilities(config)
@@ -142,13 +160,14 @@ def plan_feed(config: Config, *, duration_s: float, seed: int) -> FeedPlan:
         radii = np.asarray(config.material.size_classes_mm)[classes] / 2000
         pos = _place_without_overlap(rng, t, radii, centre, radial, tangent, vel[0] if n else None,
                                      f.feed_spread_m, radii[:, None] * axes[0])
-        parts.append((t, np.full(n, side), classes, pos, vel))
+        du, dv = alt_rng.uniform(-f.feed_spread_m, f.feed_spread_m, (2, n, RELEASE_ALTERNATIVES, 1))
+        alt = (centre + radii[:, None] * axes[0])[:, None, :] + du * radial + dv * tangent
+        parts.append((t, np.full(n, side), classes, pos, vel, alt))
     if not parts:
-        empty = np.zeros(0)
-        return FeedPlan(empty, empty.astype(int), empty.astype(int), np.zeros((0, 3)), np.zeros((0, 3)))
-    t, disc, cls, pos, vel = (np.concatenate(x) for x in zip(*parts))
+        return FeedPlan.empty()
+    t, disc, cls, pos, vel, alt = (np.concatenate(x) for x in zip(*parts))
     order = np.argsort(t, kind="stable")
-    return FeedPlan(t[order], disc[order].astype(int), cls[order].astype(int), pos[order], vel[order])
+    return FeedPlan(t[order], disc[order].astype(int), cls[order].astype(int), pos[order], vel[order], alt[order])
 
 
 class PoolSlots:

@@ -63,7 +63,6 @@ twice the sphere's diameter (> 6.5 mm for the 4 mm blades and 1.25 mm spheres),
 more than 0.2 ms even at 30 m/s relative speed: a side change between two
 looks 0.1 ms apart whose chord meets the plate inside its outline is
 tunnelling, not an edge."""
-RELEASE_TRIES = 12
 KICK_MPS = 0.5
 MIN_HANDOFF_SPEED_MPS = 0.5
 FEED_BLOCK_PERIODS = 2.0
@@ -184,15 +183,7 @@ class Stepper:
         self._v_machine = (2.5 * self.omega * self.R
                            + math.sqrt(2 * config.material.gravity_mps2 * (g.disc_height_m + 2.0)) + 5.0)
         self.v_max = self._v_machine + config.feed.inlet_speed_mps
-        # Inlet patch of each disc (feeding.plan_feed's), for re-drawing blocked release points.
-        f = config.feed
         self.disc_axes = np.stack([frames.disc_axes(side=s, tilt_rad=self.tilt) for s in self.sides])
-        self._patch_axes, self._patch_centre = [], []
-        for j, s in enumerate(self.sides):
-            radial = frames.face_direction(side=s, tilt_rad=self.tilt, phi_rad=math.radians(f.feed_phi_deg))
-            self._patch_axes.append((radial, np.cross(self.disc_axes[j, 0], radial)))
-            self._patch_centre.append(frames.disc_centre(side=s, spacing_m=g.disc_spacing_m) + radial * f.feed_radius_m)
-        self._release_rng = np.random.default_rng(config.run.seed + 7919)
         self.max_release_delay_allowed_s = FEED_BLOCK_PERIODS * 2 * math.pi / (g.blades_per_disc * self.omega) + 0.01
         self.ground_z = -g.disc_height_m
         self.flight = FlightModel.from_config(config)
@@ -289,24 +280,11 @@ class Stepper:
         return bool(np.all(gap > radius + sweep))
 
     def _free_release_point(self, i: int, radius: float, others, other_r) -> np.ndarray | None:
-        """The planned release point of parcel ``i``, or, when that is blocked, another
-        point of its inlet patch (at most ``RELEASE_TRIES`` tries); None if all are blocked.
-
-        The patch's point is random anyway; drawing again keeps material flowing
-        when a blade or earlier parcels sit on the planned point.
-        """
-        pos = self.plan.pos_m[i]
-        if self._clear_to_release(pos, radius, others, other_r):
-            return pos
-        j = self.sides.index(int(self.plan.disc[i]))
-        radial, tangent = self._patch_axes[j]
-        normal = self.disc_axes[j, 0]
-        centre = self._patch_centre[j] + (pos - self._patch_centre[j]) @ normal * normal
-        spread = self.config.feed.feed_spread_m
-        for du, dv in self._release_rng.uniform(-spread, spread, (RELEASE_TRIES, 2)):
-            candidate = centre + du * radial + dv * tangent
-            if self._clear_to_release(candidate, radius, others, other_r):
-                return candidate
+        """The planned release point of parcel ``i`` or, when that is blocked, the first
+        clear one of its planned alternatives; None if all are blocked."""
+        for pos in (self.plan.pos_m[i], *self.plan.alt_pos_m[i]):
+            if self._clear_to_release(pos, radius, others, other_r):
+                return pos
         return None
 
     def _release(self, t: float) -> None:

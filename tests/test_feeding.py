@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from spreader_mj.feeding import class_probabilities, parcel_mass_kg, plan_feed, release_times
+from spreader_mj import frames
+from spreader_mj.feeding import RELEASE_ALTERNATIVES, class_probabilities, parcel_mass_kg, plan_feed, release_times
 from spreader_mj.params import Config
 
 
@@ -55,6 +56,25 @@ def test_release_points_lie_on_the_far_side_and_do_not_overlap():
         later = plan.pos_m[j] + plan.vel_mps[j] * (plan.time_s[i] - plan.time_s[j])[:, None]
         assert np.all(np.linalg.norm(later - plan.pos_m[i], axis=1) >= radii[j] + radii[i]), i
     assert speed > 0
+
+
+def test_alternative_release_points_cover_the_same_patch_at_the_same_height():
+    config = Config().replace(run={"scene": "dual"})
+    f, g = config.feed, config.geometry
+    plan = plan_feed(config, duration_s=0.2, seed=2)
+    assert plan.alt_pos_m.shape == (plan.size, RELEASE_ALTERNATIVES, 3)
+    tilt = math.radians(g.disc_tilt_deg)
+    for side in (1, -1):
+        rows = plan.disc == side
+        axes = frames.disc_axes(side=side, tilt_rad=tilt)
+        radial = frames.face_direction(side=side, tilt_rad=tilt, phi_rad=math.radians(f.feed_phi_deg))
+        feed_point = frames.disc_centre(side=side, spacing_m=g.disc_spacing_m) + radial * f.feed_radius_m
+        rel = plan.alt_pos_m[rows] - feed_point
+        # same height off the face as the planned point, inside the square patch, and spread over it
+        assert np.allclose(rel @ axes[0], ((plan.pos_m[rows] - feed_point) @ axes[0])[:, None], atol=1e-12)
+        u, v = rel @ radial, rel @ np.cross(axes[0], radial)
+        assert np.abs(u).max() <= f.feed_spread_m and np.abs(v).max() <= f.feed_spread_m
+        assert np.std(u) == pytest.approx(f.feed_spread_m / math.sqrt(3), rel=0.1)
 
 
 def test_nothing_is_fed_at_inlets_in_the_full_scene():

@@ -15,16 +15,13 @@ from spreader_mj.simulation import simulate
 from spreader_mj.stepping import GuardError, Stepper
 
 
-def _empty_plan():
-    return FeedPlan(np.zeros(0), np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)))
-
 
 def _one_particle(config):
     """A particle-scene stepper with its one parcel placed by hand."""
     model, _, pool = build_model(config)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, 0)
-    stepper = Stepper(model, data, pool, config, _empty_plan())
+    stepper = Stepper(model, data, pool, config, FeedPlan.empty())
     stepper.events = ev.Events.allocate(1)
     stepper.events.disc[:] = 1
     stepper.events.diameter_m[:] = pool.diameter_m[0]
