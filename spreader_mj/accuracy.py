@@ -278,9 +278,8 @@ def run_particle(config: Config, *, point_mass: bool = True, align: str = "plane
     pgeom = model.geom("particle_0").id
     rows: list[tuple] = []
     slot = np.array([0])
-    tunnel = stepper._tunnel_guard
 
-    def record(t: float) -> None:  # runs after every mj_step (the stepper's per-step hook)
+    def record(t: float) -> None:  # runs after every mj_step
         n = data.ncon
         touch = False
         if n:
@@ -292,12 +291,8 @@ def run_particle(config: Config, *, point_mass: bool = True, align: str = "plane
         p = stepper._positions(slot)[0] if stepper.slot_parcel[0] >= 0 else np.full(3, np.nan)
         v = stepper._velocities(slot)[0] if stepper.slot_parcel[0] >= 0 else np.full(3, np.nan)
         rows.append((t, *p, *v, float(touch), float(data.qpos[spin_q])))
-        tunnel(t)
 
-    # The stepper calls its tunnelling guard after mj_step; record there, after every step.
-    stepper._tunnel_guard = record
-    if hasattr(stepper, "tunnel_every"):
-        stepper.tunnel_every = 1
+    stepper.step_hooks.append(record)
     message, stopped = "", None
     chunk = 2e-3
     c0, w0 = time.thread_time(), stepper.wall_mujoco_s
@@ -315,7 +310,7 @@ def run_particle(config: Config, *, point_mass: bool = True, align: str = "plane
     traj = np.array(rows, float).reshape(-1, 9)
     if stopped is None and len(traj) != stepper.steps:
         raise RuntimeError(f"recorded {len(traj)} of {stepper.steps} steps: the stepper no longer calls "
-                           "its tunnelling guard after every step; update run_particle's recorder")
+                           "its step hooks after every step; update run_particle's recorder")
     rec_t = float(stepper.events.exit_time_s[0])
     recorded = {"t_s": rec_t, "v_abs_world_mps": stepper.events.exit_vel_mps[0].copy(),
                 "v_rel_blade_mps": stepper.events.exit_vel_blade_mps[0].copy()}

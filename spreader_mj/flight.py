@@ -120,9 +120,11 @@ def _check_omega(model: FlightModel, omega, n: int):
     return w
 
 
-def _accel(model: FlightModel, vel: np.ndarray, k: np.ndarray, c: np.ndarray,
-           omega: np.ndarray | None) -> np.ndarray:
-    """Acceleration with precomputed factors; k, c are (n,1) columns."""
+def acceleration_from_factors(model: FlightModel, vel: np.ndarray, k: np.ndarray, c: np.ndarray,
+                              omega: np.ndarray | None) -> np.ndarray:
+    """Acceleration (n, 3) with precomputed factors: ``k``, ``c`` (n, 1) columns of
+    :meth:`FlightModel.drag_factor` and :meth:`FlightModel.magnus_factor`, for
+    callers that evaluate the same particles many times."""
     a = np.empty_like(vel)
     u = model.air_velocity_mps
     rx, ry, rz = vel[:, 0] - u[0], vel[:, 1] - u[1], vel[:, 2] - u[2]
@@ -153,18 +155,18 @@ def acceleration(model: FlightModel, vel, diameter, density, omega=None) -> np.n
     n = v.shape[0]
     k = _col(model.drag_factor(diameter, density), n)
     c = _col(model.magnus_factor(density), n)
-    return _accel(model, v, k, c, _check_omega(model, omega, n))
+    return acceleration_from_factors(model, v, k, c, _check_omega(model, omega, n))
 
 
 def _rk4(model, pos, vel, h, k, c, omega):
     """One RK4 step of length h ((n,1) column or scalar)."""
-    a1 = _accel(model, vel, k, c, omega)
+    a1 = acceleration_from_factors(model, vel, k, c, omega)
     v2 = vel + 0.5 * h * a1
-    a2 = _accel(model, v2, k, c, omega)
+    a2 = acceleration_from_factors(model, v2, k, c, omega)
     v3 = vel + 0.5 * h * a2
-    a3 = _accel(model, v3, k, c, omega)
+    a3 = acceleration_from_factors(model, v3, k, c, omega)
     v4 = vel + h * a3
-    a4 = _accel(model, v4, k, c, omega)
+    a4 = acceleration_from_factors(model, v4, k, c, omega)
     new_pos = pos + h * (vel + 2.0 * v2 + 2.0 * v3 + v4) / 6.0
     new_vel = vel + h * (a1 + 2.0 * a2 + 2.0 * a3 + a4) / 6.0
     return new_pos, new_vel
@@ -386,7 +388,7 @@ def reference_trajectory(model: FlightModel, pos0, vel0, diameter, density, *, o
     zg = model.ground_z_m
 
     def rhs(_t, y):
-        a = _accel(model, y[3:].reshape(1, 3), k, c, w)[0]
+        a = acceleration_from_factors(model, y[3:].reshape(1, 3), k, c, w)[0]
         return np.concatenate([y[3:], a])
 
     def ground(_t, y):

@@ -351,7 +351,9 @@ def _add_pool(spec: mujoco.MjSpec, config: Config, scene: str, steel: dict[int, 
             **particle_geom_settings(config))
         geom.contype = _BIT_PARTICLE if pp else 0
         geom.conaffinity = (_BIT_PARTICLE if pp else 0) | _BIT_STATIC
-        for target in (steel[discs[i]] if discs[i] else [g for side in sides for g in steel[side]]):
+        # Every disc's steel, not only its own inlet's: a particle struck across the gap (by the
+        # other stream, or fed high, as a measured landing set is) would pass through it.
+        for target in (g for side in sides for g in steel[side]):
             spec.add_pair(geomname1=target, geomname2=geom.name, **pair)
     return Pool(diameter_m=np.asarray(diameters, float), size_class=np.asarray(classes, int),
                 disc=np.asarray(discs, int), park_pos_m=park)
@@ -375,6 +377,20 @@ def _add_keyframe(spec: mujoco.MjSpec, model: mujoco.MjModel, config: Config, si
         qvel[model.jnt_dofadr[jnt.id]] = side * omega
         ctrl[model.actuator(f"{name}_motor").id] = side * omega
     spec.add_key(name="spinning", qpos=qpos.tolist(), qvel=qvel.tolist(), ctrl=ctrl.tolist())
+
+
+DEEPEST_CONTACT_SENSOR = "deepest_contact"
+
+
+def _add_deepest_contact_sensor(spec: mujoco.MjSpec) -> None:
+    """The most negative ``dist`` of all contacts, computed by MuJoCo in every step.
+
+    The stepping core's penetration guard reads this one number at each look
+    and measures overlaps from the geometry only when it is deep enough to matter.
+    """
+    spec.add_sensor(name=DEEPEST_CONTACT_SENSOR, type=mujoco.mjtSensor.mjSENS_CONTACT,
+                    objtype=mujoco.mjtObj.mjOBJ_XBODY, objname="world",  # subtree of the world: every contact
+                    intprm=[8, 1, 1])  # data = dist, reduce = mindist, num = 1
 
 
 def build_spec(config: Config, *, scene: str | None = None, point_mass: bool = False) -> tuple[mujoco.MjSpec, Pool]:
@@ -407,6 +423,7 @@ def build_spec(config: Config, *, scene: str | None = None, point_mass: bool = F
     if scene == "full" and config.geometry.housing:
         _add_housing(spec, config)
     pool = _add_pool(spec, config, scene, steel, point_mass=point_mass)
+    _add_deepest_contact_sensor(spec)
     model = spec.compile()
     _add_keyframe(spec, model, config, sides)
     return spec, pool

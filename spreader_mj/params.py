@@ -133,11 +133,19 @@ class Solver:
     second (measured); avoid it at thousands of spheres with elliptic cones (notes)."""
     iterations: int = 50
     max_penetration_ratio: float = 1.5
-    """Guard: stop when a particle sinks deeper than this fraction of its radius (true
-    overlap from the geometry). Measured maxima: 0.44–0.48 in default 2 s runs (single and
-    dual); up to 1.28 in the study preset's 54-run sweep (no drag): a 1.25 mm sphere
-    squeezed by a 12.5–25 mm one drifts in, as the one-step damper has no positional
-    recovery (a recovery stiffness would spoil fast impacts, docs/contact_calibration.md)."""
+    """Guard: stop when a particle sinks deeper than this fraction of its radius into steel
+    or the ground (true overlap from the geometry, looked at every 0.1 ms). Measured maxima
+    of default runs: 0.7-0.9 (single, 1 s); a 1.25 mm sphere met head-on by a blade at
+    > 20 m/s sinks about v·dt through the 10 µm soft layer in its first step (2.2 radii at
+    900 rpm and 2e-4 s)."""
+    max_squeeze_ratio: float = 2.0
+    """Guard: stop when two particles overlap by more than this fraction of the smaller one's
+    radius; at 2 the smaller sphere is wholly inside the larger. The one-step damper has no
+    positional recovery and its constraint leaks (1 - impedance) of the load, scaled by the
+    mass ratio, so a 1.25 mm sphere pressed by a 25 mm one (8000 times its mass) against a
+    blade is squeezed in: up to 1.78 radii measured in default 2 s dual runs. A recovery
+    stiffness or an impedance of 0.9999 would hold it but spoils fast impacts (measured,
+    docs/contact_calibration.md)."""
     guard_interval_steps: int = 40
     """Steps between bookkeeping rounds (feed, events, hand-off, drag, the cheaper guards):
     2 ms at the default step. The tunnelling guard looks every 0.1 ms."""
@@ -328,7 +336,7 @@ _RANGES: dict[str, dict[str, tuple]] = {
                 "impedance": (0.0001, 0.9999, True, True),
                 "steel_layer_impedance": (0.0001, 0.9999, True, True), "steel_layer_width_m": _POS},
     "solver": {"timestep_s": (1e-6, 4e-4, True, True), "iterations": (1, 10000, True, True),
-               "max_penetration_ratio": (0.0, 3.0, False, True),
+               "max_penetration_ratio": (0.0, 3.0, False, True), "max_squeeze_ratio": (0.0, 3.0, False, True),
                "guard_interval_steps": (1, 10000, True, True)},
     "feed": {"feed_rate_kgps": (0.0, 100.0, False, True),
              "parcels_per_second": (1.0, 1e6, True, True),

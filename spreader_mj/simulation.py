@@ -157,6 +157,7 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
         frames.append(merged)
     stats = {"disc_speed_max_rel_error": stepper.disc_speed_error,
              "max_penetration_ratio": stepper.max_penetration_ratio,
+             "max_squeeze_ratio": stepper.max_squeeze_ratio,
              "max_release_delay_s": stepper.max_release_delay_s,
              "mujoco_steps": stepper.steps, "handoffs": int(len(parcel)),
              "pool_size": pool.size}

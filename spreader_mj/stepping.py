@@ -20,10 +20,15 @@ garbage:
                    longer than ``FEED_BLOCK_PERIODS`` blade passings
 =================  =========================================================
 
-The tunnelling guard runs every step, or every few steps at small steps
-(``TUNNEL_CHECK_S``: a crossing cannot be mistaken for going round an edge);
-the others, the bookkeeping and the feed run every ``solver.guard_interval_steps``
-steps, so event times have that resolution (1 ms by default) except the exit,
+The tunnelling and penetration guards look at every step, or every few steps
+at small steps (``TUNNEL_CHECK_S``: a crossing cannot be mistaken for going
+round an edge): a look gathers the watched centres and plate frames, and
+reads the deepest contact's distance (a MuJoCo sensor; overlaps are measured
+from the geometry only when it is deep enough to matter); a round's looks are
+judged for tunnelling together at its end, naming the time of the crossing.
+``non_finite`` and ``energy`` (states that persist: MuJoCo's warning counters
+stay set, a too-fast particle stays fast), the bookkeeping and the feed run
+every ``solver.guard_interval_steps`` steps, so event times have that resolution (1 ms by default) except the exit,
 which is interpolated back to the rim, and landings, extrapolated to the
 ground. The exit is the first time a parcel that has been within the rim's
 sphere (radius R about its disc centre) is found beyond it; the first contact
@@ -50,12 +55,13 @@ import numpy as np
 from . import events as ev
 from . import frames
 from .feeding import FeedPlan, PoolSlots, PoolExhausted, parcel_mass_kg, sphere_mass_kg
-from .flight import FlightModel, acceleration
-from .model import Pool, scene_sides, side_name
+from .flight import FlightModel, acceleration_from_factors
+from .model import DEEPEST_CONTACT_SENSOR, Pool, scene_sides, side_name
 from .params import Config
 
 _UNSTABLE = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
              mujoco.mjtWarning.mjWARN_BADQACC)
+_UNSTABLE_INDEX = np.array([int(w) for w in _UNSTABLE])
 TUNNEL_CHECK_S = 1e-4
 """The tunnelling guard looks at least this often. Going round a plate's edge
 from one face to the other takes a path of at least the plate's thickness plus
@@ -140,9 +146,16 @@ class Stepper:
         self.qadr = model.jnt_qposadr[jnt]
         self.vadr = model.jnt_dofadr[jnt]
         self.free = model.jnt_type[jnt[0]] == mujoco.mjtJoint.mjJNT_FREE if pool.size else True
+        self._qpos_xyz = self.qadr[:, None] + np.arange(3)  # (pool, 3) addresses of each body's position
+        self._qvel_xyz = self.vadr[:, None] + np.arange(3)
         self.radius = pool.diameter_m / 2
         self.geom_to_slot = np.full(model.ngeom, -1, int)
         self.geom_to_slot[self.geom] = np.arange(pool.size)
+        self.geom_radius = np.full(model.ngeom, np.inf)  # particles' radii, inf elsewhere
+        self.geom_radius[self.geom] = model.geom_size[self.geom, 0]
+        self.r_min = float(self.geom_radius.min()) if pool.size else 0.0
+        self._deepest = model.sensor_adr[model.sensor(DEEPEST_CONTACT_SENSOR).id]
+        self._deep_trigger = 0.0
         self.slot_parcel = np.full(pool.size, -1, int)
 
         self.centres = np.array([frames.disc_centre(side=s, spacing_m=g.disc_spacing_m) for s in self.sides])
@@ -160,9 +173,11 @@ class Stepper:
         self.steel = np.array(steel, int)
         self.steel_is_box = model.geom_type[self.steel] == mujoco.mjtGeom.mjGEOM_BOX
         self.steel_half = model.geom_size[self.steel, :2].copy()
+        # half extents of each plate's bounding box in its own axes (a cylinder: radius in x and y)
+        self.steel_box = model.geom_size[self.steel].copy()
+        self.steel_box[~self.steel_is_box, 1:] = model.geom_size[self.steel[~self.steel_is_box]][:, [0, 1]]
         self.unit_geom = np.zeros(model.ngeom, bool)
         self.unit_geom[self.steel] = True
-        self.prev_side = np.zeros((pool.size, len(self.steel)), bool)
         self.prev_pos = np.zeros((pool.size, 3))
         self.prev_known = np.zeros(pool.size, bool)
         self.was_inside = np.zeros(pool.size, bool)
@@ -170,9 +185,13 @@ class Stepper:
         self.round_time = np.zeros(pool.size)
         self._watch = np.zeros(0, int)
         self._watch_body = np.zeros(0, int)
-        self._w_side = np.zeros((0, len(self.steel)), bool)
-        self._w_pos = np.zeros((0, 3))
         self._w_known = np.zeros(0, bool)
+        looks = self.interval + 1  # at most one look per step, plus the previous round's last
+        self._look_pos = np.zeros((looks, 0, 3))
+        self._look_mat = np.zeros((looks, len(self.steel), 9))
+        self._look_org = np.zeros((looks, len(self.steel), 3))
+        self._look_t = np.zeros(looks)
+        self._looks = 1
         self.reach = [(c, self.R + config.flight.handoff_clearance_m) for c in self.centres]
         if config.run.scene == "full":
             h = config.hopper
@@ -188,6 +207,9 @@ class Stepper:
         self.ground_z = -g.disc_height_m
         self.flight = FlightModel.from_config(config)
         self.mass = model.body_mass[self.body]
+        rho = config.material.particle_density_kgpm3
+        self._drag_k = self.flight.drag_factor(pool.diameter_m, rho)[:, None]  # (pool, 1)
+        self._magnus_c = np.broadcast_to(self.flight.magnus_factor(rho), (pool.size, 1))
         self.gravity = np.array([0.0, 0.0, -config.material.gravity_mps2])
 
         self.events = ev.Events.allocate(plan.size)
@@ -205,26 +227,31 @@ class Stepper:
         self.disc_speed_error = 0.0
         self.max_release_delay_s = 0.0
         self.max_penetration_ratio = 0.0
+        self.max_squeeze_ratio = 0.0
         self.steps = 0
         self.wall_mujoco_s = 0.0
         self.round_hooks: list = []
         """Callables ``hook(t)`` run at the start of every bookkeeping round, before the
         feed (the full scene's hopper, :mod:`spreader_mj.hopper`, drives its fill,
         baffle and outlet from here)."""
+        self.step_hooks: list = []
+        """Callables ``hook(t)`` run after every single MuJoCo step (observers such as
+        :func:`spreader_mj.accuracy.run_particle`'s recorder); while there are any,
+        the core steps one step at a time and the tunnelling guard looks every step."""
 
     # -- state access ---------------------------------------------------------
 
     def _positions(self, slots: np.ndarray) -> np.ndarray:
-        q = self.d.qpos[self.qadr[slots, None] + np.arange(3)]
+        q = self.d.qpos[self._qpos_xyz[slots]]
         return q if self.free else q + self.pool.park_pos_m[slots]
 
     def _velocities(self, slots: np.ndarray) -> np.ndarray:
-        return self.d.qvel[self.vadr[slots, None] + np.arange(3)]
+        return self.d.qvel[self._qvel_xyz[slots]]
 
     def _angvel(self, slots: np.ndarray) -> np.ndarray:
         if not self.free:
             return np.zeros((len(slots), 3))
-        return self.d.qvel[self.vadr[slots, None] + np.arange(3, 6)]
+        return self.d.qvel[self._qvel_xyz[slots] + 3]
 
     def active_slots(self) -> np.ndarray:
         return np.flatnonzero(self.slot_parcel >= 0)
@@ -249,56 +276,62 @@ class Stepper:
             self.d.qvel[v:v + 3] = vel
 
     def _park(self, slots: np.ndarray) -> None:
-        q = self.qadr[slots, None] + np.arange(3)
-        self.d.qpos[q] = self.pool.park_pos_m[slots] if self.free else 0.0
-        self.d.qvel[self.vadr[slots, None] + np.arange(6 if self.free else 3)] = 0.0
+        self.d.qpos[self._qpos_xyz[slots]] = self.pool.park_pos_m[slots] if self.free else 0.0
+        self.d.qvel[self._qvel_xyz[slots]] = 0.0
+        if self.free:
+            self.d.qvel[self._qvel_xyz[slots] + 3] = 0.0
         self.m.body_gravcomp[self.body[slots]] = 1.0
         self.d.xfrc_applied[self.body[slots]] = 0.0
         self.slot_parcel[slots] = -1
         self.prev_known[slots] = False
         self.was_inside[slots] = False
-        self._w_known[np.isin(self._watch, slots)] = False
         self.slots.give(slots)
 
-    def _clear_to_release(self, pos: np.ndarray, radius: float, others: np.ndarray, other_r: np.ndarray) -> bool:
-        """Whether a sphere at ``pos`` overlaps no particle and keeps clear of every plate.
+    def _clear_to_release(self, points: np.ndarray, radius: np.ndarray, others: np.ndarray,
+                          other_r: np.ndarray) -> np.ndarray:
+        """(P,) whether spheres of ``radius`` (P,) at ``points`` (P, 3) overlap no particle
+        at ``others`` (A, 3) of radii ``other_r`` (A,) and keep clear of every plate.
 
         The plate clearance covers how far a blade sweeps in one step at the
         release point, so a parcel is never released inside a blade (a blade
         that reaches it later is an ordinary collision); the plan already
         spaced releases, but postponed ones may meet earlier ones.
         """
-        if len(others) and np.any(np.linalg.norm(others - pos, axis=1) < other_r + radius):
-            return False
-        local = np.einsum("gi,gij->gj", pos - self.d.geom_xpos[self.steel],
-                          self.d.geom_xmat[self.steel].reshape(-1, 3, 3))
-        r_face = np.linalg.norm(pos - self.centres, axis=1).min()
-        sweep = self.omega * r_face * self.dt
-        half = np.column_stack([self.steel_half, self.m.geom_size[self.steel, 2]])
-        half[~self.steel_is_box, 1] = half[~self.steel_is_box, 0]  # cylinder: radius in x and y
-        gap = np.linalg.norm(np.maximum(np.abs(local) - half, 0.0), axis=1)
-        return bool(np.all(gap > radius + sweep))
-
-    def _free_release_point(self, i: int, radius: float, others, other_r) -> np.ndarray | None:
-        """The planned release point of parcel ``i`` or, when that is blocked, the first
-        clear one of its planned alternatives; None if all are blocked."""
-        for pos in (self.plan.pos_m[i], *self.plan.alt_pos_m[i]):
-            if self._clear_to_release(pos, radius, others, other_r):
-                return pos
-        return None
+        clear = np.ones(len(points), bool)
+        if len(others):
+            d2 = ((points[:, None, :] - others[None]) ** 2).sum(axis=2)
+            clear = (d2 >= (radius[:, None] + other_r[None]) ** 2).all(axis=1)
+        rel = points[:, None, None, :] - self.d.geom_xpos[self.steel][:, None, :]
+        local = np.matmul(rel, self.d.geom_xmat[self.steel].reshape(-1, 3, 3))[:, :, 0]
+        gap = np.linalg.norm(np.maximum(np.abs(local) - self.steel_box, 0.0), axis=2)
+        r_face = np.sqrt(((points[:, None, :] - self.centres[None]) ** 2).sum(axis=2)).min(axis=1)
+        return clear & (gap > (radius + self.omega * r_face * self.dt)[:, None]).all(axis=1)
 
     def _release(self, t: float) -> None:
-        """Release the parcels due by ``t``; one whose whole inlet patch is blocked waits a round."""
+        """Release the parcels due by ``t`` in order; one whose planned point and
+        alternatives (``plan.alt_pos_m``) are all blocked waits a round, and so do
+        those after it."""
         plan = self.plan
-        if self.next_release >= plan.size or plan.time_s[self.next_release] > t:
+        i0 = self.next_release
+        i1 = int(np.searchsorted(plan.time_s, t, side="right"))
+        if i1 <= i0:
             return
         active = self.active_slots()
         others, other_r = self._positions(active), self.radius[active]
-        while self.next_release < plan.size and plan.time_s[self.next_release] <= t:
-            i = self.next_release
-            radius = self.events.diameter_m[i] / 2
-            pos = self._free_release_point(i, radius, others, other_r)
-            if pos is None:
+        # Mostly every planned point is clear: test them together, and those
+        # due together against each other (the plan spaced them at their own times).
+        pos, radius = plan.pos_m[i0:i1], self.events.diameter_m[i0:i1] / 2
+        d2 = ((pos[:, None, :] - pos[None]) ** 2).sum(axis=2)
+        meets = np.triu(d2 < (radius[:, None] + radius[None]) ** 2, k=1).any(axis=0)
+        clear = self._clear_to_release(pos, radius, others, other_r) & ~meets
+        n_clear = len(clear) if clear.all() else int(np.argmin(clear))
+        for k in range(n_clear):
+            self._put(i0 + k, pos[k], t)
+        others, other_r = np.vstack([others, pos[:n_clear]]), np.append(other_r, radius[:n_clear])
+        for i in range(i0 + n_clear, i1):
+            candidates = np.vstack([plan.pos_m[i][None], plan.alt_pos_m[i]])
+            ok = self._clear_to_release(candidates, np.full(len(candidates), radius[i - i0]), others, other_r)
+            if not ok.any():
                 wait = t - plan.time_s[i]
                 self.max_release_delay_s = max(self.max_release_delay_s, wait)
                 if wait > self.max_release_delay_allowed_s:
@@ -306,18 +339,23 @@ class Stepper:
                                      f"point stays inside a blade or another particle; move the feed "
                                      f"(feed.inlet_gap_m, feed.feed_radius_m) or widen feed.feed_spread_m")
                 break
-            self.max_release_delay_s = max(self.max_release_delay_s, t - plan.time_s[i])
-            try:
-                slot = self.slots.take(int(plan.disc[i]), int(plan.size_class[i]))
-            except PoolExhausted as exc:
-                raise GuardError("pool", t, str(exc)) from None
-            self.place(slot, pos, plan.vel_mps[i])
-            others = np.vstack([others, pos])
-            other_r = np.append(other_r, radius)
-            self.slot_parcel[slot] = i
-            self.events.feed_time_s[i] = t
-            self.events.state[i] = ev.ON_UNIT
-            self.next_release += 1
+            point = candidates[int(np.argmax(ok))]
+            self._put(i, point, t)
+            others, other_r = np.vstack([others, point]), np.append(other_r, radius[i - i0])
+
+    def _put(self, i: int, pos: np.ndarray, t: float) -> None:
+        """Release planned parcel ``i`` at ``pos`` now (``t``)."""
+        plan = self.plan
+        self.max_release_delay_s = max(self.max_release_delay_s, t - plan.time_s[i])
+        try:
+            slot = self.slots.take(int(plan.disc[i]), int(plan.size_class[i]))
+        except PoolExhausted as exc:
+            raise GuardError("pool", t, str(exc)) from None
+        self.place(slot, pos, plan.vel_mps[i])
+        self.slot_parcel[slot] = i
+        self.events.feed_time_s[i] = t
+        self.events.state[i] = ev.ON_UNIT
+        self.next_release = i + 1
 
     def adopt(self, slot: int, parcel: int, t: float) -> None:
         """Track a body placed by someone else (e.g. the hopper's generator) as ``parcel``."""
@@ -327,51 +365,98 @@ class Stepper:
 
     # -- guards ---------------------------------------------------------------
 
-    def _refresh_watch(self) -> None:
-        """Choose the slots the tunnelling guard watches: released and not yet exited.
+    def _refresh_watch(self, looks: int) -> None:
+        """Choose the slots the tunnelling guard watches this round: released and not yet exited.
 
-        Their last position and side of every plate are kept compactly
-        (``_w_*``) between refreshes and written back to the per-slot arrays
-        here; a slot never observed yet is not checked until its first step.
+        Row 0 of the round's looks is the previous round's last look; a slot
+        not observed then (just released) is checked from its second look on.
         """
-        if len(self._watch):
-            self.prev_side[self._watch] = self._w_side
-            self.prev_pos[self._watch] = self._w_pos
-            self.prev_known[self._watch] = self._w_known
         slots = self.active_slots()
         self._watch = slots[np.isnan(self.events.exit_time_s[self.slot_parcel[slots]])]
         self._watch_body = self.body[self._watch]
-        self._w_side = self.prev_side[self._watch]
-        self._w_pos = self.prev_pos[self._watch]
         self._w_known = self.prev_known[self._watch]
+        self._look_pos = np.empty((looks + 1, len(self._watch), 3))
+        self._look_pos[0] = self.prev_pos[self._watch]
+        self._looks = 1
 
-    def _tunnel_guard(self, t: float) -> None:
-        # Cheap every step: which side of each steel plate's mid-plane each
-        # watched centre is on (one matmul). Only a side change, rare, pays
-        # for the test that tells tunnelling (the centre's path met the plane
-        # inside the plate's outline) from going round an edge.
-        xmat = self.d.geom_xmat[self.steel]
-        xpos = self.d.geom_xpos[self.steel]
-        if len(self._watch):
-            normals = xmat[:, 2::3]
-            pos = self.d.xpos[self._watch_body]
-            side = pos @ normals.T > np.einsum("gi,gi->g", xpos, normals)
-            flipped = (side != self._w_side) & self._w_known[:, None]
+    def _look(self, t: float) -> None:
+        # The only per-step cost of the guard: three gathers into the round's
+        # buffers. Which side of each plate a centre is on is judged for the
+        # whole round at once, in _tunnel_guard.
+        k = self._looks
+        np.take(self.d.xpos, self._watch_body, axis=0, out=self._look_pos[k])
+        np.take(self.d.geom_xmat, self.steel, axis=0, out=self._look_mat[k])
+        np.take(self.d.geom_xpos, self.steel, axis=0, out=self._look_org[k])
+        self._look_t[k] = t
+        self._looks = k + 1
+        if self.d.sensordata[self._deepest] < self._deep_trigger:
+            self._penetration_guard(t)
+
+    def _penetration_guard(self, t: float) -> None:
+        """Stop the run on an overlap deeper than ``solver.max_penetration_ratio`` of a
+        particle's radius into steel or the ground, or ``solver.max_squeeze_ratio`` of the
+        smaller radius between two particles; keep the deepest of each seen so far.
+
+        Called when the deepest contact's ``dist`` (a MuJoCo sensor) says some
+        overlap may beat those records: MuJoCo's dist never exceeds the true
+        signed distance (tested), so a contact whose -dist is below its record
+        times its radius can neither trip the guard nor raise the record, and
+        only the others pay for measuring the overlap from the geometry.
+        """
+        n = self.d.ncon
+        geom = self.d.contact.geom[:n]
+        s0, s1 = self.geom_to_slot[geom[:, 0]], self.geom_to_slot[geom[:, 1]]
+        squeeze = (s0 >= 0) & (s1 >= 0)
+        record = np.where(squeeze, self.max_squeeze_ratio, self.max_penetration_ratio)
+        scale = np.minimum(self.geom_radius[geom[:, 0]], self.geom_radius[geom[:, 1]])
+        deep = (np.maximum(s0, s1) >= 0) & (-self.d.contact.dist[:n] > record * scale)
+        if not deep.any():
+            return
+        depth, ratio, other = self._penetration(geom[deep])
+        squeeze = squeeze[deep]
+        if squeeze.any():
+            self.max_squeeze_ratio = max(self.max_squeeze_ratio, float(ratio[squeeze].max()))
+        if not squeeze.all():
+            self.max_penetration_ratio = max(self.max_penetration_ratio, float(ratio[~squeeze].max()))
+        self._deep_trigger = -min(self.max_penetration_ratio, self.max_squeeze_ratio) * self.r_min
+        s = self.config.solver
+        limit = np.where(squeeze, s.max_squeeze_ratio, s.max_penetration_ratio)
+        k = int(np.argmax(ratio - limit))
+        if ratio[k] > limit[k]:
+            slot = np.maximum(s0, s1)[deep][k]
+            name = "solver.max_squeeze_ratio" if squeeze[k] else "solver.max_penetration_ratio"
+            raise GuardError("penetration", t, f"particle {self.slot_parcel[slot]} sank {ratio[k]:.2f} of its "
+                             f"radius ({1e3 * depth[k]:.2f} mm) into {self.m.geom(int(other[k])).name} "
+                             f"(limit {name} = {limit[k]:g})")
+
+    def _tunnel_guard(self) -> None:
+        """Judge the round's looks: a centre that changed sides of a steel plate's
+        mid-plane between two looks, along a chord that meets the plate inside its
+        outline, tunnelled. Side changes are common (a blade's plane sweeps the whole
+        face); only they pay for the chord test."""
+        n = self._looks
+        pos, mat, org = self._look_pos[:n], self._look_mat[:n], self._look_org[:n]
+        if len(self._watch) and n > 1:
+            normals = np.ascontiguousarray(mat[:, :, 2::3])  # contiguous: batched matmul is 15x einsum's speed here
+            side = np.matmul(pos, normals.transpose(0, 2, 1)) > (org * normals).sum(axis=2)[:, None, :]
+            flipped = side[1:] != side[:-1]
+            flipped[0] &= self._w_known[:, None]
             if flipped.any():
-                self._check_crossings(t, np.argwhere(flipped), pos, xmat, xpos)
-            self._w_side, self._w_pos = side, pos
-            self._w_known[:] = True
-        self._prev_frames = (xmat, xpos)
+                self._check_crossings(np.argwhere(flipped))
+            self.prev_pos[self._watch] = pos[n - 1]
+            self.prev_known[self._watch] = True
+        for look in (self._look_mat, self._look_org, self._look_t):
+            look[0] = look[n - 1]
 
-    def _check_crossings(self, t: float, pairs: np.ndarray, pos, xmat, xpos) -> None:
-        a, g = pairs[:, 0], pairs[:, 1]
-        prev_mat, prev_xpos = self._prev_frames
+    def _check_crossings(self, pairs: np.ndarray) -> None:
+        """``pairs`` (K, 3): look s, watched row a, plate g of each side change between looks s and s+1."""
+        s, a, g = pairs.T
+        pos, mat, org = self._look_pos, self._look_mat, self._look_org
 
-        def local(points, mats, origins):
-            return np.einsum("ai,aij->aj", points - origins[g], mats[g].reshape(-1, 3, 3))
+        def local(look):
+            return np.einsum("ai,aij->aj", pos[look, a] - org[look, g], mat[look, g].reshape(-1, 3, 3))
 
-        before = local(self._w_pos[a], prev_mat, prev_xpos)
-        after = local(pos[a], xmat, xpos)
+        before, after = local(s), local(s + 1)
         frac = before[:, 2] / (before[:, 2] - after[:, 2])
         cross = before + frac[:, None] * (after - before)
         half = self.steel_half[g]
@@ -381,42 +466,36 @@ class Stepper:
         if through.any():
             k = int(np.argmax(through))
             slot = self._watch[a[k]]
-            raise GuardError("tunnelling", t,
+            raise GuardError("tunnelling", float(self._look_t[s[k] + 1]),
                              f"particle {self.slot_parcel[slot]} (d = {2e3 * self.radius[slot]:.2f} mm) passed "
-                             f"through {self.m.geom(self.steel[g[k]]).name} near {np.round(pos[a[k]], 4).tolist()} m; "
+                             f"through {self.m.geom(self.steel[g[k]]).name} near "
+                             f"{np.round(pos[s[k] + 1, a[k]], 4).tolist()} m; "
                              f"lower solver.timestep_s or turn on contact.speculative")
 
     def _state_guards(self, t: float, slots: np.ndarray, vel: np.ndarray) -> None:
         # MuJoCo resets the whole state when it meets a non-finite or huge
         # value, and says so only in a warning counter: never let that pass.
-        for warning in _UNSTABLE:
-            if self.d.warning[warning].number:
-                raise GuardError("non_finite", t, f"MuJoCo reset the simulation ({warning.name}, "
-                                 f"first at step {self.d.warning[warning].lastinfo}); the step "
-                                 f"{self.dt:g} s is too large for these contacts, or a state was not finite")
+        if self.d.warning.number[_UNSTABLE_INDEX].any():
+            warning = next(w for w in _UNSTABLE if self.d.warning.number[w])
+            raise GuardError("non_finite", t, f"MuJoCo reset the simulation ({warning.name}, "
+                             f"first at step {self.d.warning[warning].lastinfo}); the step "
+                             f"{self.dt:g} s is too large for these contacts, or a state was not finite")
         if not (np.isfinite(self.d.qpos).all() and np.isfinite(self.d.qvel).all()):
             bad = np.flatnonzero(~np.isfinite(self.d.qvel))
             raise GuardError("non_finite", t, f"non-finite state (dofs {bad[:5].tolist()}); "
                              f"the step {self.dt:g} s is too large for these contacts")
         if len(slots):
-            speed = np.linalg.norm(vel, axis=1)
-            worst = int(np.argmax(speed))
-            if speed[worst] > self.v_max:
+            speed2 = np.einsum("ij,ij->i", vel, vel)
+            worst = int(np.argmax(speed2))
+            if speed2[worst] > self.v_max ** 2:
                 raise GuardError("energy", t, f"particle {self.slot_parcel[slots[worst]]} at "
-                                 f"{speed[worst]:.1f} m/s exceeds the {self.v_max:.1f} m/s the machine can give")
+                                 f"{math.sqrt(speed2[worst]):.1f} m/s exceeds the {self.v_max:.1f} m/s "
+                                 f"the machine can give")
         n = self.d.ncon
         if n:
             geom = self.d.contact.geom[:n]
             slot = np.maximum(self.geom_to_slot[geom[:, 0]], self.geom_to_slot[geom[:, 1]])
             hit = slot >= 0
-            if hit.any():
-                depth, ratio, other = self._penetration(geom[hit])
-                k = int(np.argmax(ratio))
-                self.max_penetration_ratio = max(self.max_penetration_ratio, float(ratio[k]))
-                if ratio[k] > self.config.solver.max_penetration_ratio:
-                    raise GuardError("penetration", t, f"particle {self.slot_parcel[slot[hit][k]]} sank "
-                                     f"{ratio[k]:.2f} of its radius ({1e3 * depth[k]:.2f} mm) into "
-                                     f"{self.m.geom(int(other[k])).name}")
             unit = self.unit_geom[geom[:, 0]] | self.unit_geom[geom[:, 1]]
             touching = slot[unit & hit]
             parcels = self.slot_parcel[touching]
@@ -603,8 +682,7 @@ class Stepper:
         if not (self.flight.drag or self.flight.magnus) or not len(slots):
             return
         omega = self._angvel(slots) if self.flight.magnus else None
-        a = acceleration(self.flight, vel, self.pool.diameter_m[slots], self.config.material.particle_density_kgpm3,
-                         omega) - self.gravity
+        a = acceleration_from_factors(self.flight, vel, self._drag_k[slots], self._magnus_c[slots], omega) - self.gravity
         self.d.xfrc_applied[self.body[slots], :3] = self.mass[slots, None] * a
 
     def _record_frame(self, t: float) -> None:
@@ -624,6 +702,7 @@ class Stepper:
         """Step until ``data.time >= t_end``; ``progress(t)`` is called every bookkeeping round."""
         m, d = self.m, self.d
         n = self.interval
+        clock = time.perf_counter
         while d.time < t_end - 0.5 * self.dt:
             t = d.time
             for hook in self.round_hooks:
@@ -631,16 +710,20 @@ class Stepper:
             self._release(t)
             self._record_frame(t)
             steps = min(n, max(1, int(round((t_end - t) / self.dt))))
-            self._refresh_watch()
-            clock = time.perf_counter
-            every = self.tunnel_every
-            for k in range(1, steps + 1):
+            every = 1 if self.step_hooks else self.tunnel_every
+            self._refresh_watch(-(-steps // every))
+            done = 0
+            while done < steps:
+                k = min(every, steps - done)
                 w0 = clock()
-                mujoco.mj_step(m, d)
+                mujoco.mj_step(m, d, nstep=k)
                 self.wall_mujoco_s += clock() - w0
-                if k % every == 0 or k == steps:
-                    self._tunnel_guard(d.time)
+                done += k
+                self._look(d.time)
+                for hook in self.step_hooks:
+                    hook(d.time)
             self.steps += steps
+            self._tunnel_guard()
             self._bookkeeping(d.time)
             if progress is not None:
                 progress(d.time)

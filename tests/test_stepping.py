@@ -12,8 +12,8 @@ from spreader_mj.feeding import FeedPlan
 from spreader_mj.model import build_model
 from spreader_mj.params import Config
 from spreader_mj.simulation import simulate
+from spreader_mj.feeding import plan_feed
 from spreader_mj.stepping import GuardError, Stepper
-
 
 
 def _one_particle(config):
@@ -88,12 +88,14 @@ def test_non_finite_guard_fires():
     assert info.value.guard == "non_finite"
 
 
-def test_penetration_guard_fires_when_set_tight():
-    config = Config().replace(run={"scene": "single", "duration_s": 0.1},
-                              solver={"max_penetration_ratio": 0.02})
+@pytest.mark.parametrize("limit, other", [("max_penetration_ratio", "disc_px_"), ("max_squeeze_ratio", "particle_")])
+def test_penetration_guard_fires_when_set_tight(limit, other):
+    # Each limit on its own: steel (or ground) overlaps, then particle-particle ones.
+    config = Config().replace(run={"scene": "single", "duration_s": 0.3}, solver={limit: 0.02})
     result = simulate(config)
     assert result.stopped["guard"] == "penetration"
-    assert "of its radius" in result.stopped["message"]
+    message = result.stopped["message"]
+    assert "of its radius" in message and f"solver.{limit} = 0.02" in message and f"into {other}" in message
 
 
 def test_pool_guard_fires_when_the_pool_is_too_small():
@@ -120,15 +122,53 @@ def test_pool_reuse_loses_nothing():
     assert result.stats["disc_speed_max_rel_error"] < 0.005
 
 
-def test_no_tunnelling_of_the_smallest_spheres_at_900_rpm_and_the_largest_supported_step():
-    # 2e-4 s is the largest step at which crowds of 1.25 mm spheres hold the
-    # penetration guard (4e-4 s trips it, measured); the tunnelling guard
-    # watches every step, so a completed run had none. The friction time
-    # constant is kept at 3.5 steps, as calibrated.
+def test_mujoco_contact_dist_never_exceeds_the_true_signed_distance():
+    # The penetration guard measures overlaps from the geometry only for
+    # contacts whose -dist is deep enough; that is sound only if dist is never
+    # above the true signed distance. Check it on every step of a crowded dual
+    # run (particle-particle, blades, plates, ground) with small spheres in it.
+    config = Config().replace(run={"scene": "dual", "duration_s": 0.25})
+    model, _, pool = build_model(config)
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, 0)
+    stepper = Stepper(model, data, pool, config, plan_feed(config, duration_s=0.25, seed=3))
+    worst, checked, deepest = [-np.inf], [0], {True: 0.0, False: 0.0}
+
+    def check(t):
+        n = data.ncon
+        geom = data.contact.geom[:n]
+        s0, s1 = stepper.geom_to_slot[geom[:, 0]], stepper.geom_to_slot[geom[:, 1]]
+        particle = np.maximum(s0, s1) >= 0
+        if particle.any():
+            depth, ratio, _ = stepper._penetration(geom[particle])
+            worst[0] = max(worst[0], float(np.max(data.contact.dist[:n][particle] + depth)))
+            squeeze = ((s0 >= 0) & (s1 >= 0))[particle]
+            for kind in (True, False):
+                if (squeeze == kind).any():
+                    deepest[kind] = max(deepest[kind], float(ratio[squeeze == kind].max()))
+            checked[0] += int(particle.sum())
+
+    stepper.step_hooks.append(check)
+    stepper.run_until(0.25)
+    assert checked[0] > 1000 and min(deepest.values()) > 0.05  # real, overlapping contacts of both kinds
+    assert worst[0] <= 1e-9  # dist <= -(true overlap) on every one
+    # the guard's records are exact
+    assert stepper.max_squeeze_ratio == pytest.approx(deepest[True], rel=1e-9)
+    assert stepper.max_penetration_ratio == pytest.approx(deepest[False], rel=1e-9)
+
+
+@pytest.mark.parametrize("dt", [1e-4, 2e-4, 3e-4])
+def test_no_tunnelling_of_the_smallest_spheres_at_900_rpm_up_to_the_largest_step_crowds_survive(dt):
+    # At 4e-4 s crowds of 1.25 mm spheres sink more than 3 radii into the
+    # blades (measured), so 3e-4 s is the largest step this sweep can run
+    # through; the penetration guard is opened to 3 radii because this test
+    # is about tunnelling: the tunnelling guard looks every 0.1 ms or every
+    # step, so a completed run had none. The friction time constant is kept
+    # at 3.5 steps, as calibrated.
     config = Config().replace(run={"scene": "single", "duration_s": 0.12}, operation={"speed_rpm": 900},
                               material={"size_classes_mm": [1.25], "mass_fractions": [1.0]},
-                              solver={"timestep_s": 2e-4, "guard_interval_steps": 10}, feed={"parcels_per_second": 2000},
-                              contact={"friction_timeconst_s": 7e-4})
+                              solver={"timestep_s": dt, "guard_interval_steps": 10, "max_penetration_ratio": 3.0},
+                              feed={"parcels_per_second": 2000}, contact={"friction_timeconst_s": 3.5 * dt})
     result = simulate(config)
     assert result.stopped is None, result.stopped
     assert result.stats["handoffs"] > 100  # the blades really threw them
