@@ -55,7 +55,7 @@ import numpy as np
 from . import events as ev
 from . import frames
 from .feeding import FeedPlan, PoolSlots, PoolExhausted, parcel_mass_kg, sphere_mass_kg
-from .flight import FlightModel, acceleration_from_factors
+from .flight import FlightModel, acceleration_from_factors, step as flight_step
 from .model import DEEPEST_CONTACT_SENSOR, Pool, scene_sides, side_name
 from .params import Config
 
@@ -178,18 +178,24 @@ class Stepper:
         self.steel_box[~self.steel_is_box, 1:] = model.geom_size[self.steel[~self.steel_is_box]][:, [0, 1]]
         self.unit_geom = np.zeros(model.ngeom, bool)
         self.unit_geom[self.steel] = True
-        self.prev_pos = np.zeros((pool.size, 3))
         self.prev_known = np.zeros(pool.size, bool)
         self.was_inside = np.zeros(pool.size, bool)
         self.round_vel = np.zeros((pool.size, 3))
         self.round_time = np.zeros(pool.size)
         self._watch = np.zeros(0, int)
-        self._watch_body = np.zeros(0, int)
         self._w_known = np.zeros(0, bool)
+        # A look copies two contiguous spans of MuJoCo's arrays (no gathers):
+        # the positions of every steel and particle geom, the frames of the steel.
+        span = np.concatenate([self.steel, self.geom])
+        self._span = slice(int(span.min()), int(span.max()) + 1)
+        self._steel_span = slice(int(self.steel.min()), int(self.steel.max()) + 1)
+        self._steel_rows = self.steel - self._span.start
+        self._steel_mat_rows = self.steel - self._steel_span.start
+        self._geom_rows = self.geom - self._span.start
+        self._w_rows = np.zeros(0, int)
         looks = self.interval + 1  # at most one look per step, plus the previous round's last
-        self._look_pos = np.zeros((looks, 0, 3))
-        self._look_mat = np.zeros((looks, len(self.steel), 9))
-        self._look_org = np.zeros((looks, len(self.steel), 3))
+        self._look_xpos = np.zeros((looks, self._span.stop - self._span.start, 3))
+        self._look_xmat = np.zeros((looks, self._steel_span.stop - self._steel_span.start, 9))
         self._look_t = np.zeros(looks)
         self._looks = 1
         self.reach = [(c, self.R + config.flight.handoff_clearance_m) for c in self.centres]
@@ -265,6 +271,7 @@ class Stepper:
         self.v_max = max(self.v_max, self._v_machine + float(np.linalg.norm(vel)))
         self.round_vel[slot] = vel
         self.round_time[slot] = self.d.time
+        self.prev_known[slot] = False  # its last look, if any, was of another life
         self.m.body_gravcomp[self.body[slot]] = 0.0
         if self.free:
             self.d.qpos[q:q + 3] = pos
@@ -365,7 +372,7 @@ class Stepper:
 
     # -- guards ---------------------------------------------------------------
 
-    def _refresh_watch(self, looks: int) -> None:
+    def _refresh_watch(self) -> None:
         """Choose the slots the tunnelling guard watches this round: released and not yet exited.
 
         Row 0 of the round's looks is the previous round's last look; a slot
@@ -373,20 +380,17 @@ class Stepper:
         """
         slots = self.active_slots()
         self._watch = slots[np.isnan(self.events.exit_time_s[self.slot_parcel[slots]])]
-        self._watch_body = self.body[self._watch]
+        self._w_rows = self._geom_rows[self._watch]
         self._w_known = self.prev_known[self._watch]
-        self._look_pos = np.empty((looks + 1, len(self._watch), 3))
-        self._look_pos[0] = self.prev_pos[self._watch]
         self._looks = 1
 
     def _look(self, t: float) -> None:
-        # The only per-step cost of the guard: three gathers into the round's
-        # buffers. Which side of each plate a centre is on is judged for the
-        # whole round at once, in _tunnel_guard.
+        # The only per-step cost of the guards: two copies into the round's
+        # buffers and one number. Which side of each plate a centre is on is
+        # judged for the whole round at once, in _tunnel_guard.
         k = self._looks
-        np.take(self.d.xpos, self._watch_body, axis=0, out=self._look_pos[k])
-        np.take(self.d.geom_xmat, self.steel, axis=0, out=self._look_mat[k])
-        np.take(self.d.geom_xpos, self.steel, axis=0, out=self._look_org[k])
+        self._look_xpos[k] = self.d.geom_xpos[self._span]
+        self._look_xmat[k] = self.d.geom_xmat[self._steel_span]
         self._look_t[k] = t
         self._looks = k + 1
         if self.d.sensordata[self._deepest] < self._deep_trigger:
@@ -435,23 +439,24 @@ class Stepper:
         outline, tunnelled. Side changes are common (a blade's plane sweeps the whole
         face); only they pay for the chord test."""
         n = self._looks
-        pos, mat, org = self._look_pos[:n], self._look_mat[:n], self._look_org[:n]
         if len(self._watch) and n > 1:
+            looks = self._look_xpos[:n]
+            pos, org = looks[:, self._w_rows], looks[:, self._steel_rows]
+            mat = self._look_xmat[:n][:, self._steel_mat_rows]
             normals = np.ascontiguousarray(mat[:, :, 2::3])  # contiguous: batched matmul is 15x einsum's speed here
             side = np.matmul(pos, normals.transpose(0, 2, 1)) > (org * normals).sum(axis=2)[:, None, :]
             flipped = side[1:] != side[:-1]
             flipped[0] &= self._w_known[:, None]
             if flipped.any():
-                self._check_crossings(np.argwhere(flipped))
-            self.prev_pos[self._watch] = pos[n - 1]
+                self._check_crossings(np.argwhere(flipped), pos, mat, org)
             self.prev_known[self._watch] = True
-        for look in (self._look_mat, self._look_org, self._look_t):
+        for look in (self._look_xpos, self._look_xmat, self._look_t):
             look[0] = look[n - 1]
 
-    def _check_crossings(self, pairs: np.ndarray) -> None:
-        """``pairs`` (K, 3): look s, watched row a, plate g of each side change between looks s and s+1."""
+    def _check_crossings(self, pairs: np.ndarray, pos: np.ndarray, mat: np.ndarray, org: np.ndarray) -> None:
+        """``pairs`` (K, 3): look s, watched row a, plate g of each side change between looks s and s+1;
+        ``pos`` (S, N, 3) watched centres, ``mat`` (S, G, 9) and ``org`` (S, G, 3) plate frames of the looks."""
         s, a, g = pairs.T
-        pos, mat, org = self._look_pos, self._look_mat, self._look_org
 
         def local(look):
             return np.einsum("ai,aij->aj", pos[look, a] - org[look, g], mat[look, g].reshape(-1, 3, 3))
@@ -601,14 +606,17 @@ class Stepper:
             # ... and since the height passed the free edge; the earlier crossing is the exit.
             edge = np.where(height[rows] > top[rows], (height[rows] - top[rows]) / np.maximum(v_h, 1e-9), 0)
             dt_back = np.clip(np.maximum(rim, edge), 0, self.interval * self.dt)
-            v = vel[rows]
-            p_exit = pos[rows] - v * dt_back[:, None]
+            # Beyond the rim or the free edge the particle flies: carry its state back to the
+            # exit with the flight model (drag takes up to 0.3 m/s off a 1.25 mm sphere in 2 ms).
+            w = self._angvel(slots[rows])
+            p_exit, v = flight_step(self.flight, pos[rows], vel[rows], self.pool.diameter_m[slots[rows]],
+                                    self.config.material.particle_density_kgpm3, -dt_back, w)
             ids = parcels[rows]
             E.disc[ids] = np.asarray(self.sides)[which[rows]]
             E.exit_time_s[ids] = t - dt_back
             E.exit_pos_m[ids] = p_exit
             E.exit_vel_mps[ids] = v
-            E.exit_angvel_radps[ids] = self._angvel(slots[rows])
+            E.exit_angvel_radps[ids] = w
             E.exit_vel_blade_mps[ids] = self._blade_frame_velocity(which[rows], p_exit, v, dt_back)
         done = np.zeros(len(slots), bool)
         # Landing inside MuJoCo (no bounce): a sphere that will touch the
@@ -711,7 +719,7 @@ class Stepper:
             self._record_frame(t)
             steps = min(n, max(1, int(round((t_end - t) / self.dt))))
             every = 1 if self.step_hooks else self.tunnel_every
-            self._refresh_watch(-(-steps // every))
+            self._refresh_watch()
             done = 0
             while done < steps:
                 k = min(every, steps - done)

@@ -174,6 +174,39 @@ def test_no_tunnelling_of_the_smallest_spheres_at_900_rpm_up_to_the_largest_step
     assert result.stats["handoffs"] > 100  # the blades really threw them
 
 
+def test_exit_state_is_the_state_at_the_rim_not_at_the_round_that_saw_it():
+    # A small sphere (strong drag) thrown off a blade: the exit is seen up to a
+    # round after it left the rim; the recorded exit velocity and position are
+    # those of the step-by-step trajectory at the exit time, not at the round
+    # (taking the round's velocity was off by 0.12 m/s here).
+    config = Config().replace(run={"scene": "particle"}, material={"reference_particle_mass_kg": 8e-7})
+    stepper, model, data = _one_particle(config)
+    phi0 = math.radians(135)
+    data.qpos[model.jnt_qposadr[model.joint("disc_px_spin").id]] = -phi0
+    mujoco.mj_forward(model, data)
+    ax = frames.blade_axes(side=1, tilt_rad=math.radians(75), phi_rad=phi0)
+    centre = frames.disc_centre(side=1, spacing_m=0.32)
+    omega = 700 * math.pi / 30
+    p = centre + ax[2] * 0.08 + ax[0] * 0.03 + ax[1] * (stepper.radius[0] + 0.002 + 1e-4)
+    stepper.place(0, p, np.cross(frames.spin_vector(side=1, tilt_rad=math.radians(75), omega_radps=omega), p - centre))
+    stepper.adopt(0, 0, 0.0)
+    track = []
+    stepper.step_hooks.append(lambda t: track.append((t, *stepper._positions(np.array([0]))[0],
+                                                      *stepper._velocities(np.array([0]))[0])))
+    stepper.run_until(0.06)
+    e = stepper.events
+    t_exit = float(e.exit_time_s[0])
+    track = np.array(track)
+    k = int(np.searchsorted(track[:, 0], t_exit))
+    assert 0 < k < len(track) and track[-1, 0] - t_exit > 1e-3  # seen later than the crossing
+    f = (t_exit - track[k - 1, 0]) / (track[k, 0] - track[k - 1, 0])
+    at_exit = track[k - 1, 1:] + f * (track[k, 1:] - track[k - 1, 1:])
+    speed = np.linalg.norm(at_exit[3:])
+    assert speed > 10 and 2 * stepper.radius[0] < 0.0016  # a fast, small sphere
+    assert np.linalg.norm(e.exit_vel_mps[0] - at_exit[3:]) < 1e-3 * speed
+    assert np.linalg.norm(e.exit_pos_m[0] - at_exit[:3]) < 2e-4
+
+
 def test_blade_frame_velocity_of_a_frictionless_radial_slide():
     # τ = 90°, no friction, no gravity: the particle slides out along the blade;
     # at the rim its velocity relative to the blade is radial, ω·sqrt(R² - r0²).
