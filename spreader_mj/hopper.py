@@ -87,6 +87,7 @@ from . import events as ev
 from . import frames
 from .feeding import class_probabilities, parcel_mass_kg, sphere_mass_kg
 from .flight import FlightModel, step as flight_step
+from .landings import LandingSet
 from .model import PARK_HEIGHT_M, PARK_SPACING_M, _add_hopper
 from .params import Config, ParameterError
 
@@ -102,6 +103,8 @@ STEADY_MIN_HOLD = 0.15
 """...and ends when the hopper holds less than this fraction of its fullest mass."""
 INSERT_MARGIN_M = 0.03
 """A falling unit parcel enters MuJoCo this close to a disc's bladed volume."""
+ARRIVALS_FILE = "feed_landings.npz"
+"""The full run's arrival states at the unit (a landing set, :mod:`spreader_mj.landings`), in its run directory."""
 BELT_SLIP_MPS = 0.05
 """Slip speed below which the conveyor's belt friction is proportional to the slip."""
 MAX_GENERATION_DELAY_S = 0.05
@@ -412,6 +415,7 @@ class HopperRun:
         self.escaped = np.zeros(n, bool)
         self.left_while_closed = 0
         self.landing: dict[str, list] = {k: [] for k in ("row", "time_s", "disc", "pos_m", "vel_mps")}
+        self.arrival: dict[str, list] = {k: [] for k in ("row", "time_s", "pos_m", "vel_mps")}
         self.landed_row = np.zeros(lay.rows, bool)
         self.prev_rows = np.zeros(0, int)
         self.prev_pos = np.zeros((0, 3))
@@ -747,6 +751,8 @@ class HopperRun:
                     raise GuardError("pool", t, f"{exc}; the hopper's outlet passes more than the pool "
                                      f"was sized for: raise feed.pool_size") from None
                 s.place(slot, p, self.fall_vel[a])
+                for key, value in zip(self.arrival, (row, t, p.tolist(), self.fall_vel[a].tolist())):
+                    self.arrival[key].append(value)
                 feed_time = E.feed_time_s[row]
                 s.adopt(slot, row, t)
                 E.feed_time_s[row] = feed_time  # when it left the hopper
@@ -922,6 +928,45 @@ class HopperRun:
         }
         return out
 
+    def _window(self, times: np.ndarray, start: float, end: float, t_end: float) -> tuple[np.ndarray, str, float]:
+        """Records of the steady window [start, end), or all when it holds fewer than 20.
+
+        Returns (mask over ``times``, "steady" or "all", the window's length in seconds).
+        """
+        inside = (times >= start) & (times < end)
+        if inside.sum() >= 20:
+            return inside, "steady", end - start
+        return np.ones(len(times), bool), "all", max(t_end - self.config.hopper.baffle_open_time_s, 1e-9)
+
+    def arrivals(self) -> LandingSet:
+        """The feed's arrival states at the unit (a landing set, :mod:`spreader_mj.landings`).
+
+        Each is a unit parcel's state when it entered MuJoCo from its ballistic
+        fall (within :data:`INSERT_MARGIN_M` of a disc's bladed volume), in the
+        axes of the nearer disc, timed from the baffle's opening (spreading
+        start). Every arrival of the run; ``window_s`` is the window of the
+        landing statistics (the steady window, or the whole run when that
+        holds fewer than 20), on the same clock.
+        """
+        t_end = float(self.stepper.d.time)
+        steady = self.hopper_measurement(t_end)["steady"]
+        A = self.arrival
+        n = len(A["row"])
+        row = np.asarray(A["row"], int)
+        time_s = np.asarray(A["time_s"], float)
+        pos = np.asarray(A["pos_m"], float).reshape(n, 3)
+        vel = np.asarray(A["vel_mps"], float).reshape(n, 3)
+        which = np.argmin(np.linalg.norm(pos[:, None] - self.centres[None], axis=2), axis=1) if n else row
+        ax = self.axes[which]
+        t0 = self.config.hopper.baffle_open_time_s
+        label = self._window(time_s, steady["start_s"], steady["end_s"], t_end)[1]
+        window = np.array([steady["start_s"], steady["end_s"]] if label == "steady" else [t0, t_end]) - t0
+        return LandingSet(pos_disc_m=np.einsum("aij,aj->ai", ax, pos - self.centres[which]).reshape(n, 3),
+                          vel_disc_mps=np.einsum("aij,aj->ai", ax, vel).reshape(n, 3),
+                          disc=np.asarray(self.sides)[which].astype(int), diameter_m=self.row_diameter[row],
+                          mass_kg=np.full(n, self.layout.unit_parcel_mass_kg), time_s=time_s - t0,
+                          window_s=window)
+
     def measurement(self, result=None) -> dict:
         """Everything measured, as plain JSON-ready values (``feed_measured.json``)."""
         cfg, lay, h = self.config, self.layout, self.config.hopper
@@ -930,15 +975,15 @@ class HopperRun:
         out = self.hopper_measurement(t_end)
         start, end = out["steady"]["start_s"], out["steady"]["end_s"]
         rec = self.landing_records()
-        in_window = (rec["time_s"] >= start) & (rec["time_s"] < end)
-        use = in_window if in_window.sum() >= 20 else np.ones(len(rec["row"]), bool)
+        use, window, window_s = self._window(rec["time_s"], start, end, t_end)
         per_disc = {}
         for side, name in ((1, "px"), (-1, "nx")):
             rows = np.flatnonzero(use & (rec["disc"] == side))
             per_disc[name] = landing_stats(rec, rows)
         pooled = landing_stats(rec, np.flatnonzero(use))
-        window_s = (end - start) if in_window.sum() >= 20 else max(t_end - h.baffle_open_time_s, 1e-9)
-        onto_unit_kgps = float(use.sum() * lay.unit_parcel_mass_kg / window_s) if window_s > 0 else None
+        onto_unit_kgps = float(use.sum() * lay.unit_parcel_mass_kg / window_s)
+        arrivals = self.arrivals()
+        steady_arrivals = arrivals.steady()
         marks = self.phase_marks
         cost = out["cost"]
         if "start" in marks and "end" in marks:
@@ -956,7 +1001,12 @@ class HopperRun:
                     "hopper_steps": B["hopper_steps"] - A["hopper_steps"]}
         out.update({
             "onto_unit_kgps": onto_unit_kgps,
-            "landing": {"window": "steady" if in_window.sum() >= 20 else "all", "both": pooled, **per_disc},
+            "landing": {"window": window, "both": pooled, **per_disc},
+            "arrivals": {"file": ARRIVALS_FILE, "states": arrivals.size,
+                         "window_after_opening_s": arrivals.window_s.tolist(), "window_states": steady_arrivals.size,
+                         "window_per_disc": {name: int(np.sum(steady_arrivals.disc == side))
+                                             for side, name in ((1, "px"), (-1, "nx"))},
+                         "window_kgps": float(steady_arrivals.mass_kg.sum() / np.diff(arrivals.window_s)[0])},
             "landing_records": {k: np.asarray(v).tolist() for k, v in rec.items()},
             "mass_balance_kg": self.mass_balance(),
             "max_insert_nudge_m": self.max_insert_nudge_m,
@@ -1050,6 +1100,31 @@ def feed_settings(measured: dict, config: Config | None = None, *, disc: str = "
         out["feed_rate_kgps"] = round(rate, 5)
         out["parcels_per_second"] = round(rate / 2 / unit_mass, 3)
     return out
+
+
+def resampled_feed_settings(measured: dict, landings_file: str, *, disc: str = "both",
+                            timing: str = "steady") -> dict:
+    """``[feed]`` values of an inlet that resamples the measured arrival states (``feed.landings_file``).
+
+    ``feed_rate_kgps`` is the mass arriving at the unit per second (both
+    discs; the arrival states' steady window, :meth:`HopperRun.arrivals`) —
+    the mass entering the unit's model, including what then falls past the
+    discs, as the resampled inlet releases it there; ``disc`` = "px" or "nx"
+    doubles that disc's share (its states then feed both discs).
+    ``parcels_per_second`` keeps the full run's parcel mass; ``timing`` is
+    ``feed.landings_timing`` ("measured" replays the set: the rate then only
+    sets that mass).
+    """
+    arrivals = measured.get("arrivals") or {}
+    states = arrivals.get("window_states") or 0
+    if not states or (disc != "both" and not arrivals["window_per_disc"][disc]):
+        raise ValueError(f"no arrival states on disc '{disc}' in the measurement: nothing reached the unit")
+    rate = arrivals["window_kgps"]
+    if disc != "both":
+        rate = 2 * rate * arrivals["window_per_disc"][disc] / states
+    unit_mass = measured["layout"]["unit_parcel_mass_kg"]
+    return {"landings_file": landings_file, "landings_timing": timing, "feed_rate_kgps": round(rate, 5),
+            "parcels_per_second": round(rate / 2 / unit_mass, 6)}
 
 
 def feed_summary(measured: dict) -> dict:
