@@ -15,6 +15,7 @@ import math
 import numpy as np
 
 from . import frames
+from .landings import LandingSet, read_landings
 from .model import Pool, scene_sides
 from .params import Config, ParameterError
 
@@ -53,9 +54,10 @@ class FeedPlan:
       size_class: index into the SPEC size classes.
       pos_m: (F, 3) release position (world).
       vel_mps: (F, 3) release velocity (world).
-      alt_pos_m: (F, K, 3) other points of the parcel's inlet patch, at the
-        same height, tried in order when a blade or an earlier parcel sits on
-        ``pos_m`` at release time (K = 0: none).
+      alt_pos_m: (F, K, 3) other release points of the parcel's inlet, tried
+        in order (with ``vel_mps``) when a blade or an earlier parcel sits on
+        ``pos_m`` at release time (K = 0: none): other points of the square
+        patch at the same height, or other resampled positions of a landing set.
     """
 
     time_s: np.ndarray
@@ -76,36 +78,34 @@ class FeedPlan:
                    np.zeros((0, 0, 3)))
 
 
-def _place_without_overlap(rng, t, radii, centre, radial, tangent, vel, spread, lift, attempts: int = 200):
-    """Release points in the inlet patch that clear every parcel still near the inlet.
+def _place_without_overlap(t, candidate, *, horizon_s: float, failure: str, attempts: int = 200):
+    """Release states that clear every parcel still near the inlet.
 
-    Parcels released earlier have moved ``vel·Δt`` since; a new one is placed
-    by rejection sampling so that it overlaps none of them (spawning overlapped
-    spheres would start a contact deep inside the other sphere). Runs once,
-    before stepping. ``lift`` (n, 3) moves each sphere's centre off the face
-    by its radius.
+    ``candidate(i)`` draws a release state ``(position (3,), velocity (3,),
+    radius)`` for parcel ``i`` (released at ``t[i]``); parcels released
+    earlier, up to ``horizon_s`` before (after that they have left every
+    release point), have moved ``vel·Δt`` since, and a new one is drawn again
+    (up to ``attempts`` times, else :class:`ParameterError` with ``failure``)
+    until it overlaps none of them: spawning overlapped spheres would start a
+    contact deep inside the other sphere. Runs once, before stepping. Returns
+    (pos (n, 3), vel (n, 3), radius (n,)).
     """
     n = len(t)
-    pos = np.zeros((n, 3))
-    speed = float(np.linalg.norm(vel)) if n else 0.0
-    horizon = (2 * radii.max() + 0.002) / max(speed, 1e-3) if n else 0.0
+    pos, vel, radii = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n)
     first = 0
     for i in range(n):
-        while t[i] - t[first] > horizon:
+        while t[i] - t[first] > horizon_s:
             first += 1
         near = slice(first, i)
-        earlier = pos[near] + vel * (t[i] - t[near])[:, None]
+        earlier = pos[near] + vel[near] * (t[i] - t[near])[:, None]
         for _ in range(attempts):
-            du, dv = rng.uniform(-spread, spread, 2)
-            p = centre + du * radial + dv * tangent + lift[i]
-            if not len(earlier) or np.all(np.linalg.norm(earlier - p, axis=1) > radii[near] + radii[i] + 1e-4):
+            p, v, r = candidate(i)
+            if not len(earlier) or np.all(np.linalg.norm(earlier - p, axis=1) > radii[near] + r + 1e-4):
                 break
         else:
-            raise ParameterError(
-                f"feed.feed_spread_m = {spread} is too small to release {1 / np.diff(t).mean():.0f} parcels/s "
-                f"without overlap at feed.inlet_speed_mps = {speed}; widen it or release faster")
-        pos[i] = p
-    return pos
+            raise ParameterError(failure)
+        pos[i], vel[i], radii[i] = p, v, r
+    return pos, vel, radii
 
 
 def release_times(config: Config, *, duration_s: float, rng: np.random.Generator) -> np.ndarray:
@@ -126,48 +126,152 @@ def release_times(config: Config, *, duration_s: float, rng: np.random.Generator
 
 
 RELEASE_ALTERNATIVES = 12
-"""Other points of the patch planned per parcel, for releases that find their point blocked."""
+"""Other release points planned per parcel, for releases that find their point blocked."""
 
 
 def plan_feed(config: Config, *, duration_s: float, seed: int) -> FeedPlan:
     """Parcels released at each fed disc's inlet, sorted by time.
 
-    Release points are spread uniformly over a square patch of half-width
-    ``feed_spread_m`` in the disc plane around the feed point (φ_f, r_f),
-    with a gap of ``inlet_gap_m`` between each sphere and the face; parcels
-    move toward the face at ``inlet_speed_mps``. Each parcel also gets
-    ``RELEASE_ALTERNATIVES`` other uniform points of its patch (``alt_pos_m``):
-    the patch's point is random anyway, and drawing again keeps material
-    flowing when a blade or earlier parcels sit on the planned one.
+    The inlet is the square patch (:func:`_patch_inlet`) or, with
+    ``feed.landings_file``, a measured landing set: resampled at
+    :func:`release_times` (:func:`_resampled_inlet`, timing "steady") or
+    replayed at its measured times (:func:`_replayed_inlet`, "measured").
     """
     rng = np.random.default_rng(seed)
     alt_rng = np.random.default_rng(seed + 7919)
-    g, f = config.geometry, config.feed
-    tilt = math.radians(g.disc_tilt_deg)
-    probs = class_probabilities(config)
+    f = config.feed
+    landings = read_landings(f.landings_file) if f.landings_file else None
     parts = []
     for side in fed_discs(config):
+        if landings is not None and f.landings_timing == "measured":
+            parts.append(_replayed_inlet(config, landings.for_disc(side), side=side, duration_s=duration_s,
+                                         alt_rng=alt_rng))
+            continue
         t = release_times(config, duration_s=duration_s, rng=rng)
-        n = len(t)
-        axes = frames.disc_axes(side=side, tilt_rad=tilt)
-        phi = math.radians(f.feed_phi_deg)
-        radial = frames.face_direction(side=side, tilt_rad=tilt, phi_rad=phi)
-        tangent = np.cross(axes[0], radial)
-        centre = (frames.disc_centre(side=side, spacing_m=g.disc_spacing_m)
-                  + radial * f.feed_radius_m + axes[0] * f.inlet_gap_m)
-        vel = np.tile(-axes[0] * f.inlet_speed_mps, (n, 1))
-        classes = rng.choice(len(probs), size=n, p=probs)
-        radii = np.asarray(config.material.size_classes_mm)[classes] / 2000
-        pos = _place_without_overlap(rng, t, radii, centre, radial, tangent, vel[0] if n else None,
-                                     f.feed_spread_m, radii[:, None] * axes[0])
-        du, dv = alt_rng.uniform(-f.feed_spread_m, f.feed_spread_m, (2, n, RELEASE_ALTERNATIVES, 1))
-        alt = (centre + radii[:, None] * axes[0])[:, None, :] + du * radial + dv * tangent
-        parts.append((t, np.full(n, side), classes, pos, vel, alt))
+        if landings is None:
+            parts.append(_patch_inlet(config, side=side, t=t, rng=rng, alt_rng=alt_rng))
+        else:
+            parts.append(_resampled_inlet(config, landings.steady().for_disc(side), side=side, t=t, rng=rng,
+                                          alt_rng=alt_rng))
     if not parts:
         return FeedPlan.empty()
     t, disc, cls, pos, vel, alt = (np.concatenate(x) for x in zip(*parts))
     order = np.argsort(t, kind="stable")
     return FeedPlan(t[order], disc[order].astype(int), cls[order].astype(int), pos[order], vel[order], alt[order])
+
+
+def _patch_inlet(config: Config, *, side: int, t: np.ndarray, rng, alt_rng) -> tuple:
+    """One disc's releases from the square patch: (t, disc, size class, pos, vel, alt_pos), length n.
+
+    Release points are spread uniformly over a square patch of half-width
+    ``feed_spread_m`` in the disc plane around the feed point (φ_f, r_f),
+    with a gap of ``inlet_gap_m`` between each sphere and the face; parcels
+    move toward the face at ``inlet_speed_mps``; size classes are drawn by
+    mass fraction. Each parcel also gets ``RELEASE_ALTERNATIVES`` other uniform
+    points of its patch at its height (``alt_pos_m``): the patch's point is
+    random anyway, and drawing again keeps material flowing when a blade or
+    earlier parcels sit on the planned one.
+    """
+    g, f = config.geometry, config.feed
+    tilt = math.radians(g.disc_tilt_deg)
+    probs = class_probabilities(config)
+    n = len(t)
+    axes = frames.disc_axes(side=side, tilt_rad=tilt)
+    radial = frames.face_direction(side=side, tilt_rad=tilt, phi_rad=math.radians(f.feed_phi_deg))
+    tangent = np.cross(axes[0], radial)
+    centre = (frames.disc_centre(side=side, spacing_m=g.disc_spacing_m)
+              + radial * f.feed_radius_m + axes[0] * f.inlet_gap_m)
+    vel = -axes[0] * f.inlet_speed_mps
+    classes = rng.choice(len(probs), size=n, p=probs)
+    radii = np.asarray(config.material.size_classes_mm)[classes] / 2000
+
+    def candidate(i):
+        du, dv = rng.uniform(-f.feed_spread_m, f.feed_spread_m, 2)
+        return centre + du * radial + dv * tangent + radii[i] * axes[0], vel, radii[i]
+
+    failure = (f"feed.feed_spread_m = {f.feed_spread_m} is too small to release {f.parcels_per_second:g} "
+               f"parcels/s without overlap at feed.inlet_speed_mps = {f.inlet_speed_mps}; widen it or release faster")
+    # every release point lies in one plane, which parcels leave at inlet_speed_mps
+    horizon = (2 * float(radii.max()) + 0.002) / max(f.inlet_speed_mps, 1e-3) if n else 0.0
+    pos, vels, _ = _place_without_overlap(t, candidate, horizon_s=horizon, failure=failure)
+    du, dv = alt_rng.uniform(-f.feed_spread_m, f.feed_spread_m, (2, n, RELEASE_ALTERNATIVES, 1))
+    alt = (centre + radii[:, None] * axes[0])[:, None, :] + du * radial + dv * tangent
+    return t, np.full(n, side), classes, pos, vels, alt
+
+
+def _resampled_inlet(config: Config, landings: LandingSet, *, side: int, t: np.ndarray, rng, alt_rng) -> tuple:
+    """One disc's releases resampled from a measured landing set: (t, disc, size class, pos, vel, alt_pos).
+
+    Each parcel is one of the set's states (``landings``, this disc's or the
+    other disc's, in disc axes), drawn with replacement with probability
+    proportional to its mass, put in this disc's axes: its size, position and
+    velocity together, so their correlations (small spheres fall slower
+    through the air) hold. A draw that would overlap an earlier parcel is
+    drawn again. ``alt_pos_m`` holds other drawn positions of the set.
+    """
+    f = config.feed
+    world_pos, world_vel, state_class = _world_states(config, landings, side=side)
+    draw = _resampler(landings)
+    chosen = np.zeros(len(t), int)
+
+    def candidate(i):
+        j = int(draw(rng.random()))
+        chosen[i] = j
+        return world_pos[j], world_vel[j], landings.diameter_m[j] / 2
+
+    failure = (f"feed.landings_file = {f.landings_file!r}: cannot release {f.parcels_per_second:g} parcels/s from "
+               f"its states without overlap; lower feed.parcels_per_second")
+    pos, vel, _ = _place_without_overlap(t, candidate, horizon_s=_clearing_time_s(landings), failure=failure)
+    alt = world_pos[draw(alt_rng.random((len(t), RELEASE_ALTERNATIVES)))]
+    return t, np.full(len(t), side), state_class[chosen], pos, vel, alt
+
+
+def _replayed_inlet(config: Config, landings: LandingSet, *, side: int, duration_s: float, alt_rng) -> tuple:
+    """One disc's releases replaying a landing set: every state at its measured time (< ``duration_s``).
+
+    ``landings`` holds this disc's states (or the other disc's, mirrored);
+    the run's t = 0 stands for the measured run's spreading start, so the
+    feed's delay from the hopper, its rise and its fall are the measured
+    ones. The states are released as measured (the stepper postpones one
+    whose point is taken); ``alt_pos_m`` holds resampled positions of the set.
+    """
+    world_pos, world_vel, state_class = _world_states(config, landings, side=side)
+    rows = np.flatnonzero((landings.time_s >= 0) & (landings.time_s < duration_s))
+    draw = _resampler(landings)
+    alt = world_pos[draw(alt_rng.random((len(rows), RELEASE_ALTERNATIVES)))]
+    return (landings.time_s[rows], np.full(len(rows), side), state_class[rows], world_pos[rows], world_vel[rows],
+            alt)
+
+
+def _clearing_time_s(landings: LandingSet) -> float:
+    """How long a released parcel may still overlap a later release point of the set.
+
+    Measured states lie on a shell around the bladed volume (where the full
+    scene hands falling parcels to MuJoCo), spread over it, and parcels leave
+    it toward the face: a parcel is clear of every release point once it has
+    moved the largest two radii (and 2 mm) off it at the speed toward the face;
+    the 1st percentile of that speed, at least 0.1 m/s (a state moving along
+    the shell would otherwise keep every later one waiting).
+    """
+    toward = np.percentile(np.abs(landings.vel_disc_mps[:, 0]), 1.0)
+    return (float(landings.diameter_m.max()) + 0.002) / max(float(toward), 0.1)
+
+
+def _world_states(config: Config, landings: LandingSet, *, side: int) -> tuple:
+    """A landing set's states put on disc ``side``: (pos (N, 3), vel (N, 3)) in world, size class (N,)."""
+    g = config.geometry
+    axes = frames.disc_axes(side=side, tilt_rad=math.radians(g.disc_tilt_deg))
+    centre = frames.disc_centre(side=side, spacing_m=g.disc_spacing_m)
+    diameters = np.asarray(config.material.size_classes_mm, float) / 1000
+    classes = np.argmin(np.abs(landings.diameter_m[:, None] - diameters[None, :]), axis=1)
+    # rows of axes are x', y', z' in world: local @ axes is the world vector
+    return centre + landings.pos_disc_m @ axes, landings.vel_disc_mps @ axes, classes
+
+
+def _resampler(landings: LandingSet):
+    """``draw(u)``: indices of the set's states for uniforms ``u`` in [0, 1), mass-weighted (inverse CDF)."""
+    cdf = np.cumsum(landings.mass_kg) / landings.mass_kg.sum()
+    return lambda u: np.minimum(np.searchsorted(cdf, u, side="right"), landings.size - 1)
 
 
 class PoolSlots:

@@ -6,6 +6,8 @@ Layout of ``runs/NAME/`` (it appears only when complete):
 ``summary.json``  every metric with its definition (written last)
 ``events.npz``    one row per parcel (:mod:`spreader_mj.events`)
 ``config.toml``   all parameters: ``spreader-mj run --config`` repeats the run
+``landings.npz``  with ``feed.landings_file``: the landing set the inlets
+                  resampled (config.toml names this copy)
 ``model.xml``     the compiled scene's MJCF
 ``snapshot.png``  with ``--render``: the study's view at the snapshot, and
                   ``snapshot_angles.png`` with the detected edges
@@ -13,7 +15,9 @@ Layout of ``runs/NAME/`` (it appears only when complete):
 ================  ==========================================================
 
 Scene ``full`` adds ``feed_measured.json``: the hopper's outlet flow and where
-the feed lands on the discs (:mod:`spreader_mj.hopper`).
+the feed lands on the discs (:mod:`spreader_mj.hopper`), and ``feed_landings.npz``:
+the states in which the feed arrived at the unit (a landing set,
+:mod:`spreader_mj.landings`, which ``feed.landings_file`` resamples).
 
 A run stopped by a guard or interrupted leaves ``runs/NAME.failed/`` with
 ``error.json`` (and the recording, if asked for) and never ``runs/NAME``.
@@ -21,11 +25,14 @@ A run stopped by a guard or interrupted leaves ``runs/NAME.failed/`` with
 
 from __future__ import annotations
 
+import dataclasses
+import shutil
 import time
 from pathlib import Path
 from typing import Callable
 
 from .events import save_events
+from .landings import RUN_COPY, landing_record, write_landings
 from .params import Config, to_toml
 from .rundir import staged_directory, write_json
 from .simulation import simulate
@@ -57,7 +64,7 @@ def run_job(config: Config, out: str | Path, *, render: bool = False, rerun: boo
     with staged_directory(out) as tmp:
         hopper = None
         if config.run.scene == "full":  # the hopper fills, opens and feeds (spreader_mj.hopper)
-            from .hopper import HopperRun
+            from .hopper import ARRIVALS_FILE, HopperRun
             hopper = HopperRun(config)
         result = simulate(config, frame_rate_hz=recording_rate_hz if rerun else 0.0,
                           keep_snapshot_qpos=render, progress=progress,
@@ -65,7 +72,15 @@ def run_job(config: Config, out: str | Path, *, render: bool = False, rerun: boo
         if hopper is not None:
             measured = hopper.measurement(result)
             write_json(tmp / "feed_measured.json", measured)
-        (tmp / "config.toml").write_text(to_toml(config))
+            write_landings(tmp / ARRIVALS_FILE, hopper.arrivals())
+        landings = None
+        if config.feed.landings_file:  # the run directory keeps the landing set its inlets resampled
+            landings = landing_record(config.feed.landings_file)
+            shutil.copyfile(config.feed.landings_file, tmp / RUN_COPY)
+            repeat = dataclasses.replace(config, feed=dataclasses.replace(config.feed, landings_file=RUN_COPY))
+            (tmp / "config.toml").write_text(to_toml(repeat))
+        else:
+            (tmp / "config.toml").write_text(to_toml(config))
         (tmp / "model.xml").write_text(result.spec.to_xml())
         save_events(tmp / "events.npz", result.events)
         fan_image = image = None
@@ -84,5 +99,7 @@ def run_job(config: Config, out: str | Path, *, render: bool = False, rerun: boo
         if hopper is not None:
             from .hopper import feed_summary
             summary["feed_measured"] = feed_summary(measured)
+        if landings is not None:
+            summary["feed_landings"] = landings
         write_json(tmp / "summary.json", summary)
     return summary

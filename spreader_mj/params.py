@@ -17,6 +17,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+import numpy as np
+
+from .landings import read_landings
+
 
 class ParameterError(ValueError):
     """A parameter value outside its allowed range (the CLI exits with 2)."""
@@ -146,9 +150,12 @@ class Solver:
     blade is squeezed in: up to 1.78 radii measured in default 2 s dual runs. A recovery
     stiffness or an impedance of 0.9999 would hold it but spoils fast impacts (measured,
     docs/contact_calibration.md)."""
-    guard_interval_steps: int = 40
-    """Steps between bookkeeping rounds (feed, events, hand-off, drag, the cheaper guards):
-    2 ms at the default step. The tunnelling guard looks every 0.1 ms."""
+    guard_interval_steps: int = 80
+    """Steps between bookkeeping rounds (feed, events, hand-off, drag, the guards of lasting
+    states: non_finite, energy): 4 ms at the default step. The tunnelling and penetration
+    guards look every 0.1 ms whatever this is. Measured against 40 steps (same seeds, 2 s
+    single runs): mean exit speed within 0.14 m/s (1.4 standard errors), fan edges within
+    the seed-to-seed spread, 6 % less wall time."""
 
 
 @dataclass(frozen=True)
@@ -171,6 +178,18 @@ class Feed:
     """Speed of released parcels toward the face (≈ a fall of 0.3 m from the hopper)."""
     pulsed: bool = False
     """Release in step with the blades instead of continuously."""
+    landings_file: str = ""
+    """A measured landing set (``feed_landings.npz`` of a ``full`` run, :mod:`spreader_mj.landings`)
+    the inlets draw from instead of the square patch: each parcel's size, release position and
+    velocity are one measured arrival state of its disc, in that disc's axes, so a set measured
+    on one disc feeds the other mirrored. Empty: the patch (feed_phi_deg, feed_radius_m,
+    feed_spread_m, inlet_gap_m, inlet_speed_mps). A relative path in a TOML file is relative to
+    that file's directory."""
+    landings_timing: str = "steady"
+    """With landings_file: "steady" releases at parcels_per_second (continuous or pulsed) states
+    resampled (mass-weighted, with replacement) from the set's steady window; "measured" replays
+    every state of the set at its measured time after the full run's spreading start (its flow's
+    delay, rise and fall included; parcels_per_second must then give the set's parcel mass)."""
     pool_size: int = 0
     """Particle bodies pre-allocated per disc; 0 sizes the pool from the feed."""
 
@@ -358,8 +377,10 @@ _RANGES: dict[str, dict[str, tuple]] = {
                "height_px": (16, 8192, True, True), "snapshot_after_s": _NONNEG},
     "run": {"duration_s": (0.0, 600.0, False, True), "seed": (0, 2**32 - 1, True, True)},
 }
+LANDINGS_TIMINGS = ("steady", "measured")
 _CHOICES = {("run", "scene"): SCENES, ("solver", "integrator"): INTEGRATORS,
-            ("solver", "solver"): SOLVERS, ("contact", "cone"): CONES}
+            ("solver", "solver"): SOLVERS, ("contact", "cone"): CONES,
+            ("feed", "landings_timing"): LANDINGS_TIMINGS}
 
 
 def _describe(lo, hi, lo_inc, hi_inc) -> str:
@@ -409,7 +430,32 @@ def validate(config: Config) -> Config:
     if config.contact.friction_timeconst_s < 2 * s.timestep_s:
         _fail("contact", "friction_timeconst_s", config.contact.friction_timeconst_s,
               f">= 2 * solver.timestep_s = {2 * s.timestep_s:g} s")
+    if config.feed.landings_file:
+        _check_landings(config)
     return config
+
+
+def _check_landings(config: Config) -> None:
+    """``feed.landings_file``: a readable landing set whose sizes are this run's size classes."""
+    path = config.feed.landings_file
+    if config.run.scene not in ("single", "dual"):
+        _fail("feed", "landings_file", path, f"'' for scene {config.run.scene!r} (only the single and dual "
+              f"scenes have inlets; the full scene is fed by its hopper)")
+    try:
+        landings = read_landings(path)
+    except ValueError as exc:
+        raise ParameterError(f"feed.landings_file = {path!r} is not a usable landing set: {exc}") from None
+    classes = np.asarray(config.material.size_classes_mm, float) / 1000
+    known = np.isclose(landings.diameter_m[:, None], classes[None, :], rtol=1e-6, atol=0).any(axis=1)
+    if not known.all():
+        _fail("feed", "landings_file", path, f"a landing set whose diameters are material.size_classes_mm "
+              f"(it holds {1000 * landings.diameter_m[~known][0]:g} mm)")
+    f = config.feed
+    parcel = f.feed_rate_kgps / 2 / f.parcels_per_second  # as feeding.parcel_mass_kg
+    if f.landings_timing == "measured" and not np.allclose(landings.mass_kg, parcel, rtol=1e-3, atol=0):
+        _fail("feed", "parcels_per_second", f.parcels_per_second,
+              f"feed.feed_rate_kgps / 2 / {landings.mass_kg.mean():.6g} kg (a replayed landing set's parcels keep "
+              f"the mass they were measured with)")
 
 
 def _coerce(section: str, name: str, typ: Any, value: Any) -> Any:
@@ -492,6 +538,10 @@ def load_config(path: str | Path | None = None, *,
             raise ParameterError(f"config file {p} does not exist") from None
         except tomllib.TOMLDecodeError as exc:
             raise ParameterError(f"config file {p} is not valid TOML: {exc}") from None
+        # A file a config names lives beside it (a run directory's config.toml and its landing set).
+        feed = data.get("feed")
+        if isinstance(feed, dict) and isinstance(feed.get("landings_file"), str) and feed["landings_file"]:
+            feed["landings_file"] = str(p.parent / feed["landings_file"])
     return validate(from_dict(data, overrides=overrides))
 
 
