@@ -16,6 +16,7 @@ from spreader_mj import events as ev
 from spreader_mj.cli import main
 from spreader_mj.hopper import (HopperRun, baffle_schedule, build_hopper_model, check_hopper, feed_settings,
                                 hopper_layout, landing_stats)
+from spreader_mj.landings import read_landings
 from spreader_mj.model import build_model
 from spreader_mj.params import Config, ParameterError, load_config
 
@@ -179,9 +180,33 @@ def test_full_run_accounts_for_every_kilogram(full_run):
     assert measured["cost"]["phases"]["fill"]["unit_steps"] <= Config().solver.guard_interval_steps
 
 
-def test_feed_command_writes_inlet_settings(full_run, tmp_path, capsys):
+def test_feed_command_writes_the_landing_set_inlet(full_run, tmp_path):
+    measured = json.loads((full_run / "feed_measured.json").read_text())
+    arrivals = read_landings(full_run / "feed_landings.npz")
+    # Every parcel that entered the unit's model, in its disc's axes: over the face, falling toward it.
+    assert arrivals.size == measured["arrivals"]["states"] >= measured["landing"]["both"]["parcels"]
+    assert np.all(arrivals.time_s >= 0) and np.all(arrivals.vel_disc_mps[:, 2] < 0)
+    assert arrivals.steady().size == measured["arrivals"]["window_states"]
     out = tmp_path / "feed.toml"
     assert main(["feed", str(full_run), "--out", str(out)]) == 0
+    config = load_config(out, overrides={"run": {"scene": "dual"}})
+    assert config.feed.landings_file == str(tmp_path / "feed_landings.npz")
+    assert (tmp_path / "feed_landings.npz").read_bytes() == (full_run / "feed_landings.npz").read_bytes()
+    assert config.feed.feed_rate_kgps == pytest.approx(measured["arrivals"]["window_kgps"], rel=1e-4)
+    parcel = config.feed.feed_rate_kgps / 2 / config.feed.parcels_per_second
+    assert parcel == pytest.approx(measured["layout"]["unit_parcel_mass_kg"], rel=1e-6)
+    # One disc's states feed both (the other mirrored); replaying them keeps the measured times.
+    one = tmp_path / "px.toml"
+    assert main(["feed", str(full_run), "--out", str(one), "--disc", "px", "--timing", "measured"]) == 0
+    config = load_config(one, overrides={"run": {"scene": "dual"}})
+    assert config.feed.landings_timing == "measured"
+    assert np.all(read_landings(config.feed.landings_file).disc == 1)
+    assert main(["feed", str(full_run), "--disc", "px"]) == 2  # printing only: nowhere to write the states
+
+
+def test_feed_command_writes_inlet_settings(full_run, tmp_path, capsys):
+    out = tmp_path / "feed.toml"
+    assert main(["feed", str(full_run), "--out", str(out), "--inlet", "patch"]) == 0
     config = load_config(out, overrides={"run": {"scene": "dual"}})
     measured = json.loads((full_run / "feed_measured.json").read_text())
     both = measured["landing"]["both"]
@@ -191,7 +216,7 @@ def test_feed_command_writes_inlet_settings(full_run, tmp_path, capsys):
     assert config.feed.inlet_speed_mps == pytest.approx(both["normal_speed_mps_mean"], abs=1e-3)
     parcel = config.feed.feed_rate_kgps / 2 / config.feed.parcels_per_second
     assert parcel == pytest.approx(measured["layout"]["unit_parcel_mass_kg"], rel=1e-3)
-    assert main(["feed", str(full_run), "--out", str(out)]) == 2  # no silent overwrite
+    assert main(["feed", str(full_run), "--out", str(out), "--inlet", "patch"]) == 2  # no silent overwrite
     assert main(["feed", str(tmp_path)]) == 2
     assert "does not exist" in capsys.readouterr().err
 
