@@ -136,6 +136,10 @@ def plan_feed(config: Config, *, duration_s: float, seed: int) -> FeedPlan:
     ``feed.landings_file``, a measured landing set: resampled at
     :func:`release_times` (:func:`_resampled_inlet`, timing "steady") or
     replayed at its measured times (:func:`_replayed_inlet`, "measured").
+    With a landing set t = 0 is the measured run's spreading start (the
+    baffle's opening), so the steady inlet starts releasing when the first
+    measured parcel arrived: the material's fall from the hopper delays the
+    stream, and the fan at the snapshot depends on how long it has run.
     """
     rng = np.random.default_rng(seed)
     alt_rng = np.random.default_rng(seed + 7919)
@@ -147,7 +151,8 @@ def plan_feed(config: Config, *, duration_s: float, seed: int) -> FeedPlan:
             parts.append(_replayed_inlet(config, landings.for_disc(side), side=side, duration_s=duration_s,
                                          alt_rng=alt_rng))
             continue
-        t = release_times(config, duration_s=duration_s, rng=rng)
+        onset = float(max(landings.time_s.min(), 0.0)) if landings is not None else 0.0
+        t = onset + release_times(config, duration_s=max(duration_s - onset, 0.0), rng=rng)
         if landings is None:
             parts.append(_patch_inlet(config, side=side, t=t, rng=rng, alt_rng=alt_rng))
         else:

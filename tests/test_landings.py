@@ -57,12 +57,13 @@ def _face_stats(pos, vel, weights):
 
 def test_resampled_releases_reproduce_the_sets_statistics(tmp_path):
     landings = synthetic_set(heavy_share=1.0)  # mass-weighted: the upper arc counts double
+    landings.time_s[:] += 0.05  # the first arrival 50 ms after the measured run's spreading start
     path = tmp_path / "set.npz"
     write_landings(path, landings)
     plan = plan_feed(_config(path, duration=3.0), duration_s=3.0, seed=2)
     pos, vel = _local(plan, 1)
     n = len(pos)
-    assert n == pytest.approx(3000, rel=0.01)
+    assert n == pytest.approx(1000 * (3.0 - landings.time_s.min()), abs=1)  # the rate from the first arrival on
     steady = landings.steady()
     phi_set, r_set, v_set = _face_stats(steady.pos_disc_m, steady.vel_disc_mps, steady.mass_kg)
     phi, r, v = _face_stats(pos, vel, np.ones(n))
@@ -82,8 +83,10 @@ def test_resampled_releases_reproduce_the_sets_statistics(tmp_path):
     rows, cols = np.nonzero(match)
     assert len(rows) > 50
     assert np.allclose(CLASSES_M[plan.size_class[plan.disc == 1][rows]], steady.diameter_m[cols])
-    # Only the steady window's states are drawn.
+    # Only the steady window's states are drawn, from the first measured arrival on (t = 0 is the
+    # measured run's spreading start).
     assert np.all(np.isin(drawn[:, 1], np.round(steady.pos_disc_m[:, 1], 9)))
+    assert plan.time_s.min() >= landings.time_s.min()
 
 
 def test_a_set_measured_on_one_disc_feeds_the_other_mirrored(tmp_path):
