@@ -37,6 +37,8 @@ RELIABLE_FAN_PARTICLES = 150
 """Particles in the band needed for a reliable fan (measured on real runs, resampled: from 150 on the
 image-based and particle-based edges agreed within 1.3 deg in every case; with 100-150 a few edges
 differed by more than 1.5 deg, below 100 the density's peak jumped between lobes by up to 19 deg)."""
+FAN_SE_RESAMPLES = 200
+"""Bootstrap resamples behind the standard errors of the fan edges (:func:`fan_edge_spread`)."""
 
 DEFINITIONS: dict[str, str] = {
     "weighted_percentile": (
@@ -82,6 +84,12 @@ DEFINITIONS: dict[str, str] = {
         "Edge of one disc's stream farther from the central plane: going from the axis away from the "
         "central plane, the first angle at which the fan density has fallen to edge_fraction of its peak."),
     "axis_deg": "Angle of the fan density's maximum: the direction in which the stream is densest.",
+    "edge_se_deg": (
+        "Statistical spread of an edge angle (inner_edge_se_deg, outer_edge_se_deg): the standard deviation "
+        "of the edge over 200 bootstrap resamples (with replacement, seed 0) of the disc's airborne parcels "
+        "at the snapshot, about the same apex. It is the sampling error of an edge resting on 'particles' "
+        "parcels; two runs of the same stream differ by more than 3 x sqrt(se_1^2 + se_2^2) with a "
+        "probability of about 0.3 %."),
     "scattering_angle_deg": "Single-disc scattering angle: outer edge angle minus inner edge angle.",
     "overall_scattering_angle_deg": (
         "Angle spanned by the two-disc stream from one outer edge to the other: outer_px + outer_nx "
@@ -338,6 +346,33 @@ def stream_fan_angles(events: Events, positions, *, side, mass_weighted: bool = 
     out = fan_angles(pos[rows], disc=s, apex=apex, weights=w, **kwargs)
     out["apex_m"] = [float(v) for v in apex]
     return out
+
+
+def fan_edge_spread(events: Events, positions, *, side, resamples: int = FAN_SE_RESAMPLES, seed: int = 0) -> dict:
+    """Bootstrap standard errors of :func:`stream_fan_angles`' edges (``DEFINITIONS["edge_se_deg"]``).
+
+    The disc's airborne parcels (rows of ``positions`` (N, 3) that are finite)
+    are drawn ``resamples`` times with replacement and the edges measured
+    again about the same apex; resamples with too few particles in the band
+    are skipped. Returns ``{"inner_edge_se_deg", "outer_edge_se_deg",
+    "resamples"}`` (the resamples used). Raises ``ValueError`` when the fan
+    itself cannot be measured.
+    """
+    s = _side(side)
+    pos = np.asarray(positions, dtype=float).reshape(-1, 3)
+    apex = np.asarray(stream_fan_angles(events, pos, side=s)["apex_m"])
+    rows = np.flatnonzero((events.disc == s) & np.all(np.isfinite(pos), axis=1))
+    rng = np.random.default_rng(seed)
+    edges = []
+    for _ in range(resamples):
+        try:
+            fan = fan_angles(pos[rng.choice(rows, len(rows))], disc=s, apex=apex)
+        except ValueError:
+            continue
+        edges.append((fan["inner_edge_deg"], fan["outer_edge_deg"]))
+    e = np.asarray(edges, float).reshape(-1, 2)
+    spread = e.std(axis=0, ddof=1) if len(e) > 1 else np.full(2, np.nan)
+    return {"inner_edge_se_deg": float(spread[0]), "outer_edge_se_deg": float(spread[1]), "resamples": len(e)}
 
 
 def dual_fan_angles(px: dict, nx: dict) -> dict:

@@ -25,6 +25,8 @@ def _fan(result: SimulationResult, side: int) -> dict | None:
         fan = metrics.stream_fan_angles(result.events, result.snapshot_pos_m, side=side)
     except ValueError:
         return None
+    spread = metrics.fan_edge_spread(result.events, result.snapshot_pos_m, side=side)
+    fan["inner_edge_se_deg"], fan["outer_edge_se_deg"] = spread["inner_edge_se_deg"], spread["outer_edge_se_deg"]
     if fan["particles"] < metrics.RELIABLE_FAN_PARTICLES:
         fan["note"] = (f"only {fan['particles']} particles in the band (fewer than "
                        f"{metrics.RELIABLE_FAN_PARTICLES}): the edges are uncertain by degrees")
@@ -35,8 +37,10 @@ def fan_particles(result: SimulationResult) -> dict:
     """Particle-based fan angles at the snapshot (``metrics.fan_angles``); two-disc angles direct and mirrored.
 
     Every figure rests on the parcels in the near-outlet band (``particles``);
-    with fewer than ``metrics.RELIABLE_FAN_PARTICLES`` a ``note`` says so, with
-    fewer than ``metrics.MIN_FAN_PARTICLES`` the angles are null.
+    each edge comes with its bootstrap standard error (``inner_edge_se_deg``,
+    ``outer_edge_se_deg``, ``metrics.fan_edge_spread``); with fewer than
+    ``metrics.RELIABLE_FAN_PARTICLES`` a ``note`` says so, with fewer than
+    ``metrics.MIN_FAN_PARTICLES`` the angles are null.
     """
     sides = scene_sides(result.config.run.scene)
     px = _fan(result, 1)

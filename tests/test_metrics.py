@@ -10,7 +10,7 @@ from spreader_mj import events as ev
 from spreader_mj.events import Events, load_events, mirror_events, save_events
 from spreader_mj.flight import FlightModel, fly_to_ground
 from spreader_mj.metrics import (DEFINITIONS, density_edges, dual_fan_angles, exit_speed_stats,
-                                 fan_angles, mass_balance, mirrored_fan_angles, outlet_point,
+                                 fan_angles, fan_edge_spread, mass_balance, mirrored_fan_angles, outlet_point,
                                  stream_fan_angles, throw_distance, weighted_percentile)
 
 # ---------------------------------------------------------------- event table
@@ -337,3 +337,27 @@ def test_definitions_cover_reported_metrics():
                 "outlet_point_m", "mass_lost_kg", "weighted_percentile", "fan_band", "fan_density",
                 "axis_deg"):
         assert isinstance(DEFINITIONS[key], str) and DEFINITIONS[key].endswith(".")
+
+
+def test_fan_edge_spread_is_the_sampling_error_of_the_edges():
+    # A uniform fan from -5 to +15 deg about an apex, in the band: its edges' bootstrap standard
+    # error shrinks as 1/sqrt(n) and is of the order of the kernel's resolution at a few hundred.
+    def fan(n, seed):
+        rng = np.random.default_rng(seed)
+        e = Events.allocate(n + 1)
+        e.disc[:] = 1
+        e.exit_pos_m[:] = 0.0  # apex at the origin
+        theta, r = np.radians(rng.uniform(-5, 15, n)), rng.uniform(0.6, 1.9, n)
+        pos = np.full((n + 1, 3), np.nan)
+        pos[1:, 0], pos[1:, 2], pos[1:, 1] = r * np.sin(theta), r * np.cos(theta), 1.0
+        return e, pos
+
+    small, large = (fan_edge_spread(*fan(n, 1), side=1) for n in (100, 1600))
+    assert small["resamples"] == 200
+    for key in ("inner_edge_se_deg", "outer_edge_se_deg"):
+        assert 0.1 < large[key] < small[key] < 3.0
+        assert small[key] / large[key] == pytest.approx(4.0, rel=0.5)
+    # Repeated runs of the same fan scatter by about the stated spread.
+    edges = [stream_fan_angles(*fan(400, seed), side=1)["outer_edge_deg"] for seed in range(2, 32)]
+    stated = fan_edge_spread(*fan(400, 2), side=1)["outer_edge_se_deg"]
+    assert np.std(edges, ddof=1) == pytest.approx(stated, rel=0.5)
