@@ -28,13 +28,14 @@ from the geometry only when it is deep enough to matter); a round's looks are
 judged for tunnelling together at its end, naming the time of the crossing.
 ``non_finite`` and ``energy`` (states that persist: MuJoCo's warning counters
 stay set, a too-fast particle stays fast), the bookkeeping and the feed run
-every ``solver.guard_interval_steps`` steps, so event times have that resolution (1 ms by default) except the exit,
-which is interpolated back to the rim, and landings, extrapolated to the
-ground. The exit is the first time a parcel that has been within the rim's
-sphere (radius R about its disc centre) is found beyond it; the first contact
-is the first round at which it touches the unit, or at which it is found
-kicked (a velocity change beyond gravity's) within the unit's reach: a blade
-strike between two rounds is not missed. A violated guard raises
+every ``solver.guard_interval_steps`` steps, so event times have that
+resolution (4 ms by default) except the exit, which is carried back to the
+rim, and landings, extrapolated to the ground. The exit is the first time a
+parcel that has been within the rim's sphere (radius R about its disc
+centre), or has touched the unit, is found beyond it; the first contact is
+the first round at which it touches the unit, or at which it is found kicked
+(a velocity change beyond gravity's and the held drag's) within the unit's
+reach: a blade strike between two rounds is not missed. A violated guard raises
 :class:`GuardError` naming the guard, the time and what tripped it.
 
 Hand-off: a particle farther than ``R + flight.handoff_clearance_m`` from every
@@ -55,7 +56,7 @@ import numpy as np
 from . import events as ev
 from . import frames
 from .feeding import FeedPlan, PoolSlots, PoolExhausted, parcel_mass_kg, sphere_mass_kg
-from .flight import FlightModel, acceleration_from_factors, step as flight_step
+from .flight import FlightModel, acceleration_from_factors
 from .model import DEEPEST_CONTACT_SENSOR, Pool, scene_sides, side_name
 from .params import Config
 
@@ -148,6 +149,7 @@ class Stepper:
         self.free = model.jnt_type[jnt[0]] == mujoco.mjtJoint.mjJNT_FREE if pool.size else True
         self._qpos_xyz = self.qadr[:, None] + np.arange(3)  # (pool, 3) addresses of each body's position
         self._qvel_xyz = self.vadr[:, None] + np.arange(3)
+        self._qpos_quat = self.qadr[:, None] + np.arange(3, 7)
         self.radius = pool.diameter_m / 2
         self.geom_to_slot = np.full(model.ngeom, -1, int)
         self.geom_to_slot[self.geom] = np.arange(pool.size)
@@ -181,6 +183,7 @@ class Stepper:
         self.prev_known = np.zeros(pool.size, bool)
         self.was_inside = np.zeros(pool.size, bool)
         self.round_vel = np.zeros((pool.size, 3))
+        self.round_air = np.zeros((pool.size, 3))  # air acceleration held over the current round
         self.round_time = np.zeros(pool.size)
         self._watch = np.zeros(0, int)
         self._w_known = np.zeros(0, bool)
@@ -198,6 +201,10 @@ class Stepper:
         self._look_xmat = np.zeros((looks, self._steel_span.stop - self._steel_span.start, 9))
         self._look_t = np.zeros(looks)
         self._looks = 1
+        # Views into MjData's buffers (allocated once with it): no attribute lookups per look.
+        self._xpos_view = data.geom_xpos[self._span]
+        self._xmat_view = data.geom_xmat[self._steel_span]
+        self._sensordata = data.sensordata
         self.reach = [(c, self.R + config.flight.handoff_clearance_m) for c in self.centres]
         if config.run.scene == "full":
             h = config.hopper
@@ -209,6 +216,7 @@ class Stepper:
                            + math.sqrt(2 * config.material.gravity_mps2 * (g.disc_height_m + 2.0)) + 5.0)
         self.v_max = self._v_machine + config.feed.inlet_speed_mps
         self.disc_axes = np.stack([frames.disc_axes(side=s, tilt_rad=self.tilt) for s in self.sides])
+        self._side_sign = np.asarray(self.sides)
         self.max_release_delay_allowed_s = FEED_BLOCK_PERIODS * 2 * math.pi / (g.blades_per_disc * self.omega) + 0.01
         self.ground_z = -g.disc_height_m
         self.flight = FlightModel.from_config(config)
@@ -266,21 +274,25 @@ class Stepper:
 
     def place(self, slot: int, pos, vel, angvel=(0.0, 0.0, 0.0)) -> None:
         """Put a pool body in the scene with the given state (world frame)."""
-        q, v = self.qadr[slot], self.vadr[slot]
+        self._place(np.array([slot]), np.reshape(pos, (1, 3)), np.reshape(vel, (1, 3)), np.reshape(angvel, (1, 3)))
+
+    def _place(self, slots: np.ndarray, pos: np.ndarray, vel: np.ndarray, angvel: np.ndarray | None) -> None:
+        """Put pool bodies ``slots`` (n,) in the scene: ``pos``, ``vel``, ``angvel`` (n, 3) or None (at rest)."""
         # A particle brings its own energy: the bound covers it plus the machine's.
-        self.v_max = max(self.v_max, self._v_machine + float(np.linalg.norm(vel)))
-        self.round_vel[slot] = vel
-        self.round_time[slot] = self.d.time
-        self.prev_known[slot] = False  # its last look, if any, was of another life
-        self.m.body_gravcomp[self.body[slot]] = 0.0
+        self.v_max = max(self.v_max, self._v_machine + math.sqrt(float(np.einsum("ij,ij->i", vel, vel).max())))
+        self.round_vel[slots] = vel
+        self.round_air[slots] = 0.0
+        self.round_time[slots] = self.d.time
+        self.prev_known[slots] = False  # their last look, if any, was of another life
+        self.m.body_gravcomp[self.body[slots]] = 0.0
         if self.free:
-            self.d.qpos[q:q + 3] = pos
-            self.d.qpos[q + 3:q + 7] = (1.0, 0.0, 0.0, 0.0)
-            self.d.qvel[v:v + 3] = vel
-            self.d.qvel[v + 3:v + 6] = angvel
+            self.d.qpos[self._qpos_xyz[slots]] = pos
+            self.d.qpos[self._qpos_quat[slots]] = (1.0, 0.0, 0.0, 0.0)
+            self.d.qvel[self._qvel_xyz[slots]] = vel
+            self.d.qvel[self._qvel_xyz[slots] + 3] = 0.0 if angvel is None else angvel
         else:
-            self.d.qpos[q:q + 3] = np.asarray(pos) - self.pool.park_pos_m[slot]
-            self.d.qvel[v:v + 3] = vel
+            self.d.qpos[self._qpos_xyz[slots]] = pos - self.pool.park_pos_m[slots]
+            self.d.qvel[self._qvel_xyz[slots]] = vel
 
     def _park(self, slots: np.ndarray) -> None:
         self.d.qpos[self._qpos_xyz[slots]] = self.pool.park_pos_m[slots] if self.free else 0.0
@@ -289,6 +301,7 @@ class Stepper:
             self.d.qvel[self._qvel_xyz[slots] + 3] = 0.0
         self.m.body_gravcomp[self.body[slots]] = 1.0
         self.d.xfrc_applied[self.body[slots]] = 0.0
+        self.round_air[slots] = 0.0
         self.slot_parcel[slots] = -1
         self.prev_known[slots] = False
         self.was_inside[slots] = False
@@ -332,8 +345,7 @@ class Stepper:
         meets = np.triu(d2 < (radius[:, None] + radius[None]) ** 2, k=1).any(axis=0)
         clear = self._clear_to_release(pos, radius, others, other_r) & ~meets
         n_clear = len(clear) if clear.all() else int(np.argmin(clear))
-        for k in range(n_clear):
-            self._put(i0 + k, pos[k], t)
+        self._put(np.arange(i0, i0 + n_clear), pos[:n_clear], t)
         others, other_r = np.vstack([others, pos[:n_clear]]), np.append(other_r, radius[:n_clear])
         for i in range(i0 + n_clear, i1):
             candidates = np.vstack([plan.pos_m[i][None], plan.alt_pos_m[i]])
@@ -347,22 +359,24 @@ class Stepper:
                                      f"(feed.inlet_gap_m, feed.feed_radius_m) or widen feed.feed_spread_m")
                 break
             point = candidates[int(np.argmax(ok))]
-            self._put(i, point, t)
+            self._put(np.array([i]), point[None], t)
             others, other_r = np.vstack([others, point]), np.append(other_r, radius[i - i0])
 
-    def _put(self, i: int, pos: np.ndarray, t: float) -> None:
-        """Release planned parcel ``i`` at ``pos`` now (``t``)."""
+    def _put(self, ids: np.ndarray, pos: np.ndarray, t: float) -> None:
+        """Release planned parcels ``ids`` (n,) at ``pos`` (n, 3) now (``t``)."""
+        if not len(ids):
+            return
         plan = self.plan
-        self.max_release_delay_s = max(self.max_release_delay_s, t - plan.time_s[i])
+        self.max_release_delay_s = max(self.max_release_delay_s, t - float(plan.time_s[ids[0]]))
         try:
-            slot = self.slots.take(int(plan.disc[i]), int(plan.size_class[i]))
+            slots = np.array([self.slots.take(int(d), int(c)) for d, c in zip(plan.disc[ids], plan.size_class[ids])])
         except PoolExhausted as exc:
             raise GuardError("pool", t, str(exc)) from None
-        self.place(slot, pos, plan.vel_mps[i])
-        self.slot_parcel[slot] = i
-        self.events.feed_time_s[i] = t
-        self.events.state[i] = ev.ON_UNIT
-        self.next_release = i + 1
+        self._place(slots, pos, plan.vel_mps[ids], None)
+        self.slot_parcel[slots] = ids
+        self.events.feed_time_s[ids] = t
+        self.events.state[ids] = ev.ON_UNIT
+        self.next_release = int(ids[-1]) + 1
 
     def adopt(self, slot: int, parcel: int, t: float) -> None:
         """Track a body placed by someone else (e.g. the hopper's generator) as ``parcel``."""
@@ -389,11 +403,11 @@ class Stepper:
         # buffers and one number. Which side of each plate a centre is on is
         # judged for the whole round at once, in _tunnel_guard.
         k = self._looks
-        self._look_xpos[k] = self.d.geom_xpos[self._span]
-        self._look_xmat[k] = self.d.geom_xmat[self._steel_span]
+        self._look_xpos[k] = self._xpos_view
+        self._look_xmat[k] = self._xmat_view
         self._look_t[k] = t
         self._looks = k + 1
-        if self.d.sensordata[self._deepest] < self._deep_trigger:
+        if self._sensordata[self._deepest] < self._deep_trigger:
             self._penetration_guard(t)
 
     def _penetration_guard(self, t: float) -> None:
@@ -549,20 +563,22 @@ class Stepper:
         blade by its radius and the blade's thickness or trail it slightly as
         it slides off the tip, hence the window of -20° … +340° for the lead.
         """
-        sides = np.asarray(self.sides)[which]
-        rel = pos - self.centres[which]
+        sides = self._side_sign[which]
         axes = self.disc_axes[which]
-        omega = self.d.qvel[self.spin_dof][which] * sides  # φ-rate of each particle's disc, ~ω
-        spin = sides[:, None] * omega[:, None] * axes[:, 0]
-        v_rel = vel - np.cross(spin, rel)
-        phi_p = np.arctan2(-np.einsum("ij,ij->i", rel, axes[:, 1]), np.einsum("ij,ij->i", rel, axes[:, 2]))
+        # In the disc's axes (x' the axis; (x', y', z') has handedness -side) the
+        # disc's velocity at r = (a, b, c) is ω (0, c, -b): ω the φ-rate, ~ω_set.
+        r = np.einsum("nij,nj->ni", axes, pos - self.centres[which])
+        v = np.einsum("nij,nj->ni", axes, vel)
+        omega = self.d.qvel[self.spin_dof][which] * sides
+        vy, vz = v[:, 1] - omega * r[:, 2], v[:, 2] + omega * r[:, 1]
+        phi_p = np.arctan2(-r[:, 1], r[:, 2])
         phi_b = (self.blade_phase[None, :] - sides[:, None] * self.d.qpos[self.spin_qpos][which][:, None]
                  + (omega * dt_back)[:, None])
         window = math.radians(20.0)
         lead = np.mod(phi_b - phi_p[:, None] + window, 2 * np.pi)
         phi = phi_b[np.arange(len(which)), np.argmin(lead, axis=1)]
-        vx, vy, vz = (np.einsum("ij,ij->i", v_rel, axes[:, k]) for k in range(3))
-        return np.column_stack([vx, np.sin(phi) * vz + np.cos(phi) * vy, np.cos(phi) * vz - np.sin(phi) * vy])
+        sin, cos = np.sin(phi), np.cos(phi)
+        return np.stack([v[:, 0], sin * vz + cos * vy, cos * vz - sin * vy], axis=1)
 
     def _bookkeeping(self, t: float) -> None:
         slots = self.active_slots()
@@ -592,7 +608,10 @@ class Stepper:
         beyond = (np.einsum("ij,ij->i", rel_face, rel_face) > self.R ** 2) | (height > top)
         self.was_inside[slots[~beyond]] = True
         self._kinematic_contacts(t, slots, parcels, vel, rel_face, height)
-        exiting = beyond & np.isnan(E.exit_time_s[parcels]) & self.was_inside[slots]
+        # A parcel the unit touched has been inside, even if no round saw it there
+        # (struck and flung over the free edge within one round at high speeds).
+        been_in = self.was_inside[slots] | ~np.isnan(E.first_contact_time_s[parcels])
+        exiting = beyond & np.isnan(E.exit_time_s[parcels]) & been_in
         if exiting.any():
             rows = np.flatnonzero(exiting)
             n = normal[rows]
@@ -606,11 +625,14 @@ class Stepper:
             # ... and since the height passed the free edge; the earlier crossing is the exit.
             edge = np.where(height[rows] > top[rows], (height[rows] - top[rows]) / np.maximum(v_h, 1e-9), 0)
             dt_back = np.clip(np.maximum(rim, edge), 0, self.interval * self.dt)
-            # Beyond the rim or the free edge the particle flies: carry its state back to the
-            # exit with the flight model (drag takes up to 0.3 m/s off a 1.25 mm sphere in 2 ms).
+            # Beyond the rim or the free edge the particle flies under gravity and the air
+            # force held over this round: carry its state back to the exit with exactly
+            # that (drag takes up to 0.6 m/s off a 1.25 mm sphere in a 4 ms round).
             w = self._angvel(slots[rows])
-            p_exit, v = flight_step(self.flight, pos[rows], vel[rows], self.pool.diameter_m[slots[rows]],
-                                    self.config.material.particle_density_kgpm3, -dt_back, w)
+            a = self.gravity + self.round_air[slots[rows]]
+            back = dt_back[:, None]
+            v = vel[rows] - a * back
+            p_exit = pos[rows] - (vel[rows] - 0.5 * a * back) * back
             ids = parcels[rows]
             E.disc[ids] = np.asarray(self.sides)[which[rows]]
             E.exit_time_s[ids] = t - dt_back
@@ -667,12 +689,12 @@ class Stepper:
 
         Contacts are read from MuJoCo only at rounds, and a blade strike lasts
         a step or two: a velocity change since the last round of more than
-        ``KICK_MPS`` beyond gravity's (drag gives < 0.1 m/s in a round) by a
+        ``KICK_MPS`` beyond what gravity and the drag held over the round give, by a
         parcel inside the unit's reach (within the rim and the blade height,
         plus 1 cm) marks its first contact at this round.
         """
         dt = t - self.round_time[slots]
-        kick = vel - self.round_vel[slots] - self.gravity * dt[:, None]
+        kick = vel - self.round_vel[slots] - (self.gravity + self.round_air[slots]) * dt[:, None]
         near = ((np.einsum("ij,ij->i", rel_face, rel_face) < (self.R + 0.01) ** 2)
                 & (height < self.config.geometry.blade_height_m + self.radius[slots] + 0.01))
         struck = near & (np.einsum("ij,ij->i", kick, kick) > KICK_MPS ** 2)
@@ -684,14 +706,17 @@ class Stepper:
     def _apply_air(self, slots: np.ndarray, vel: np.ndarray) -> None:
         """Drag (and Magnus lift) of the flight model on particles inside MuJoCo, held for one round.
 
-        Held constant over ``guard_interval_steps`` steps: the drag of a 20 m/s
-        particle changes by < 0.5 % in that time.
+        Held constant over ``guard_interval_steps`` steps (4 ms by default): a
+        1.25 mm sphere at 20 m/s (160 m/s² of drag) loses 3 % of its speed in
+        that time, so the held drag is off by up to 6 % and its velocity by
+        < 0.02 m/s at the round's end; larger spheres far less.
         """
         if not (self.flight.drag or self.flight.magnus) or not len(slots):
             return
         omega = self._angvel(slots) if self.flight.magnus else None
         a = acceleration_from_factors(self.flight, vel, self._drag_k[slots], self._magnus_c[slots], omega) - self.gravity
         self.d.xfrc_applied[self.body[slots], :3] = self.mass[slots, None] * a
+        self.round_air[slots] = a
 
     def _record_frame(self, t: float) -> None:
         while self._frame_i < len(self.frame_times) and self.frame_times[self._frame_i] <= t + 1e-12:

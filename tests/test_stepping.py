@@ -203,7 +203,7 @@ def test_exit_state_is_the_state_at_the_rim_not_at_the_round_that_saw_it():
     at_exit = track[k - 1, 1:] + f * (track[k, 1:] - track[k - 1, 1:])
     speed = np.linalg.norm(at_exit[3:])
     assert speed > 10 and 2 * stepper.radius[0] < 0.0016  # a fast, small sphere
-    assert np.linalg.norm(e.exit_vel_mps[0] - at_exit[3:]) < 1e-3 * speed
+    assert np.linalg.norm(e.exit_vel_mps[0] - at_exit[3:]) < 2e-4 * speed
     assert np.linalg.norm(e.exit_pos_m[0] - at_exit[:3]) < 2e-4
 
 
