@@ -32,7 +32,7 @@ def _check(row):
     assert row["finite"], row["finite_note"]
     assert row["mass_lost_kg"] == 0.0
     assert row["tunnelling"] in (0, 1)
-    assert math.isfinite(row["max_penetration_ratio"])
+    assert math.isfinite(row["max_penetration_ratio"]) and math.isfinite(row["max_squeeze_ratio"])
     for label in ("small", "large"):
         drift = row[f"energy_drift_{label}"]
         assert not drift > stability.ENERGY_DRIFT_TOL, (label, drift)

@@ -64,9 +64,9 @@ WIDE_INLET = {"feed_spread_m": 0.06}
 def _dt(dt: float, *, keep_round: bool = True) -> dict:
     """A time step with the friction time constant kept at 3.5 steps (docs/contact_calibration.md).
 
-    ``keep_round``: hold the bookkeeping round at the default's duration (2 ms) by
-    scaling ``guard_interval_steps``; otherwise the default 40 steps make a 16 ms round
-    at 4e-4 s, and the feed guard (a parcel blocked for 20 ms) trips on one blade pass.
+    ``keep_round``: hold the bookkeeping round at the default's duration (4 ms) by
+    scaling ``guard_interval_steps``; otherwise the default 80 steps make a 32 ms round
+    at 4e-4 s, and the feed guard (a parcel blocked for 52 ms) trips on a few blade passes.
     """
     solver = {"timestep_s": dt}
     if keep_round:
@@ -107,7 +107,7 @@ CASES = (
          {"contact": {"speculative": False}, "material": BIG_SMALL, "feed": WIDE_INLET}),
     Case("dt2e-4", "time step 2e-4 s", _dt(2e-4)),
     Case("dt4e-4", "time step 4e-4 s (the largest allowed)", _dt(4e-4), quick=True),
-    Case("dt4e-4_steps", "4e-4 s with the default 40-step bookkeeping round (16 ms)", _dt(4e-4, keep_round=False)),
+    Case("dt4e-4_steps", "4e-4 s with the default 80-step bookkeeping round (32 ms)", _dt(4e-4, keep_round=False)),
     Case("dt4e-4_nospec", "4e-4 s without speculative contacts", _merge(_dt(4e-4), {"contact": {"speculative": False}})),
     Case("dt4e-4_rpm1500", "4e-4 s at 1500 rpm", _merge(_dt(4e-4), {"operation": {"speed_rpm": 1500}})),
     Case("sizes8000", "1.25 and 25 mm spheres together (mass ratio 8000)", {"material": BIG_SMALL, "feed": WIDE_INLET}, quick=True),
@@ -239,6 +239,7 @@ def run_case(case: Case, base: Config | None = None, *, duration_s: float | None
         "outcome": "stopped" if stopped else "completed", "guard": (stopped or {}).get("guard") or "",
         "stop_time_s": (stopped or {}).get("time_s"), "message": (stopped or {}).get("message", ""),
         "max_penetration_ratio": float(result.stats["max_penetration_ratio"]),
+        "max_squeeze_ratio": float(result.stats["max_squeeze_ratio"]),
         "tunnelling": int(bool(stopped and stopped.get("guard") == "tunnelling")),
         "disc_speed_max_rel_error": disc, "mass_lost_kg": balance["lost"], "mass_fed_kg": balance["fed"],
         "finite": finite, "finite_note": why, "released": int(np.count_nonzero(e.state != ev.PENDING)),
@@ -272,19 +273,19 @@ def _drift(row: dict, label: str) -> str:
 
 
 def markdown(rows: list[dict]) -> str:
-    head = ("| case | what | sim s | verdict | guard (t) | max pen / r | tunnel | disc speed err % | "
+    head = ("| case | what | sim s | verdict | guard (t) | max pen / r | max squeeze / r | tunnel | disc speed err % | "
             "lost kg | finite | peak exit v / ωR | J drift % small / large | exited | CPU s | wall s |")
     lines = [head, "|" + "|".join("---" for _ in range(head.count("|") - 1)) + "|"]
     for r in rows:
         if r.get("outcome") == "exception":
             lines.append(f"| {r['case']} | {r['what']} | {r['duration_s']:g} | **FAIL** | {r['message'][:80]} |"
-                         + " |" * 10)
+                         + " |" * 11)
             continue
         guard = f"{r['guard']} ({r['stop_time_s']:.3f} s)" if r["guard"] else ""
         verdict = r["verdict"] if r["verdict"] != "FAIL" else f"**FAIL** ({r['broken']})"
         lines.append(
             f"| {r['case']} | {r['what']} | {r['duration_s']:g} | {verdict} | {guard} | "
-            f"{_f(r['max_penetration_ratio'])} | {r['tunnelling']} | {_f(100 * r['disc_speed_max_rel_error'], 3)} | "
+            f"{_f(r['max_penetration_ratio'])} | {_f(r['max_squeeze_ratio'])} | {r['tunnelling']} | {_f(100 * r['disc_speed_max_rel_error'], 3)} | "
             f"{r['mass_lost_kg']:g} | {'yes' if r['finite'] else 'NO ' + r['finite_note']} | "
             f"{_f(r['exit_speed_peak_over_omega_r'])} | {_drift(r, 'small')} / {_drift(r, 'large')} | {r['exited']} | {_f(r['cpu_s'], 1)} | {_f(r['wall_s'], 1)} |")
     return "\n".join(lines) + "\n"
