@@ -244,12 +244,27 @@ def test_landing_statistics_of_a_known_arc():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="measured (docs/full_machine.md; rerun after the stepper's first-contact fix): the dual "
-                          "scene fed from the measurement throws faster (17.6 vs 14.3 m/s mean) with inner edges "
-                          "about 6 deg further out (+2.5 vs -3.4 deg); the inlet cannot take the landings' arc "
-                          "shape or their in-plane speed down the face",
-                   strict=False)
 def test_dual_fed_from_the_measurement_reproduces_the_full_run(tmp_path):
+    """A dual run fed from a full run's measured arrival states gives the full run's exit speed and fan.
+
+    The inlet replays every measured state at its measured time (feed.landings_timing =
+    "measured"): the same feed, rise and fall of the flow included, as the hopper delivered. The
+    steady inlet (the steady window's states resampled at its rate) is held to the exit speed
+    only: its stream does not rise and fall like the full run's, and its outer edges came out
+    0-1.7 deg wider at the snapshot (3 seeds, docs/full_machine.md), up to 2.7 of the stated
+    standard errors.
+
+    Tolerances are the runs' stated statistical spreads. Exit speed: the spread of a mean of n
+    parcels whose speeds span p5..p95 (≈ 3.3 standard deviations), 3 of them combined over both
+    runs, plus 0.5 m/s for what the mean's sampling error misses (parcels thrown by one blade
+    pass are not independent). Fan edges: each run states the bootstrap standard error of each
+    edge (summary.json, inner/outer_edge_se_deg: the edge's sampling error over the ~110-140
+    parcels in the band; 1.3-3.4 deg for the inner edges, 0.4-0.7 deg for the outer ones in these
+    runs); two estimates of the same stream differ by more than 3 combined standard errors with a
+    probability of ~0.3 %. (The earlier fixed 2 deg is about one standard error of an inner edge
+    resting on ~120 parcels.)
+    """
+    from spreader_mj.hopper import resampled_feed_settings
     from spreader_mj.jobs import run_job
 
     base = Config().replace(camera={"snapshot_after_s": 0.6})
@@ -258,13 +273,19 @@ def test_dual_fed_from_the_measurement_reproduces_the_full_run(tmp_path):
                                     "parcel_diameter_m": 0.025})
     full = run_job(full_cfg, tmp_path / "full")
     measured = json.loads((tmp_path / "full" / "feed_measured.json").read_text())
-    dual = run_job(base.replace(run={"scene": "dual", "duration_s": 1.0}, feed=feed_settings(measured, full_cfg)),
-                   tmp_path / "dual")
-    a, b = full["exit_speed_mps"], dual["exit_speed_mps"]
-    # Spread of a mean of n parcels whose speeds span p5..p95 (≈ 3.3 standard deviations).
-    se = math.hypot((a["p95"] - a["p5"]) / 3.3 / math.sqrt(a["parcels"]),
-                    (b["p95"] - b["p5"]) / 3.3 / math.sqrt(b["parcels"]))
-    assert abs(a["mean"] - b["mean"]) < 3 * se + 0.5
-    for key in ("inner_edge_deg", "outer_edge_deg"):
-        assert abs(full["fan_particles"][key] - dual["fan_particles"][key]) < 2.0
-        assert abs(full["fan_particles"]["nx"][key] - dual["fan_particles"]["nx"][key]) < 2.0
+    landings = str(tmp_path / "full" / "feed_landings.npz")
+    for timing in ("measured", "steady"):
+        feed = resampled_feed_settings(measured, landings, timing=timing)
+        dual = run_job(base.replace(run={"scene": "dual", "duration_s": 1.0}, feed=feed), tmp_path / timing)
+        a, b = full["exit_speed_mps"], dual["exit_speed_mps"]
+        se = math.hypot((a["p95"] - a["p5"]) / 3.3 / math.sqrt(a["parcels"]),
+                        (b["p95"] - b["p5"]) / 3.3 / math.sqrt(b["parcels"]))
+        assert abs(a["mean"] - b["mean"]) < 3 * se + 0.5, (timing, a, b)
+        if timing != "measured":
+            continue
+        for disc in ("px", "nx"):
+            f = full["fan_particles"] if disc == "px" else full["fan_particles"]["nx"]
+            d = dual["fan_particles"] if disc == "px" else dual["fan_particles"]["nx"]
+            for key in ("inner_edge", "outer_edge"):
+                spread = math.hypot(f[f"{key}_se_deg"], d[f"{key}_se_deg"])
+                assert abs(f[f"{key}_deg"] - d[f"{key}_deg"]) < 3 * spread, (disc, key, f, d)
