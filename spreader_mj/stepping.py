@@ -159,6 +159,25 @@ class Stepper:
         self._deepest = model.sensor_adr[model.sensor(DEEPEST_CONTACT_SENSOR).id]
         self._deep_trigger = 0.0
         self.slot_parcel = np.full(pool.size, -1, int)
+        # MuJoCo evaluates every explicit pair each step unless neither body is awake: the
+        # pool's particle-steel pairs cost more than the particles (118 of 188 us a step with
+        # 290 parked bodies). A parked body's pairs are pointed at it and another pool body
+        # (parked far apart: never in contact, skipped once both sleep) and restored on release.
+        owner = np.maximum(self.geom_to_slot[model.pair_geom1], self.geom_to_slot[model.pair_geom2])
+        self._pair_built = np.stack([model.pair_geom1, model.pair_geom2], axis=1)
+        self._pair_parked = self._pair_built.copy()
+        mine = owner >= 0
+        if pool.size > 1:  # a lone body would be paired with itself, which MuJoCo collides
+            self._pair_parked[mine] = np.stack([self.geom[owner[mine]], self.geom[(owner[mine] + 1) % pool.size]],
+                                               axis=1)
+        counts = np.bincount(owner[mine], minlength=pool.size)
+        self._slot_pairs = np.full((pool.size, counts.max() if pool.size else 0), -1, int)
+        order = np.argsort(owner[mine], kind="stable")
+        rows = np.flatnonzero(mine)[order]
+        start = np.concatenate([[0], np.cumsum(counts)[:-1]]) if pool.size else np.zeros(0, int)
+        within = np.arange(len(rows)) - np.repeat(start, counts)
+        self._slot_pairs[owner[rows], within] = rows
+        self._point_pairs(np.arange(pool.size), self._pair_parked)  # the whole pool starts parked
 
         self.centres = np.array([frames.disc_centre(side=s, spacing_m=g.disc_spacing_m) for s in self.sides])
         self.spin_dof = np.array([model.jnt_dofadr[model.joint(f"{side_name(s)}_spin").id] for s in self.sides])
@@ -285,6 +304,7 @@ class Stepper:
         self.round_time[slots] = self.d.time
         self.prev_known[slots] = False  # their last look, if any, was of another life
         self.m.body_gravcomp[self.body[slots]] = 0.0
+        self._point_pairs(slots, self._pair_built)
         if self.free:
             self.d.qpos[self._qpos_xyz[slots]] = pos
             self.d.qpos[self._qpos_quat[slots]] = (1.0, 0.0, 0.0, 0.0)
@@ -294,6 +314,12 @@ class Stepper:
             self.d.qpos[self._qpos_xyz[slots]] = pos - self.pool.park_pos_m[slots]
             self.d.qvel[self._qvel_xyz[slots]] = vel
 
+    def _point_pairs(self, slots: np.ndarray, geoms: np.ndarray) -> None:
+        rows = self._slot_pairs[slots].ravel()
+        rows = rows[rows >= 0]
+        self.m.pair_geom1[rows] = geoms[rows, 0]
+        self.m.pair_geom2[rows] = geoms[rows, 1]
+
     def _park(self, slots: np.ndarray) -> None:
         self.d.qpos[self._qpos_xyz[slots]] = self.pool.park_pos_m[slots] if self.free else 0.0
         self.d.qvel[self._qvel_xyz[slots]] = 0.0
@@ -302,6 +328,7 @@ class Stepper:
         self.m.body_gravcomp[self.body[slots]] = 1.0
         self.d.xfrc_applied[self.body[slots]] = 0.0
         self.round_air[slots] = 0.0
+        self._point_pairs(slots, self._pair_parked)
         self.slot_parcel[slots] = -1
         self.prev_known[slots] = False
         self.was_inside[slots] = False
@@ -455,8 +482,9 @@ class Stepper:
         n = self._looks
         if len(self._watch) and n > 1:
             looks = self._look_xpos[:n]
-            pos, org = looks[:, self._w_rows], looks[:, self._steel_rows]
-            mat = self._look_xmat[:n][:, self._steel_mat_rows]
+            # np.take, not fancy indexing: 3x faster on a middle axis
+            pos, org = np.take(looks, self._w_rows, axis=1), np.take(looks, self._steel_rows, axis=1)
+            mat = np.take(self._look_xmat[:n], self._steel_mat_rows, axis=1)
             normals = np.ascontiguousarray(mat[:, :, 2::3])  # contiguous: batched matmul is 15x einsum's speed here
             side = np.matmul(pos, normals.transpose(0, 2, 1)) > (org * normals).sum(axis=2)[:, None, :]
             flipped = side[1:] != side[:-1]
