@@ -67,11 +67,15 @@ Measured feed
   anything left it while the baffle was closed;
 * the mass balance: generated = in hopper + falling + on unit + thrown +
   missed the unit + lost;
-* the wall time of each model, split into fill and throw.
+* the wall time of each model, split into fill and throw;
+* the state of every unit parcel as it entered the unit's model
+  (:meth:`HopperRun.arrivals`, written as ``feed_landings.npz``: the landing
+  set the cheap scenes' inlets draw from, ``feed.landings_file``).
 
-:func:`feed_settings` turns it into the ``[feed]`` section of the ``single`` and
-``dual`` scenes; :func:`feed_summary` is the ``feed_measured`` entry of
-summary.json.
+:func:`resampled_feed_settings` (the landing set) and :func:`feed_settings`
+(the square patch's summary) turn it into the ``[feed]`` section of the
+``single`` and ``dual`` scenes; :func:`feed_summary` is the ``feed_measured``
+entry of summary.json.
 """
 
 from __future__ import annotations

@@ -1,14 +1,17 @@
 """Wall time of the full machine against the dual scene fed from its measurement.
 
     python tools/bench_full.py [--fill 2.0] [--open 2.0] [--end 6.5] [--dual-duration S] [--out DIR]
-                               [--set SECTION.FIELD=VALUE ...]
+                               [--inlet landings|patch] [--timing steady|measured] [--set SECTION.FIELD=VALUE ...]
 
 1. A ``full`` run with the study's phase times (fill 0-2 s at 6 kg/s behind
    the closed baffle, throw 2-6.5 s) through :func:`spreader_mj.jobs.run_job`;
    its wall time split into fill and throw, each into the hopper's model, the
    unit's model and the rest (from ``feed_measured.json``'s ``cost``).
-2. ``spreader-mj feed`` on it, and a ``dual`` run fed with those settings for
-   the same throw time (``--dual-duration`` to shorten it).
+2. ``spreader-mj feed`` on it (by default the inlet that draws from the
+   measured arrival states, ``feed_landings.npz``, at a steady rate; ``--timing
+   measured`` replays them, ``--inlet patch`` uses the square patch), and a
+   ``dual`` run fed with those settings for the same throw time
+   (``--dual-duration`` to shorten it).
 3. Both runs' exit speed, fan angles and throw distance side by side.
 
 Shorter phase times via the flags (e.g. ``--fill 0.5 --open 0.5 --end 1.5``).
@@ -27,7 +30,7 @@ import time
 from pathlib import Path
 
 from spreader_mj.commands.common import overrides_from_sets
-from spreader_mj.hopper import feed_settings
+from spreader_mj.hopper import ARRIVALS_FILE, feed_settings, resampled_feed_settings
 from spreader_mj.jobs import run_job
 from spreader_mj.params import Config
 
@@ -51,6 +54,10 @@ def main() -> None:
     p.add_argument("--dual-duration", type=float, default=None, help="dual run length (default end - open)")
     p.add_argument("--tau", type=float, default=80.0)
     p.add_argument("--out", default="runs/bench_full", help="directory for both runs and bench_full.json")
+    p.add_argument("--inlet", choices=["landings", "patch"], default="landings",
+                   help="the dual's inlet: the measured arrival states (default) or the square patch")
+    p.add_argument("--timing", choices=["steady", "measured"], default="steady",
+                   help="feed.landings_timing of the landing-set inlet")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="override a parameter of both runs (repeatable)")
     args = p.parse_args()
@@ -65,7 +72,11 @@ def main() -> None:
     full = run_job(full_cfg, out / "full")
     full_wall = time.perf_counter() - w0
     measured = json.loads((out / "full" / "feed_measured.json").read_text())
-    settings = feed_settings(measured, full_cfg)
+    if args.inlet == "patch":
+        settings = feed_settings(measured, full_cfg)
+    else:
+        settings = resampled_feed_settings(measured, str((out / "full" / ARRIVALS_FILE).resolve()),
+                                           timing=args.timing)
     dual_s = args.dual_duration if args.dual_duration is not None else args.end - args.open
     dual_cfg = base.replace(run={"scene": "dual", "duration_s": dual_s}, feed=settings)
     w0 = time.perf_counter()
