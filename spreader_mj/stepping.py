@@ -449,16 +449,22 @@ class Stepper:
         only the others pay for measuring the overlap from the geometry.
         """
         n = self.d.ncon
-        geom = self.d.contact.geom[:n]
+        contact = self.d.contact
+        geom = contact.geom[:n]
+        # the smaller radius of a pair (inf for steel/ground): cheap first cut at the lower record
+        scale = self.geom_radius[geom].min(axis=1)
+        deep = -contact.dist[:n] > min(self.max_penetration_ratio, self.max_squeeze_ratio) * scale
+        if not deep.any():
+            return
+        geom = geom[deep]
         s0, s1 = self.geom_to_slot[geom[:, 0]], self.geom_to_slot[geom[:, 1]]
         squeeze = (s0 >= 0) & (s1 >= 0)
         record = np.where(squeeze, self.max_squeeze_ratio, self.max_penetration_ratio)
-        scale = np.minimum(self.geom_radius[geom[:, 0]], self.geom_radius[geom[:, 1]])
-        deep = (np.maximum(s0, s1) >= 0) & (-self.d.contact.dist[:n] > record * scale)
+        deep = -contact.dist[:n][deep] > record * scale[deep]
         if not deep.any():
             return
+        s0, s1, squeeze = s0[deep], s1[deep], squeeze[deep]
         depth, ratio, other = self._penetration(geom[deep])
-        squeeze = squeeze[deep]
         if squeeze.any():
             self.max_squeeze_ratio = max(self.max_squeeze_ratio, float(ratio[squeeze].max()))
         if not squeeze.all():
@@ -468,7 +474,7 @@ class Stepper:
         limit = np.where(squeeze, s.max_squeeze_ratio, s.max_penetration_ratio)
         k = int(np.argmax(ratio - limit))
         if ratio[k] > limit[k]:
-            slot = np.maximum(s0, s1)[deep][k]
+            slot = max(s0[k], s1[k])
             name = "solver.max_squeeze_ratio" if squeeze[k] else "solver.max_penetration_ratio"
             raise GuardError("penetration", t, f"particle {self.slot_parcel[slot]} sank {ratio[k]:.2f} of its "
                              f"radius ({1e3 * depth[k]:.2f} mm) into {self.m.geom(int(other[k])).name} "
