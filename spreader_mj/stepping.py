@@ -357,7 +357,13 @@ class Stepper:
     def _release(self, t: float) -> None:
         """Release the parcels due by ``t`` in order; one whose planned point and
         alternatives (``plan.alt_pos_m``) are all blocked waits a round, and so do
-        those after it."""
+        those after it.
+
+        Releases happen at rounds, so a parcel enters in the state it would have
+        reached flying freely (gravity; drag is negligible at inlet speeds) from
+        its planned time, for at most one round: the parcels of a round arrive
+        spread over it as planned, not in one clump.
+        """
         plan = self.plan
         i0 = self.next_release
         i1 = int(np.searchsorted(plan.time_s, t, side="right"))
@@ -365,18 +371,22 @@ class Stepper:
             return
         active = self.active_slots()
         others, other_r = self._positions(active), self.radius[active]
+        late = np.minimum(t - plan.time_s[i0:i1], self.interval * self.dt)[:, None]
+        vel = plan.vel_mps[i0:i1] + self.gravity * late
+        shift = (plan.vel_mps[i0:i1] + 0.5 * self.gravity * late) * late
         # Mostly every planned point is clear: test them together, and those
         # due together against each other (the plan spaced them at their own times).
-        pos, radius = plan.pos_m[i0:i1], self.events.diameter_m[i0:i1] / 2
+        pos, radius = plan.pos_m[i0:i1] + shift, self.events.diameter_m[i0:i1] / 2
         d2 = ((pos[:, None, :] - pos[None]) ** 2).sum(axis=2)
         meets = np.triu(d2 < (radius[:, None] + radius[None]) ** 2, k=1).any(axis=0)
         clear = self._clear_to_release(pos, radius, others, other_r) & ~meets
         n_clear = len(clear) if clear.all() else int(np.argmin(clear))
-        self._put(np.arange(i0, i0 + n_clear), pos[:n_clear], t)
+        self._put(np.arange(i0, i0 + n_clear), pos[:n_clear], vel[:n_clear], t)
         others, other_r = np.vstack([others, pos[:n_clear]]), np.append(other_r, radius[:n_clear])
-        for i in range(i0 + n_clear, i1):
-            candidates = np.vstack([plan.pos_m[i][None], plan.alt_pos_m[i]])
-            ok = self._clear_to_release(candidates, np.full(len(candidates), radius[i - i0]), others, other_r)
+        for k in range(n_clear, i1 - i0):
+            i = i0 + k
+            candidates = np.vstack([pos[k][None], plan.alt_pos_m[i] + shift[k]])
+            ok = self._clear_to_release(candidates, np.full(len(candidates), radius[k]), others, other_r)
             if not ok.any():
                 wait = t - plan.time_s[i]
                 self.max_release_delay_s = max(self.max_release_delay_s, wait)
@@ -386,11 +396,11 @@ class Stepper:
                                      f"(feed.inlet_gap_m, feed.feed_radius_m) or widen feed.feed_spread_m")
                 break
             point = candidates[int(np.argmax(ok))]
-            self._put(np.array([i]), point[None], t)
-            others, other_r = np.vstack([others, point]), np.append(other_r, radius[i - i0])
+            self._put(np.array([i]), point[None], vel[k][None], t)
+            others, other_r = np.vstack([others, point]), np.append(other_r, radius[k])
 
-    def _put(self, ids: np.ndarray, pos: np.ndarray, t: float) -> None:
-        """Release planned parcels ``ids`` (n,) at ``pos`` (n, 3) now (``t``)."""
+    def _put(self, ids: np.ndarray, pos: np.ndarray, vel: np.ndarray, t: float) -> None:
+        """Release planned parcels ``ids`` (n,) at ``pos``, ``vel`` (n, 3) now (``t``)."""
         if not len(ids):
             return
         plan = self.plan
@@ -399,7 +409,7 @@ class Stepper:
             slots = np.array([self.slots.take(int(d), int(c)) for d, c in zip(plan.disc[ids], plan.size_class[ids])])
         except PoolExhausted as exc:
             raise GuardError("pool", t, str(exc)) from None
-        self._place(slots, pos, plan.vel_mps[ids], None)
+        self._place(slots, pos, vel, None)
         self.slot_parcel[slots] = ids
         self.events.feed_time_s[ids] = t
         self.events.state[ids] = ev.ON_UNIT

@@ -75,7 +75,9 @@ def test_handoff_changes_landing_and_fan_angles_less_than_stated(short_run):
 
 def _keep_in_mujoco(config, t0, pos, vel, angvel, diam, *, snapshot):
     """The stepping core with hand-off off: the given states fly and land inside MuJoCo."""
-    kept = config.replace(flight={"handoff": False}, feed={"pool_size": 3 * len(t0)})
+    # drag re-evaluated every 0.5 ms (held per round): the reference flight inside MuJoCo
+    kept = config.replace(flight={"handoff": False}, feed={"pool_size": 3 * len(t0)},
+                          solver={"guard_interval_steps": 10})
     model, _, pool = build_model(kept)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, 0)
