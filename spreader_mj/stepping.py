@@ -535,7 +535,7 @@ class Stepper:
                              f"{np.round(pos[s[k] + 1, a[k]], 4).tolist()} m; "
                              f"lower solver.timestep_s or turn on contact.speculative")
 
-    def _state_guards(self, t: float, slots: np.ndarray, vel: np.ndarray) -> None:
+    def _state_guards(self, t: float, slots: np.ndarray, speed2: np.ndarray) -> None:
         # MuJoCo resets the whole state when it meets a non-finite or huge
         # value, and says so only in a warning counter: never let that pass.
         if self.d.warning.number[_UNSTABLE_INDEX].any():
@@ -548,7 +548,6 @@ class Stepper:
             raise GuardError("non_finite", t, f"non-finite state (dofs {bad[:5].tolist()}); "
                              f"the step {self.dt:g} s is too large for these contacts")
         if len(slots):
-            speed2 = np.einsum("ij,ij->i", vel, vel)
             worst = int(np.argmax(speed2))
             if speed2[worst] > self.v_max ** 2:
                 raise GuardError("energy", t, f"particle {self.slot_parcel[slots[worst]]} at "
@@ -628,8 +627,9 @@ class Stepper:
         slots = self.active_slots()
         pos = self._positions(slots)
         vel = self._velocities(slots)
-        self._state_guards(t, slots, vel)
-        theta_dot = self.d.qvel[self.spin_dof] * np.asarray(self.sides)
+        speed2 = np.einsum("ij,ij->i", vel, vel)
+        self._state_guards(t, slots, speed2)
+        theta_dot = self.d.qvel[self.spin_dof] * self._side_sign
         self.disc_speed_error = max(self.disc_speed_error, float(np.max(np.abs(theta_dot / self.omega - 1))))
         if not len(slots):
             return
@@ -704,16 +704,16 @@ class Stepper:
             E.land_pos_m[rows, 2] = self.ground_z
             E.state[rows] = ev.LANDED
             done |= landed
-        lost = (np.linalg.norm(pos, axis=1) > LOST_DISTANCE_M) & ~done
-        if lost.any():
-            E.state[parcels[lost]] = ev.LOST
-            done |= lost
-        if self.config.flight.handoff:
-            away = np.ones(len(slots), bool)
+        if not self.config.flight.handoff:  # with hand-off nothing stays in MuJoCo that far out
+            lost = (np.einsum("ij,ij->i", pos, pos) > LOST_DISTANCE_M ** 2) & ~done
+            if lost.any():
+                E.state[parcels[lost]] = ev.LOST
+                done |= lost
+        else:
+            away = (speed2 > MIN_HANDOFF_SPEED_MPS ** 2) & ~done
             for centre, reach in self.reach:
                 rel = pos - centre
-                away &= (np.linalg.norm(rel, axis=1) > reach) & (np.einsum("ij,ij->i", rel, vel) > 0)
-            away &= (np.linalg.norm(vel, axis=1) > MIN_HANDOFF_SPEED_MPS) & ~done
+                away &= (np.einsum("ij,ij->i", rel, rel) > reach ** 2) & (np.einsum("ij,ij->i", rel, vel) > 0)
             if away.any():
                 rows = np.flatnonzero(away)
                 h = self.handoff
@@ -787,18 +787,20 @@ class Stepper:
             self._release(t)
             self._record_frame(t)
             steps = min(n, max(1, int(round((t_end - t) / self.dt))))
-            every = 1 if self.step_hooks else self.tunnel_every
+            hooks = self.step_hooks
+            every = 1 if hooks else self.tunnel_every
             self._refresh_watch()
-            done = 0
-            while done < steps:
-                k = min(every, steps - done)
+            chunks = [every] * (steps // every) + ([steps % every] if steps % every else [])
+            look, wall = self._look, 0.0
+            for k in chunks:
                 w0 = clock()
                 mujoco.mj_step(m, d, nstep=k)
-                self.wall_mujoco_s += clock() - w0
-                done += k
-                self._look(d.time)
-                for hook in self.step_hooks:
-                    hook(d.time)
+                wall += clock() - w0
+                look(d.time)
+                if hooks:
+                    for hook in hooks:
+                        hook(d.time)
+            self.wall_mujoco_s += wall
             self.steps += steps
             self._tunnel_guard()
             self._bookkeeping(d.time)

@@ -139,7 +139,8 @@ def test_jet_errors_count_unresolved_differences_as_within():
 
 
 def test_a_small_jet_gives_finite_figures():
-    row = A.run_jet(Config(), A.Setting(1e-4), seed=1, duration_s=0.15)
+    # the default step: at 1e-4 s a 1.25 mm sphere may sink past the penetration guard (2.2 r seen)
+    row = A.run_jet(Config(), A.Setting(5e-5), seed=1, duration_s=0.15)
     assert row["stopped"] == "", row["stop_message"]
     assert row["exited"] > 50
     for k in ("exit_speed_mean_mps", "exit_speed_p5_mps", "exit_speed_p95_mps", "elevation_p50_deg"):

@@ -6,9 +6,12 @@ Feeds the default single disc at 700 rpm for ``--warmup`` seconds so the unit
 is loaded, then runs the core (feed, guards, bookkeeping, hand-off) for
 ``--measure`` seconds, timing its ``mj_step`` calls apart from everything else:
 the core's own overhead is the rest of its wall time over the ``mj_step`` time.
-A bare ``mj_step`` loop from a copy of the loaded state, over the first
-``--bare`` seconds, checks that ``mj_step`` costs inside the core what it costs
-alone (it receives no feed, so it is only comparable over a short stretch).
+Bare ``mj_step`` loops from copies of the loaded state, over the first
+``--bare`` seconds (they receive no feed, so they are only comparable over a
+short stretch): one of the model as the core runs it, which checks that
+``mj_step`` costs inside the core what it costs alone, and one of the model as
+compiled, every particle-steel pair live (the core points parked bodies'
+pairs away, which MuJoCo then skips).
 """
 
 from __future__ import annotations
@@ -41,14 +44,19 @@ def main() -> None:
     plan = plan_feed(config, duration_s=config.run.duration_s, seed=1)
     stepper = Stepper(model, data, pool, config, plan)
     stepper.run_until(args.warmup)
-    bare_model = copy.copy(model)
-    bare_data = copy.copy(data)
-
     n_bare = int(round(args.bare / model.opt.timestep))
-    w0 = time.perf_counter()
-    for _ in range(n_bare):
-        mujoco.mj_step(bare_model, bare_data)
-    bare = time.perf_counter() - w0
+
+    def bare_loop(m) -> float:
+        d = copy.copy(data)
+        w0 = time.perf_counter()
+        for _ in range(n_bare):
+            mujoco.mj_step(m, d)
+        return time.perf_counter() - w0
+
+    bare = bare_loop(copy.copy(model))
+    compiled = copy.copy(model)
+    compiled.pair_geom1[:], compiled.pair_geom2[:] = stepper._pair_built[:, 0], stepper._pair_built[:, 1]
+    bare_compiled = bare_loop(compiled)
 
     steps0, mj0 = stepper.steps, stepper.wall_mujoco_s
     mj_first = None
@@ -64,9 +72,13 @@ def main() -> None:
           f"at the end, pool {pool.size}")
     print(f"bare mj_step loop, first {args.bare:g} s : {1e6 * bare / n_bare:8.1f} us/step "
           f"(mj_step inside the core over the same stretch: {1e6 * mj_first:.1f} us/step)")
+    print(f"  same, model as compiled      : {1e6 * bare_compiled / n_bare:8.1f} us/step "
+          f"(every particle-steel pair live)")
     print(f"mj_step inside the core      : {1e6 * mj / steps:8.1f} us/step  {mj / args.measure:6.2f} s wall per sim s")
     print(f"stepping core in all         : {1e6 * core / steps:8.1f} us/step  {core / args.measure:6.2f} s wall per sim s")
-    print(f"core overhead                : {100 * (core - mj) / mj:+.1f} %  (target < 10 %)")
+    print(f"core overhead                : {100 * (core - mj) / mj:+.1f} %  over its own mj_step time (target < 10 %)")
+    print(f"core against the bare loop   : {100 * (core / steps) / (bare_compiled / n_bare) - 100:+.1f} %  "
+          f"of the model as compiled, per step")
 
 
 if __name__ == "__main__":
