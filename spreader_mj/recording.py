@@ -106,49 +106,89 @@ class Mesh:
         return Mesh(self.vertices @ rotation.T + translation, self.faces, self.normals @ rotation.T)
 
 
-def _primitive(model: mujoco.MjModel, geom: int, plane_half_m):
-    """The trimesh of one geom in its own frame, or None for a type it cannot draw."""
-    import trimesh  # about a second to import: only recordings pay for it
+def _box(half: np.ndarray) -> Mesh:
+    """Flat-shaded box of half extents ``half`` (3,): four vertices per face, outward normals."""
+    verts, normals, faces = [], [], []
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            n = np.zeros(3)
+            n[axis] = sign
+            u, v = np.eye(3)[(axis + 1) % 3], np.eye(3)[(axis + 2) % 3]
+            if sign < 0:
+                u, v = v, u  # keep the winding counter-clockwise seen from outside
+            centre = n * half
+            corners = [centre + (a * u + b * v) * half for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+            k = len(verts)
+            verts += corners
+            normals += [n] * 4
+            faces += [[k, k + 1, k + 2], [k, k + 2, k + 3]]
+    return Mesh(np.array(verts), np.array(faces, np.int64), np.array(normals))
 
+
+def _cylinder(radius: float, half_height: float, sections: int = 64) -> Mesh:
+    """Cylinder along z: smooth side (radial normals), flat caps."""
+    phi = 2 * np.pi * np.arange(sections) / sections
+    ring = np.column_stack([radius * np.cos(phi), radius * np.sin(phi), np.zeros(sections)])
+    radial = np.column_stack([np.cos(phi), np.sin(phi), np.zeros(sections)])
+    lo, hi = ring - [0, 0, half_height], ring + [0, 0, half_height]
+    i, j = np.arange(sections), (np.arange(sections) + 1) % sections
+    side = np.concatenate([np.column_stack([i, j, sections + j]), np.column_stack([i, sections + j, sections + i])])
+    # caps: a centre vertex and their own ring, so their normals are flat
+    c0, c1 = 2 * sections, 2 * sections + 1 + sections
+    bottom = np.column_stack([np.full(sections, c0), c0 + 1 + j, c0 + 1 + i])
+    top = np.column_stack([np.full(sections, c1), c1 + 1 + i, c1 + 1 + j])
+    verts = np.concatenate([lo, hi, [[0, 0, -half_height]], lo, [[0, 0, half_height]], hi])
+    up = np.tile([0.0, 0.0, 1.0], (sections + 1, 1))
+    normals = np.concatenate([radial, radial, -up, up])
+    return Mesh(verts, np.concatenate([side, bottom, top]).astype(np.int64), normals)
+
+
+def _primitive(model: mujoco.MjModel, geom: int, plane_half_m) -> Mesh | None:
+    """The mesh of one geom in its own frame, or None for a type it cannot draw.
+
+    Boxes, cylinders and planes (all a spreader scene holds) are built here;
+    other types with trimesh, whose import takes about a second.
+    """
     t, s = model.geom_type[geom], model.geom_size[geom]
     G = mujoco.mjtGeom
     if t == G.mjGEOM_BOX:
-        return trimesh.creation.box(extents=2 * s[:3])
+        return _box(np.asarray(s[:3], float))
     if t == G.mjGEOM_CYLINDER:
-        return trimesh.creation.cylinder(radius=s[0], height=2 * s[1], sections=64)
+        return _cylinder(float(s[0]), float(s[1]))
     if t == G.mjGEOM_PLANE:
         hx, hy = (s[0] if s[0] > 0 else plane_half_m[0]), (s[1] if s[1] > 0 else plane_half_m[1])
-        return trimesh.Trimesh(vertices=[[-hx, -hy, 0], [hx, -hy, 0], [hx, hy, 0], [-hx, hy, 0]],
-                               faces=[[0, 1, 2], [0, 2, 3]], process=False)
+        return Mesh(np.array([[-hx, -hy, 0], [hx, -hy, 0], [hx, hy, 0], [-hx, hy, 0]], float),
+                    np.array([[0, 1, 2], [0, 2, 3]], np.int64), np.tile([0.0, 0.0, 1.0], (4, 1)))
+    import trimesh
+
     if t == G.mjGEOM_SPHERE:
-        return trimesh.creation.icosphere(subdivisions=2, radius=s[0])
-    if t == G.mjGEOM_CAPSULE:
-        return trimesh.creation.capsule(height=2 * s[1], radius=s[0], count=[24, 24])
-    if t == G.mjGEOM_ELLIPSOID:
+        m = trimesh.creation.icosphere(subdivisions=2, radius=s[0])
+    elif t == G.mjGEOM_CAPSULE:
+        m = trimesh.creation.capsule(height=2 * s[1], radius=s[0], count=[24, 24])
+    elif t == G.mjGEOM_ELLIPSOID:
         m = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
         m.apply_scale(s[:3])
-        return m
-    if t == G.mjGEOM_MESH:
+    elif t == G.mjGEOM_MESH:
         k = int(model.geom_dataid[geom])
         va, vn = model.mesh_vertadr[k], model.mesh_vertnum[k]
         fa, fn = model.mesh_faceadr[k], model.mesh_facenum[k]
-        return trimesh.Trimesh(vertices=model.mesh_vert[va:va + vn], faces=model.mesh_face[fa:fa + fn])
-    return None
+        m = trimesh.Trimesh(vertices=model.mesh_vert[va:va + vn], faces=model.mesh_face[fa:fa + fn])
+    else:
+        return None
+    m = m.smooth_shaded
+    return Mesh(np.asarray(m.vertices, float), np.asarray(m.faces, np.int64), np.asarray(m.vertex_normals, float))
 
 
 def geom_mesh(model: mujoco.MjModel, geom: int, *, plane_half_m=(10.0, 10.0)) -> Mesh | None:
-    """The mesh of one geom in its body's frame, built with trimesh (None for a type it cannot draw).
+    """The mesh of one geom in its body's frame (None for a type it cannot draw).
 
     A plane becomes a finite quad of its own size or, when MuJoCo's plane is
     infinite (size 0), of ``plane_half_m`` half extents. Vertices are split at
     sharp edges so boxes and cylinder caps shade flat.
     """
-    m = _primitive(model, geom, plane_half_m)
-    if m is None:
+    mesh = _primitive(model, geom, plane_half_m)
+    if mesh is None:
         return None
-    if len(m.faces) > 2:
-        m = m.smooth_shaded
-    mesh = Mesh(np.asarray(m.vertices, float), np.asarray(m.faces, np.int64), np.asarray(m.vertex_normals, float))
     return mesh.transformed(_quat_wxyz_to_mat(model.geom_quat[geom]), np.asarray(model.geom_pos[geom], float))
 
 
