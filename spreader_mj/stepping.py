@@ -370,34 +370,35 @@ class Stepper:
         if i1 <= i0:
             return
         active = self.active_slots()
-        others, other_r = self._positions(active), self.radius[active]
         late = np.minimum(t - plan.time_s[i0:i1], self.interval * self.dt)[:, None]
         vel = plan.vel_mps[i0:i1] + self.gravity * late
-        shift = (plan.vel_mps[i0:i1] + 0.5 * self.gravity * late) * late
-        # Mostly every planned point is clear: test them together, and those
-        # due together against each other (the plan spaced them at their own times).
-        pos, radius = plan.pos_m[i0:i1] + shift, self.events.diameter_m[i0:i1] / 2
-        d2 = ((pos[:, None, :] - pos[None]) ** 2).sum(axis=2)
-        meets = np.triu(d2 < (radius[:, None] + radius[None]) ** 2, k=1).any(axis=0)
-        clear = self._clear_to_release(pos, radius, others, other_r) & ~meets
-        n_clear = len(clear) if clear.all() else int(np.argmin(clear))
-        self._put(np.arange(i0, i0 + n_clear), pos[:n_clear], vel[:n_clear], t)
-        others, other_r = np.vstack([others, pos[:n_clear]]), np.append(other_r, radius[:n_clear])
-        for k in range(n_clear, i1 - i0):
-            i = i0 + k
-            candidates = np.vstack([pos[k][None], plan.alt_pos_m[i] + shift[k]])
-            ok = self._clear_to_release(candidates, np.full(len(candidates), radius[k]), others, other_r)
+        shift = ((plan.vel_mps[i0:i1] + 0.5 * self.gravity * late) * late)[:, None, :]
+        # Every candidate point (planned first, then the alternatives) of every due parcel
+        # is tested at once against the particles in the scene and the plates; then each
+        # parcel in turn takes its first clear one that misses those taken before it.
+        cand = np.concatenate([plan.pos_m[i0:i1, None], plan.alt_pos_m[i0:i1]], axis=1) + shift
+        n, c = cand.shape[:2]
+        radius = self.events.diameter_m[i0:i1] / 2
+        clear = self._clear_to_release(cand.reshape(-1, 3), np.repeat(radius, c), self._positions(active),
+                                       self.radius[active]).reshape(n, c)
+        taken = []
+        for k in range(n):
+            ok = clear[k]
+            if taken:
+                picked = cand[np.arange(len(taken)), taken]
+                d2 = ((cand[k][:, None, :] - picked[None]) ** 2).sum(axis=2)
+                ok = ok & (d2 >= (radius[k] + radius[:len(taken)]) ** 2).all(axis=1)
             if not ok.any():
-                wait = t - plan.time_s[i]
+                wait = t - plan.time_s[i0 + k]
                 self.max_release_delay_s = max(self.max_release_delay_s, wait)
                 if wait > self.max_release_delay_allowed_s:
-                    raise GuardError("feed", t, f"parcel {i} could not be released for {wait:.3f} s: its inlet "
-                                     f"point stays inside a blade or another particle; move the feed "
+                    raise GuardError("feed", t, f"parcel {i0 + k} could not be released for {wait:.3f} s: its "
+                                     f"inlet point stays inside a blade or another particle; move the feed "
                                      f"(feed.inlet_gap_m, feed.feed_radius_m) or widen feed.feed_spread_m")
                 break
-            point = candidates[int(np.argmax(ok))]
-            self._put(np.array([i]), point[None], vel[k][None], t)
-            others, other_r = np.vstack([others, point]), np.append(other_r, radius[k])
+            taken.append(int(np.argmax(ok)))
+        m = len(taken)
+        self._put(np.arange(i0, i0 + m), cand[np.arange(m), taken], vel[:m], t)
 
     def _put(self, ids: np.ndarray, pos: np.ndarray, vel: np.ndarray, t: float) -> None:
         """Release planned parcels ``ids`` (n,) at ``pos``, ``vel`` (n, 3) now (``t``)."""
