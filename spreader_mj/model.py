@@ -126,7 +126,7 @@ def particle_geom_settings(config: Config) -> dict:
     c = config.contact
     return dict(friction=[c.particle_friction, 0.005, 0.0001],
                 solref=one_step_damper(c.particle_restitution, config.solver.timestep_s, c.recovery_timeconst_s),
-                solimp=_solimp(config))
+                solimp=[c.particle_impedance, c.particle_impedance, c.solimp_width_m, 0.5, 2.0])
 
 
 def default_pool_sizes(config: Config) -> np.ndarray:

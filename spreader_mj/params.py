@@ -115,7 +115,18 @@ class Contact:
     steel_layer_width_m: float = 1e-5
     solimp_width_m: float = 0.001
     impedance: float = 0.995
-    """solimp d0 = dwidth: close to 1 makes the one-step damper nearly rigid."""
+    """solimp d0 = dwidth of the steel (beyond its soft layer) and soil contacts: close to 1
+    makes the one-step damper nearly rigid."""
+    particle_impedance: float = 0.995
+    """solimp d0 = dwidth of particle–particle contacts. Their constraint leaks (1 - d) of
+    the load times the mass ratio (8000 between 25 and 1.25 mm spheres), so a small sphere
+    pressed by a large one is squeezed in: 2.7 radii measured once at 900 rpm (a 1.25 mm
+    sphere into a 12.5 mm one; the squeeze guard stops such a run). Nearer 1 the leak
+    shrinks (1.5 radii at 0.998 in that run) but the stiffer constraint makes energy in
+    crowds of mixed sizes: at 0.998 the fastest exits of the mass-ratio-8000 stability
+    cases reach 3.0–3.2 ωR (1.6–2.7 at 0.995), at 0.999 a default dual run threw a
+    particle at 62 m/s (energy guard), and on the steel pairs 0.9999 threw them at
+    85–140 m/s. Restitution is 0.600 at 2/10/25 m/s at 0.995 and at 0.998."""
     cone: str = "elliptic"
     """Friction cone: "elliptic" (honours the friction time constant) or "pyramidal"."""
     speculative: bool = True
@@ -136,20 +147,21 @@ class Solver:
     """Newton: on a loaded unit (~50 spheres) it cost less than CG and PGS per simulated
     second (measured); avoid it at thousands of spheres with elliptic cones (notes)."""
     iterations: int = 50
-    max_penetration_ratio: float = 1.5
+    max_penetration_ratio: float = 3.0
     """Guard: stop when a particle sinks deeper than this fraction of its radius into steel
-    or the ground (true overlap from the geometry, looked at every 0.1 ms). Measured maxima
-    of default runs: 0.7-0.9 (single, 1 s); a 1.25 mm sphere met head-on by a blade at
-    > 20 m/s sinks about v·dt through the 10 µm soft layer in its first step (2.2 radii at
-    900 rpm and 2e-4 s)."""
+    or the ground (true overlap from the geometry, looked at every 0.1 ms). A sphere met
+    head-on by a blade sinks about v·dt·(1 - steel_layer_impedance) through the soft layer
+    in its first step before the damper holds it: 1.7–2.2 radii for 1.25 mm spheres at
+    900 rpm and the default step (measured 1.84 in the study preset's sweep), 0.7–0.9 at
+    700 rpm. At 3 radii the smallest sphere's centre is still 1.2 radii off a 4 mm blade's
+    mid-plane; a centre that crosses it is the tunnelling guard's."""
     max_squeeze_ratio: float = 2.0
     """Guard: stop when two particles overlap by more than this fraction of the smaller one's
     radius; at 2 the smaller sphere is wholly inside the larger. The one-step damper has no
-    positional recovery and its constraint leaks (1 - impedance) of the load, scaled by the
-    mass ratio, so a 1.25 mm sphere pressed by a 25 mm one (8000 times its mass) against a
-    blade is squeezed in: up to 1.78 radii measured in default 2 s dual runs. A recovery
-    stiffness or an impedance of 0.9999 would hold it but spoils fast impacts (measured,
-    docs/contact_calibration.md)."""
+    positional recovery and its constraint leaks (1 - ``contact.particle_impedance``) of the
+    load times the mass ratio: at impedance 0.995 a 1.25 mm sphere was squeezed 2.7 radii
+    into a 12.5 mm one at 900 rpm (one run of the study preset's 54); elsewhere the deepest
+    measured were 0.2–1.3 radii (stability cases, default 2 s dual runs)."""
     guard_interval_steps: int = 80
     """Steps between bookkeeping rounds (feed, events, hand-off, drag, the guards of lasting
     states: non_finite, energy): 4 ms at the default step. The tunnelling and penetration
@@ -352,10 +364,10 @@ _RANGES: dict[str, dict[str, tuple]] = {
                 "particle_friction": (0.0, 5.0, True, True), "particle_restitution": _UNIT,
                 "soil_friction": (0.0, 5.0, True, True), "soil_restitution": _UNIT,
                 "friction_timeconst_s": _POS, "solimp_width_m": _POS, "recovery_timeconst_s": _NONNEG,
-                "impedance": (0.0001, 0.9999, True, True),
+                "impedance": (0.0001, 0.9999, True, True), "particle_impedance": (0.0001, 0.9999, True, True),
                 "steel_layer_impedance": (0.0001, 0.9999, True, True), "steel_layer_width_m": _POS},
     "solver": {"timestep_s": (1e-6, 4e-4, True, True), "iterations": (1, 10000, True, True),
-               "max_penetration_ratio": (0.0, 3.0, False, True), "max_squeeze_ratio": (0.0, 3.0, False, True),
+               "max_penetration_ratio": (0.0, 10.0, False, True), "max_squeeze_ratio": (0.0, 10.0, False, True),
                "guard_interval_steps": (1, 10000, True, True)},
     "feed": {"feed_rate_kgps": (0.0, 100.0, False, True),
              "parcels_per_second": (1.0, 1e6, True, True),

@@ -361,8 +361,8 @@ class Stepper:
 
         Releases happen at rounds, so a parcel enters in the state it would have
         reached flying freely (gravity; drag is negligible at inlet speeds) from
-        its planned time, for at most one round: the parcels of a round arrive
-        spread over it as planned, not in one clump.
+        its planned time, for at most one round and half its way to the face:
+        the parcels of a round arrive spread over it as planned, not in one clump.
         """
         plan = self.plan
         i0 = self.next_release
@@ -370,7 +370,14 @@ class Stepper:
         if i1 <= i0:
             return
         active = self.active_slots()
-        late = np.minimum(t - plan.time_s[i0:i1], self.interval * self.dt)[:, None]
+        # ... but never more than half the way to the face: what happens there is MuJoCo's.
+        which = (plan.disc[i0:i1] == -1).astype(int) if len(self.sides) > 1 else np.zeros(i1 - i0, int)
+        normal = self.disc_axes[which, 0]
+        radius = self.events.diameter_m[i0:i1] / 2
+        gap = np.einsum("ij,ij->i", plan.pos_m[i0:i1] - self.centres[which], normal) - radius
+        approach = np.maximum(-np.einsum("ij,ij->i", plan.vel_mps[i0:i1], normal), 1e-9)
+        late = np.minimum(np.minimum(t - plan.time_s[i0:i1], self.interval * self.dt),
+                          0.5 * np.maximum(gap, 0.0) / approach)[:, None]
         vel = plan.vel_mps[i0:i1] + self.gravity * late
         shift = ((plan.vel_mps[i0:i1] + 0.5 * self.gravity * late) * late)[:, None, :]
         # Every candidate point (planned first, then the alternatives) of every due parcel
@@ -378,7 +385,6 @@ class Stepper:
         # parcel in turn takes its first clear one that misses those taken before it.
         cand = np.concatenate([plan.pos_m[i0:i1, None], plan.alt_pos_m[i0:i1]], axis=1) + shift
         n, c = cand.shape[:2]
-        radius = self.events.diameter_m[i0:i1] / 2
         clear = self._clear_to_release(cand.reshape(-1, 3), np.repeat(radius, c), self._positions(active),
                                        self.radius[active]).reshape(n, c)
         taken = []
@@ -411,6 +417,10 @@ class Stepper:
         except PoolExhausted as exc:
             raise GuardError("pool", t, str(exc)) from None
         self._place(slots, pos, vel, None)
+        # Released inside the unit (as inlets are) counts as having been inside, so a parcel
+        # thrown off within its first round still has its exit booked.
+        which = (plan.disc[ids] == -1).astype(int) if len(self.sides) > 1 else np.zeros(len(ids), int)
+        self.was_inside[slots] = ~self._beyond(slots, pos, which)[0]
         self.slot_parcel[slots] = ids
         self.events.feed_time_s[ids] = t
         self.events.state[ids] = ev.ON_UNIT
@@ -474,8 +484,8 @@ class Stepper:
         deep = -contact.dist[:n][deep] > record * scale[deep]
         if not deep.any():
             return
-        s0, s1, squeeze = s0[deep], s1[deep], squeeze[deep]
-        depth, ratio, other = self._penetration(geom[deep])
+        squeeze = squeeze[deep]
+        depth, ratio, part, other = self._penetration(geom[deep])
         if squeeze.any():
             self.max_squeeze_ratio = max(self.max_squeeze_ratio, float(ratio[squeeze].max()))
         if not squeeze.all():
@@ -485,7 +495,7 @@ class Stepper:
         limit = np.where(squeeze, s.max_squeeze_ratio, s.max_penetration_ratio)
         k = int(np.argmax(ratio - limit))
         if ratio[k] > limit[k]:
-            slot = max(s0[k], s1[k])
+            slot = self.geom_to_slot[part[k]]
             name = "solver.max_squeeze_ratio" if squeeze[k] else "solver.max_penetration_ratio"
             raise GuardError("penetration", t, f"particle {self.slot_parcel[slot]} sank {ratio[k]:.2f} of its "
                              f"radius ({1e3 * depth[k]:.2f} mm) into {self.m.geom(int(other[k])).name} "
@@ -572,9 +582,12 @@ class Stepper:
         report a negative distance before the bodies touch), so the depth is
         recomputed from the sphere centre and the other geom's shape: sphere,
         box, cylinder or plane. Returns (depth_m, depth / particle radius,
-        other geom id); for two particles the smaller radius is used.
+        particle geom id, other geom id); of two particles the smaller is the
+        particle, the one whose radius scales the ratio.
         """
-        swap = self.geom_to_slot[pairs[:, 0]] < 0
+        g0, g1 = pairs[:, 0], pairs[:, 1]
+        swap = (self.geom_to_slot[g0] < 0) | ((self.geom_to_slot[g1] >= 0)
+                                              & (self.m.geom_size[g1, 0] < self.m.geom_size[g0, 0]))
         part = np.where(swap, pairs[:, 1], pairs[:, 0])
         other = np.where(swap, pairs[:, 0], pairs[:, 1])
         r = self.m.geom_size[part, 0]
@@ -592,8 +605,7 @@ class Stepper:
         sdf = np.where(kind == mujoco.mjtGeom.mjGEOM_PLANE, local[:, 2], sdf)
         sphere = kind == mujoco.mjtGeom.mjGEOM_SPHERE
         depth = np.where(sphere, r + size[:, 0] - np.linalg.norm(local, axis=1), r - sdf)
-        scale = np.where(sphere, np.minimum(r, size[:, 0]), r)
-        return depth, depth / scale, other
+        return depth, depth / r, part, other
 
     # -- bookkeeping ----------------------------------------------------------
 
@@ -642,15 +654,7 @@ class Stepper:
             which = np.argmin(np.linalg.norm(pos[:, None] - self.centres[None], axis=2), axis=1)
         else:
             which = (E.disc[parcels] == -1).astype(int) if len(self.sides) > 1 else np.zeros(len(slots), int)
-        rel = pos - self.centres[which]
-        # The unit is left off the rim (the radius in the disc plane passes R)
-        # or over the blades' free edge (the height above the face passes the
-        # blade height plus the sphere's radius), whichever comes first.
-        normal = self.disc_axes[which, 0]
-        height = np.einsum("ij,ij->i", rel, normal)
-        rel_face = rel - height[:, None] * normal
-        top = self.config.geometry.blade_height_m + self.radius[slots]
-        beyond = (np.einsum("ij,ij->i", rel_face, rel_face) > self.R ** 2) | (height > top)
+        beyond, rel_face, height, normal, top = self._beyond(slots, pos, which)
         self.was_inside[slots[~beyond]] = True
         self._kinematic_contacts(t, slots, parcels, vel, rel_face, height)
         # A parcel the unit touched has been inside, even if no round saw it there
@@ -728,6 +732,19 @@ class Stepper:
         if done.any():
             self._park(slots[done])
         self._apply_air(slots[~done], vel[~done])
+
+    def _beyond(self, slots: np.ndarray, pos: np.ndarray, which: np.ndarray):
+        """Whether each particle has left the unit of disc ``self.sides[which]``: off the rim (its
+        radius in the disc plane passes R) or over the blades' free edge (its height above the
+        face passes the blade height plus its radius). Returns (beyond, in-plane offset from the
+        disc centre, height, the disc's normal, the height limit), each per particle."""
+        rel = pos - self.centres[which]
+        normal = self.disc_axes[which, 0]
+        height = np.einsum("ij,ij->i", rel, normal)
+        rel_face = rel - height[:, None] * normal
+        top = self.config.geometry.blade_height_m + self.radius[slots]
+        beyond = (np.einsum("ij,ij->i", rel_face, rel_face) > self.R ** 2) | (height > top)
+        return beyond, rel_face, height, normal, top
 
     def _kinematic_contacts(self, t, slots, parcels, vel, rel_face, height) -> None:
         """First contact of parcels the unit struck between two rounds.

@@ -140,7 +140,7 @@ def test_mujoco_contact_dist_never_exceeds_the_true_signed_distance():
         s0, s1 = stepper.geom_to_slot[geom[:, 0]], stepper.geom_to_slot[geom[:, 1]]
         particle = np.maximum(s0, s1) >= 0
         if particle.any():
-            depth, ratio, _ = stepper._penetration(geom[particle])
+            depth, ratio, _, _ = stepper._penetration(geom[particle])
             worst[0] = max(worst[0], float(np.max(data.contact.dist[:n][particle] + depth)))
             squeeze = ((s0 >= 0) & (s1 >= 0))[particle]
             for kind in (True, False):
@@ -159,15 +159,14 @@ def test_mujoco_contact_dist_never_exceeds_the_true_signed_distance():
 
 @pytest.mark.parametrize("dt", [1e-4, 2e-4, 3e-4])
 def test_no_tunnelling_of_the_smallest_spheres_at_900_rpm_up_to_the_largest_step_crowds_survive(dt):
-    # At 4e-4 s crowds of 1.25 mm spheres sink more than 3 radii into the
-    # blades (measured), so 3e-4 s is the largest step this sweep can run
-    # through; the penetration guard is opened to 3 radii because this test
-    # is about tunnelling: the tunnelling guard looks every 0.1 ms or every
-    # step, so a completed run had none. The friction time constant is kept
-    # at 3.5 steps, as calibrated.
+    # At 4e-4 s crowds of 1.25 mm spheres sink more than 3 radii (the penetration
+    # guard's default) into the blades (measured), so 3e-4 s is the largest step this
+    # sweep can run through. The tunnelling guard looks every 0.1 ms or every step, so
+    # a completed run had none. The friction time constant is kept at 3.5 steps, as
+    # calibrated.
     config = Config().replace(run={"scene": "single", "duration_s": 0.12}, operation={"speed_rpm": 900},
                               material={"size_classes_mm": [1.25], "mass_fractions": [1.0]},
-                              solver={"timestep_s": dt, "guard_interval_steps": 10, "max_penetration_ratio": 3.0},
+                              solver={"timestep_s": dt, "guard_interval_steps": 10},
                               feed={"parcels_per_second": 2000}, contact={"friction_timeconst_s": 3.5 * dt})
     result = simulate(config)
     assert result.stopped is None, result.stopped
