@@ -31,7 +31,7 @@ from pathlib import Path
 
 from spreader_mj.commands.common import overrides_from_sets
 from spreader_mj.hopper import ARRIVALS_FILE, feed_settings, resampled_feed_settings
-from spreader_mj.jobs import run_job
+from spreader_mj.jobs import RunFailed, run_job
 from spreader_mj.params import Config
 
 
@@ -46,7 +46,7 @@ def _figures(summary: dict) -> dict:
             "nx_outer_edge_deg": (fan.get("nx") or {}).get("outer_edge_deg")}
 
 
-def main() -> None:
+def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--fill", type=float, default=2.0, help="fill time (s); generation at feed.feed_rate_kgps")
     p.add_argument("--open", type=float, default=2.0, help="baffle opening time (s)")
@@ -80,7 +80,10 @@ def main() -> None:
     dual_s = args.dual_duration if args.dual_duration is not None else args.end - args.open
     dual_cfg = base.replace(run={"scene": "dual", "duration_s": dual_s}, feed=settings)
     w0 = time.perf_counter()
-    dual = run_job(dual_cfg, out / "dual")
+    try:
+        dual, stopped = run_job(dual_cfg, out / "dual"), None
+    except RunFailed as exc:  # a guard stopped it: report the full run and the stop, not a traceback
+        dual, stopped = None, str(exc)
     dual_wall = time.perf_counter() - w0
     phases = measured["cost"]["phases"]
     report = {
@@ -96,8 +99,9 @@ def main() -> None:
                  "onto_unit_kgps": measured["onto_unit_kgps"],
                  "mass_balance_kg": measured["mass_balance_kg"], "figures": _figures(full)},
         "feed_settings": settings,
-        "dual": {"duration_s": dual_s, "wall_s": dual_wall, "timings_s": dual["timings_s"],
-                 "unit_steps": dual["solver_checks"]["mujoco_steps"], "figures": _figures(dual)},
+        "dual": ({"duration_s": dual_s, "wall_s": dual_wall, "stopped": stopped} if dual is None else
+                 {"duration_s": dual_s, "wall_s": dual_wall, "timings_s": dual["timings_s"],
+                  "unit_steps": dual["solver_checks"]["mujoco_steps"], "figures": _figures(dual)}),
     }
     (out / "bench_full.json").write_text(json.dumps(report, indent=2))
     print(f"full  ({args.fill:g} s fill, open {args.open:g} s, to {args.end:g} s): {full_wall:7.1f} s wall, "
@@ -107,17 +111,23 @@ def main() -> None:
               f"{ph['hopper_steps']} steps, unit model {ph['unit_mujoco_wall_s']:6.1f} s / {ph['unit_steps']} steps)")
     print(f"  build {full['timings_s']['build_s']:.1f} s, flight {full['timings_s']['flight_s']:.1f} s; "
           f"steady outlet flow {measured['steady']['flow_kgps_mean']} kg/s, onto unit {measured['onto_unit_kgps']} kg/s")
-    print(f"dual  ({dual_s:g} s, fed from the measurement): {dual_wall:7.1f} s wall "
-          f"(unit model {dual['timings_s']['mujoco_s']:.1f} s / {dual['solver_checks']['mujoco_steps']} steps)")
+    if dual is None:
+        print(f"dual  ({dual_s:g} s, fed from the measurement): STOPPED after {dual_wall:.1f} s wall: {stopped}")
+    else:
+        print(f"dual  ({dual_s:g} s, fed from the measurement): {dual_wall:7.1f} s wall "
+              f"(unit model {dual['timings_s']['mujoco_s']:.1f} s / {dual['solver_checks']['mujoco_steps']} steps)")
     print("feed settings:", settings)
     for name, s in (("full", full), ("dual", dual)):
+        if s is None:
+            continue
         f = _figures(s)
         v = f["exit_speed_mps"]
         print(f"  {name}: exit speed {v['mean']} (p5 {v['p5']}, p95 {v['p95']}, {v['parcels']} parcels); "
               f"fan px inner {f['inner_edge_deg']} outer {f['outer_edge_deg']}; nx inner {f['nx_inner_edge_deg']} "
               f"outer {f['nx_outer_edge_deg']}; throw p95 {f['throw_distance_m']['p95']}")
     print(f"written to {out / 'bench_full.json'} (load average {load0[0]:.1f} before, {os.getloadavg()[0]:.1f} after)")
+    return 0 if dual is not None else 3
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
