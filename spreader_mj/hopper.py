@@ -973,7 +973,7 @@ class HopperRun:
 
     def measurement(self, result=None) -> dict:
         """Everything measured, as plain JSON-ready values (``feed_measured.json``)."""
-        cfg, lay, h = self.config, self.layout, self.config.hopper
+        cfg, lay = self.config, self.layout
         s = self.stepper
         t_end = float(s.d.time)
         out = self.hopper_measurement(t_end)

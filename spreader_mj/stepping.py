@@ -115,6 +115,33 @@ class Frame:
     qpos: np.ndarray | None = None
 
 
+def _pool_pairs(model: mujoco.MjModel, geom: np.ndarray, geom_to_slot: np.ndarray):
+    """The pool's explicit contact pairs as built, as parked, and per slot.
+
+    MuJoCo evaluates every explicit pair each step unless neither body is
+    awake, and the pool's particle-steel pairs cost more than the particles
+    (118 of 188 us a step with 290 parked bodies). A parked body's pairs are
+    pointed at it and the next pool body (parked far apart: never in contact,
+    skipped once both sleep) and restored on release.
+
+    Returns (built (npair, 2) geom ids, parked (npair, 2) geom ids, (P, K)
+    pair rows of each slot, -1 padded).
+    """
+    size = len(geom)
+    owner = np.maximum(geom_to_slot[model.pair_geom1], geom_to_slot[model.pair_geom2])
+    built = np.stack([model.pair_geom1, model.pair_geom2], axis=1)
+    parked = built.copy()
+    mine = owner >= 0
+    if size > 1:  # a lone body would be paired with itself, which MuJoCo collides
+        parked[mine] = np.stack([geom[owner[mine]], geom[(owner[mine] + 1) % size]], axis=1)
+    counts = np.bincount(owner[mine], minlength=size)
+    rows = np.flatnonzero(mine)[np.argsort(owner[mine], kind="stable")]
+    start = np.cumsum(counts) - counts
+    slot_pairs = np.full((size, counts.max() if size else 0), -1, int)
+    slot_pairs[owner[rows], np.arange(len(rows)) - np.repeat(start, counts)] = rows
+    return built, parked, slot_pairs
+
+
 class Stepper:
     """Advance one scene with its feed plan; see the module docstring.
 
@@ -159,24 +186,7 @@ class Stepper:
         self._deepest = model.sensor_adr[model.sensor(DEEPEST_CONTACT_SENSOR).id]
         self._deep_trigger = 0.0
         self.slot_parcel = np.full(pool.size, -1, int)
-        # MuJoCo evaluates every explicit pair each step unless neither body is awake: the
-        # pool's particle-steel pairs cost more than the particles (118 of 188 us a step with
-        # 290 parked bodies). A parked body's pairs are pointed at it and another pool body
-        # (parked far apart: never in contact, skipped once both sleep) and restored on release.
-        owner = np.maximum(self.geom_to_slot[model.pair_geom1], self.geom_to_slot[model.pair_geom2])
-        self._pair_built = np.stack([model.pair_geom1, model.pair_geom2], axis=1)
-        self._pair_parked = self._pair_built.copy()
-        mine = owner >= 0
-        if pool.size > 1:  # a lone body would be paired with itself, which MuJoCo collides
-            self._pair_parked[mine] = np.stack([self.geom[owner[mine]], self.geom[(owner[mine] + 1) % pool.size]],
-                                               axis=1)
-        counts = np.bincount(owner[mine], minlength=pool.size)
-        self._slot_pairs = np.full((pool.size, counts.max() if pool.size else 0), -1, int)
-        order = np.argsort(owner[mine], kind="stable")
-        rows = np.flatnonzero(mine)[order]
-        start = np.concatenate([[0], np.cumsum(counts)[:-1]]) if pool.size else np.zeros(0, int)
-        within = np.arange(len(rows)) - np.repeat(start, counts)
-        self._slot_pairs[owner[rows], within] = rows
+        self._pair_built, self._pair_parked, self._slot_pairs = _pool_pairs(model, self.geom, self.geom_to_slot)
         self._point_pairs(np.arange(pool.size), self._pair_parked)  # the whole pool starts parked
 
         self.centres = np.array([frames.disc_centre(side=s, spacing_m=g.disc_spacing_m) for s in self.sides])

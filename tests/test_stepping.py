@@ -228,3 +228,24 @@ def test_blade_frame_velocity_of_a_frictionless_radial_slide():
     radial = omega * math.sqrt(0.25 ** 2 - 0.08 ** 2)
     assert v[2] == pytest.approx(radial, rel=0.02)
     assert abs(v[1]) < 0.03 * radial and abs(v[0]) < 0.03 * radial
+
+
+def test_parked_bodies_pairs_point_away_from_the_steel_and_come_back_on_release():
+    config = Config().replace(run={"scene": "single"})
+    model, _, pool = build_model(config)
+    built = np.stack([model.pair_geom1, model.pair_geom2], axis=1).copy()
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, 0)
+    stepper = Stepper(model, data, pool, config, FeedPlan.empty())
+    steel = set(stepper.steel.tolist())
+    now = np.stack([model.pair_geom1, model.pair_geom2], axis=1)
+    assert not (set(now.ravel().tolist()) & steel)  # every pair of the parked pool points away
+    rows = stepper._slot_pairs[3][stepper._slot_pairs[3] >= 0]
+    assert len(rows) == 1 + config.geometry.blades_per_disc  # plate and blades of its disc
+    stepper.place(3, [0.16, -0.1, 0.05], [0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(np.stack([model.pair_geom1, model.pair_geom2], axis=1)[rows], built[rows])
+    stepper._park(np.array([3]))
+    assert not (set(np.stack([model.pair_geom1, model.pair_geom2], axis=1)[rows].ravel().tolist()) & steel)
+    # parked bodies' pairs never make a contact: 200 steps of the empty scene have none
+    mujoco.mj_step(model, data, nstep=200)
+    assert data.ncon == 0
