@@ -127,9 +127,9 @@ class Setting:
         """``config`` with these settings; ``contact.friction_timeconst_s = friction_steps · dt``.
 
         The bookkeeping round (``guard_interval_steps`` steps: feed, exits, drag
-        updates, hand-off) is held at the base config's duration (2 ms by
+        updates, hand-off) is held at the base config's duration (4 ms by
         default), so that the study varies the integration step and not the
-        bookkeeping: 40 steps at 4e-4 s would be a 16 ms round, in which the
+        bookkeeping: 80 steps at 4e-4 s would be a 32 ms round, in which the
         feed guard trips and the drag is held for 16 ms.
         """
         s = config.solver
