@@ -130,7 +130,7 @@ class Setting:
         updates, hand-off) is held at the base config's duration (4 ms by
         default), so that the study varies the integration step and not the
         bookkeeping: 80 steps at 4e-4 s would be a 32 ms round, in which the
-        feed guard trips and the drag is held for 16 ms.
+        feed and hand-off happen every 32 ms and the drag is held that long.
         """
         s = config.solver
         round_s = s.guard_interval_steps * s.timestep_s
