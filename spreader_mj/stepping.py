@@ -380,8 +380,8 @@ class Stepper:
         if i1 <= i0:
             return
         active = self.active_slots()
-        # ... but never more than half the way to the face: what happens there is MuJoCo's.
-        which = (plan.disc[i0:i1] == -1).astype(int) if len(self.sides) > 1 else np.zeros(i1 - i0, int)
+        # Never advanced more than half the way to the face: what happens there is MuJoCo's.
+        which = self._disc_index(plan.disc[i0:i1])
         normal = self.disc_axes[which, 0]
         radius = self.events.diameter_m[i0:i1] / 2
         gap = np.einsum("ij,ij->i", plan.pos_m[i0:i1] - self.centres[which], normal) - radius
@@ -429,8 +429,7 @@ class Stepper:
         self._place(slots, pos, vel, None)
         # Released inside the unit (as inlets are) counts as having been inside, so a parcel
         # thrown off within its first round still has its exit booked.
-        which = (plan.disc[ids] == -1).astype(int) if len(self.sides) > 1 else np.zeros(len(ids), int)
-        self.was_inside[slots] = ~self._beyond(slots, pos, which)[0]
+        self.was_inside[slots] = ~self._beyond(slots, pos, self._disc_index(plan.disc[ids]))[0]
         self.slot_parcel[slots] = ids
         self.events.feed_time_s[ids] = t
         self.events.state[ids] = ev.ON_UNIT
@@ -663,7 +662,7 @@ class Stepper:
         if self.config.run.scene == "full":
             which = np.argmin(np.linalg.norm(pos[:, None] - self.centres[None], axis=2), axis=1)
         else:
-            which = (E.disc[parcels] == -1).astype(int) if len(self.sides) > 1 else np.zeros(len(slots), int)
+            which = self._disc_index(E.disc[parcels])
         beyond, rel_face, height, normal, top = self._beyond(slots, pos, which)
         self.was_inside[slots[~beyond]] = True
         self._kinematic_contacts(t, slots, parcels, vel, rel_face, height)
@@ -742,6 +741,10 @@ class Stepper:
         if done.any():
             self._park(slots[done])
         self._apply_air(slots[~done], vel[~done])
+
+    def _disc_index(self, disc: np.ndarray) -> np.ndarray:
+        """Index into ``self.sides`` of each parcel's disc (``disc`` +1/-1)."""
+        return (disc == -1).astype(int) if len(self.sides) > 1 else np.zeros(len(disc), int)
 
     def _beyond(self, slots: np.ndarray, pos: np.ndarray, which: np.ndarray):
         """Whether each particle has left the unit of disc ``self.sides[which]``: off the rim (its
