@@ -46,3341 +46,2677 @@
         <geom name="baffle_plate" size="0.155 0.125 0.005" type="box" contype="2" conaffinity="0" priority="1" friction="0.11" solref="0 -32000" solimp="0.995 0.995" rgba="0.55 0.57 0.6 1" density="7900"/>
       </body>
     </body>
-    <body name="particle_0" pos="-41.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_0" pos="-33.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_0" type="free"/>
       <geom name="particle_0" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_1" pos="-41.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_1" pos="-33.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_1" type="free"/>
       <geom name="particle_1" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_2" pos="-41.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_2" pos="-33.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_2" type="free"/>
       <geom name="particle_2" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_3" pos="-41.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_3" pos="-33.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_3" type="free"/>
       <geom name="particle_3" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_4" pos="-41.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_4" pos="-33 5 50" gravcomp="1" sleep="init">
       <joint name="particle_4" type="free"/>
       <geom name="particle_4" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_5" pos="-41.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_5" pos="-32.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_5" type="free"/>
       <geom name="particle_5" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_6" pos="-41.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_6" pos="-32.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_6" type="free"/>
       <geom name="particle_6" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_7" pos="-41 5 50" gravcomp="1" sleep="init">
+    <body name="particle_7" pos="-32.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_7" type="free"/>
       <geom name="particle_7" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_8" pos="-40.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_8" pos="-32.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_8" type="free"/>
       <geom name="particle_8" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_9" pos="-40.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_9" pos="-32.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_9" type="free"/>
       <geom name="particle_9" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_10" pos="-40.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_10" pos="-32.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_10" type="free"/>
       <geom name="particle_10" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_11" pos="-40.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_11" pos="-32.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_11" type="free"/>
       <geom name="particle_11" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_12" pos="-40.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_12" pos="-32.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_12" type="free"/>
       <geom name="particle_12" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_13" pos="-40.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_13" pos="-32.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_13" type="free"/>
       <geom name="particle_13" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_14" pos="-40.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_14" pos="-32 5 50" gravcomp="1" sleep="init">
       <joint name="particle_14" type="free"/>
       <geom name="particle_14" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_15" pos="-40.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_15" pos="-31.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_15" type="free"/>
       <geom name="particle_15" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_16" pos="-40.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_16" pos="-31.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_16" type="free"/>
       <geom name="particle_16" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_17" pos="-40 5 50" gravcomp="1" sleep="init">
+    <body name="particle_17" pos="-31.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_17" type="free"/>
       <geom name="particle_17" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_18" pos="-39.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_18" pos="-31.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_18" type="free"/>
       <geom name="particle_18" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_19" pos="-39.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_19" pos="-31.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_19" type="free"/>
       <geom name="particle_19" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_20" pos="-39.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_20" pos="-31.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_20" type="free"/>
       <geom name="particle_20" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_21" pos="-39.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_21" pos="-31.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_21" type="free"/>
       <geom name="particle_21" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_22" pos="-39.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_22" pos="-31.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_22" type="free"/>
       <geom name="particle_22" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_23" pos="-39.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_23" pos="-31.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_23" type="free"/>
       <geom name="particle_23" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_24" pos="-39.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_24" pos="-31 5 50" gravcomp="1" sleep="init">
       <joint name="particle_24" type="free"/>
       <geom name="particle_24" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_25" pos="-39.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_25" pos="-30.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_25" type="free"/>
       <geom name="particle_25" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_26" pos="-39.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_26" pos="-30.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_26" type="free"/>
       <geom name="particle_26" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_27" pos="-39 5 50" gravcomp="1" sleep="init">
+    <body name="particle_27" pos="-30.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_27" type="free"/>
       <geom name="particle_27" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_28" pos="-38.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_28" pos="-30.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_28" type="free"/>
       <geom name="particle_28" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_29" pos="-38.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_29" pos="-30.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_29" type="free"/>
       <geom name="particle_29" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_30" pos="-38.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_30" pos="-30.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_30" type="free"/>
       <geom name="particle_30" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_31" pos="-38.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_31" pos="-30.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_31" type="free"/>
       <geom name="particle_31" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_32" pos="-38.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_32" pos="-30.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_32" type="free"/>
       <geom name="particle_32" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_33" pos="-38.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_33" pos="-30.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_33" type="free"/>
       <geom name="particle_33" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_34" pos="-38.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_34" pos="-30 5 50" gravcomp="1" sleep="init">
       <joint name="particle_34" type="free"/>
       <geom name="particle_34" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_35" pos="-38.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_35" pos="-29.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_35" type="free"/>
       <geom name="particle_35" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_36" pos="-38.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_36" pos="-29.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_36" type="free"/>
       <geom name="particle_36" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_37" pos="-38 5 50" gravcomp="1" sleep="init">
+    <body name="particle_37" pos="-29.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_37" type="free"/>
       <geom name="particle_37" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_38" pos="-37.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_38" pos="-29.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_38" type="free"/>
       <geom name="particle_38" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_39" pos="-37.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_39" pos="-29.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_39" type="free"/>
       <geom name="particle_39" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_40" pos="-37.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_40" pos="-29.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_40" type="free"/>
       <geom name="particle_40" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_41" pos="-37.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_41" pos="-29.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_41" type="free"/>
       <geom name="particle_41" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_42" pos="-37.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_42" pos="-29.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_42" type="free"/>
       <geom name="particle_42" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_43" pos="-37.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_43" pos="-29.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_43" type="free"/>
       <geom name="particle_43" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_44" pos="-37.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_44" pos="-29 5 50" gravcomp="1" sleep="init">
       <joint name="particle_44" type="free"/>
       <geom name="particle_44" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_45" pos="-37.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_45" pos="-28.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_45" type="free"/>
       <geom name="particle_45" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_46" pos="-37.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_46" pos="-28.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_46" type="free"/>
       <geom name="particle_46" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_47" pos="-37 5 50" gravcomp="1" sleep="init">
+    <body name="particle_47" pos="-28.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_47" type="free"/>
       <geom name="particle_47" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_48" pos="-36.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_48" pos="-28.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_48" type="free"/>
       <geom name="particle_48" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_49" pos="-36.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_49" pos="-28.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_49" type="free"/>
       <geom name="particle_49" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_50" pos="-36.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_50" pos="-28.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_50" type="free"/>
       <geom name="particle_50" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_51" pos="-36.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_51" pos="-28.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_51" type="free"/>
       <geom name="particle_51" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_52" pos="-36.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_52" pos="-28.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_52" type="free"/>
       <geom name="particle_52" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_53" pos="-36.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_53" pos="-28.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_53" type="free"/>
       <geom name="particle_53" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_54" pos="-36.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_54" pos="-28 5 50" gravcomp="1" sleep="init">
       <joint name="particle_54" type="free"/>
       <geom name="particle_54" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_55" pos="-36.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_55" pos="-27.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_55" type="free"/>
       <geom name="particle_55" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_56" pos="-36.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_56" pos="-27.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_56" type="free"/>
       <geom name="particle_56" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_57" pos="-36 5 50" gravcomp="1" sleep="init">
+    <body name="particle_57" pos="-27.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_57" type="free"/>
       <geom name="particle_57" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_58" pos="-35.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_58" pos="-27.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_58" type="free"/>
       <geom name="particle_58" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_59" pos="-35.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_59" pos="-27.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_59" type="free"/>
       <geom name="particle_59" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_60" pos="-35.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_60" pos="-27.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_60" type="free"/>
       <geom name="particle_60" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_61" pos="-35.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_61" pos="-27.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_61" type="free"/>
       <geom name="particle_61" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_62" pos="-35.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_62" pos="-27.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_62" type="free"/>
       <geom name="particle_62" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_63" pos="-35.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_63" pos="-27.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_63" type="free"/>
       <geom name="particle_63" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_64" pos="-35.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_64" pos="-27 5 50" gravcomp="1" sleep="init">
       <joint name="particle_64" type="free"/>
       <geom name="particle_64" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_65" pos="-35.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_65" pos="-26.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_65" type="free"/>
       <geom name="particle_65" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_66" pos="-35.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_66" pos="-26.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_66" type="free"/>
       <geom name="particle_66" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_67" pos="-35 5 50" gravcomp="1" sleep="init">
+    <body name="particle_67" pos="-26.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_67" type="free"/>
       <geom name="particle_67" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_68" pos="-34.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_68" pos="-26.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_68" type="free"/>
       <geom name="particle_68" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_69" pos="-34.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_69" pos="-26.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_69" type="free"/>
       <geom name="particle_69" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_70" pos="-34.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_70" pos="-26.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_70" type="free"/>
       <geom name="particle_70" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_71" pos="-34.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_71" pos="-26.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_71" type="free"/>
       <geom name="particle_71" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_72" pos="-34.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_72" pos="-26.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_72" type="free"/>
       <geom name="particle_72" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_73" pos="-34.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_73" pos="-26.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_73" type="free"/>
       <geom name="particle_73" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_74" pos="-34.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_74" pos="-26 5 50" gravcomp="1" sleep="init">
       <joint name="particle_74" type="free"/>
       <geom name="particle_74" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_75" pos="-34.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_75" pos="-25.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_75" type="free"/>
       <geom name="particle_75" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_76" pos="-34.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_76" pos="-25.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_76" type="free"/>
       <geom name="particle_76" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_77" pos="-34 5 50" gravcomp="1" sleep="init">
+    <body name="particle_77" pos="-25.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_77" type="free"/>
       <geom name="particle_77" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_78" pos="-33.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_78" pos="-25.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_78" type="free"/>
       <geom name="particle_78" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_79" pos="-33.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_79" pos="-25.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_79" type="free"/>
       <geom name="particle_79" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_80" pos="-33.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_80" pos="-25.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_80" type="free"/>
       <geom name="particle_80" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_81" pos="-33.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_81" pos="-25.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_81" type="free"/>
       <geom name="particle_81" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_82" pos="-33.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_82" pos="-25.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_82" type="free"/>
       <geom name="particle_82" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_83" pos="-33.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_83" pos="-25.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_83" type="free"/>
       <geom name="particle_83" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_84" pos="-33.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_84" pos="-25 5 50" gravcomp="1" sleep="init">
       <joint name="particle_84" type="free"/>
       <geom name="particle_84" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_85" pos="-33.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_85" pos="-24.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_85" type="free"/>
       <geom name="particle_85" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_86" pos="-33.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_86" pos="-24.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_86" type="free"/>
       <geom name="particle_86" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_87" pos="-33 5 50" gravcomp="1" sleep="init">
+    <body name="particle_87" pos="-24.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_87" type="free"/>
       <geom name="particle_87" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_88" pos="-32.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_88" pos="-24.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_88" type="free"/>
       <geom name="particle_88" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_89" pos="-32.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_89" pos="-24.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_89" type="free"/>
       <geom name="particle_89" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_90" pos="-32.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_90" pos="-24.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_90" type="free"/>
       <geom name="particle_90" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_91" pos="-32.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_91" pos="-24.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_91" type="free"/>
       <geom name="particle_91" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_92" pos="-32.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_92" pos="-24.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_92" type="free"/>
       <geom name="particle_92" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_93" pos="-32.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_93" pos="-24.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_93" type="free"/>
       <geom name="particle_93" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_94" pos="-32.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_94" pos="-24 5 50" gravcomp="1" sleep="init">
       <joint name="particle_94" type="free"/>
       <geom name="particle_94" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_95" pos="-32.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_95" pos="-23.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_95" type="free"/>
       <geom name="particle_95" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_96" pos="-32.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_96" pos="-23.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_96" type="free"/>
       <geom name="particle_96" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_97" pos="-32 5 50" gravcomp="1" sleep="init">
+    <body name="particle_97" pos="-23.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_97" type="free"/>
       <geom name="particle_97" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_98" pos="-31.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_98" pos="-23.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_98" type="free"/>
       <geom name="particle_98" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_99" pos="-31.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_99" pos="-23.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_99" type="free"/>
       <geom name="particle_99" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_100" pos="-31.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_100" pos="-23.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_100" type="free"/>
       <geom name="particle_100" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_101" pos="-31.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_101" pos="-23.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_101" type="free"/>
       <geom name="particle_101" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_102" pos="-31.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_102" pos="-23.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_102" type="free"/>
       <geom name="particle_102" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_103" pos="-31.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_103" pos="-23.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_103" type="free"/>
       <geom name="particle_103" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_104" pos="-31.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_104" pos="-23 5 50" gravcomp="1" sleep="init">
       <joint name="particle_104" type="free"/>
       <geom name="particle_104" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_105" pos="-31.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_105" pos="-22.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_105" type="free"/>
       <geom name="particle_105" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_106" pos="-31.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_106" pos="-22.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_106" type="free"/>
       <geom name="particle_106" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_107" pos="-31 5 50" gravcomp="1" sleep="init">
+    <body name="particle_107" pos="-22.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_107" type="free"/>
       <geom name="particle_107" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_108" pos="-30.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_108" pos="-22.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_108" type="free"/>
       <geom name="particle_108" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_109" pos="-30.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_109" pos="-22.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_109" type="free"/>
       <geom name="particle_109" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_110" pos="-30.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_110" pos="-22.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_110" type="free"/>
       <geom name="particle_110" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_111" pos="-30.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_111" pos="-22.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_111" type="free"/>
       <geom name="particle_111" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_112" pos="-30.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_112" pos="-22.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_112" type="free"/>
       <geom name="particle_112" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_113" pos="-30.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_113" pos="-22.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_113" type="free"/>
       <geom name="particle_113" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_114" pos="-30.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_114" pos="-22 5 50" gravcomp="1" sleep="init">
       <joint name="particle_114" type="free"/>
       <geom name="particle_114" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_115" pos="-30.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_115" pos="-21.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_115" type="free"/>
       <geom name="particle_115" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_116" pos="-30.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_116" pos="-21.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_116" type="free"/>
       <geom name="particle_116" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_117" pos="-30 5 50" gravcomp="1" sleep="init">
+    <body name="particle_117" pos="-21.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_117" type="free"/>
       <geom name="particle_117" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_118" pos="-29.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_118" pos="-21.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_118" type="free"/>
       <geom name="particle_118" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_119" pos="-29.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_119" pos="-21.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_119" type="free"/>
       <geom name="particle_119" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_120" pos="-29.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_120" pos="-21.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_120" type="free"/>
       <geom name="particle_120" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_121" pos="-29.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_121" pos="-21.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_121" type="free"/>
       <geom name="particle_121" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_122" pos="-29.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_122" pos="-21.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_122" type="free"/>
       <geom name="particle_122" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_123" pos="-29.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_123" pos="-21.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_123" type="free"/>
       <geom name="particle_123" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_124" pos="-29.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_124" pos="-21 5 50" gravcomp="1" sleep="init">
       <joint name="particle_124" type="free"/>
       <geom name="particle_124" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_125" pos="-29.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_125" pos="-20.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_125" type="free"/>
       <geom name="particle_125" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_126" pos="-29.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_126" pos="-20.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_126" type="free"/>
       <geom name="particle_126" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_127" pos="-29 5 50" gravcomp="1" sleep="init">
+    <body name="particle_127" pos="-20.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_127" type="free"/>
       <geom name="particle_127" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_128" pos="-28.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_128" pos="-20.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_128" type="free"/>
       <geom name="particle_128" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_129" pos="-28.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_129" pos="-20.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_129" type="free"/>
       <geom name="particle_129" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_130" pos="-28.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_130" pos="-20.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_130" type="free"/>
       <geom name="particle_130" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_131" pos="-28.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_131" pos="-20.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_131" type="free"/>
       <geom name="particle_131" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_132" pos="-28.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_132" pos="-20.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_132" type="free"/>
       <geom name="particle_132" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_133" pos="-28.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_133" pos="-20.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_133" type="free"/>
       <geom name="particle_133" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_134" pos="-28.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_134" pos="-20 5 50" gravcomp="1" sleep="init">
       <joint name="particle_134" type="free"/>
       <geom name="particle_134" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_135" pos="-28.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_135" pos="-19.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_135" type="free"/>
       <geom name="particle_135" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_136" pos="-28.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_136" pos="-19.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_136" type="free"/>
       <geom name="particle_136" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_137" pos="-28 5 50" gravcomp="1" sleep="init">
+    <body name="particle_137" pos="-19.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_137" type="free"/>
       <geom name="particle_137" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_138" pos="-27.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_138" pos="-19.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_138" type="free"/>
       <geom name="particle_138" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_139" pos="-27.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_139" pos="-19.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_139" type="free"/>
       <geom name="particle_139" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_140" pos="-27.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_140" pos="-19.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_140" type="free"/>
       <geom name="particle_140" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_141" pos="-27.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_141" pos="-19.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_141" type="free"/>
       <geom name="particle_141" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_142" pos="-27.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_142" pos="-19.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_142" type="free"/>
       <geom name="particle_142" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_143" pos="-27.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_143" pos="-19.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_143" type="free"/>
       <geom name="particle_143" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_144" pos="-27.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_144" pos="-19 5 50" gravcomp="1" sleep="init">
       <joint name="particle_144" type="free"/>
       <geom name="particle_144" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_145" pos="-27.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_145" pos="-18.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_145" type="free"/>
       <geom name="particle_145" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_146" pos="-27.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_146" pos="-18.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_146" type="free"/>
       <geom name="particle_146" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_147" pos="-27 5 50" gravcomp="1" sleep="init">
+    <body name="particle_147" pos="-18.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_147" type="free"/>
       <geom name="particle_147" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_148" pos="-26.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_148" pos="-18.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_148" type="free"/>
       <geom name="particle_148" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_149" pos="-26.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_149" pos="-18.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_149" type="free"/>
       <geom name="particle_149" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_150" pos="-26.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_150" pos="-18.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_150" type="free"/>
       <geom name="particle_150" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_151" pos="-26.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_151" pos="-18.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_151" type="free"/>
       <geom name="particle_151" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_152" pos="-26.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_152" pos="-18.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_152" type="free"/>
       <geom name="particle_152" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_153" pos="-26.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_153" pos="-18.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_153" type="free"/>
       <geom name="particle_153" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_154" pos="-26.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_154" pos="-18 5 50" gravcomp="1" sleep="init">
       <joint name="particle_154" type="free"/>
       <geom name="particle_154" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_155" pos="-26.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_155" pos="-17.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_155" type="free"/>
       <geom name="particle_155" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_156" pos="-26.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_156" pos="-17.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_156" type="free"/>
       <geom name="particle_156" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_157" pos="-26 5 50" gravcomp="1" sleep="init">
+    <body name="particle_157" pos="-17.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_157" type="free"/>
       <geom name="particle_157" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_158" pos="-25.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_158" pos="-17.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_158" type="free"/>
       <geom name="particle_158" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_159" pos="-25.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_159" pos="-17.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_159" type="free"/>
       <geom name="particle_159" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_160" pos="-25.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_160" pos="-17.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_160" type="free"/>
       <geom name="particle_160" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_161" pos="-25.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_161" pos="-17.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_161" type="free"/>
       <geom name="particle_161" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_162" pos="-25.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_162" pos="-17.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_162" type="free"/>
       <geom name="particle_162" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_163" pos="-25.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_163" pos="-17.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_163" type="free"/>
       <geom name="particle_163" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_164" pos="-25.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_164" pos="-17 5 50" gravcomp="1" sleep="init">
       <joint name="particle_164" type="free"/>
       <geom name="particle_164" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_165" pos="-25.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_165" pos="-16.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_165" type="free"/>
       <geom name="particle_165" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_166" pos="-25.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_166" pos="-16.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_166" type="free"/>
       <geom name="particle_166" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_167" pos="-25 5 50" gravcomp="1" sleep="init">
+    <body name="particle_167" pos="-16.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_167" type="free"/>
       <geom name="particle_167" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_168" pos="-24.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_168" pos="-16.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_168" type="free"/>
       <geom name="particle_168" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_169" pos="-24.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_169" pos="-16.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_169" type="free"/>
       <geom name="particle_169" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_170" pos="-24.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_170" pos="-16.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_170" type="free"/>
       <geom name="particle_170" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_171" pos="-24.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_171" pos="-16.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_171" type="free"/>
       <geom name="particle_171" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_172" pos="-24.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_172" pos="-16.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_172" type="free"/>
       <geom name="particle_172" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_173" pos="-24.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_173" pos="-16.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_173" type="free"/>
       <geom name="particle_173" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_174" pos="-24.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_174" pos="-16 5 50" gravcomp="1" sleep="init">
       <joint name="particle_174" type="free"/>
       <geom name="particle_174" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_175" pos="-24.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_175" pos="-15.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_175" type="free"/>
       <geom name="particle_175" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_176" pos="-24.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_176" pos="-15.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_176" type="free"/>
       <geom name="particle_176" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_177" pos="-24 5 50" gravcomp="1" sleep="init">
+    <body name="particle_177" pos="-15.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_177" type="free"/>
       <geom name="particle_177" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_178" pos="-23.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_178" pos="-15.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_178" type="free"/>
       <geom name="particle_178" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_179" pos="-23.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_179" pos="-15.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_179" type="free"/>
       <geom name="particle_179" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_180" pos="-23.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_180" pos="-15.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_180" type="free"/>
       <geom name="particle_180" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_181" pos="-23.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_181" pos="-15.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_181" type="free"/>
       <geom name="particle_181" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_182" pos="-23.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_182" pos="-15.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_182" type="free"/>
       <geom name="particle_182" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_183" pos="-23.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_183" pos="-15.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_183" type="free"/>
       <geom name="particle_183" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_184" pos="-23.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_184" pos="-15 5 50" gravcomp="1" sleep="init">
       <joint name="particle_184" type="free"/>
       <geom name="particle_184" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_185" pos="-23.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_185" pos="-14.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_185" type="free"/>
       <geom name="particle_185" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_186" pos="-23.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_186" pos="-14.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_186" type="free"/>
       <geom name="particle_186" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_187" pos="-23 5 50" gravcomp="1" sleep="init">
+    <body name="particle_187" pos="-14.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_187" type="free"/>
       <geom name="particle_187" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_188" pos="-22.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_188" pos="-14.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_188" type="free"/>
       <geom name="particle_188" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_189" pos="-22.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_189" pos="-14.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_189" type="free"/>
       <geom name="particle_189" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_190" pos="-22.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_190" pos="-14.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_190" type="free"/>
       <geom name="particle_190" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_191" pos="-22.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_191" pos="-14.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_191" type="free"/>
       <geom name="particle_191" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_192" pos="-22.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_192" pos="-14.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_192" type="free"/>
       <geom name="particle_192" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_193" pos="-22.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_193" pos="-14.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_193" type="free"/>
       <geom name="particle_193" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_194" pos="-22.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_194" pos="-14 5 50" gravcomp="1" sleep="init">
       <joint name="particle_194" type="free"/>
       <geom name="particle_194" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_195" pos="-22.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_195" pos="-13.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_195" type="free"/>
       <geom name="particle_195" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_196" pos="-22.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_196" pos="-13.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_196" type="free"/>
       <geom name="particle_196" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_197" pos="-22 5 50" gravcomp="1" sleep="init">
+    <body name="particle_197" pos="-13.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_197" type="free"/>
       <geom name="particle_197" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_198" pos="-21.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_198" pos="-13.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_198" type="free"/>
       <geom name="particle_198" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_199" pos="-21.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_199" pos="-13.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_199" type="free"/>
       <geom name="particle_199" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_200" pos="-21.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_200" pos="-13.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_200" type="free"/>
       <geom name="particle_200" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_201" pos="-21.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_201" pos="-13.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_201" type="free"/>
       <geom name="particle_201" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_202" pos="-21.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_202" pos="-13.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_202" type="free"/>
       <geom name="particle_202" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_203" pos="-21.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_203" pos="-13.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_203" type="free"/>
       <geom name="particle_203" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_204" pos="-21.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_204" pos="-13 5 50" gravcomp="1" sleep="init">
       <joint name="particle_204" type="free"/>
       <geom name="particle_204" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_205" pos="-21.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_205" pos="-12.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_205" type="free"/>
       <geom name="particle_205" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_206" pos="-21.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_206" pos="-12.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_206" type="free"/>
       <geom name="particle_206" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_207" pos="-21 5 50" gravcomp="1" sleep="init">
+    <body name="particle_207" pos="-12.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_207" type="free"/>
       <geom name="particle_207" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_208" pos="-20.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_208" pos="-12.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_208" type="free"/>
       <geom name="particle_208" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_209" pos="-20.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_209" pos="-12.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_209" type="free"/>
       <geom name="particle_209" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_210" pos="-20.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_210" pos="-12.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_210" type="free"/>
       <geom name="particle_210" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_211" pos="-20.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_211" pos="-12.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_211" type="free"/>
       <geom name="particle_211" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_212" pos="-20.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_212" pos="-12.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_212" type="free"/>
       <geom name="particle_212" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_213" pos="-20.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_213" pos="-12.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_213" type="free"/>
       <geom name="particle_213" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_214" pos="-20.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_214" pos="-12 5 50" gravcomp="1" sleep="init">
       <joint name="particle_214" type="free"/>
       <geom name="particle_214" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_215" pos="-20.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_215" pos="-11.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_215" type="free"/>
       <geom name="particle_215" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_216" pos="-20.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_216" pos="-11.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_216" type="free"/>
       <geom name="particle_216" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_217" pos="-20 5 50" gravcomp="1" sleep="init">
+    <body name="particle_217" pos="-11.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_217" type="free"/>
       <geom name="particle_217" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_218" pos="-19.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_218" pos="-11.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_218" type="free"/>
       <geom name="particle_218" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_219" pos="-19.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_219" pos="-11.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_219" type="free"/>
       <geom name="particle_219" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_220" pos="-19.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_220" pos="-11.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_220" type="free"/>
       <geom name="particle_220" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_221" pos="-19.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_221" pos="-11.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_221" type="free"/>
       <geom name="particle_221" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_222" pos="-19.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_222" pos="-11.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_222" type="free"/>
       <geom name="particle_222" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_223" pos="-19.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_223" pos="-11.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_223" type="free"/>
       <geom name="particle_223" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_224" pos="-19.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_224" pos="-11 5 50" gravcomp="1" sleep="init">
       <joint name="particle_224" type="free"/>
       <geom name="particle_224" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_225" pos="-19.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_225" pos="-10.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_225" type="free"/>
       <geom name="particle_225" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_226" pos="-19.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_226" pos="-10.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_226" type="free"/>
       <geom name="particle_226" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_227" pos="-19 5 50" gravcomp="1" sleep="init">
+    <body name="particle_227" pos="-10.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_227" type="free"/>
       <geom name="particle_227" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_228" pos="-18.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_228" pos="-10.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_228" type="free"/>
       <geom name="particle_228" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_229" pos="-18.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_229" pos="-10.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_229" type="free"/>
       <geom name="particle_229" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_230" pos="-18.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_230" pos="-10.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_230" type="free"/>
       <geom name="particle_230" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_231" pos="-18.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_231" pos="-10.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_231" type="free"/>
       <geom name="particle_231" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_232" pos="-18.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_232" pos="-10.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_232" type="free"/>
       <geom name="particle_232" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_233" pos="-18.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_233" pos="-10.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_233" type="free"/>
       <geom name="particle_233" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_234" pos="-18.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_234" pos="-10 5 50" gravcomp="1" sleep="init">
       <joint name="particle_234" type="free"/>
       <geom name="particle_234" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_235" pos="-18.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_235" pos="-9.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_235" type="free"/>
       <geom name="particle_235" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_236" pos="-18.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_236" pos="-9.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_236" type="free"/>
       <geom name="particle_236" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_237" pos="-18 5 50" gravcomp="1" sleep="init">
+    <body name="particle_237" pos="-9.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_237" type="free"/>
       <geom name="particle_237" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_238" pos="-17.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_238" pos="-9.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_238" type="free"/>
       <geom name="particle_238" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_239" pos="-17.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_239" pos="-9.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_239" type="free"/>
       <geom name="particle_239" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_240" pos="-17.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_240" pos="-9.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_240" type="free"/>
       <geom name="particle_240" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_241" pos="-17.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_241" pos="-9.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_241" type="free"/>
       <geom name="particle_241" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_242" pos="-17.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_242" pos="-9.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_242" type="free"/>
       <geom name="particle_242" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_243" pos="-17.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_243" pos="-9.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_243" type="free"/>
       <geom name="particle_243" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
     </body>
-    <body name="particle_244" pos="-17.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_244" pos="-9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_244" type="free"/>
-      <geom name="particle_244" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_244" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_245" pos="-17.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_245" pos="-8.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_245" type="free"/>
-      <geom name="particle_245" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_245" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_246" pos="-17.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_246" pos="-8.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_246" type="free"/>
-      <geom name="particle_246" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_246" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_247" pos="-17 5 50" gravcomp="1" sleep="init">
+    <body name="particle_247" pos="-8.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_247" type="free"/>
-      <geom name="particle_247" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_247" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_248" pos="-16.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_248" pos="-8.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_248" type="free"/>
-      <geom name="particle_248" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_248" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_249" pos="-16.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_249" pos="-8.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_249" type="free"/>
-      <geom name="particle_249" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_249" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_250" pos="-16.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_250" pos="-8.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_250" type="free"/>
-      <geom name="particle_250" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_250" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_251" pos="-16.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_251" pos="-8.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_251" type="free"/>
-      <geom name="particle_251" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_251" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_252" pos="-16.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_252" pos="-8.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_252" type="free"/>
-      <geom name="particle_252" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_252" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_253" pos="-16.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_253" pos="-8.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_253" type="free"/>
-      <geom name="particle_253" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_253" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_254" pos="-16.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_254" pos="-8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_254" type="free"/>
-      <geom name="particle_254" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_254" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_255" pos="-16.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_255" pos="-7.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_255" type="free"/>
-      <geom name="particle_255" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_255" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_256" pos="-16.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_256" pos="-7.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_256" type="free"/>
-      <geom name="particle_256" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_256" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_257" pos="-16 5 50" gravcomp="1" sleep="init">
+    <body name="particle_257" pos="-7.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_257" type="free"/>
-      <geom name="particle_257" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_257" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_258" pos="-15.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_258" pos="-7.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_258" type="free"/>
-      <geom name="particle_258" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_258" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_259" pos="-15.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_259" pos="-7.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_259" type="free"/>
-      <geom name="particle_259" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_259" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_260" pos="-15.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_260" pos="-7.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_260" type="free"/>
-      <geom name="particle_260" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_260" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_261" pos="-15.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_261" pos="-7.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_261" type="free"/>
-      <geom name="particle_261" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_261" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_262" pos="-15.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_262" pos="-7.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_262" type="free"/>
-      <geom name="particle_262" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_262" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_263" pos="-15.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_263" pos="-7.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_263" type="free"/>
-      <geom name="particle_263" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_263" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_264" pos="-15.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_264" pos="-7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_264" type="free"/>
-      <geom name="particle_264" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_264" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_265" pos="-15.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_265" pos="-6.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_265" type="free"/>
-      <geom name="particle_265" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_265" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_266" pos="-15.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_266" pos="-6.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_266" type="free"/>
-      <geom name="particle_266" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_266" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_267" pos="-15 5 50" gravcomp="1" sleep="init">
+    <body name="particle_267" pos="-6.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_267" type="free"/>
-      <geom name="particle_267" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_267" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_268" pos="-14.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_268" pos="-6.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_268" type="free"/>
-      <geom name="particle_268" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_268" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_269" pos="-14.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_269" pos="-6.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_269" type="free"/>
-      <geom name="particle_269" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_269" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_270" pos="-14.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_270" pos="-6.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_270" type="free"/>
-      <geom name="particle_270" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_270" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_271" pos="-14.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_271" pos="-6.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_271" type="free"/>
-      <geom name="particle_271" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_271" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_272" pos="-14.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_272" pos="-6.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_272" type="free"/>
-      <geom name="particle_272" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_272" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_273" pos="-14.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_273" pos="-6.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_273" type="free"/>
-      <geom name="particle_273" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_273" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_274" pos="-14.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_274" pos="-6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_274" type="free"/>
-      <geom name="particle_274" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_274" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_275" pos="-14.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_275" pos="-5.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_275" type="free"/>
-      <geom name="particle_275" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_275" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_276" pos="-14.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_276" pos="-5.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_276" type="free"/>
-      <geom name="particle_276" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_276" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_277" pos="-14 5 50" gravcomp="1" sleep="init">
+    <body name="particle_277" pos="-5.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_277" type="free"/>
-      <geom name="particle_277" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_277" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_278" pos="-13.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_278" pos="-5.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_278" type="free"/>
-      <geom name="particle_278" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_278" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_279" pos="-13.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_279" pos="-5.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_279" type="free"/>
-      <geom name="particle_279" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_279" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_280" pos="-13.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_280" pos="-5.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_280" type="free"/>
-      <geom name="particle_280" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_280" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_281" pos="-13.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_281" pos="-5.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_281" type="free"/>
-      <geom name="particle_281" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_281" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_282" pos="-13.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_282" pos="-5.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_282" type="free"/>
-      <geom name="particle_282" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_282" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_283" pos="-13.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_283" pos="-5.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_283" type="free"/>
-      <geom name="particle_283" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_283" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_284" pos="-13.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_284" pos="-5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_284" type="free"/>
-      <geom name="particle_284" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_284" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_285" pos="-13.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_285" pos="-4.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_285" type="free"/>
-      <geom name="particle_285" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_285" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_286" pos="-13.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_286" pos="-4.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_286" type="free"/>
-      <geom name="particle_286" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_286" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_287" pos="-13 5 50" gravcomp="1" sleep="init">
+    <body name="particle_287" pos="-4.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_287" type="free"/>
-      <geom name="particle_287" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_287" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_288" pos="-12.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_288" pos="-4.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_288" type="free"/>
-      <geom name="particle_288" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_288" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_289" pos="-12.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_289" pos="-4.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_289" type="free"/>
-      <geom name="particle_289" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_289" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_290" pos="-12.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_290" pos="-4.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_290" type="free"/>
-      <geom name="particle_290" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_290" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_291" pos="-12.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_291" pos="-4.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_291" type="free"/>
-      <geom name="particle_291" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_291" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_292" pos="-12.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_292" pos="-4.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_292" type="free"/>
-      <geom name="particle_292" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_292" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_293" pos="-12.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_293" pos="-4.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_293" type="free"/>
-      <geom name="particle_293" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_293" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_294" pos="-12.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_294" pos="-4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_294" type="free"/>
-      <geom name="particle_294" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_294" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_295" pos="-12.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_295" pos="-3.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_295" type="free"/>
-      <geom name="particle_295" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_295" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_296" pos="-12.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_296" pos="-3.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_296" type="free"/>
-      <geom name="particle_296" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_296" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_297" pos="-12 5 50" gravcomp="1" sleep="init">
+    <body name="particle_297" pos="-3.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_297" type="free"/>
-      <geom name="particle_297" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_297" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_298" pos="-11.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_298" pos="-3.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_298" type="free"/>
-      <geom name="particle_298" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_298" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_299" pos="-11.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_299" pos="-3.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_299" type="free"/>
-      <geom name="particle_299" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_299" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_300" pos="-11.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_300" pos="-3.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_300" type="free"/>
-      <geom name="particle_300" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_300" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_301" pos="-11.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_301" pos="-3.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_301" type="free"/>
-      <geom name="particle_301" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_301" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_302" pos="-11.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_302" pos="-3.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_302" type="free"/>
-      <geom name="particle_302" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_302" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_303" pos="-11.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_303" pos="-3.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_303" type="free"/>
-      <geom name="particle_303" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_303" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_304" pos="-11.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_304" pos="-3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_304" type="free"/>
-      <geom name="particle_304" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_304" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_305" pos="-11.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_305" pos="-2.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_305" type="free"/>
-      <geom name="particle_305" size="0.000625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.9 0.3 1" density="800"/>
+      <geom name="particle_305" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_306" pos="-11.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_306" pos="-2.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_306" type="free"/>
       <geom name="particle_306" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_307" pos="-11 5 50" gravcomp="1" sleep="init">
+    <body name="particle_307" pos="-2.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_307" type="free"/>
       <geom name="particle_307" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_308" pos="-10.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_308" pos="-2.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_308" type="free"/>
       <geom name="particle_308" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_309" pos="-10.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_309" pos="-2.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_309" type="free"/>
       <geom name="particle_309" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_310" pos="-10.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_310" pos="-2.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_310" type="free"/>
       <geom name="particle_310" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_311" pos="-10.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_311" pos="-2.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_311" type="free"/>
       <geom name="particle_311" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_312" pos="-10.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_312" pos="-2.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_312" type="free"/>
       <geom name="particle_312" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_313" pos="-10.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_313" pos="-2.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_313" type="free"/>
       <geom name="particle_313" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_314" pos="-10.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_314" pos="-2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_314" type="free"/>
       <geom name="particle_314" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_315" pos="-10.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_315" pos="-1.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_315" type="free"/>
       <geom name="particle_315" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_316" pos="-10.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_316" pos="-1.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_316" type="free"/>
       <geom name="particle_316" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_317" pos="-10 5 50" gravcomp="1" sleep="init">
+    <body name="particle_317" pos="-1.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_317" type="free"/>
       <geom name="particle_317" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_318" pos="-9.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_318" pos="-1.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_318" type="free"/>
       <geom name="particle_318" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_319" pos="-9.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_319" pos="-1.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_319" type="free"/>
       <geom name="particle_319" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_320" pos="-9.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_320" pos="-1.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_320" type="free"/>
       <geom name="particle_320" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_321" pos="-9.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_321" pos="-1.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_321" type="free"/>
       <geom name="particle_321" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_322" pos="-9.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_322" pos="-1.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_322" type="free"/>
       <geom name="particle_322" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_323" pos="-9.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_323" pos="-1.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_323" type="free"/>
       <geom name="particle_323" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_324" pos="-9.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_324" pos="-1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_324" type="free"/>
       <geom name="particle_324" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_325" pos="-9.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_325" pos="-0.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_325" type="free"/>
       <geom name="particle_325" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_326" pos="-9.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_326" pos="-0.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_326" type="free"/>
       <geom name="particle_326" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_327" pos="-9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_327" pos="-0.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_327" type="free"/>
       <geom name="particle_327" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_328" pos="-8.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_328" pos="-0.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_328" type="free"/>
       <geom name="particle_328" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_329" pos="-8.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_329" pos="-0.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_329" type="free"/>
       <geom name="particle_329" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_330" pos="-8.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_330" pos="-0.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_330" type="free"/>
       <geom name="particle_330" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_331" pos="-8.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_331" pos="-0.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_331" type="free"/>
       <geom name="particle_331" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_332" pos="-8.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_332" pos="-0.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_332" type="free"/>
       <geom name="particle_332" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_333" pos="-8.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_333" pos="-0.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_333" type="free"/>
       <geom name="particle_333" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_334" pos="-8.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_334" pos="0 5 50" gravcomp="1" sleep="init">
       <joint name="particle_334" type="free"/>
       <geom name="particle_334" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_335" pos="-8.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_335" pos="0.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_335" type="free"/>
       <geom name="particle_335" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_336" pos="-8.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_336" pos="0.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_336" type="free"/>
       <geom name="particle_336" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_337" pos="-8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_337" pos="0.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_337" type="free"/>
       <geom name="particle_337" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_338" pos="-7.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_338" pos="0.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_338" type="free"/>
       <geom name="particle_338" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_339" pos="-7.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_339" pos="0.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_339" type="free"/>
       <geom name="particle_339" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_340" pos="-7.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_340" pos="0.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_340" type="free"/>
       <geom name="particle_340" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_341" pos="-7.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_341" pos="0.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_341" type="free"/>
       <geom name="particle_341" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_342" pos="-7.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_342" pos="0.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_342" type="free"/>
       <geom name="particle_342" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_343" pos="-7.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_343" pos="0.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_343" type="free"/>
       <geom name="particle_343" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_344" pos="-7.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_344" pos="1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_344" type="free"/>
       <geom name="particle_344" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_345" pos="-7.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_345" pos="1.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_345" type="free"/>
       <geom name="particle_345" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_346" pos="-7.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_346" pos="1.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_346" type="free"/>
       <geom name="particle_346" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_347" pos="-7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_347" pos="1.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_347" type="free"/>
       <geom name="particle_347" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_348" pos="-6.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_348" pos="1.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_348" type="free"/>
       <geom name="particle_348" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_349" pos="-6.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_349" pos="1.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_349" type="free"/>
       <geom name="particle_349" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_350" pos="-6.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_350" pos="1.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_350" type="free"/>
       <geom name="particle_350" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_351" pos="-6.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_351" pos="1.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_351" type="free"/>
       <geom name="particle_351" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_352" pos="-6.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_352" pos="1.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_352" type="free"/>
       <geom name="particle_352" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_353" pos="-6.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_353" pos="1.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_353" type="free"/>
       <geom name="particle_353" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_354" pos="-6.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_354" pos="2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_354" type="free"/>
       <geom name="particle_354" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_355" pos="-6.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_355" pos="2.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_355" type="free"/>
       <geom name="particle_355" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_356" pos="-6.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_356" pos="2.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_356" type="free"/>
       <geom name="particle_356" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_357" pos="-6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_357" pos="2.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_357" type="free"/>
       <geom name="particle_357" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_358" pos="-5.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_358" pos="2.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_358" type="free"/>
       <geom name="particle_358" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_359" pos="-5.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_359" pos="2.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_359" type="free"/>
       <geom name="particle_359" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_360" pos="-5.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_360" pos="2.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_360" type="free"/>
       <geom name="particle_360" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_361" pos="-5.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_361" pos="2.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_361" type="free"/>
       <geom name="particle_361" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_362" pos="-5.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_362" pos="2.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_362" type="free"/>
       <geom name="particle_362" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_363" pos="-5.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_363" pos="2.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_363" type="free"/>
       <geom name="particle_363" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_364" pos="-5.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_364" pos="3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_364" type="free"/>
       <geom name="particle_364" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_365" pos="-5.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_365" pos="3.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_365" type="free"/>
       <geom name="particle_365" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_366" pos="-5.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_366" pos="3.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_366" type="free"/>
       <geom name="particle_366" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_367" pos="-5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_367" pos="3.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_367" type="free"/>
       <geom name="particle_367" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_368" pos="-4.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_368" pos="3.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_368" type="free"/>
       <geom name="particle_368" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_369" pos="-4.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_369" pos="3.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_369" type="free"/>
       <geom name="particle_369" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_370" pos="-4.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_370" pos="3.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_370" type="free"/>
       <geom name="particle_370" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_371" pos="-4.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_371" pos="3.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_371" type="free"/>
       <geom name="particle_371" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_372" pos="-4.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_372" pos="3.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_372" type="free"/>
       <geom name="particle_372" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_373" pos="-4.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_373" pos="3.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_373" type="free"/>
       <geom name="particle_373" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_374" pos="-4.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_374" pos="4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_374" type="free"/>
       <geom name="particle_374" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_375" pos="-4.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_375" pos="4.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_375" type="free"/>
       <geom name="particle_375" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_376" pos="-4.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_376" pos="4.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_376" type="free"/>
       <geom name="particle_376" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_377" pos="-4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_377" pos="4.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_377" type="free"/>
       <geom name="particle_377" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_378" pos="-3.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_378" pos="4.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_378" type="free"/>
       <geom name="particle_378" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_379" pos="-3.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_379" pos="4.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_379" type="free"/>
       <geom name="particle_379" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_380" pos="-3.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_380" pos="4.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_380" type="free"/>
       <geom name="particle_380" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_381" pos="-3.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_381" pos="4.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_381" type="free"/>
       <geom name="particle_381" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_382" pos="-3.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_382" pos="4.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_382" type="free"/>
       <geom name="particle_382" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_383" pos="-3.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_383" pos="4.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_383" type="free"/>
       <geom name="particle_383" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_384" pos="-3.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_384" pos="5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_384" type="free"/>
       <geom name="particle_384" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_385" pos="-3.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_385" pos="5.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_385" type="free"/>
       <geom name="particle_385" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_386" pos="-3.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_386" pos="5.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_386" type="free"/>
       <geom name="particle_386" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_387" pos="-3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_387" pos="5.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_387" type="free"/>
       <geom name="particle_387" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_388" pos="-2.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_388" pos="5.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_388" type="free"/>
       <geom name="particle_388" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_389" pos="-2.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_389" pos="5.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_389" type="free"/>
       <geom name="particle_389" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_390" pos="-2.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_390" pos="5.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_390" type="free"/>
       <geom name="particle_390" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_391" pos="-2.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_391" pos="5.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_391" type="free"/>
       <geom name="particle_391" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_392" pos="-2.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_392" pos="5.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_392" type="free"/>
       <geom name="particle_392" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_393" pos="-2.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_393" pos="5.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_393" type="free"/>
       <geom name="particle_393" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_394" pos="-2.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_394" pos="6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_394" type="free"/>
       <geom name="particle_394" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_395" pos="-2.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_395" pos="6.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_395" type="free"/>
       <geom name="particle_395" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_396" pos="-2.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_396" pos="6.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_396" type="free"/>
       <geom name="particle_396" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_397" pos="-2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_397" pos="6.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_397" type="free"/>
       <geom name="particle_397" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_398" pos="-1.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_398" pos="6.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_398" type="free"/>
       <geom name="particle_398" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_399" pos="-1.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_399" pos="6.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_399" type="free"/>
       <geom name="particle_399" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_400" pos="-1.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_400" pos="6.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_400" type="free"/>
       <geom name="particle_400" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_401" pos="-1.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_401" pos="6.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_401" type="free"/>
       <geom name="particle_401" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_402" pos="-1.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_402" pos="6.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_402" type="free"/>
       <geom name="particle_402" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_403" pos="-1.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_403" pos="6.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_403" type="free"/>
       <geom name="particle_403" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_404" pos="-1.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_404" pos="7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_404" type="free"/>
       <geom name="particle_404" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_405" pos="-1.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_405" pos="7.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_405" type="free"/>
       <geom name="particle_405" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_406" pos="-1.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_406" pos="7.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_406" type="free"/>
       <geom name="particle_406" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_407" pos="-1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_407" pos="7.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_407" type="free"/>
       <geom name="particle_407" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_408" pos="-0.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_408" pos="7.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_408" type="free"/>
       <geom name="particle_408" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_409" pos="-0.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_409" pos="7.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_409" type="free"/>
       <geom name="particle_409" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_410" pos="-0.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_410" pos="7.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_410" type="free"/>
       <geom name="particle_410" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_411" pos="-0.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_411" pos="7.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_411" type="free"/>
       <geom name="particle_411" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
     </body>
-    <body name="particle_412" pos="-0.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_412" pos="7.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_412" type="free"/>
-      <geom name="particle_412" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_412" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_413" pos="-0.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_413" pos="7.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_413" type="free"/>
-      <geom name="particle_413" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_413" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_414" pos="-0.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_414" pos="8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_414" type="free"/>
-      <geom name="particle_414" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_414" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_415" pos="-0.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_415" pos="8.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_415" type="free"/>
-      <geom name="particle_415" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_415" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_416" pos="-0.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_416" pos="8.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_416" type="free"/>
-      <geom name="particle_416" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_416" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_417" pos="0 5 50" gravcomp="1" sleep="init">
+    <body name="particle_417" pos="8.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_417" type="free"/>
-      <geom name="particle_417" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_417" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_418" pos="0.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_418" pos="8.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_418" type="free"/>
-      <geom name="particle_418" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_418" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_419" pos="0.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_419" pos="8.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_419" type="free"/>
-      <geom name="particle_419" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_419" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_420" pos="0.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_420" pos="8.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_420" type="free"/>
-      <geom name="particle_420" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_420" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_421" pos="0.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_421" pos="8.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_421" type="free"/>
-      <geom name="particle_421" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_421" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_422" pos="0.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_422" pos="8.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_422" type="free"/>
-      <geom name="particle_422" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_422" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_423" pos="0.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_423" pos="8.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_423" type="free"/>
-      <geom name="particle_423" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_423" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_424" pos="0.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_424" pos="9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_424" type="free"/>
-      <geom name="particle_424" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_424" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_425" pos="0.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_425" pos="9.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_425" type="free"/>
-      <geom name="particle_425" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_425" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_426" pos="0.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_426" pos="9.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_426" type="free"/>
-      <geom name="particle_426" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_426" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_427" pos="1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_427" pos="9.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_427" type="free"/>
-      <geom name="particle_427" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_427" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_428" pos="1.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_428" pos="9.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_428" type="free"/>
-      <geom name="particle_428" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_428" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_429" pos="1.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_429" pos="9.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_429" type="free"/>
-      <geom name="particle_429" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_429" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_430" pos="1.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_430" pos="9.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_430" type="free"/>
-      <geom name="particle_430" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_430" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_431" pos="1.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_431" pos="9.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_431" type="free"/>
-      <geom name="particle_431" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_431" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_432" pos="1.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_432" pos="9.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_432" type="free"/>
-      <geom name="particle_432" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_432" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_433" pos="1.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_433" pos="9.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_433" type="free"/>
-      <geom name="particle_433" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_433" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_434" pos="1.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_434" pos="10 5 50" gravcomp="1" sleep="init">
       <joint name="particle_434" type="free"/>
-      <geom name="particle_434" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_434" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_435" pos="1.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_435" pos="10.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_435" type="free"/>
-      <geom name="particle_435" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_435" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_436" pos="1.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_436" pos="10.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_436" type="free"/>
-      <geom name="particle_436" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_436" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_437" pos="2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_437" pos="10.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_437" type="free"/>
-      <geom name="particle_437" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_437" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_438" pos="2.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_438" pos="10.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_438" type="free"/>
-      <geom name="particle_438" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_438" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_439" pos="2.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_439" pos="10.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_439" type="free"/>
-      <geom name="particle_439" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_439" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_440" pos="2.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_440" pos="10.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_440" type="free"/>
-      <geom name="particle_440" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_440" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_441" pos="2.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_441" pos="10.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_441" type="free"/>
-      <geom name="particle_441" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_441" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_442" pos="2.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_442" pos="10.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_442" type="free"/>
-      <geom name="particle_442" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_442" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_443" pos="2.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_443" pos="10.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_443" type="free"/>
-      <geom name="particle_443" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_443" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_444" pos="2.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_444" pos="11 5 50" gravcomp="1" sleep="init">
       <joint name="particle_444" type="free"/>
-      <geom name="particle_444" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_444" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_445" pos="2.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_445" pos="11.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_445" type="free"/>
-      <geom name="particle_445" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_445" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_446" pos="2.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_446" pos="11.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_446" type="free"/>
-      <geom name="particle_446" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_446" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_447" pos="3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_447" pos="11.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_447" type="free"/>
-      <geom name="particle_447" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_447" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_448" pos="3.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_448" pos="11.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_448" type="free"/>
-      <geom name="particle_448" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_448" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_449" pos="3.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_449" pos="11.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_449" type="free"/>
-      <geom name="particle_449" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_449" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_450" pos="3.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_450" pos="11.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_450" type="free"/>
-      <geom name="particle_450" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_450" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_451" pos="3.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_451" pos="11.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_451" type="free"/>
-      <geom name="particle_451" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_451" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_452" pos="3.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_452" pos="11.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_452" type="free"/>
-      <geom name="particle_452" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_452" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_453" pos="3.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_453" pos="11.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_453" type="free"/>
-      <geom name="particle_453" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_453" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_454" pos="3.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_454" pos="12 5 50" gravcomp="1" sleep="init">
       <joint name="particle_454" type="free"/>
-      <geom name="particle_454" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_454" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_455" pos="3.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_455" pos="12.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_455" type="free"/>
-      <geom name="particle_455" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_455" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_456" pos="3.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_456" pos="12.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_456" type="free"/>
-      <geom name="particle_456" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_456" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_457" pos="4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_457" pos="12.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_457" type="free"/>
-      <geom name="particle_457" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_457" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_458" pos="4.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_458" pos="12.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_458" type="free"/>
-      <geom name="particle_458" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_458" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_459" pos="4.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_459" pos="12.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_459" type="free"/>
-      <geom name="particle_459" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_459" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_460" pos="4.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_460" pos="12.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_460" type="free"/>
-      <geom name="particle_460" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_460" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_461" pos="4.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_461" pos="12.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_461" type="free"/>
-      <geom name="particle_461" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_461" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_462" pos="4.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_462" pos="12.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_462" type="free"/>
-      <geom name="particle_462" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_462" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_463" pos="4.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_463" pos="12.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_463" type="free"/>
-      <geom name="particle_463" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_463" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_464" pos="4.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_464" pos="13 5 50" gravcomp="1" sleep="init">
       <joint name="particle_464" type="free"/>
-      <geom name="particle_464" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_464" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_465" pos="4.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_465" pos="13.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_465" type="free"/>
-      <geom name="particle_465" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_465" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_466" pos="4.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_466" pos="13.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_466" type="free"/>
-      <geom name="particle_466" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_466" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_467" pos="5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_467" pos="13.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_467" type="free"/>
-      <geom name="particle_467" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_467" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_468" pos="5.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_468" pos="13.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_468" type="free"/>
-      <geom name="particle_468" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_468" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_469" pos="5.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_469" pos="13.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_469" type="free"/>
-      <geom name="particle_469" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_469" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_470" pos="5.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_470" pos="13.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_470" type="free"/>
-      <geom name="particle_470" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_470" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_471" pos="5.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_471" pos="13.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_471" type="free"/>
-      <geom name="particle_471" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_471" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_472" pos="5.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_472" pos="13.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_472" type="free"/>
-      <geom name="particle_472" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_472" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_473" pos="5.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_473" pos="13.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_473" type="free"/>
-      <geom name="particle_473" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_473" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_474" pos="5.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_474" pos="14 5 50" gravcomp="1" sleep="init">
       <joint name="particle_474" type="free"/>
-      <geom name="particle_474" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_474" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_475" pos="5.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_475" pos="14.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_475" type="free"/>
-      <geom name="particle_475" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_475" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_476" pos="5.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_476" pos="14.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_476" type="free"/>
-      <geom name="particle_476" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_476" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_477" pos="6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_477" pos="14.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_477" type="free"/>
-      <geom name="particle_477" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_477" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_478" pos="6.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_478" pos="14.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_478" type="free"/>
-      <geom name="particle_478" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_478" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_479" pos="6.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_479" pos="14.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_479" type="free"/>
-      <geom name="particle_479" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_479" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_480" pos="6.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_480" pos="14.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_480" type="free"/>
-      <geom name="particle_480" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_480" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_481" pos="6.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_481" pos="14.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_481" type="free"/>
-      <geom name="particle_481" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_481" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_482" pos="6.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_482" pos="14.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_482" type="free"/>
-      <geom name="particle_482" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_482" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_483" pos="6.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_483" pos="14.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_483" type="free"/>
-      <geom name="particle_483" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_483" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_484" pos="6.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_484" pos="15 5 50" gravcomp="1" sleep="init">
       <joint name="particle_484" type="free"/>
-      <geom name="particle_484" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_484" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_485" pos="6.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_485" pos="15.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_485" type="free"/>
-      <geom name="particle_485" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_485" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_486" pos="6.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_486" pos="15.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_486" type="free"/>
-      <geom name="particle_486" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_486" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_487" pos="7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_487" pos="15.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_487" type="free"/>
-      <geom name="particle_487" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_487" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_488" pos="7.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_488" pos="15.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_488" type="free"/>
-      <geom name="particle_488" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_488" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_489" pos="7.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_489" pos="15.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_489" type="free"/>
-      <geom name="particle_489" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_489" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_490" pos="7.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_490" pos="15.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_490" type="free"/>
-      <geom name="particle_490" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_490" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_491" pos="7.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_491" pos="15.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_491" type="free"/>
-      <geom name="particle_491" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_491" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_492" pos="7.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_492" pos="15.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_492" type="free"/>
-      <geom name="particle_492" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_492" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_493" pos="7.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_493" pos="15.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_493" type="free"/>
-      <geom name="particle_493" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_493" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_494" pos="7.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_494" pos="16 5 50" gravcomp="1" sleep="init">
       <joint name="particle_494" type="free"/>
-      <geom name="particle_494" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_494" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_495" pos="7.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_495" pos="16.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_495" type="free"/>
-      <geom name="particle_495" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_495" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_496" pos="7.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_496" pos="16.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_496" type="free"/>
-      <geom name="particle_496" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_496" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_497" pos="8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_497" pos="16.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_497" type="free"/>
-      <geom name="particle_497" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_497" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_498" pos="8.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_498" pos="16.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_498" type="free"/>
-      <geom name="particle_498" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_498" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_499" pos="8.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_499" pos="16.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_499" type="free"/>
-      <geom name="particle_499" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_499" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_500" pos="8.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_500" pos="16.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_500" type="free"/>
-      <geom name="particle_500" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_500" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_501" pos="8.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_501" pos="16.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_501" type="free"/>
-      <geom name="particle_501" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_501" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_502" pos="8.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_502" pos="16.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_502" type="free"/>
-      <geom name="particle_502" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_502" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_503" pos="8.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_503" pos="16.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_503" type="free"/>
-      <geom name="particle_503" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_503" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_504" pos="8.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_504" pos="17 5 50" gravcomp="1" sleep="init">
       <joint name="particle_504" type="free"/>
-      <geom name="particle_504" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_504" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_505" pos="8.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_505" pos="17.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_505" type="free"/>
-      <geom name="particle_505" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_505" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_506" pos="8.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_506" pos="17.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_506" type="free"/>
-      <geom name="particle_506" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_506" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_507" pos="9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_507" pos="17.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_507" type="free"/>
-      <geom name="particle_507" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_507" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_508" pos="9.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_508" pos="17.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_508" type="free"/>
-      <geom name="particle_508" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_508" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_509" pos="9.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_509" pos="17.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_509" type="free"/>
-      <geom name="particle_509" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_509" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_510" pos="9.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_510" pos="17.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_510" type="free"/>
-      <geom name="particle_510" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_510" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_511" pos="9.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_511" pos="17.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_511" type="free"/>
-      <geom name="particle_511" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_511" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_512" pos="9.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_512" pos="17.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_512" type="free"/>
-      <geom name="particle_512" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_512" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_513" pos="9.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_513" pos="17.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_513" type="free"/>
-      <geom name="particle_513" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_513" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_514" pos="9.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_514" pos="18 5 50" gravcomp="1" sleep="init">
       <joint name="particle_514" type="free"/>
-      <geom name="particle_514" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_514" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_515" pos="9.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_515" pos="18.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_515" type="free"/>
-      <geom name="particle_515" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_515" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_516" pos="9.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_516" pos="18.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_516" type="free"/>
-      <geom name="particle_516" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_516" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_517" pos="10 5 50" gravcomp="1" sleep="init">
+    <body name="particle_517" pos="18.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_517" type="free"/>
-      <geom name="particle_517" size="0.001875" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.3 0.8 0.3 1" density="800"/>
+      <geom name="particle_517" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_518" pos="10.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_518" pos="18.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_518" type="free"/>
       <geom name="particle_518" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_519" pos="10.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_519" pos="18.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_519" type="free"/>
       <geom name="particle_519" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_520" pos="10.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_520" pos="18.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_520" type="free"/>
       <geom name="particle_520" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_521" pos="10.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_521" pos="18.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_521" type="free"/>
       <geom name="particle_521" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_522" pos="10.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_522" pos="18.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_522" type="free"/>
       <geom name="particle_522" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_523" pos="10.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_523" pos="18.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_523" type="free"/>
       <geom name="particle_523" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
     </body>
-    <body name="particle_524" pos="10.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_524" pos="19 5 50" gravcomp="1" sleep="init">
       <joint name="particle_524" type="free"/>
-      <geom name="particle_524" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_524" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_525" pos="10.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_525" pos="19.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_525" type="free"/>
-      <geom name="particle_525" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_525" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_526" pos="10.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_526" pos="19.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_526" type="free"/>
-      <geom name="particle_526" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_526" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_527" pos="11 5 50" gravcomp="1" sleep="init">
+    <body name="particle_527" pos="19.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_527" type="free"/>
-      <geom name="particle_527" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_527" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_528" pos="11.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_528" pos="19.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_528" type="free"/>
-      <geom name="particle_528" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_528" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_529" pos="11.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_529" pos="19.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_529" type="free"/>
-      <geom name="particle_529" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_529" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_530" pos="11.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_530" pos="19.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_530" type="free"/>
-      <geom name="particle_530" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_530" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_531" pos="11.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_531" pos="19.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_531" type="free"/>
-      <geom name="particle_531" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_531" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_532" pos="11.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_532" pos="19.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_532" type="free"/>
-      <geom name="particle_532" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_532" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_533" pos="11.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_533" pos="19.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_533" type="free"/>
-      <geom name="particle_533" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_533" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_534" pos="11.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_534" pos="20 5 50" gravcomp="1" sleep="init">
       <joint name="particle_534" type="free"/>
-      <geom name="particle_534" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_534" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_535" pos="11.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_535" pos="20.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_535" type="free"/>
-      <geom name="particle_535" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_535" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_536" pos="11.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_536" pos="20.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_536" type="free"/>
-      <geom name="particle_536" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_536" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_537" pos="12 5 50" gravcomp="1" sleep="init">
+    <body name="particle_537" pos="20.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_537" type="free"/>
-      <geom name="particle_537" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_537" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_538" pos="12.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_538" pos="20.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_538" type="free"/>
-      <geom name="particle_538" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_538" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_539" pos="12.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_539" pos="20.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_539" type="free"/>
-      <geom name="particle_539" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_539" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_540" pos="12.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_540" pos="20.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_540" type="free"/>
-      <geom name="particle_540" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_540" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_541" pos="12.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_541" pos="20.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_541" type="free"/>
-      <geom name="particle_541" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_541" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_542" pos="12.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_542" pos="20.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_542" type="free"/>
-      <geom name="particle_542" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_542" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_543" pos="12.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_543" pos="20.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_543" type="free"/>
-      <geom name="particle_543" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_543" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_544" pos="12.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_544" pos="21 5 50" gravcomp="1" sleep="init">
       <joint name="particle_544" type="free"/>
-      <geom name="particle_544" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_544" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_545" pos="12.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_545" pos="21.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_545" type="free"/>
-      <geom name="particle_545" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_545" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_546" pos="12.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_546" pos="21.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_546" type="free"/>
-      <geom name="particle_546" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_546" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_547" pos="13 5 50" gravcomp="1" sleep="init">
+    <body name="particle_547" pos="21.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_547" type="free"/>
-      <geom name="particle_547" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_547" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_548" pos="13.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_548" pos="21.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_548" type="free"/>
-      <geom name="particle_548" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_548" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_549" pos="13.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_549" pos="21.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_549" type="free"/>
-      <geom name="particle_549" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_549" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_550" pos="13.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_550" pos="21.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_550" type="free"/>
-      <geom name="particle_550" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_550" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_551" pos="13.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_551" pos="21.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_551" type="free"/>
-      <geom name="particle_551" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_551" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_552" pos="13.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_552" pos="21.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_552" type="free"/>
-      <geom name="particle_552" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_552" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_553" pos="13.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_553" pos="21.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_553" type="free"/>
-      <geom name="particle_553" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_553" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_554" pos="13.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_554" pos="22 5 50" gravcomp="1" sleep="init">
       <joint name="particle_554" type="free"/>
-      <geom name="particle_554" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_554" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_555" pos="13.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_555" pos="22.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_555" type="free"/>
-      <geom name="particle_555" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_555" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_556" pos="13.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_556" pos="22.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_556" type="free"/>
-      <geom name="particle_556" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_556" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_557" pos="14 5 50" gravcomp="1" sleep="init">
+    <body name="particle_557" pos="22.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_557" type="free"/>
-      <geom name="particle_557" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_557" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_558" pos="14.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_558" pos="22.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_558" type="free"/>
-      <geom name="particle_558" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_558" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_559" pos="14.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_559" pos="22.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_559" type="free"/>
-      <geom name="particle_559" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_559" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_560" pos="14.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_560" pos="22.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_560" type="free"/>
-      <geom name="particle_560" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_560" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_561" pos="14.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_561" pos="22.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_561" type="free"/>
-      <geom name="particle_561" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_561" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_562" pos="14.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_562" pos="22.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_562" type="free"/>
-      <geom name="particle_562" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_562" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_563" pos="14.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_563" pos="22.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_563" type="free"/>
-      <geom name="particle_563" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_563" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_564" pos="14.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_564" pos="23 5 50" gravcomp="1" sleep="init">
       <joint name="particle_564" type="free"/>
-      <geom name="particle_564" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_564" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_565" pos="14.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_565" pos="23.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_565" type="free"/>
-      <geom name="particle_565" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_565" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_566" pos="14.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_566" pos="23.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_566" type="free"/>
-      <geom name="particle_566" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_566" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_567" pos="15 5 50" gravcomp="1" sleep="init">
+    <body name="particle_567" pos="23.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_567" type="free"/>
-      <geom name="particle_567" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_567" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_568" pos="15.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_568" pos="23.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_568" type="free"/>
-      <geom name="particle_568" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_568" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_569" pos="15.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_569" pos="23.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_569" type="free"/>
-      <geom name="particle_569" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_569" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_570" pos="15.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_570" pos="23.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_570" type="free"/>
-      <geom name="particle_570" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_570" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_571" pos="15.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_571" pos="23.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_571" type="free"/>
-      <geom name="particle_571" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_571" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_572" pos="15.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_572" pos="23.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_572" type="free"/>
-      <geom name="particle_572" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_572" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_573" pos="15.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_573" pos="23.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_573" type="free"/>
-      <geom name="particle_573" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_573" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_574" pos="15.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_574" pos="24 5 50" gravcomp="1" sleep="init">
       <joint name="particle_574" type="free"/>
-      <geom name="particle_574" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_574" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_575" pos="15.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_575" pos="24.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_575" type="free"/>
-      <geom name="particle_575" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_575" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_576" pos="15.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_576" pos="24.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_576" type="free"/>
-      <geom name="particle_576" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_576" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_577" pos="16 5 50" gravcomp="1" sleep="init">
+    <body name="particle_577" pos="24.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_577" type="free"/>
-      <geom name="particle_577" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_577" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_578" pos="16.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_578" pos="24.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_578" type="free"/>
-      <geom name="particle_578" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_578" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_579" pos="16.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_579" pos="24.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_579" type="free"/>
-      <geom name="particle_579" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_579" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_580" pos="16.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_580" pos="24.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_580" type="free"/>
-      <geom name="particle_580" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_580" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_581" pos="16.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_581" pos="24.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_581" type="free"/>
-      <geom name="particle_581" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_581" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_582" pos="16.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_582" pos="24.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_582" type="free"/>
-      <geom name="particle_582" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_582" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_583" pos="16.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_583" pos="24.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_583" type="free"/>
-      <geom name="particle_583" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_583" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_584" pos="16.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_584" pos="25 5 50" gravcomp="1" sleep="init">
       <joint name="particle_584" type="free"/>
-      <geom name="particle_584" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_584" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_585" pos="16.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_585" pos="25.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_585" type="free"/>
-      <geom name="particle_585" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_585" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_586" pos="16.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_586" pos="25.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_586" type="free"/>
-      <geom name="particle_586" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_586" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_587" pos="17 5 50" gravcomp="1" sleep="init">
+    <body name="particle_587" pos="25.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_587" type="free"/>
-      <geom name="particle_587" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_587" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_588" pos="17.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_588" pos="25.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_588" type="free"/>
-      <geom name="particle_588" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_588" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_589" pos="17.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_589" pos="25.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_589" type="free"/>
-      <geom name="particle_589" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_589" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_590" pos="17.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_590" pos="25.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_590" type="free"/>
-      <geom name="particle_590" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_590" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_591" pos="17.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_591" pos="25.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_591" type="free"/>
-      <geom name="particle_591" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_591" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_592" pos="17.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_592" pos="25.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_592" type="free"/>
-      <geom name="particle_592" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_592" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_593" pos="17.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_593" pos="25.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_593" type="free"/>
-      <geom name="particle_593" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_593" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_594" pos="17.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_594" pos="26 5 50" gravcomp="1" sleep="init">
       <joint name="particle_594" type="free"/>
-      <geom name="particle_594" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_594" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_595" pos="17.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_595" pos="26.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_595" type="free"/>
-      <geom name="particle_595" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_595" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_596" pos="17.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_596" pos="26.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_596" type="free"/>
-      <geom name="particle_596" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_596" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_597" pos="18 5 50" gravcomp="1" sleep="init">
+    <body name="particle_597" pos="26.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_597" type="free"/>
-      <geom name="particle_597" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_597" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_598" pos="18.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_598" pos="26.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_598" type="free"/>
-      <geom name="particle_598" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_598" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_599" pos="18.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_599" pos="26.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_599" type="free"/>
-      <geom name="particle_599" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_599" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_600" pos="18.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_600" pos="26.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_600" type="free"/>
-      <geom name="particle_600" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_600" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_601" pos="18.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_601" pos="26.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_601" type="free"/>
-      <geom name="particle_601" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_601" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_602" pos="18.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_602" pos="26.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_602" type="free"/>
-      <geom name="particle_602" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_602" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_603" pos="18.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_603" pos="26.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_603" type="free"/>
-      <geom name="particle_603" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_603" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_604" pos="18.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_604" pos="27 5 50" gravcomp="1" sleep="init">
       <joint name="particle_604" type="free"/>
-      <geom name="particle_604" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_604" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_605" pos="18.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_605" pos="27.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_605" type="free"/>
-      <geom name="particle_605" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_605" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_606" pos="18.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_606" pos="27.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_606" type="free"/>
-      <geom name="particle_606" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_606" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_607" pos="19 5 50" gravcomp="1" sleep="init">
+    <body name="particle_607" pos="27.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_607" type="free"/>
-      <geom name="particle_607" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_607" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_608" pos="19.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_608" pos="27.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_608" type="free"/>
-      <geom name="particle_608" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_608" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_609" pos="19.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_609" pos="27.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_609" type="free"/>
-      <geom name="particle_609" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_609" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_610" pos="19.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_610" pos="27.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_610" type="free"/>
-      <geom name="particle_610" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_610" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_611" pos="19.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_611" pos="27.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_611" type="free"/>
-      <geom name="particle_611" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_611" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_612" pos="19.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_612" pos="27.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_612" type="free"/>
-      <geom name="particle_612" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_612" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_613" pos="19.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_613" pos="27.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_613" type="free"/>
-      <geom name="particle_613" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_613" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_614" pos="19.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_614" pos="28 5 50" gravcomp="1" sleep="init">
       <joint name="particle_614" type="free"/>
-      <geom name="particle_614" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_614" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_615" pos="19.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_615" pos="28.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_615" type="free"/>
-      <geom name="particle_615" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_615" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_616" pos="19.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_616" pos="28.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_616" type="free"/>
-      <geom name="particle_616" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_616" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_617" pos="20 5 50" gravcomp="1" sleep="init">
+    <body name="particle_617" pos="28.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_617" type="free"/>
-      <geom name="particle_617" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_617" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_618" pos="20.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_618" pos="28.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_618" type="free"/>
-      <geom name="particle_618" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_618" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_619" pos="20.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_619" pos="28.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_619" type="free"/>
-      <geom name="particle_619" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_619" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_620" pos="20.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_620" pos="28.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_620" type="free"/>
-      <geom name="particle_620" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_620" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_621" pos="20.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_621" pos="28.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_621" type="free"/>
-      <geom name="particle_621" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_621" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_622" pos="20.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_622" pos="28.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_622" type="free"/>
-      <geom name="particle_622" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_622" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_623" pos="20.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_623" pos="28.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_623" type="free"/>
-      <geom name="particle_623" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_623" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_624" pos="20.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_624" pos="29 5 50" gravcomp="1" sleep="init">
       <joint name="particle_624" type="free"/>
-      <geom name="particle_624" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_624" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_625" pos="20.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_625" pos="29.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_625" type="free"/>
-      <geom name="particle_625" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_625" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_626" pos="20.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_626" pos="29.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_626" type="free"/>
-      <geom name="particle_626" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_626" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_627" pos="21 5 50" gravcomp="1" sleep="init">
+    <body name="particle_627" pos="29.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_627" type="free"/>
-      <geom name="particle_627" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_627" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_628" pos="21.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_628" pos="29.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_628" type="free"/>
-      <geom name="particle_628" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_628" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_629" pos="21.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_629" pos="29.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_629" type="free"/>
-      <geom name="particle_629" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_629" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_630" pos="21.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_630" pos="29.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_630" type="free"/>
-      <geom name="particle_630" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_630" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_631" pos="21.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_631" pos="29.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_631" type="free"/>
-      <geom name="particle_631" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_631" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
     </body>
-    <body name="particle_632" pos="21.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_632" pos="29.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_632" type="free"/>
-      <geom name="particle_632" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_632" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_633" pos="21.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_633" pos="29.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_633" type="free"/>
-      <geom name="particle_633" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_633" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_634" pos="21.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_634" pos="30 5 50" gravcomp="1" sleep="init">
       <joint name="particle_634" type="free"/>
-      <geom name="particle_634" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_634" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_635" pos="21.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_635" pos="30.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_635" type="free"/>
-      <geom name="particle_635" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_635" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_636" pos="21.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_636" pos="30.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_636" type="free"/>
-      <geom name="particle_636" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_636" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_637" pos="22 5 50" gravcomp="1" sleep="init">
+    <body name="particle_637" pos="30.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_637" type="free"/>
-      <geom name="particle_637" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_637" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_638" pos="22.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_638" pos="30.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_638" type="free"/>
-      <geom name="particle_638" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_638" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_639" pos="22.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_639" pos="30.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_639" type="free"/>
-      <geom name="particle_639" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_639" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_640" pos="22.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_640" pos="30.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_640" type="free"/>
-      <geom name="particle_640" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_640" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_641" pos="22.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_641" pos="30.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_641" type="free"/>
-      <geom name="particle_641" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_641" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_642" pos="22.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_642" pos="30.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_642" type="free"/>
-      <geom name="particle_642" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_642" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_643" pos="22.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_643" pos="30.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_643" type="free"/>
-      <geom name="particle_643" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_643" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_644" pos="22.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_644" pos="31 5 50" gravcomp="1" sleep="init">
       <joint name="particle_644" type="free"/>
-      <geom name="particle_644" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_644" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_645" pos="22.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_645" pos="31.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_645" type="free"/>
-      <geom name="particle_645" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_645" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_646" pos="22.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_646" pos="31.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_646" type="free"/>
-      <geom name="particle_646" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_646" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_647" pos="23 5 50" gravcomp="1" sleep="init">
+    <body name="particle_647" pos="31.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_647" type="free"/>
-      <geom name="particle_647" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_647" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_648" pos="23.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_648" pos="31.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_648" type="free"/>
-      <geom name="particle_648" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_648" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_649" pos="23.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_649" pos="31.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_649" type="free"/>
-      <geom name="particle_649" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_649" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_650" pos="23.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_650" pos="31.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_650" type="free"/>
-      <geom name="particle_650" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_650" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_651" pos="23.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_651" pos="31.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_651" type="free"/>
-      <geom name="particle_651" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_651" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_652" pos="23.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_652" pos="31.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_652" type="free"/>
-      <geom name="particle_652" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_652" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_653" pos="23.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_653" pos="31.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_653" type="free"/>
-      <geom name="particle_653" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_653" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_654" pos="23.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_654" pos="32 5 50" gravcomp="1" sleep="init">
       <joint name="particle_654" type="free"/>
-      <geom name="particle_654" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_654" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_655" pos="23.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_655" pos="32.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_655" type="free"/>
-      <geom name="particle_655" size="0.00375" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.2 0.6 0.95 1" density="800"/>
+      <geom name="particle_655" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_656" pos="23.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_656" pos="32.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_656" type="free"/>
-      <geom name="particle_656" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
+      <geom name="particle_656" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_657" pos="24 5 50" gravcomp="1" sleep="init">
+    <body name="particle_657" pos="32.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_657" type="free"/>
-      <geom name="particle_657" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
+      <geom name="particle_657" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_658" pos="24.1 5 50" gravcomp="1" sleep="init">
+    <body name="particle_658" pos="32.4 5 50" gravcomp="1" sleep="init">
       <joint name="particle_658" type="free"/>
-      <geom name="particle_658" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
+      <geom name="particle_658" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_659" pos="24.2 5 50" gravcomp="1" sleep="init">
+    <body name="particle_659" pos="32.5 5 50" gravcomp="1" sleep="init">
       <joint name="particle_659" type="free"/>
-      <geom name="particle_659" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
+      <geom name="particle_659" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_660" pos="24.3 5 50" gravcomp="1" sleep="init">
+    <body name="particle_660" pos="32.6 5 50" gravcomp="1" sleep="init">
       <joint name="particle_660" type="free"/>
-      <geom name="particle_660" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
+      <geom name="particle_660" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_661" pos="24.4 5 50" gravcomp="1" sleep="init">
+    <body name="particle_661" pos="32.7 5 50" gravcomp="1" sleep="init">
       <joint name="particle_661" type="free"/>
-      <geom name="particle_661" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
+      <geom name="particle_661" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_662" pos="24.5 5 50" gravcomp="1" sleep="init">
+    <body name="particle_662" pos="32.8 5 50" gravcomp="1" sleep="init">
       <joint name="particle_662" type="free"/>
-      <geom name="particle_662" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
+      <geom name="particle_662" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_663" pos="24.6 5 50" gravcomp="1" sleep="init">
+    <body name="particle_663" pos="32.9 5 50" gravcomp="1" sleep="init">
       <joint name="particle_663" type="free"/>
-      <geom name="particle_663" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
+      <geom name="particle_663" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_664" pos="24.7 5 50" gravcomp="1" sleep="init">
+    <body name="particle_664" pos="33 5 50" gravcomp="1" sleep="init">
       <joint name="particle_664" type="free"/>
-      <geom name="particle_664" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
+      <geom name="particle_664" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_665" pos="24.8 5 50" gravcomp="1" sleep="init">
+    <body name="particle_665" pos="33.1 5 50" gravcomp="1" sleep="init">
       <joint name="particle_665" type="free"/>
-      <geom name="particle_665" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
+      <geom name="particle_665" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_666" pos="24.9 5 50" gravcomp="1" sleep="init">
+    <body name="particle_666" pos="33.2 5 50" gravcomp="1" sleep="init">
       <joint name="particle_666" type="free"/>
-      <geom name="particle_666" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
+      <geom name="particle_666" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
-    <body name="particle_667" pos="25 5 50" gravcomp="1" sleep="init">
+    <body name="particle_667" pos="33.3 5 50" gravcomp="1" sleep="init">
       <joint name="particle_667" type="free"/>
-      <geom name="particle_667" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_668" pos="25.1 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_668" type="free"/>
-      <geom name="particle_668" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_669" pos="25.2 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_669" type="free"/>
-      <geom name="particle_669" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_670" pos="25.3 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_670" type="free"/>
-      <geom name="particle_670" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_671" pos="25.4 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_671" type="free"/>
-      <geom name="particle_671" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_672" pos="25.5 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_672" type="free"/>
-      <geom name="particle_672" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_673" pos="25.6 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_673" type="free"/>
-      <geom name="particle_673" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_674" pos="25.7 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_674" type="free"/>
-      <geom name="particle_674" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_675" pos="25.8 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_675" type="free"/>
-      <geom name="particle_675" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_676" pos="25.9 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_676" type="free"/>
-      <geom name="particle_676" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_677" pos="26 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_677" type="free"/>
-      <geom name="particle_677" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_678" pos="26.1 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_678" type="free"/>
-      <geom name="particle_678" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_679" pos="26.2 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_679" type="free"/>
-      <geom name="particle_679" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_680" pos="26.3 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_680" type="free"/>
-      <geom name="particle_680" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_681" pos="26.4 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_681" type="free"/>
-      <geom name="particle_681" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_682" pos="26.5 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_682" type="free"/>
-      <geom name="particle_682" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_683" pos="26.6 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_683" type="free"/>
-      <geom name="particle_683" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_684" pos="26.7 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_684" type="free"/>
-      <geom name="particle_684" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_685" pos="26.8 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_685" type="free"/>
-      <geom name="particle_685" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_686" pos="26.9 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_686" type="free"/>
-      <geom name="particle_686" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_687" pos="27 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_687" type="free"/>
-      <geom name="particle_687" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_688" pos="27.1 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_688" type="free"/>
-      <geom name="particle_688" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_689" pos="27.2 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_689" type="free"/>
-      <geom name="particle_689" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_690" pos="27.3 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_690" type="free"/>
-      <geom name="particle_690" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_691" pos="27.4 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_691" type="free"/>
-      <geom name="particle_691" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_692" pos="27.5 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_692" type="free"/>
-      <geom name="particle_692" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_693" pos="27.6 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_693" type="free"/>
-      <geom name="particle_693" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_694" pos="27.7 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_694" type="free"/>
-      <geom name="particle_694" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_695" pos="27.8 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_695" type="free"/>
-      <geom name="particle_695" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_696" pos="27.9 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_696" type="free"/>
-      <geom name="particle_696" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_697" pos="28 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_697" type="free"/>
-      <geom name="particle_697" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_698" pos="28.1 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_698" type="free"/>
-      <geom name="particle_698" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_699" pos="28.2 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_699" type="free"/>
-      <geom name="particle_699" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_700" pos="28.3 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_700" type="free"/>
-      <geom name="particle_700" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_701" pos="28.4 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_701" type="free"/>
-      <geom name="particle_701" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_702" pos="28.5 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_702" type="free"/>
-      <geom name="particle_702" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_703" pos="28.6 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_703" type="free"/>
-      <geom name="particle_703" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_704" pos="28.7 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_704" type="free"/>
-      <geom name="particle_704" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_705" pos="28.8 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_705" type="free"/>
-      <geom name="particle_705" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_706" pos="28.9 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_706" type="free"/>
-      <geom name="particle_706" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_707" pos="29 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_707" type="free"/>
-      <geom name="particle_707" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_708" pos="29.1 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_708" type="free"/>
-      <geom name="particle_708" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_709" pos="29.2 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_709" type="free"/>
-      <geom name="particle_709" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_710" pos="29.3 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_710" type="free"/>
-      <geom name="particle_710" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_711" pos="29.4 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_711" type="free"/>
-      <geom name="particle_711" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_712" pos="29.5 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_712" type="free"/>
-      <geom name="particle_712" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_713" pos="29.6 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_713" type="free"/>
-      <geom name="particle_713" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_714" pos="29.7 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_714" type="free"/>
-      <geom name="particle_714" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_715" pos="29.8 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_715" type="free"/>
-      <geom name="particle_715" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_716" pos="29.9 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_716" type="free"/>
-      <geom name="particle_716" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_717" pos="30 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_717" type="free"/>
-      <geom name="particle_717" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_718" pos="30.1 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_718" type="free"/>
-      <geom name="particle_718" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_719" pos="30.2 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_719" type="free"/>
-      <geom name="particle_719" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_720" pos="30.3 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_720" type="free"/>
-      <geom name="particle_720" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_721" pos="30.4 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_721" type="free"/>
-      <geom name="particle_721" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_722" pos="30.5 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_722" type="free"/>
-      <geom name="particle_722" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_723" pos="30.6 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_723" type="free"/>
-      <geom name="particle_723" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_724" pos="30.7 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_724" type="free"/>
-      <geom name="particle_724" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_725" pos="30.8 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_725" type="free"/>
-      <geom name="particle_725" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_726" pos="30.9 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_726" type="free"/>
-      <geom name="particle_726" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_727" pos="31 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_727" type="free"/>
-      <geom name="particle_727" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_728" pos="31.1 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_728" type="free"/>
-      <geom name="particle_728" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_729" pos="31.2 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_729" type="free"/>
-      <geom name="particle_729" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_730" pos="31.3 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_730" type="free"/>
-      <geom name="particle_730" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_731" pos="31.4 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_731" type="free"/>
-      <geom name="particle_731" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_732" pos="31.5 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_732" type="free"/>
-      <geom name="particle_732" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_733" pos="31.6 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_733" type="free"/>
-      <geom name="particle_733" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_734" pos="31.7 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_734" type="free"/>
-      <geom name="particle_734" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_735" pos="31.8 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_735" type="free"/>
-      <geom name="particle_735" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_736" pos="31.9 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_736" type="free"/>
-      <geom name="particle_736" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_737" pos="32 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_737" type="free"/>
-      <geom name="particle_737" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_738" pos="32.1 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_738" type="free"/>
-      <geom name="particle_738" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_739" pos="32.2 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_739" type="free"/>
-      <geom name="particle_739" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_740" pos="32.3 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_740" type="free"/>
-      <geom name="particle_740" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_741" pos="32.4 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_741" type="free"/>
-      <geom name="particle_741" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_742" pos="32.5 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_742" type="free"/>
-      <geom name="particle_742" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_743" pos="32.6 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_743" type="free"/>
-      <geom name="particle_743" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_744" pos="32.7 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_744" type="free"/>
-      <geom name="particle_744" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_745" pos="32.8 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_745" type="free"/>
-      <geom name="particle_745" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_746" pos="32.9 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_746" type="free"/>
-      <geom name="particle_746" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_747" pos="33 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_747" type="free"/>
-      <geom name="particle_747" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_748" pos="33.1 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_748" type="free"/>
-      <geom name="particle_748" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_749" pos="33.2 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_749" type="free"/>
-      <geom name="particle_749" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_750" pos="33.3 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_750" type="free"/>
-      <geom name="particle_750" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_751" pos="33.4 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_751" type="free"/>
-      <geom name="particle_751" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_752" pos="33.5 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_752" type="free"/>
-      <geom name="particle_752" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_753" pos="33.6 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_753" type="free"/>
-      <geom name="particle_753" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_754" pos="33.7 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_754" type="free"/>
-      <geom name="particle_754" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_755" pos="33.8 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_755" type="free"/>
-      <geom name="particle_755" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_756" pos="33.9 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_756" type="free"/>
-      <geom name="particle_756" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_757" pos="34 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_757" type="free"/>
-      <geom name="particle_757" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_758" pos="34.1 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_758" type="free"/>
-      <geom name="particle_758" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_759" pos="34.2 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_759" type="free"/>
-      <geom name="particle_759" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_760" pos="34.3 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_760" type="free"/>
-      <geom name="particle_760" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_761" pos="34.4 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_761" type="free"/>
-      <geom name="particle_761" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_762" pos="34.5 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_762" type="free"/>
-      <geom name="particle_762" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_763" pos="34.6 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_763" type="free"/>
-      <geom name="particle_763" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_764" pos="34.7 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_764" type="free"/>
-      <geom name="particle_764" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_765" pos="34.8 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_765" type="free"/>
-      <geom name="particle_765" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_766" pos="34.9 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_766" type="free"/>
-      <geom name="particle_766" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_767" pos="35 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_767" type="free"/>
-      <geom name="particle_767" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_768" pos="35.1 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_768" type="free"/>
-      <geom name="particle_768" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_769" pos="35.2 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_769" type="free"/>
-      <geom name="particle_769" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_770" pos="35.3 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_770" type="free"/>
-      <geom name="particle_770" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_771" pos="35.4 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_771" type="free"/>
-      <geom name="particle_771" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_772" pos="35.5 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_772" type="free"/>
-      <geom name="particle_772" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_773" pos="35.6 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_773" type="free"/>
-      <geom name="particle_773" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_774" pos="35.7 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_774" type="free"/>
-      <geom name="particle_774" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_775" pos="35.8 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_775" type="free"/>
-      <geom name="particle_775" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_776" pos="35.9 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_776" type="free"/>
-      <geom name="particle_776" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_777" pos="36 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_777" type="free"/>
-      <geom name="particle_777" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_778" pos="36.1 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_778" type="free"/>
-      <geom name="particle_778" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_779" pos="36.2 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_779" type="free"/>
-      <geom name="particle_779" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_780" pos="36.3 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_780" type="free"/>
-      <geom name="particle_780" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_781" pos="36.4 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_781" type="free"/>
-      <geom name="particle_781" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_782" pos="36.5 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_782" type="free"/>
-      <geom name="particle_782" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_783" pos="36.6 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_783" type="free"/>
-      <geom name="particle_783" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_784" pos="36.7 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_784" type="free"/>
-      <geom name="particle_784" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_785" pos="36.8 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_785" type="free"/>
-      <geom name="particle_785" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_786" pos="36.9 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_786" type="free"/>
-      <geom name="particle_786" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_787" pos="37 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_787" type="free"/>
-      <geom name="particle_787" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_788" pos="37.1 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_788" type="free"/>
-      <geom name="particle_788" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_789" pos="37.2 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_789" type="free"/>
-      <geom name="particle_789" size="0.00625" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.7 0.3 0.9 1" density="800"/>
-    </body>
-    <body name="particle_790" pos="37.3 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_790" type="free"/>
-      <geom name="particle_790" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_791" pos="37.4 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_791" type="free"/>
-      <geom name="particle_791" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_792" pos="37.5 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_792" type="free"/>
-      <geom name="particle_792" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_793" pos="37.6 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_793" type="free"/>
-      <geom name="particle_793" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_794" pos="37.7 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_794" type="free"/>
-      <geom name="particle_794" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_795" pos="37.8 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_795" type="free"/>
-      <geom name="particle_795" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_796" pos="37.9 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_796" type="free"/>
-      <geom name="particle_796" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_797" pos="38 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_797" type="free"/>
-      <geom name="particle_797" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_798" pos="38.1 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_798" type="free"/>
-      <geom name="particle_798" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_799" pos="38.2 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_799" type="free"/>
-      <geom name="particle_799" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_800" pos="38.3 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_800" type="free"/>
-      <geom name="particle_800" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_801" pos="38.4 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_801" type="free"/>
-      <geom name="particle_801" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_802" pos="38.5 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_802" type="free"/>
-      <geom name="particle_802" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_803" pos="38.6 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_803" type="free"/>
-      <geom name="particle_803" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_804" pos="38.7 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_804" type="free"/>
-      <geom name="particle_804" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_805" pos="38.8 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_805" type="free"/>
-      <geom name="particle_805" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_806" pos="38.9 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_806" type="free"/>
-      <geom name="particle_806" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_807" pos="39 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_807" type="free"/>
-      <geom name="particle_807" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_808" pos="39.1 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_808" type="free"/>
-      <geom name="particle_808" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_809" pos="39.2 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_809" type="free"/>
-      <geom name="particle_809" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_810" pos="39.3 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_810" type="free"/>
-      <geom name="particle_810" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_811" pos="39.4 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_811" type="free"/>
-      <geom name="particle_811" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_812" pos="39.5 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_812" type="free"/>
-      <geom name="particle_812" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_813" pos="39.6 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_813" type="free"/>
-      <geom name="particle_813" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_814" pos="39.7 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_814" type="free"/>
-      <geom name="particle_814" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_815" pos="39.8 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_815" type="free"/>
-      <geom name="particle_815" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_816" pos="39.9 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_816" type="free"/>
-      <geom name="particle_816" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_817" pos="40 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_817" type="free"/>
-      <geom name="particle_817" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_818" pos="40.1 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_818" type="free"/>
-      <geom name="particle_818" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_819" pos="40.2 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_819" type="free"/>
-      <geom name="particle_819" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_820" pos="40.3 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_820" type="free"/>
-      <geom name="particle_820" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_821" pos="40.4 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_821" type="free"/>
-      <geom name="particle_821" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_822" pos="40.5 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_822" type="free"/>
-      <geom name="particle_822" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_823" pos="40.6 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_823" type="free"/>
-      <geom name="particle_823" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_824" pos="40.7 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_824" type="free"/>
-      <geom name="particle_824" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_825" pos="40.8 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_825" type="free"/>
-      <geom name="particle_825" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_826" pos="40.9 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_826" type="free"/>
-      <geom name="particle_826" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_827" pos="41 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_827" type="free"/>
-      <geom name="particle_827" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_828" pos="41.1 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_828" type="free"/>
-      <geom name="particle_828" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_829" pos="41.2 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_829" type="free"/>
-      <geom name="particle_829" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_830" pos="41.3 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_830" type="free"/>
-      <geom name="particle_830" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_831" pos="41.4 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_831" type="free"/>
-      <geom name="particle_831" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_832" pos="41.5 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_832" type="free"/>
-      <geom name="particle_832" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
-    </body>
-    <body name="particle_833" pos="41.6 5 50" gravcomp="1" sleep="init">
-      <joint name="particle_833" type="free"/>
-      <geom name="particle_833" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
+      <geom name="particle_667" size="0.0125" conaffinity="3" friction="0.65" solref="0 -32000" solimp="0.995 0.995" rgba="0.95 0.25 0.25 1" density="800"/>
     </body>
   </worldbody>
 
@@ -10065,1666 +9401,6 @@
     <pair geom1="disc_nx_blade1" geom2="particle_667" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
     <pair geom1="disc_nx_blade2" geom2="particle_667" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
     <pair geom1="disc_nx_blade3" geom2="particle_667" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_668" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_668" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_668" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_668" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_668" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_668" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_668" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_668" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_668" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_668" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_669" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_669" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_669" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_669" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_669" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_669" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_669" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_669" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_669" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_669" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_670" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_670" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_670" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_670" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_670" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_670" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_670" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_670" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_670" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_670" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_671" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_671" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_671" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_671" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_671" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_671" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_671" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_671" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_671" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_671" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_672" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_672" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_672" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_672" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_672" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_672" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_672" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_672" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_672" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_672" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_673" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_673" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_673" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_673" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_673" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_673" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_673" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_673" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_673" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_673" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_674" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_674" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_674" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_674" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_674" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_674" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_674" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_674" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_674" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_674" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_675" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_675" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_675" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_675" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_675" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_675" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_675" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_675" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_675" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_675" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_676" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_676" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_676" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_676" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_676" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_676" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_676" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_676" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_676" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_676" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_677" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_677" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_677" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_677" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_677" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_677" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_677" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_677" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_677" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_677" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_678" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_678" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_678" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_678" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_678" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_678" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_678" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_678" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_678" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_678" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_679" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_679" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_679" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_679" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_679" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_679" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_679" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_679" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_679" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_679" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_680" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_680" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_680" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_680" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_680" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_680" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_680" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_680" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_680" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_680" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_681" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_681" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_681" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_681" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_681" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_681" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_681" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_681" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_681" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_681" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_682" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_682" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_682" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_682" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_682" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_682" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_682" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_682" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_682" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_682" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_683" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_683" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_683" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_683" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_683" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_683" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_683" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_683" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_683" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_683" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_684" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_684" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_684" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_684" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_684" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_684" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_684" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_684" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_684" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_684" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_685" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_685" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_685" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_685" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_685" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_685" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_685" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_685" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_685" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_685" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_686" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_686" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_686" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_686" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_686" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_686" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_686" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_686" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_686" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_686" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_687" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_687" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_687" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_687" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_687" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_687" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_687" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_687" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_687" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_687" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_688" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_688" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_688" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_688" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_688" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_688" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_688" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_688" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_688" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_688" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_689" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_689" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_689" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_689" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_689" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_689" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_689" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_689" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_689" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_689" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_690" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_690" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_690" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_690" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_690" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_690" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_690" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_690" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_690" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_690" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_691" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_691" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_691" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_691" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_691" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_691" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_691" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_691" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_691" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_691" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_692" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_692" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_692" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_692" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_692" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_692" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_692" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_692" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_692" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_692" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_693" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_693" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_693" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_693" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_693" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_693" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_693" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_693" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_693" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_693" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_694" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_694" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_694" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_694" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_694" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_694" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_694" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_694" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_694" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_694" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_695" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_695" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_695" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_695" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_695" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_695" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_695" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_695" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_695" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_695" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_696" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_696" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_696" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_696" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_696" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_696" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_696" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_696" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_696" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_696" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_697" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_697" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_697" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_697" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_697" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_697" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_697" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_697" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_697" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_697" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_698" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_698" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_698" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_698" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_698" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_698" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_698" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_698" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_698" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_698" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_699" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_699" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_699" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_699" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_699" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_699" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_699" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_699" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_699" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_699" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_700" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_700" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_700" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_700" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_700" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_700" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_700" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_700" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_700" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_700" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_701" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_701" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_701" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_701" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_701" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_701" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_701" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_701" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_701" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_701" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_702" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_702" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_702" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_702" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_702" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_702" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_702" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_702" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_702" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_702" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_703" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_703" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_703" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_703" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_703" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_703" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_703" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_703" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_703" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_703" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_704" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_704" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_704" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_704" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_704" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_704" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_704" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_704" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_704" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_704" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_705" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_705" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_705" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_705" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_705" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_705" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_705" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_705" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_705" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_705" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_706" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_706" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_706" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_706" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_706" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_706" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_706" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_706" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_706" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_706" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_707" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_707" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_707" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_707" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_707" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_707" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_707" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_707" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_707" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_707" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_708" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_708" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_708" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_708" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_708" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_708" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_708" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_708" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_708" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_708" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_709" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_709" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_709" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_709" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_709" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_709" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_709" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_709" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_709" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_709" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_710" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_710" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_710" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_710" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_710" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_710" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_710" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_710" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_710" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_710" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_711" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_711" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_711" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_711" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_711" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_711" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_711" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_711" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_711" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_711" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_712" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_712" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_712" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_712" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_712" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_712" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_712" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_712" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_712" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_712" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_713" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_713" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_713" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_713" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_713" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_713" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_713" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_713" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_713" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_713" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_714" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_714" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_714" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_714" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_714" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_714" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_714" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_714" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_714" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_714" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_715" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_715" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_715" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_715" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_715" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_715" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_715" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_715" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_715" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_715" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_716" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_716" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_716" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_716" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_716" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_716" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_716" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_716" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_716" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_716" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_717" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_717" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_717" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_717" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_717" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_717" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_717" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_717" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_717" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_717" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_718" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_718" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_718" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_718" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_718" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_718" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_718" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_718" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_718" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_718" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_719" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_719" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_719" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_719" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_719" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_719" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_719" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_719" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_719" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_719" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_720" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_720" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_720" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_720" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_720" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_720" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_720" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_720" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_720" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_720" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_721" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_721" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_721" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_721" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_721" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_721" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_721" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_721" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_721" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_721" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_722" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_722" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_722" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_722" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_722" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_722" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_722" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_722" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_722" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_722" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_723" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_723" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_723" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_723" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_723" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_723" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_723" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_723" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_723" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_723" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_724" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_724" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_724" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_724" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_724" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_724" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_724" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_724" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_724" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_724" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_725" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_725" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_725" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_725" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_725" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_725" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_725" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_725" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_725" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_725" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_726" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_726" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_726" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_726" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_726" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_726" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_726" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_726" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_726" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_726" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_727" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_727" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_727" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_727" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_727" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_727" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_727" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_727" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_727" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_727" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_728" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_728" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_728" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_728" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_728" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_728" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_728" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_728" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_728" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_728" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_729" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_729" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_729" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_729" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_729" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_729" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_729" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_729" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_729" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_729" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_730" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_730" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_730" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_730" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_730" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_730" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_730" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_730" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_730" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_730" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_731" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_731" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_731" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_731" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_731" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_731" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_731" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_731" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_731" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_731" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_732" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_732" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_732" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_732" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_732" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_732" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_732" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_732" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_732" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_732" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_733" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_733" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_733" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_733" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_733" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_733" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_733" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_733" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_733" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_733" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_734" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_734" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_734" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_734" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_734" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_734" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_734" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_734" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_734" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_734" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_735" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_735" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_735" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_735" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_735" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_735" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_735" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_735" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_735" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_735" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_736" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_736" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_736" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_736" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_736" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_736" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_736" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_736" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_736" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_736" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_737" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_737" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_737" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_737" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_737" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_737" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_737" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_737" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_737" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_737" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_738" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_738" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_738" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_738" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_738" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_738" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_738" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_738" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_738" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_738" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_739" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_739" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_739" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_739" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_739" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_739" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_739" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_739" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_739" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_739" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_740" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_740" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_740" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_740" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_740" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_740" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_740" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_740" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_740" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_740" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_741" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_741" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_741" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_741" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_741" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_741" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_741" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_741" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_741" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_741" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_742" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_742" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_742" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_742" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_742" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_742" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_742" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_742" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_742" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_742" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_743" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_743" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_743" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_743" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_743" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_743" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_743" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_743" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_743" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_743" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_744" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_744" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_744" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_744" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_744" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_744" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_744" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_744" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_744" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_744" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_745" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_745" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_745" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_745" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_745" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_745" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_745" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_745" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_745" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_745" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_746" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_746" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_746" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_746" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_746" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_746" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_746" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_746" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_746" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_746" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_747" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_747" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_747" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_747" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_747" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_747" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_747" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_747" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_747" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_747" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_748" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_748" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_748" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_748" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_748" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_748" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_748" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_748" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_748" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_748" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_749" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_749" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_749" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_749" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_749" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_749" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_749" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_749" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_749" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_749" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_750" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_750" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_750" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_750" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_750" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_750" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_750" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_750" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_750" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_750" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_751" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_751" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_751" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_751" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_751" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_751" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_751" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_751" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_751" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_751" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_752" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_752" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_752" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_752" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_752" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_752" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_752" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_752" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_752" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_752" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_753" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_753" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_753" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_753" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_753" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_753" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_753" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_753" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_753" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_753" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_754" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_754" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_754" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_754" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_754" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_754" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_754" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_754" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_754" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_754" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_755" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_755" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_755" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_755" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_755" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_755" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_755" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_755" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_755" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_755" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_756" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_756" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_756" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_756" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_756" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_756" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_756" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_756" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_756" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_756" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_757" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_757" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_757" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_757" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_757" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_757" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_757" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_757" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_757" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_757" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_758" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_758" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_758" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_758" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_758" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_758" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_758" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_758" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_758" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_758" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_759" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_759" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_759" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_759" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_759" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_759" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_759" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_759" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_759" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_759" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_760" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_760" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_760" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_760" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_760" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_760" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_760" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_760" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_760" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_760" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_761" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_761" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_761" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_761" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_761" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_761" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_761" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_761" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_761" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_761" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_762" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_762" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_762" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_762" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_762" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_762" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_762" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_762" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_762" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_762" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_763" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_763" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_763" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_763" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_763" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_763" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_763" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_763" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_763" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_763" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_764" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_764" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_764" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_764" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_764" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_764" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_764" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_764" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_764" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_764" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_765" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_765" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_765" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_765" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_765" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_765" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_765" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_765" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_765" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_765" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_766" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_766" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_766" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_766" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_766" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_766" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_766" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_766" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_766" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_766" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_767" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_767" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_767" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_767" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_767" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_767" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_767" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_767" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_767" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_767" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_768" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_768" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_768" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_768" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_768" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_768" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_768" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_768" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_768" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_768" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_769" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_769" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_769" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_769" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_769" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_769" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_769" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_769" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_769" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_769" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_770" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_770" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_770" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_770" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_770" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_770" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_770" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_770" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_770" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_770" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_771" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_771" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_771" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_771" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_771" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_771" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_771" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_771" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_771" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_771" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_772" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_772" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_772" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_772" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_772" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_772" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_772" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_772" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_772" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_772" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_773" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_773" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_773" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_773" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_773" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_773" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_773" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_773" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_773" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_773" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_774" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_774" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_774" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_774" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_774" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_774" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_774" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_774" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_774" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_774" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_775" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_775" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_775" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_775" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_775" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_775" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_775" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_775" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_775" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_775" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_776" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_776" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_776" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_776" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_776" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_776" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_776" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_776" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_776" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_776" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_777" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_777" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_777" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_777" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_777" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_777" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_777" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_777" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_777" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_777" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_778" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_778" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_778" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_778" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_778" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_778" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_778" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_778" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_778" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_778" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_779" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_779" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_779" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_779" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_779" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_779" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_779" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_779" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_779" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_779" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_780" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_780" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_780" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_780" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_780" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_780" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_780" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_780" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_780" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_780" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_781" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_781" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_781" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_781" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_781" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_781" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_781" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_781" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_781" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_781" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_782" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_782" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_782" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_782" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_782" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_782" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_782" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_782" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_782" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_782" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_783" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_783" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_783" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_783" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_783" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_783" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_783" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_783" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_783" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_783" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_784" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_784" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_784" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_784" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_784" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_784" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_784" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_784" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_784" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_784" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_785" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_785" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_785" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_785" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_785" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_785" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_785" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_785" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_785" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_785" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_786" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_786" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_786" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_786" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_786" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_786" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_786" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_786" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_786" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_786" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_787" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_787" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_787" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_787" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_787" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_787" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_787" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_787" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_787" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_787" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_788" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_788" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_788" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_788" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_788" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_788" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_788" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_788" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_788" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_788" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_789" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_789" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_789" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_789" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_789" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_789" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_789" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_789" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_789" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_789" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_790" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_790" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_790" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_790" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_790" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_790" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_790" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_790" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_790" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_790" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_791" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_791" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_791" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_791" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_791" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_791" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_791" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_791" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_791" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_791" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_792" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_792" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_792" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_792" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_792" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_792" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_792" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_792" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_792" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_792" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_793" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_793" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_793" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_793" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_793" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_793" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_793" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_793" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_793" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_793" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_794" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_794" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_794" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_794" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_794" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_794" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_794" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_794" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_794" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_794" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_795" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_795" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_795" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_795" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_795" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_795" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_795" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_795" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_795" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_795" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_796" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_796" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_796" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_796" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_796" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_796" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_796" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_796" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_796" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_796" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_797" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_797" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_797" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_797" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_797" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_797" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_797" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_797" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_797" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_797" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_798" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_798" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_798" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_798" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_798" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_798" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_798" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_798" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_798" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_798" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_799" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_799" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_799" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_799" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_799" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_799" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_799" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_799" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_799" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_799" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_800" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_800" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_800" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_800" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_800" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_800" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_800" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_800" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_800" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_800" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_801" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_801" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_801" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_801" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_801" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_801" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_801" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_801" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_801" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_801" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_802" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_802" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_802" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_802" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_802" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_802" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_802" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_802" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_802" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_802" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_803" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_803" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_803" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_803" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_803" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_803" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_803" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_803" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_803" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_803" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_804" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_804" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_804" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_804" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_804" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_804" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_804" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_804" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_804" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_804" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_805" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_805" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_805" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_805" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_805" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_805" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_805" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_805" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_805" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_805" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_806" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_806" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_806" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_806" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_806" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_806" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_806" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_806" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_806" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_806" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_807" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_807" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_807" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_807" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_807" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_807" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_807" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_807" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_807" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_807" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_808" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_808" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_808" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_808" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_808" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_808" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_808" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_808" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_808" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_808" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_809" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_809" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_809" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_809" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_809" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_809" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_809" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_809" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_809" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_809" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_810" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_810" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_810" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_810" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_810" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_810" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_810" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_810" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_810" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_810" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_811" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_811" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_811" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_811" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_811" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_811" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_811" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_811" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_811" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_811" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_812" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_812" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_812" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_812" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_812" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_812" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_812" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_812" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_812" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_812" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_813" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_813" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_813" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_813" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_813" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_813" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_813" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_813" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_813" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_813" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_814" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_814" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_814" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_814" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_814" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_814" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_814" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_814" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_814" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_814" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_815" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_815" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_815" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_815" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_815" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_815" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_815" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_815" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_815" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_815" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_816" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_816" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_816" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_816" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_816" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_816" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_816" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_816" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_816" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_816" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_817" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_817" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_817" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_817" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_817" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_817" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_817" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_817" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_817" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_817" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_818" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_818" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_818" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_818" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_818" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_818" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_818" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_818" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_818" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_818" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_819" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_819" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_819" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_819" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_819" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_819" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_819" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_819" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_819" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_819" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_820" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_820" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_820" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_820" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_820" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_820" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_820" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_820" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_820" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_820" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_821" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_821" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_821" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_821" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_821" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_821" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_821" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_821" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_821" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_821" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_822" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_822" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_822" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_822" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_822" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_822" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_822" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_822" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_822" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_822" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_823" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_823" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_823" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_823" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_823" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_823" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_823" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_823" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_823" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_823" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_824" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_824" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_824" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_824" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_824" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_824" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_824" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_824" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_824" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_824" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_825" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_825" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_825" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_825" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_825" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_825" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_825" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_825" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_825" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_825" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_826" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_826" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_826" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_826" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_826" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_826" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_826" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_826" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_826" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_826" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_827" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_827" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_827" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_827" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_827" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_827" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_827" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_827" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_827" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_827" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_828" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_828" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_828" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_828" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_828" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_828" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_828" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_828" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_828" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_828" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_829" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_829" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_829" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_829" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_829" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_829" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_829" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_829" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_829" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_829" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_830" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_830" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_830" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_830" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_830" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_830" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_830" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_830" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_830" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_830" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_831" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_831" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_831" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_831" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_831" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_831" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_831" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_831" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_831" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_831" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_832" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_832" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_832" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_832" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_832" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_832" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_832" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_832" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_832" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_832" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_plate" geom2="particle_833" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade0" geom2="particle_833" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade1" geom2="particle_833" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade2" geom2="particle_833" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_px_blade3" geom2="particle_833" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_plate" geom2="particle_833" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade0" geom2="particle_833" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade1" geom2="particle_833" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade2" geom2="particle_833" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
-    <pair geom1="disc_nx_blade3" geom2="particle_833" friction="0.11 0.11" solref="0 -32000" solreffriction="0.000175 1" solimp="0.1 0.995 1e-05"/>
   </contact>
 
   <actuator>
@@ -11738,6 +9414,6 @@
   </sensor>
 
   <keyframe>
-    <key name="spinning" qvel="73.3038 -73.3038 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0" ctrl="73.3038 -73.3038 0"/>
+    <key name="spinning" qvel="73.3038 -73.3038 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0" ctrl="73.3038 -73.3038 0"/>
   </keyframe>
 </mujoco>

@@ -129,19 +129,43 @@ def particle_geom_settings(config: Config) -> dict:
                 solimp=[c.particle_impedance, c.particle_impedance, c.solimp_width_m, 0.5, 2.0])
 
 
+RESIDENCE_SAFETY = 2.0
+"""Factor on the estimated time a parcel holds its body (:func:`unit_residence_s`)."""
+
+
+def unit_residence_s(config: Config) -> float:
+    """How long a fed parcel holds its pool body before its hand-off to the flight model.
+
+    ``RESIDENCE_SAFETY`` times the sum of: the fall from the inlet to the face
+    (``inlet_gap_m`` at ``inlet_speed_mps``, at least 0.5 m/s), half a
+    blade-passing period waiting for a blade, the slide out along it
+    (acosh(R / r_f) / ω, a frictionless radial blade from the feed radius, at
+    least R/10), and the flight out to the hand-off distance at ωR. At 700 rpm
+    and the default feed that is 0.10 s; at 300 rpm 0.20 s, at 1500 rpm 0.06 s.
+    """
+    g, f = config.geometry, config.feed
+    omega = config.operation.speed_rpm * math.pi / 30
+    fall = f.inlet_gap_m / max(f.inlet_speed_mps, 0.5)
+    wait = math.pi / (g.blades_per_disc * omega)
+    slide = math.acosh(g.disc_radius_m / max(min(f.feed_radius_m, g.disc_radius_m), 0.1 * g.disc_radius_m)) / omega
+    out = config.flight.handoff_clearance_m / (omega * g.disc_radius_m)
+    return RESIDENCE_SAFETY * (fall + wait + slide + out)
+
+
 def default_pool_sizes(config: Config) -> np.ndarray:
     """Pool bodies per size class for one disc, sized by particles alive at once.
 
     ``feed.pool_size`` (when non-zero) sets the total per disc instead.
 
-    A parcel occupies a body from release until hand-off (about 0.15 s on the
-    unit and the first stretch of flight) or, without hand-off, until it lands
-    (about 2.5 s); the expected count plus five standard deviations of its
-    Poisson fluctuation keeps the pool from running dry.
+    A parcel occupies a body from release until hand-off
+    (:func:`unit_residence_s`) or, without hand-off, until it lands (about
+    2.5 s); the expected count plus five standard deviations of its Poisson
+    fluctuation keeps the pool from running dry. Every parked body still costs
+    ~0.1 us a step, so the pool is not made larger than that.
     """
     fractions = np.asarray(config.material.mass_fractions, float)
     fractions = fractions / fractions.sum()
-    residence_s = 0.15 if config.flight.handoff else 2.5
+    residence_s = unit_residence_s(config) if config.flight.handoff else 2.5
     rate = config.feed.parcels_per_second
     if config.run.scene == "full":
         # The hopper's outlet, not an inlet, feeds the full scene (the pile
