@@ -203,7 +203,6 @@ class Stepper:
             steel += [model.geom(f"{n}_blade{k}").id for k in range(g.blades_per_disc)]
         self.steel = np.array(steel, int)
         self.steel_is_box = model.geom_type[self.steel] == mujoco.mjtGeom.mjGEOM_BOX
-        self.steel_half = model.geom_size[self.steel, :2].copy()
         # half extents of each plate's bounding box in its own axes (a cylinder: radius in x and y)
         self.steel_box = model.geom_size[self.steel].copy()
         self.steel_box[~self.steel_is_box, 1:] = model.geom_size[self.steel[~self.steel_is_box]][:, [0, 1]]
@@ -542,7 +541,7 @@ class Stepper:
         before, after = local(s), local(s + 1)
         frac = before[:, 2] / (before[:, 2] - after[:, 2])
         cross = before + frac[:, None] * (after - before)
-        half = self.steel_half[g]
+        half = self.steel_box[g]
         on_box = (np.abs(cross[:, 0]) < half[:, 0]) & (np.abs(cross[:, 1]) < half[:, 1])
         on_disc = np.hypot(cross[:, 0], cross[:, 1]) < half[:, 0]
         through = np.where(self.steel_is_box[g], on_box, on_disc)
@@ -665,7 +664,7 @@ class Stepper:
             which = self._disc_index(E.disc[parcels])
         beyond, rel_face, height, normal, top = self._beyond(slots, pos, which)
         self.was_inside[slots[~beyond]] = True
-        self._kinematic_contacts(t, slots, parcels, vel, rel_face, height)
+        self._kinematic_contacts(t, slots, parcels, vel, rel_face, height, top)
         # A parcel the unit touched has been inside, even if no round saw it there
         # (struck and flung over the free edge within one round at high speeds).
         been_in = self.was_inside[slots] | ~np.isnan(E.first_contact_time_s[parcels])
@@ -692,7 +691,7 @@ class Stepper:
             v = vel[rows] - a * back
             p_exit = pos[rows] - (vel[rows] - 0.5 * a * back) * back
             ids = parcels[rows]
-            E.disc[ids] = np.asarray(self.sides)[which[rows]]
+            E.disc[ids] = self._side_sign[which[rows]]
             E.exit_time_s[ids] = t - dt_back
             E.exit_pos_m[ids] = p_exit
             E.exit_vel_mps[ids] = v
@@ -759,7 +758,7 @@ class Stepper:
         beyond = (np.einsum("ij,ij->i", rel_face, rel_face) > self.R ** 2) | (height > top)
         return beyond, rel_face, height, normal, top
 
-    def _kinematic_contacts(self, t, slots, parcels, vel, rel_face, height) -> None:
+    def _kinematic_contacts(self, t, slots, parcels, vel, rel_face, height, top) -> None:
         """First contact of parcels the unit struck between two rounds.
 
         Contacts are read from MuJoCo only at rounds, and a blade strike lasts
@@ -771,7 +770,7 @@ class Stepper:
         dt = t - self.round_time[slots]
         kick = vel - self.round_vel[slots] - (self.gravity + self.round_air[slots]) * dt[:, None]
         near = ((np.einsum("ij,ij->i", rel_face, rel_face) < (self.R + 0.01) ** 2)
-                & (height < self.config.geometry.blade_height_m + self.radius[slots] + 0.01))
+                & (height < top + 0.01))
         struck = near & (np.einsum("ij,ij->i", kick, kick) > KICK_MPS ** 2)
         fresh = parcels[struck & np.isnan(self.events.first_contact_time_s[parcels])]
         self.events.first_contact_time_s[fresh] = t
