@@ -22,10 +22,11 @@ garbage:
 
 The tunnelling and penetration guards look at every step, or every few steps
 at small steps (``TUNNEL_CHECK_S``: a crossing cannot be mistaken for going
-round an edge): a look gathers the watched centres and plate frames, and
-reads the deepest contact's distance (a MuJoCo sensor; overlaps are measured
-from the geometry only when it is deep enough to matter); a round's looks are
-judged for tunnelling together at its end, naming the time of the crossing.
+round an edge): a look copies one span of ``qpos`` (the particles' centres and
+the disc angles, from which the plates' frames follow) and reads the deepest
+contact's distance (a MuJoCo sensor; overlaps are measured from the geometry
+only when it is deep enough to matter); a round's looks are judged for
+tunnelling together at its end, naming the time of the crossing.
 ``non_finite`` and ``energy`` (states that persist: MuJoCo's warning counters
 stay set, a too-fast particle stays fast), the bookkeeping and the feed run
 every ``solver.guard_interval_steps`` steps, so event times have that
@@ -89,7 +90,8 @@ class GuardError(RuntimeError):
 
 @dataclasses.dataclass
 class Handoff:
-    """Particles handed to the flight model: parcel index and state at hand-off."""
+    """Particles handed to the flight model: parcel index and state at hand-off, one
+    array of each per round that handed any off (joined by :meth:`arrays`)."""
 
     parcel: list = dataclasses.field(default_factory=list)
     time_s: list = dataclasses.field(default_factory=list)
@@ -97,11 +99,19 @@ class Handoff:
     vel_mps: list = dataclasses.field(default_factory=list)
     angvel_radps: list = dataclasses.field(default_factory=list)
 
+    def add(self, parcel: np.ndarray, t: float, pos: np.ndarray, vel: np.ndarray, angvel: np.ndarray) -> None:
+        self.parcel.append(parcel)
+        self.time_s.append(np.full(len(parcel), t))
+        self.pos_m.append(pos)
+        self.vel_mps.append(vel)
+        self.angvel_radps.append(angvel)
+
     def arrays(self):
-        n = len(self.parcel)
-        return (np.asarray(self.parcel, int), np.asarray(self.time_s, float),
-                np.asarray(self.pos_m, float).reshape(n, 3), np.asarray(self.vel_mps, float).reshape(n, 3),
-                np.asarray(self.angvel_radps, float).reshape(n, 3))
+        """(parcel (n,), time_s (n,), pos_m (n, 3), vel_mps (n, 3), angvel_radps (n, 3))."""
+        if not self.parcel:
+            return np.zeros(0, int), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3))
+        return tuple(np.concatenate(part) for part in (self.parcel, self.time_s, self.pos_m, self.vel_mps,
+                                                       self.angvel_radps))
 
 
 @dataclasses.dataclass
@@ -186,6 +196,11 @@ class Stepper:
         self._deepest = model.sensor_adr[model.sensor(DEEPEST_CONTACT_SENSOR).id]
         self._deep_trigger = 0.0
         self.slot_parcel = np.full(pool.size, -1, int)
+        # MjData's and MjModel's buffers, allocated once with them: no attribute lookups per round
+        self._qpos, self._qvel, self._xfrc = data.qpos, data.qvel, data.xfrc_applied
+        self._warnings = data.warning.number
+        self._gravcomp, self._pair_geom1, self._pair_geom2 = model.body_gravcomp, model.pair_geom1, model.pair_geom2
+        self._qvel_dofs = self.vadr[:, None] + np.arange(6 if self.free else 3)  # (pool, dofs) of each body
         self._pair_built, self._pair_parked, self._slot_pairs = _pool_pairs(model, self.geom, self.geom_to_slot)
         self._point_pairs(np.arange(pool.size), self._pair_parked)  # the whole pool starts parked
 
@@ -208,30 +223,26 @@ class Stepper:
         self.steel_box[~self.steel_is_box, 1:] = model.geom_size[self.steel[~self.steel_is_box]][:, [0, 1]]
         self.unit_geom = np.zeros(model.ngeom, bool)
         self.unit_geom[self.steel] = True
-        self.prev_known = np.zeros(pool.size, bool)
         self.was_inside = np.zeros(pool.size, bool)
         self.round_vel = np.zeros((pool.size, 3))
         self.round_air = np.zeros((pool.size, 3))  # air acceleration held over the current round
         self.round_time = np.zeros(pool.size)
         self._watch = np.zeros(0, int)
-        self._w_known = np.zeros(0, bool)
-        # A look copies two contiguous spans of MuJoCo's arrays (no gathers):
-        # the positions of every steel and particle geom, the frames of the steel.
-        span = np.concatenate([self.steel, self.geom])
-        self._span = slice(int(span.min()), int(span.max()) + 1)
-        self._steel_span = slice(int(self.steel.min()), int(self.steel.max()) + 1)
-        self._steel_rows = self.steel - self._span.start
-        self._steel_mat_rows = self.steel - self._steel_span.start
-        self._geom_rows = self.geom - self._span.start
-        self._w_rows = np.zeros(0, int)
+        self._plate_frames(model)
+        # A look copies one contiguous span of qpos (no gathers): the disc angles and
+        # the particles' positions, at the same instant (geom_xpos lags qpos by a step).
+        # The plates' frames follow from the angles.
+        ends = np.concatenate([self.spin_qpos, self._qpos_xyz.ravel()])
+        self._span = slice(int(ends.min()), int(ends.max()) + 1)
+        self._spin_rows = self.spin_qpos - self._span.start
+        self._xyz_rows = self._qpos_xyz - self._span.start  # (pool, 3)
+        self._w_rows = np.zeros((0, 3), int)
         looks = self.interval + 1  # at most one look per step, plus the previous round's last
-        self._look_xpos = np.zeros((looks, self._span.stop - self._span.start, 3))
-        self._look_xmat = np.zeros((looks, self._steel_span.stop - self._steel_span.start, 9))
+        self._look_q = np.zeros((looks, self._span.stop - self._span.start))
         self._look_t = np.zeros(looks)
         self._looks = 1
-        # Views into MjData's buffers (allocated once with it): no attribute lookups per look.
-        self._xpos_view = data.geom_xpos[self._span]
-        self._xmat_view = data.geom_xmat[self._steel_span]
+        # A view into MjData's buffer (allocated once with it): no attribute lookups per look.
+        self._q_view = data.qpos[self._span]
         self._sensordata = data.sensordata
         self.reach = [(c, self.R + config.flight.handoff_clearance_m) for c in self.centres]
         if config.run.scene == "full":
@@ -272,6 +283,8 @@ class Stepper:
         self.max_squeeze_ratio = 0.0
         self.steps = 0
         self.wall_mujoco_s = 0.0
+        self._exits_pending: list = []
+        self._spin_dof_sign = list(zip(self.spin_dof.tolist(), self.sides))
         self.round_hooks: list = []
         """Callables ``hook(t)`` run at the start of every bookkeeping round, before the
         feed (the full scene's hopper, :mod:`spreader_mj.hopper`, drives its fill,
@@ -284,16 +297,16 @@ class Stepper:
     # -- state access ---------------------------------------------------------
 
     def _positions(self, slots: np.ndarray) -> np.ndarray:
-        q = self.d.qpos[self._qpos_xyz[slots]]
+        q = self._qpos[self._qpos_xyz[slots]]
         return q if self.free else q + self.pool.park_pos_m[slots]
 
     def _velocities(self, slots: np.ndarray) -> np.ndarray:
-        return self.d.qvel[self._qvel_xyz[slots]]
+        return self._qvel[self._qvel_xyz[slots]]
 
     def _angvel(self, slots: np.ndarray) -> np.ndarray:
         if not self.free:
             return np.zeros((len(slots), 3))
-        return self.d.qvel[self._qvel_xyz[slots] + 3]
+        return self._qvel[self._qvel_xyz[slots] + 3]
 
     def active_slots(self) -> np.ndarray:
         return np.flatnonzero(self.slot_parcel >= 0)
@@ -311,35 +324,31 @@ class Stepper:
         self.round_vel[slots] = vel
         self.round_air[slots] = 0.0
         self.round_time[slots] = self.d.time
-        self.prev_known[slots] = False  # their last look, if any, was of another life
-        self.m.body_gravcomp[self.body[slots]] = 0.0
+        self._gravcomp[self.body[slots]] = 0.0
         self._point_pairs(slots, self._pair_built)
         if self.free:
-            self.d.qpos[self._qpos_xyz[slots]] = pos
-            self.d.qpos[self._qpos_quat[slots]] = (1.0, 0.0, 0.0, 0.0)
-            self.d.qvel[self._qvel_xyz[slots]] = vel
-            self.d.qvel[self._qvel_xyz[slots] + 3] = 0.0 if angvel is None else angvel
+            self._qpos[self._qpos_xyz[slots]] = pos
+            self._qpos[self._qpos_quat[slots]] = (1.0, 0.0, 0.0, 0.0)
+            self._qvel[self._qvel_xyz[slots]] = vel
+            self._qvel[self._qvel_xyz[slots] + 3] = 0.0 if angvel is None else angvel
         else:
-            self.d.qpos[self._qpos_xyz[slots]] = pos - self.pool.park_pos_m[slots]
-            self.d.qvel[self._qvel_xyz[slots]] = vel
+            self._qpos[self._qpos_xyz[slots]] = pos - self.pool.park_pos_m[slots]
+            self._qvel[self._qvel_xyz[slots]] = vel
 
     def _point_pairs(self, slots: np.ndarray, geoms: np.ndarray) -> None:
         rows = self._slot_pairs[slots].ravel()
         rows = rows[rows >= 0]
-        self.m.pair_geom1[rows] = geoms[rows, 0]
-        self.m.pair_geom2[rows] = geoms[rows, 1]
+        self._pair_geom1[rows] = geoms[rows, 0]
+        self._pair_geom2[rows] = geoms[rows, 1]
 
     def _park(self, slots: np.ndarray) -> None:
-        self.d.qpos[self._qpos_xyz[slots]] = self.pool.park_pos_m[slots] if self.free else 0.0
-        self.d.qvel[self._qvel_xyz[slots]] = 0.0
-        if self.free:
-            self.d.qvel[self._qvel_xyz[slots] + 3] = 0.0
-        self.m.body_gravcomp[self.body[slots]] = 1.0
-        self.d.xfrc_applied[self.body[slots]] = 0.0
+        self._qpos[self._qpos_xyz[slots]] = self.pool.park_pos_m[slots] if self.free else 0.0
+        self._qvel[self._qvel_dofs[slots]] = 0.0
+        self._gravcomp[self.body[slots]] = 1.0
+        self._xfrc[self.body[slots]] = 0.0
         self.round_air[slots] = 0.0
         self._point_pairs(slots, self._pair_parked)
         self.slot_parcel[slots] = -1
-        self.prev_known[slots] = False
         self.was_inside[slots] = False
         self.slots.give(slots)
 
@@ -389,13 +398,23 @@ class Stepper:
                           0.5 * np.maximum(gap, 0.0) / approach)[:, None]
         vel = plan.vel_mps[i0:i1] + self.gravity * late
         shift = ((plan.vel_mps[i0:i1] + 0.5 * self.gravity * late) * late)[:, None, :]
-        # Every candidate point (planned first, then the alternatives) of every due parcel
-        # is tested at once against the particles in the scene and the plates; then each
-        # parcel in turn takes its first clear one that misses those taken before it.
+        # Most rounds every planned point is clear and the points keep clear of each
+        # other: they are taken at once. Otherwise every candidate point (planned first,
+        # then the alternatives) of every due parcel is tested at once against the
+        # particles in the scene and the plates; then each parcel in turn takes its
+        # first clear one that misses those taken before it.
+        others, other_r = self._positions(active), self.radius[active]
+        planned = plan.pos_m[i0:i1] + shift[:, 0]
+        n = i1 - i0
+        d2 = ((planned[:, None, :] - planned[None]) ** 2).sum(axis=2)
+        apart = d2 >= (radius[:, None] + radius[None]) ** 2
+        np.fill_diagonal(apart, True)
+        if apart.all() and self._clear_to_release(planned, radius, others, other_r).all():
+            self._put(np.arange(i0, i1), planned, vel, t)
+            return
         cand = np.concatenate([plan.pos_m[i0:i1, None], plan.alt_pos_m[i0:i1]], axis=1) + shift
-        n, c = cand.shape[:2]
-        clear = self._clear_to_release(cand.reshape(-1, 3), np.repeat(radius, c), self._positions(active),
-                                       self.radius[active]).reshape(n, c)
+        c = cand.shape[1]
+        clear = self._clear_to_release(cand.reshape(-1, 3), np.repeat(radius, c), others, other_r).reshape(n, c)
         taken = []
         for k in range(n):
             ok = clear[k]
@@ -442,16 +461,15 @@ class Stepper:
 
     # -- guards ---------------------------------------------------------------
 
-    def _refresh_watch(self) -> None:
-        """Choose the slots the tunnelling guard watches this round: released and not yet exited.
-
-        Row 0 of the round's looks is the previous round's last look; a slot
-        not observed then (just released) is checked from its second look on.
-        """
+    def _refresh_watch(self, t: float) -> None:
+        """Choose the slots the tunnelling guard watches this round (released and not
+        yet exited) and take the round's first look, after this round's releases:
+        a parcel is watched from the state it entered in."""
         slots = self.active_slots()
         self._watch = slots[np.isnan(self.events.exit_time_s[self.slot_parcel[slots]])]
-        self._w_rows = self._geom_rows[self._watch]
-        self._w_known = self.prev_known[self._watch]
+        self._w_rows = self._xyz_rows[self._watch]
+        self._look_q[0] = self._q_view
+        self._look_t[0] = t
         self._looks = 1
 
     def _look(self, t: float) -> None:
@@ -459,8 +477,7 @@ class Stepper:
         # buffers and one number. Which side of each plate a centre is on is
         # judged for the whole round at once, in _tunnel_guard.
         k = self._looks
-        self._look_xpos[k] = self._xpos_view
-        self._look_xmat[k] = self._xmat_view
+        self._look_q[k] = self._q_view
         self._look_t[k] = t
         self._looks = k + 1
         if self._sensordata[self._deepest] < self._deep_trigger:
@@ -477,19 +494,17 @@ class Stepper:
         times its radius can neither trip the guard nor raise the record, and
         only the others pay for measuring the overlap from the geometry.
         """
-        n = self.d.ncon
         contact = self.d.contact
-        geom = contact.geom[:n]
-        # the smaller radius of a pair (inf for steel/ground): cheap first cut at the lower record
-        scale = self.geom_radius[geom].min(axis=1)
-        deep = -contact.dist[:n] > min(self.max_penetration_ratio, self.max_squeeze_ratio) * scale
-        if not deep.any():
-            return
-        geom = geom[deep]
+        dist = contact.dist[:self.d.ncon]
+        # Only contacts deeper than the trigger can beat a record (the trigger is the lower
+        # record times the smallest radius): the rest are never gathered.
+        rows = np.flatnonzero(dist < self._deep_trigger)
+        geom, dist = contact.geom[rows], dist[rows]
+        scale = self.geom_radius[geom].min(axis=1)  # the smaller radius of a pair (inf for steel/ground)
         s0, s1 = self.geom_to_slot[geom[:, 0]], self.geom_to_slot[geom[:, 1]]
         squeeze = (s0 >= 0) & (s1 >= 0)
         record = np.where(squeeze, self.max_squeeze_ratio, self.max_penetration_ratio)
-        deep = -contact.dist[:n][deep] > record * scale[deep]
+        deep = -dist > record * scale
         if not deep.any():
             return
         squeeze = squeeze[deep]
@@ -509,6 +524,62 @@ class Stepper:
                              f"radius ({1e3 * depth[k]:.2f} mm) into {self.m.geom(int(other[k])).name} "
                              f"(limit {name} = {limit[k]:g})")
 
+    def _plate_frames(self, model: mujoco.MjModel) -> None:
+        """Each watched plate's frame in its disc's rotating frame, from the model at ``qpos0``.
+
+        A plate turns with its disc about the spin axis: a point's coordinates
+        along the axis and in the disc plane, turned back by the disc's angle,
+        are fixed in the disc (``_in_disc``), and from those one product gives its
+        height above every plate's mid-plane. So a look need not copy the
+        plates' frames, and a round's looks are judged in a handful of array
+        operations whatever the number of looks.
+        """
+        ref = mujoco.MjData(model)
+        mujoco.mj_kinematics(model, ref)
+        k, n_steel = len(self.sides), len(self.steel)
+        self._axes_t = np.zeros((3, 3 * k))  # (x @ axes_t - axes_off)[3i:3i+3]: along side i's axis and in its plane
+        self._axes_off = np.zeros(3 * k)
+        self._spin0 = np.zeros(k)
+        self._steel_side = np.zeros(n_steel, int)
+        self._plates_m3 = np.zeros((n_steel, 3, 3))  # a plate's axes from its disc's fixed coordinates ...
+        self._plates_b = np.zeros((n_steel, 3))  # ... local = disc @ m3 + b
+        per_side = len(self.steel) // k
+        for i, side in enumerate(self.sides):
+            jnt = model.joint(f"{side_name(side)}_spin").id
+            axis, anchor = ref.xaxis[jnt], ref.xanchor[jnt]
+            helper = np.eye(3)[int(np.argmin(np.abs(axis)))]
+            e_v = helper - (helper @ axis) * axis
+            e_v /= np.linalg.norm(e_v)
+            basis = np.stack([axis, e_v, np.cross(axis, e_v)])  # rows
+            self._axes_t[:, 3 * i:3 * i + 3] = basis.T
+            self._axes_off[3 * i:3 * i + 3] = basis @ anchor
+            self._spin0[i] = ref.qpos[self.spin_qpos[i]]
+            for j in range(i * per_side, (i + 1) * per_side):
+                rot = ref.geom_xmat[self.steel[j]].reshape(3, 3)  # columns: the plate's axes
+                self._steel_side[j] = i
+                self._plates_m3[j] = basis @ rot
+                self._plates_b[j] = (anchor - ref.geom_xpos[self.steel[j]]) @ rot
+        # Heights above the mid-planes only, for every plate at once: (sides * 3, G), block per side.
+        self._plates_mz = np.zeros((3 * k, n_steel))
+        for j, i in enumerate(self._steel_side):
+            self._plates_mz[3 * i:3 * i + 3, j] = self._plates_m3[j, :, 2]
+        self._plates_bz = -self._plates_b[:, 2]
+
+    def _in_disc(self, pos: np.ndarray, spin: np.ndarray) -> np.ndarray:
+        """Coordinates of ``pos`` (S, N, 3) fixed in each disc, when the discs' angles are
+        ``spin`` (S, sides): along the axis and in the plane turned back to the angle of
+        ``qpos0``, (S, N, sides, 3). ``@ self._plates_m + self._plates_b`` gives them in
+        every watched plate's axes (``self.steel``, 3 columns each)."""
+        S, N = pos.shape[:2]
+        c = (pos.reshape(S * N, 3) @ self._axes_t - self._axes_off).reshape(S, N, len(self.sides), 3)
+        turn = (spin - self._spin0)[:, None, :]
+        cos, sin = np.cos(turn), np.sin(turn)
+        disc = np.empty_like(c)
+        disc[..., 0] = c[..., 0]
+        disc[..., 1] = cos * c[..., 1] + sin * c[..., 2]
+        disc[..., 2] = cos * c[..., 2] - sin * c[..., 1]
+        return disc
+
     def _tunnel_guard(self) -> None:
         """Judge the round's looks: a centre that changed sides of a steel plate's
         mid-plane between two looks, along a chord that meets the plate inside its
@@ -516,27 +587,28 @@ class Stepper:
         face); only they pay for the chord test."""
         n = self._looks
         if len(self._watch) and n > 1:
-            looks = self._look_xpos[:n]
             # np.take, not fancy indexing: 3x faster on a middle axis
-            pos, org = np.take(looks, self._w_rows, axis=1), np.take(looks, self._steel_rows, axis=1)
-            mat = np.take(self._look_xmat[:n], self._steel_mat_rows, axis=1)
-            normals = np.ascontiguousarray(mat[:, :, 2::3])  # contiguous: batched matmul is 15x einsum's speed here
-            side = np.matmul(pos, normals.transpose(0, 2, 1)) > (org * normals).sum(axis=2)[:, None, :]
-            flipped = side[1:] != side[:-1]
-            flipped[0] &= self._w_known[:, None]
-            if flipped.any():
-                self._check_crossings(np.argwhere(flipped), pos, mat, org)
-            self.prev_known[self._watch] = True
-        for look in (self._look_xpos, self._look_xmat, self._look_t):
-            look[0] = look[n - 1]
+            looks = self._look_q[:n]
+            pos = np.take(looks, self._w_rows, axis=1)
+            if not self.free:
+                pos += self.pool.park_pos_m[self._watch]
+            disc = self._in_disc(pos, np.take(looks, self._spin_rows, axis=1))
+            height = disc.reshape(-1, disc.shape[2] * 3) @ self._plates_mz  # above each plate's mid-plane, less its offset
+            side = (height > self._plates_bz).reshape(n, len(self._watch), -1)
+            flipped = np.flatnonzero(side[1:] != side[:-1])
+            if len(flipped):
+                s, a, g = np.unravel_index(flipped, (n - 1,) + side.shape[1:])
+                self._check_crossings(s, a, g, pos, disc)
 
-    def _check_crossings(self, pairs: np.ndarray, pos: np.ndarray, mat: np.ndarray, org: np.ndarray) -> None:
-        """``pairs`` (K, 3): look s, watched row a, plate g of each side change between looks s and s+1;
-        ``pos`` (S, N, 3) watched centres, ``mat`` (S, G, 9) and ``org`` (S, G, 3) plate frames of the looks."""
-        s, a, g = pairs.T
+    def _check_crossings(self, s: np.ndarray, a: np.ndarray, g: np.ndarray, pos: np.ndarray,
+                         disc: np.ndarray) -> None:
+        """Side changes (K,) between looks ``s`` and ``s + 1`` of watched row ``a`` and plate ``g``;
+        ``pos`` (S, N, 3) the watched centres at each look, ``disc`` (S, N, sides, 3) fixed in the discs."""
+        own = self._steel_side[g]
+        m, b = self._plates_m3[g], self._plates_b[g]
 
         def local(look):
-            return np.einsum("ai,aij->aj", pos[look, a] - org[look, g], mat[look, g].reshape(-1, 3, 3))
+            return np.einsum("ki,kij->kj", disc[look, a, own], m) + b
 
         before, after = local(s), local(s + 1)
         frac = before[:, 2] / (before[:, 2] - after[:, 2])
@@ -557,13 +629,13 @@ class Stepper:
     def _state_guards(self, t: float, slots: np.ndarray, speed2: np.ndarray) -> None:
         # MuJoCo resets the whole state when it meets a non-finite or huge
         # value, and says so only in a warning counter: never let that pass.
-        if self.d.warning.number[_UNSTABLE_INDEX].any():
-            warning = next(w for w in _UNSTABLE if self.d.warning.number[w])
+        if self._warnings[_UNSTABLE_INDEX].any():
+            warning = next(w for w in _UNSTABLE if self._warnings[w])
             raise GuardError("non_finite", t, f"MuJoCo reset the simulation ({warning.name}, "
                              f"first at step {self.d.warning[warning].lastinfo}); the step "
                              f"{self.dt:g} s is too large for these contacts, or a state was not finite")
-        if not (np.isfinite(self.d.qpos).all() and np.isfinite(self.d.qvel).all()):
-            bad = np.flatnonzero(~np.isfinite(self.d.qvel))
+        if not math.isfinite(float(self._qpos.sum()) + float(self._qvel.sum())):  # a NaN or inf spreads to the sum
+            bad = np.flatnonzero(~np.isfinite(self._qvel))
             raise GuardError("non_finite", t, f"non-finite state (dofs {bad[:5].tolist()}); "
                              f"the step {self.dt:g} s is too large for these contacts")
         if len(slots):
@@ -618,11 +690,12 @@ class Stepper:
     # -- bookkeeping ----------------------------------------------------------
 
     def _blade_frame_velocity(self, which: np.ndarray, pos: np.ndarray, vel: np.ndarray,
-                              dt_back: np.ndarray) -> np.ndarray:
+                              dt_back: np.ndarray, spin_angle: np.ndarray, spin_rate: np.ndarray) -> np.ndarray:
         """Velocity relative to the blade that threw each particle, in its blade axes.
 
         ``which`` indexes ``self.sides``; ``pos``, ``vel`` are the state
-        ``dt_back`` seconds ago. The thrower is the blade just behind the
+        ``dt_back`` seconds before the disc had turned to ``spin_angle`` (its
+        joint's ``qpos``) at ``spin_rate`` (its ``qvel``). The thrower is the blade just behind the
         particle (blades move toward decreasing φ); a particle may lead its
         blade by its radius and the blade's thickness or trail it slightly as
         it slides off the tip, hence the window of -20° … +340° for the lead.
@@ -633,10 +706,10 @@ class Stepper:
         # disc's velocity at r = (a, b, c) is ω (0, c, -b): ω the φ-rate, ~ω_set.
         r = np.einsum("nij,nj->ni", axes, pos - self.centres[which])
         v = np.einsum("nij,nj->ni", axes, vel)
-        omega = self.d.qvel[self.spin_dof][which] * sides
+        omega = spin_rate * sides
         vy, vz = v[:, 1] - omega * r[:, 2], v[:, 2] + omega * r[:, 1]
         phi_p = np.arctan2(-r[:, 1], r[:, 2])
-        phi_b = (self.blade_phase[None, :] - sides[:, None] * self.d.qpos[self.spin_qpos][which][:, None]
+        phi_b = (self.blade_phase[None, :] - sides[:, None] * spin_angle[:, None]
                  + (omega * dt_back)[:, None])
         window = math.radians(20.0)
         lead = np.mod(phi_b - phi_p[:, None] + window, 2 * np.pi)
@@ -650,8 +723,8 @@ class Stepper:
         vel = self._velocities(slots)
         speed2 = np.einsum("ij,ij->i", vel, vel)
         self._state_guards(t, slots, speed2)
-        theta_dot = self.d.qvel[self.spin_dof] * self._side_sign
-        self.disc_speed_error = max(self.disc_speed_error, float(np.max(np.abs(theta_dot / self.omega - 1))))
+        for dof, sign in self._spin_dof_sign:
+            self.disc_speed_error = max(self.disc_speed_error, abs(self._qvel[dof] * sign / self.omega - 1))
         if not len(slots):
             return
         parcels = self.slot_parcel[slots]
@@ -696,7 +769,10 @@ class Stepper:
             E.exit_pos_m[ids] = p_exit
             E.exit_vel_mps[ids] = v
             E.exit_angvel_radps[ids] = w
-            E.exit_vel_blade_mps[ids] = self._blade_frame_velocity(which[rows], p_exit, v, dt_back)
+            # The blade-frame velocity is only read at the end: worked out for all exits at once.
+            spin = which[rows]
+            self._exits_pending.append((ids, spin, p_exit, v, dt_back, self._qpos[self.spin_qpos][spin],
+                                        self._qvel[self.spin_dof][spin]))
         done = np.zeros(len(slots), bool)
         # Landing inside MuJoCo (no bounce): a sphere that will touch the
         # ground before the next round lands where its ballistic path meets
@@ -729,17 +805,19 @@ class Stepper:
                 away &= (np.einsum("ij,ij->i", rel, rel) > reach ** 2) & (np.einsum("ij,ij->i", rel, vel) > 0)
             if away.any():
                 rows = np.flatnonzero(away)
-                h = self.handoff
-                h.parcel.extend(parcels[rows].tolist())
-                h.time_s.extend([t] * len(rows))
-                h.pos_m.extend(pos[rows].tolist())
-                h.vel_mps.extend(vel[rows].tolist())
-                h.angvel_radps.extend(self._angvel(slots[rows]).tolist())
+                self.handoff.add(parcels[rows], t, pos[rows], vel[rows], self._angvel(slots[rows]))
                 E.state[parcels[rows]] = ev.AIRBORNE
                 done |= away
         if done.any():
             self._park(slots[done])
         self._apply_air(slots[~done], vel[~done])
+
+    def _finish_exits(self) -> None:
+        """Fill in ``exit_vel_blade_mps`` of the exits booked since the last call."""
+        if self._exits_pending:
+            ids, *rows = (np.concatenate(part) for part in zip(*self._exits_pending))
+            self.events.exit_vel_blade_mps[ids] = self._blade_frame_velocity(*rows)
+            self._exits_pending.clear()
 
     def _disc_index(self, disc: np.ndarray) -> np.ndarray:
         """Index into ``self.sides`` of each parcel's disc (``disc`` +1/-1)."""
@@ -789,7 +867,7 @@ class Stepper:
             return
         omega = self._angvel(slots) if self.flight.magnus else None
         a = acceleration_from_factors(self.flight, vel, self._drag_k[slots], self._magnus_c[slots], omega) - self.gravity
-        self.d.xfrc_applied[self.body[slots], :3] = self.mass[slots, None] * a
+        self._xfrc[self.body[slots], :3] = self.mass[slots, None] * a
         self.round_air[slots] = a
 
     def _record_frame(self, t: float) -> None:
@@ -806,36 +884,42 @@ class Stepper:
     # -- driving --------------------------------------------------------------
 
     def run_until(self, t_end: float, *, progress=None) -> None:
-        """Step until ``data.time >= t_end``; ``progress(t)`` is called every bookkeeping round."""
+        """Step until ``data.time >= t_end``; ``progress(t)`` is called every bookkeeping round.
+
+        The events are complete when it returns or raises; during the run (to round
+        hooks and ``progress``) ``exit_vel_blade_mps`` of recent exits may still be unset."""
         m, d = self.m, self.d
         n = self.interval
         clock = time.perf_counter
-        while d.time < t_end - 0.5 * self.dt:
-            t = d.time
-            for hook in self.round_hooks:
-                hook(t)
-            self._release(t)
-            self._record_frame(t)
-            steps = min(n, max(1, int(round((t_end - t) / self.dt))))
-            hooks = self.step_hooks
-            every = 1 if hooks else self.tunnel_every
-            self._refresh_watch()
-            chunks = [every] * (steps // every) + ([steps % every] if steps % every else [])
-            look, wall = self._look, 0.0
-            for k in chunks:
-                w0 = clock()
-                mujoco.mj_step(m, d, nstep=k)
-                wall += clock() - w0
-                look(d.time)
-                if hooks:
-                    for hook in hooks:
-                        hook(d.time)
-            self.wall_mujoco_s += wall
-            self.steps += steps
-            self._tunnel_guard()
-            self._bookkeeping(d.time)
-            if progress is not None:
-                progress(d.time)
+        try:
+            while d.time < t_end - 0.5 * self.dt:
+                t = d.time
+                for hook in self.round_hooks:
+                    hook(t)
+                self._release(t)
+                self._record_frame(t)
+                steps = min(n, max(1, int(round((t_end - t) / self.dt))))
+                hooks = self.step_hooks
+                every = 1 if hooks else self.tunnel_every
+                self._refresh_watch(t)
+                chunks = [every] * (steps // every) + ([steps % every] if steps % every else [])
+                look, wall = self._look, 0.0
+                for k in chunks:
+                    w0 = clock()
+                    mujoco.mj_step(m, d, nstep=k)
+                    wall += clock() - w0
+                    look(d.time)
+                    if hooks:
+                        for hook in hooks:
+                            hook(d.time)
+                self.wall_mujoco_s += wall
+                self.steps += steps
+                self._tunnel_guard()
+                self._bookkeeping(d.time)
+                if progress is not None:
+                    progress(d.time)
+        finally:
+            self._finish_exits()  # the events are whole however the run ends
         self._record_frame(d.time)
 
     def finish(self) -> None:

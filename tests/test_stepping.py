@@ -249,3 +249,25 @@ def test_parked_bodies_pairs_point_away_from_the_steel_and_come_back_on_release(
     # parked bodies' pairs never make a contact: 200 steps of the empty scene have none
     mujoco.mj_step(model, data, nstep=200)
     assert data.ncon == 0
+
+
+@pytest.mark.parametrize("scene", ["single", "dual"])
+def test_plate_frames_turned_with_the_disc_angle_match_mujoco(scene):
+    # The tunnelling guard's looks keep only centres and disc angles; the plates'
+    # frames are worked out from the angles. They must be MuJoCo's own.
+    config = Config().replace(run={"scene": scene, "duration_s": 0.05}, geometry={"tau_deg": 70.0})
+    model, _, pool = build_model(config)
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, 0)
+    stepper = Stepper(model, data, pool, config, plan_feed(config, duration_s=0.05, seed=3))
+    stepper.run_until(0.037)  # the discs have turned ~2.7 rad
+    mujoco.mj_kinematics(model, data)
+    points = np.random.default_rng(0).uniform(-0.6, 0.6, (50, 3)) + data.geom_xpos[stepper.steel[0]]
+    disc = stepper._in_disc(points[None], data.qpos[stepper.spin_qpos][None])[0]
+    for j, g in enumerate(stepper.steel):
+        ours = disc[:, stepper._steel_side[j]] @ stepper._plates_m3[j] + stepper._plates_b[j]
+        theirs = (points - data.geom_xpos[g]) @ data.geom_xmat[g].reshape(3, 3)
+        np.testing.assert_allclose(ours, theirs, atol=1e-12)
+    height = disc.reshape(len(points), -1) @ stepper._plates_mz - stepper._plates_bz
+    np.testing.assert_allclose(height, np.stack([(points - data.geom_xpos[g]) @ data.geom_xmat[g].reshape(3, 3)[:, 2]
+                                                 for g in stepper.steel], axis=1), atol=1e-12)
