@@ -193,6 +193,7 @@ class Stepper:
         self.geom_radius = np.full(model.ngeom, np.inf)  # particles' radii, inf elsewhere
         self.geom_radius[self.geom] = model.geom_size[self.geom, 0]
         self.r_min = float(self.geom_radius.min()) if pool.size else 0.0
+        self._geom_radius_list, self._geom_slot_list = self.geom_radius.tolist(), self.geom_to_slot.tolist()
         self._deepest = model.sensor_adr[model.sensor(DEEPEST_CONTACT_SENSOR).id]
         self._deep_trigger = 0.0
         self.slot_parcel = np.full(pool.size, -1, int)
@@ -223,6 +224,7 @@ class Stepper:
         self.steel_box[~self.steel_is_box, 1:] = model.geom_size[self.steel[~self.steel_is_box]][:, [0, 1]]
         self.unit_geom = np.zeros(model.ngeom, bool)
         self.unit_geom[self.steel] = True
+        self._unit_geom_list = self.unit_geom.tolist()
         self.was_inside = np.zeros(pool.size, bool)
         self.round_vel = np.zeros((pool.size, 3))
         self.round_air = np.zeros((pool.size, 3))  # air acceleration held over the current round
@@ -272,6 +274,18 @@ class Stepper:
         self.events.count[:] = self.events.mass_kg / sphere_mass_kg(self.events.diameter_m,
                                                                     config.material.particle_density_kgpm3)
         self.next_release = 0
+        # What a release needs of each planned parcel, worked out once for the plan: its
+        # disc, radius, and how long it may be advanced (half its way to the face).
+        which = self._disc_index(plan.disc)
+        normal = self.disc_axes[which, 0]
+        self._plan_radius = self.events.diameter_m / 2
+        gap = np.einsum("ij,ij->i", plan.pos_m - self.centres[which], normal) - self._plan_radius
+        approach = np.maximum(-np.einsum("ij,ij->i", plan.vel_mps, normal), 1e-9)
+        self._plan_advance_s = 0.5 * np.maximum(gap, 0.0) / approach
+        self._round_s = self.interval * self.dt
+        if plan.size:  # a released parcel enters at most one round of free fall faster than planned
+            speed = math.sqrt(float(np.einsum("ij,ij->i", plan.vel_mps, plan.vel_mps).max()))
+            self.v_max = max(self.v_max, self._v_machine + speed + config.material.gravity_mps2 * self._round_s)
         self.handoff = Handoff()
         self.frames: list[Frame] = []
         self.frame_times = sorted(float(t) for t in frame_times)
@@ -315,12 +329,13 @@ class Stepper:
 
     def place(self, slot: int, pos, vel, angvel=(0.0, 0.0, 0.0)) -> None:
         """Put a pool body in the scene with the given state (world frame)."""
+        # A particle brings its own energy: the bound covers it plus the machine's.
+        self.v_max = max(self.v_max, self._v_machine + float(np.linalg.norm(vel)))
         self._place(np.array([slot]), np.reshape(pos, (1, 3)), np.reshape(vel, (1, 3)), np.reshape(angvel, (1, 3)))
 
     def _place(self, slots: np.ndarray, pos: np.ndarray, vel: np.ndarray, angvel: np.ndarray | None) -> None:
-        """Put pool bodies ``slots`` (n,) in the scene: ``pos``, ``vel``, ``angvel`` (n, 3) or None (at rest)."""
-        # A particle brings its own energy: the bound covers it plus the machine's.
-        self.v_max = max(self.v_max, self._v_machine + math.sqrt(float(np.einsum("ij,ij->i", vel, vel).max())))
+        """Put pool bodies ``slots`` (n,) in the scene: ``pos``, ``vel``, ``angvel`` (n, 3) or None (at rest).
+        The energy bound ``v_max`` must already cover ``vel``."""
         self.round_vel[slots] = vel
         self.round_air[slots] = 0.0
         self.round_time[slots] = self.d.time
@@ -388,16 +403,10 @@ class Stepper:
         if i1 <= i0:
             return
         active = self.active_slots()
-        # Never advanced more than half the way to the face: what happens there is MuJoCo's.
-        which = self._disc_index(plan.disc[i0:i1])
-        normal = self.disc_axes[which, 0]
-        radius = self.events.diameter_m[i0:i1] / 2
-        gap = np.einsum("ij,ij->i", plan.pos_m[i0:i1] - self.centres[which], normal) - radius
-        approach = np.maximum(-np.einsum("ij,ij->i", plan.vel_mps[i0:i1], normal), 1e-9)
-        late = np.minimum(np.minimum(t - plan.time_s[i0:i1], self.interval * self.dt),
-                          0.5 * np.maximum(gap, 0.0) / approach)[:, None]
+        late = np.minimum(np.minimum(t - plan.time_s[i0:i1], self._round_s), self._plan_advance_s[i0:i1])[:, None]
         vel = plan.vel_mps[i0:i1] + self.gravity * late
         shift = ((plan.vel_mps[i0:i1] + 0.5 * self.gravity * late) * late)[:, None, :]
+        radius = self._plan_radius[i0:i1]
         # Most rounds every planned point is clear and the points keep clear of each
         # other: they are taken at once. Otherwise every candidate point (planned first,
         # then the alternatives) of every due parcel is tested at once against the
@@ -407,9 +416,9 @@ class Stepper:
         planned = plan.pos_m[i0:i1] + shift[:, 0]
         n = i1 - i0
         d2 = ((planned[:, None, :] - planned[None]) ** 2).sum(axis=2)
-        apart = d2 >= (radius[:, None] + radius[None]) ** 2
-        np.fill_diagonal(apart, True)
-        if apart.all() and self._clear_to_release(planned, radius, others, other_r).all():
+        # each point overlaps itself: the n on the diagonal
+        if (d2 < (radius[:, None] + radius[None]) ** 2).sum() == n and \
+                self._clear_to_release(planned, radius, others, other_r).all():
             self._put(np.arange(i0, i1), planned, vel, t)
             return
         cand = np.concatenate([plan.pos_m[i0:i1, None], plan.alt_pos_m[i0:i1]], axis=1) + shift
@@ -494,21 +503,29 @@ class Stepper:
         times its radius can neither trip the guard nor raise the record, and
         only the others pay for measuring the overlap from the geometry.
         """
-        contact = self.d.contact
-        dist = contact.dist[:self.d.ncon]
-        # Only contacts deeper than the trigger can beat a record (the trigger is the lower
-        # record times the smallest radius): the rest are never gathered.
-        rows = np.flatnonzero(dist < self._deep_trigger)
-        geom, dist = contact.geom[rows], dist[rows]
-        scale = self.geom_radius[geom].min(axis=1)  # the smaller radius of a pair (inf for steel/ground)
-        s0, s1 = self.geom_to_slot[geom[:, 0]], self.geom_to_slot[geom[:, 1]]
-        squeeze = (s0 >= 0) & (s1 >= 0)
-        record = np.where(squeeze, self.max_squeeze_ratio, self.max_penetration_ratio)
-        deep = -dist > record * scale
-        if not deep.any():
+        # Only contacts deeper than the trigger (the lower record times the smallest radius)
+        # can beat a record. There are few contacts at a time and fewer that deep: plain
+        # Python over them beats array calls, each of which costs microseconds right
+        # after mj_step has had the caches.
+        contact = self.d.contact  # arrays of the ncon contacts
+        trigger = self._deep_trigger
+        dist = contact.dist.tolist()
+        rows = [k for k, d in enumerate(dist) if d < trigger]
+        if not rows:
             return
-        squeeze = squeeze[deep]
-        depth, ratio, part, other = self._penetration(geom[deep])
+        geom = contact.geom.tolist()
+        radius, slot_of = self._geom_radius_list, self._geom_slot_list
+        rec_sq, rec_pen = self.max_squeeze_ratio, self.max_penetration_ratio
+        pairs, squeezes = [], []
+        for (g0, g1), d in ((geom[k], dist[k]) for k in rows):
+            squeeze = slot_of[g0] >= 0 and slot_of[g1] >= 0
+            if -d > (rec_sq if squeeze else rec_pen) * min(radius[g0], radius[g1]):
+                pairs.append((g0, g1))
+                squeezes.append(squeeze)
+        if not pairs:
+            return
+        squeeze = np.array(squeezes)
+        depth, ratio, part, other = self._penetration(np.array(pairs))
         if squeeze.any():
             self.max_squeeze_ratio = max(self.max_squeeze_ratio, float(ratio[squeeze].max()))
         if not squeeze.all():
@@ -644,16 +661,14 @@ class Stepper:
                 raise GuardError("energy", t, f"particle {self.slot_parcel[slots[worst]]} at "
                                  f"{math.sqrt(speed2[worst]):.1f} m/s exceeds the {self.v_max:.1f} m/s "
                                  f"the machine can give")
-        n = self.d.ncon
-        if n:
-            geom = self.d.contact.geom[:n]
-            slot = np.maximum(self.geom_to_slot[geom[:, 0]], self.geom_to_slot[geom[:, 1]])
-            hit = slot >= 0
-            unit = self.unit_geom[geom[:, 0]] | self.unit_geom[geom[:, 1]]
-            touching = slot[unit & hit]
-            parcels = self.slot_parcel[touching]
-            fresh = parcels[np.isnan(self.events.first_contact_time_s[parcels])]
-            self.events.first_contact_time_s[fresh] = t
+        if self.d.ncon:  # a few contacts at a time: plain Python beats array calls
+            slot_of, unit = self._geom_slot_list, self._unit_geom_list
+            touching = [max(slot_of[g0], slot_of[g1]) for g0, g1 in self.d.contact.geom.tolist()
+                        if (unit[g0] or unit[g1]) and max(slot_of[g0], slot_of[g1]) >= 0]
+            if touching:
+                parcels = self.slot_parcel[touching]
+                fresh = parcels[np.isnan(self.events.first_contact_time_s[parcels])]
+                self.events.first_contact_time_s[fresh] = t
 
     def _penetration(self, pairs: np.ndarray):
         """True overlap of each contact pair (with at least one particle), from the geometry.
