@@ -758,35 +758,15 @@ class Stepper:
         been_in = self.was_inside[slots] | ~np.isnan(E.first_contact_time_s[parcels])
         exiting = beyond & np.isnan(E.exit_time_s[parcels]) & been_in
         if exiting.any():
+            # Booked now, carried back to the rim in _finish_exits for all exits at once:
+            # the state it needs, one row per exit.
             rows = np.flatnonzero(exiting)
-            n = normal[rows]
-            v_h = np.einsum("ij,ij->i", vel[rows], n)
-            r, v = rel_face[rows], vel[rows] - v_h[:, None] * n
-            # Time since |r - v·Δt| = R in the face plane (the most recent root)...
-            a = np.einsum("ij,ij->i", v, v)
-            b = -2 * np.einsum("ij,ij->i", r, v)
-            c = np.einsum("ij,ij->i", r, r) - self.R ** 2
-            rim = np.where(c > 0, (-b - np.sqrt(np.maximum(b * b - 4 * a * c, 0))) / (2 * np.maximum(a, 1e-12)), 0)
-            # ... and since the height passed the free edge; the earlier crossing is the exit.
-            edge = np.where(height[rows] > top[rows], (height[rows] - top[rows]) / np.maximum(v_h, 1e-9), 0)
-            dt_back = np.clip(np.maximum(rim, edge), 0, self.interval * self.dt)
-            # Beyond the rim or the free edge the particle flies under gravity and the air
-            # force held over this round: carry its state back to the exit with exactly
-            # that (drag takes up to 0.6 m/s off a 1.25 mm sphere in a 4 ms round).
-            w = self._angvel(slots[rows])
-            a = self.gravity + self.round_air[slots[rows]]
-            back = dt_back[:, None]
-            v = vel[rows] - a * back
-            p_exit = pos[rows] - (vel[rows] - 0.5 * a * back) * back
             ids = parcels[rows]
-            E.disc[ids] = self._side_sign[which[rows]]
-            E.exit_time_s[ids] = t - dt_back
-            E.exit_pos_m[ids] = p_exit
-            E.exit_vel_mps[ids] = v
-            E.exit_angvel_radps[ids] = w
-            # The blade-frame velocity is only read at the end: worked out for all exits at once.
+            E.exit_time_s[ids] = t
+            state = np.concatenate([pos, vel, rel_face, normal, self.round_air[slots], self._angvel(slots),
+                                    height[:, None], top[:, None]], axis=1)[rows]
             spin = which[rows]
-            self._exits_pending.append((ids, spin, p_exit, v, dt_back, self._qpos[self.spin_qpos][spin],
+            self._exits_pending.append((ids, spin, state, self._qpos[self.spin_qpos][spin],
                                         self._qvel[self.spin_dof][spin]))
         done = np.zeros(len(slots), bool)
         # Landing inside MuJoCo (no bounce): a sphere that will touch the
@@ -828,11 +808,41 @@ class Stepper:
         self._apply_air(slots[~done], vel[~done])
 
     def _finish_exits(self) -> None:
-        """Fill in ``exit_vel_blade_mps`` of the exits booked since the last call."""
-        if self._exits_pending:
-            ids, *rows = (np.concatenate(part) for part in zip(*self._exits_pending))
-            self.events.exit_vel_blade_mps[ids] = self._blade_frame_velocity(*rows)
-            self._exits_pending.clear()
+        """Carry the exits booked since the last call back to the rim (or the free edge),
+        and give their velocities relative to the blade.
+
+        ``exit_time_s`` holds the round that saw each beyond the rim until then.
+        """
+        if not self._exits_pending:
+            return
+        ids, which, state, spin_angle, spin_rate = (np.concatenate(part) for part in zip(*self._exits_pending))
+        self._exits_pending.clear()
+        E = self.events
+        pos, vel, rel_face, normal, air, w = (state[:, k:k + 3] for k in range(0, 18, 3))
+        height, top = state[:, 18], state[:, 19]
+        v_h = np.einsum("ij,ij->i", vel, normal)
+        r, v = rel_face, vel - v_h[:, None] * normal
+        # Time since |r - v·Δt| = R in the face plane (the most recent root)...
+        a = np.einsum("ij,ij->i", v, v)
+        b = -2 * np.einsum("ij,ij->i", r, v)
+        c = np.einsum("ij,ij->i", r, r) - self.R ** 2
+        rim = np.where(c > 0, (-b - np.sqrt(np.maximum(b * b - 4 * a * c, 0))) / (2 * np.maximum(a, 1e-12)), 0)
+        # ... and since the height passed the free edge; the earlier crossing is the exit.
+        edge = np.where(height > top, (height - top) / np.maximum(v_h, 1e-9), 0)
+        dt_back = np.clip(np.maximum(rim, edge), 0, self.interval * self.dt)
+        # Beyond the rim or the free edge the particle flies under gravity and the air
+        # force held over the round: carry its state back to the exit with exactly
+        # that (drag takes up to 0.6 m/s off a 1.25 mm sphere in a 4 ms round).
+        a = self.gravity + air
+        back = dt_back[:, None]
+        v = vel - a * back
+        p_exit = pos - (vel - 0.5 * a * back) * back
+        E.disc[ids] = self._side_sign[which]
+        E.exit_time_s[ids] -= dt_back
+        E.exit_pos_m[ids] = p_exit
+        E.exit_vel_mps[ids] = v
+        E.exit_angvel_radps[ids] = w
+        E.exit_vel_blade_mps[ids] = self._blade_frame_velocity(which, p_exit, v, dt_back, spin_angle, spin_rate)
 
     def _disc_index(self, disc: np.ndarray) -> np.ndarray:
         """Index into ``self.sides`` of each parcel's disc (``disc`` +1/-1)."""
