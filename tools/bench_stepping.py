@@ -1,17 +1,24 @@
 """Cost of the stepping core against a bare ``mj_step`` loop of the same model and state.
 
-    python tools/bench_stepping.py [--scene single] [--warmup 0.3] [--measure 0.3]
+    python tools/bench_stepping.py [--scene single] [--warmup 0.3] [--measure 0.3] [--every 3]
 
 Feeds the default single disc at 700 rpm for ``--warmup`` seconds so the unit
 is loaded, then runs the core (feed, guards, bookkeeping, hand-off) for
-``--measure`` seconds, timing its ``mj_step`` calls apart from everything else:
-the core's own overhead is the rest of its wall time over the ``mj_step`` time.
-Bare ``mj_step`` loops from copies of the loaded state, over the first
-``--bare`` seconds (they receive no feed, so they are only comparable over a
-short stretch): one of the model as the core runs it, which checks that
-``mj_step`` costs inside the core what it costs alone, and one of the model as
-compiled, every particle-steel pair live (the core points parked bodies'
-pairs away, which MuJoCo then skips).
+``--measure`` seconds, timing its ``mj_step`` calls apart from everything else
+(and each round's): the core's own overhead is the rest of its wall time over
+the ``mj_step`` time.
+
+That only counts if ``mj_step`` costs inside the core what it costs alone. A
+second, identical run (same plan and seed: runs are deterministic) copies the
+model and state at the start of every ``--every``-th round of the measured
+stretch, just before the core steps it, and a bare ``mj_step`` loop steps each
+copy through that round's steps: the same model (parked bodies' pairs as the
+core points them), state and steps as the first run's round. Copying disturbs
+the second run's caches, not the first's. For reference each copy is also
+stepped with every particle-steel pair live (the model as compiled).
+
+Run it on an idle machine and read the ratios: timings on shared machines vary
+by 10-20 % from run to run.
 """
 
 from __future__ import annotations
@@ -28,57 +35,92 @@ from spreader_mj.params import Config
 from spreader_mj.stepping import Stepper
 
 
+def _loaded(config, warmup_s):
+    model, _, pool = build_model(config)
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, 0)
+    stepper = Stepper(model, data, pool, config, plan_feed(config, duration_s=config.run.duration_s, seed=1))
+    stepper.run_until(warmup_s)
+    return stepper
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scene", default="single", choices=["single", "dual"])
     p.add_argument("--warmup", type=float, default=0.3)
     p.add_argument("--measure", type=float, default=0.3)
-    p.add_argument("--bare", type=float, default=0.02)
+    p.add_argument("--every", type=int, default=3, help="copy every this many rounds for the bare loop")
     p.add_argument("--tau", type=float, default=80.0)
     args = p.parse_args()
-    config = Config().replace(run={"scene": args.scene, "duration_s": args.warmup + args.measure},
-                              geometry={"tau_deg": args.tau})
-    model, _, pool = build_model(config)
-    data = mujoco.MjData(model)
-    mujoco.mj_resetDataKeyframe(model, data, 0)
-    plan = plan_feed(config, duration_s=config.run.duration_s, seed=1)
-    stepper = Stepper(model, data, pool, config, plan)
-    stepper.run_until(args.warmup)
-    n_bare = int(round(args.bare / model.opt.timestep))
+    if min(args.warmup, args.measure) <= 0 or args.every < 1:
+        p.error("--warmup and --measure must be > 0 s and --every >= 1")
+    config = Config().replace(geometry={"tau_deg": args.tau},
+                              run={"scene": args.scene, "duration_s": args.warmup + args.measure})
+    t_end = args.warmup + args.measure
 
-    def bare_loop(m) -> float:
-        d = copy.copy(data)
-        w0 = time.perf_counter()
-        for _ in range(n_bare):
-            mujoco.mj_step(m, d)
-        return time.perf_counter() - w0
-
-    bare = bare_loop(copy.copy(model))
-    compiled = copy.copy(model)
-    compiled.pair_geom1[:], compiled.pair_geom2[:] = stepper._pair_built[:, 0], stepper._pair_built[:, 1]
-    bare_compiled = bare_loop(compiled)
-
+    stepper = _loaded(config, args.warmup)
+    rounds = [(stepper.wall_mujoco_s, stepper.steps)]  # mj_step wall time and steps at each round's end
     steps0, mj0 = stepper.steps, stepper.wall_mujoco_s
-    mj_first = None
     w0 = time.perf_counter()
-    stepper.run_until(args.warmup + args.bare)
-    mj_first = (stepper.wall_mujoco_s - mj0) / (stepper.steps - steps0)
-    stepper.run_until(args.warmup + args.measure)
+    stepper.run_until(t_end, progress=lambda t: rounds.append((stepper.wall_mujoco_s, stepper.steps)))
     core = time.perf_counter() - w0
-    steps = stepper.steps - steps0
-    mj = stepper.wall_mujoco_s - mj0
+    steps, mj = stepper.steps - steps0, stepper.wall_mujoco_s - mj0
+    model, pool = stepper.m, stepper.pool
+
+    # The same rounds again, copied where each round's steps begin.
+    twin = _loaded(config, args.warmup)
+    copies = []
+    round_look = twin._refresh_watch
+
+    def copy_then_look(t):
+        m = twin.m  # of the model the core changes only where parked bodies' pairs point, and gravcomp
+        copies.append((m.pair_geom1.copy(), m.pair_geom2.copy(), m.body_gravcomp.copy(), copy.copy(twin.d))
+                      if len(copies) % args.every == 0 else None)
+        round_look(t)
+
+    twin._refresh_watch = copy_then_look
+    twin.run_until(t_end)
+    if twin.steps != stepper.steps:
+        raise RuntimeError("the twin run did not repeat the measured one")
+
+    # One model and one MjData for all bare loops, so they step warm memory as the core does.
+    bare_m, bare_d = copy.copy(model), mujoco.MjData(model)
+    inside = bare = live = 0.0
+    n_bare = 0
+    for k, snapshot in enumerate(copies):
+        if snapshot is None:
+            continue
+        (wall0, step0), (wall1, step1) = rounds[k], rounds[k + 1]
+        n = step1 - step0
+        inside += wall1 - wall0
+        pair1, pair2, gravcomp, d = snapshot
+        bare_m.body_gravcomp[:] = gravcomp
+        times = []
+        for geom1, geom2 in ((pair1, pair2), (stepper._pair_built[:, 0], stepper._pair_built[:, 1])):
+            bare_m.pair_geom1[:], bare_m.pair_geom2[:] = geom1, geom2
+            mujoco.mj_copyData(bare_d, bare_m, d)
+            w0 = time.perf_counter()
+            mujoco.mj_step(bare_m, bare_d, nstep=n)
+            times.append(time.perf_counter() - w0)
+        bare += times[0]
+        live += times[1]
+        n_bare += n
+        copies[k] = None
+
+    us = 1e6
     active = len(stepper.active_slots())
     print(f"scene {args.scene}, tau {args.tau:g}, dt {model.opt.timestep:g} s, {active} particles in MuJoCo "
           f"at the end, pool {pool.size}")
-    print(f"bare mj_step loop, first {args.bare:g} s : {1e6 * bare / n_bare:8.1f} us/step "
-          f"(mj_step inside the core over the same stretch: {1e6 * mj_first:.1f} us/step)")
-    print(f"  same, model as compiled      : {1e6 * bare_compiled / n_bare:8.1f} us/step "
-          f"(every particle-steel pair live)")
-    print(f"mj_step inside the core      : {1e6 * mj / steps:8.1f} us/step  {mj / args.measure:6.2f} s wall per sim s")
-    print(f"stepping core in all         : {1e6 * core / steps:8.1f} us/step  {core / args.measure:6.2f} s wall per sim s")
+    print(f"mj_step inside the core      : {us * mj / steps:8.1f} us/step  {mj / args.measure:6.2f} s wall per sim s")
+    print(f"stepping core in all         : {us * core / steps:8.1f} us/step  {core / args.measure:6.2f} s wall per sim s")
     print(f"core overhead                : {100 * (core - mj) / mj:+.1f} %  over its own mj_step time (target < 10 %)")
-    print(f"core against the bare loop   : {100 * (core / steps) / (bare_compiled / n_bare) - 100:+.1f} %  "
-          f"of the model as compiled, per step")
+    print(f"1 round in {args.every} of the stretch, {n_bare} steps, the same model and state:")
+    print(f"  mj_step inside the core    : {us * inside / n_bare:8.1f} us/step")
+    print(f"  bare mj_step loop          : {us * bare / n_bare:8.1f} us/step  "
+          f"(inside the core / bare: {inside / bare:.3f})")
+    print(f"  same, every pair live      : {us * live / n_bare:8.1f} us/step  (the model as compiled)")
+    print(f"core against the bare loop   : {100 * (core / mj * inside / bare - 1):+.1f} %  "
+          f"(its overhead, times what mj_step costs inside it over alone)")
 
 
 if __name__ == "__main__":
