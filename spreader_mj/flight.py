@@ -125,19 +125,16 @@ def acceleration_from_factors(model: FlightModel, vel: np.ndarray, k: np.ndarray
     """Acceleration (n, 3) with precomputed factors: ``k``, ``c`` (n, 1) columns of
     :meth:`FlightModel.drag_factor` and :meth:`FlightModel.magnus_factor`, for
     callers that evaluate the same particles many times."""
-    a = np.empty_like(vel)
-    u = model.air_velocity_mps
-    rx, ry, rz = vel[:, 0] - u[0], vel[:, 1] - u[1], vel[:, 2] - u[2]
+    # Whole (n, 3) arrays rather than components: half the array calls, which is
+    # what costs for the few particles the stepper holds each round.
+    rel = vel - model.air_velocity_mps
     if model.drag:
-        s = -k[:, 0] * np.sqrt(rx * rx + ry * ry + rz * rz)
-        a[:, 0] = s * rx
-        a[:, 1] = s * ry
-        a[:, 2] = s * rz - model.gravity_mps2
+        a = (-k[:, 0] * np.sqrt((rel * rel).sum(axis=1)))[:, None] * rel
     else:
-        a[:, 0] = 0.0
-        a[:, 1] = 0.0
-        a[:, 2] = -model.gravity_mps2
+        a = np.zeros_like(vel)
+    a[:, 2] -= model.gravity_mps2
     if model.magnus and omega is not None:
+        rx, ry, rz = rel[:, 0], rel[:, 1], rel[:, 2]
         cc = c[:, 0]
         a[:, 0] += cc * (omega[:, 1] * rz - omega[:, 2] * ry)
         a[:, 1] += cc * (omega[:, 2] * rx - omega[:, 0] * rz)

@@ -63,7 +63,6 @@ from .params import Config
 
 _UNSTABLE = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
              mujoco.mjtWarning.mjWARN_BADQACC)
-_UNSTABLE_INDEX = np.array([int(w) for w in _UNSTABLE])
 TUNNEL_CHECK_S = 1e-4
 """The tunnelling guard looks at least this often. Going round a plate's edge
 from one face to the other takes a path of at least the plate's thickness plus
@@ -222,6 +221,13 @@ class Stepper:
         # half extents of each plate's bounding box in its own axes (a cylinder: radius in x and y)
         self.steel_box = model.geom_size[self.steel].copy()
         self.steel_box[~self.steel_is_box, 1:] = model.geom_size[self.steel[~self.steel_is_box]][:, [0, 1]]
+        # The steel's frames as MuJoCo keeps them (views: model.build_spec adds a scene's
+        # plates and blades one after another).
+        first, last = int(self.steel.min()), int(self.steel.max()) + 1
+        if not np.array_equal(self.steel, np.arange(first, last)):
+            raise ValueError("the discs' plates and blades must be consecutive geoms")
+        self._steel_xpos = data.geom_xpos[first:last]
+        self._steel_xmat = data.geom_xmat[first:last].reshape(-1, 3, 3)
         self.unit_geom = np.zeros(model.ngeom, bool)
         self.unit_geom[self.steel] = True
         self._unit_geom_list = self.unit_geom.tolist()
@@ -377,15 +383,15 @@ class Stepper:
         that reaches it later is an ordinary collision); the plan already
         spaced releases, but postponed ones may meet earlier ones.
         """
-        clear = np.ones(len(points), bool)
+        rel = points[:, None, None, :] - self._steel_xpos[:, None, :]
+        local = np.matmul(rel, self._steel_xmat)[:, :, 0]
+        gap = np.sqrt((np.maximum(np.abs(local) - self.steel_box, 0.0) ** 2).sum(axis=2))
+        r_face = np.sqrt(((points[:, None, :] - self.centres[None]) ** 2).sum(axis=2)).min(axis=1)
+        clear = (gap > (radius + self.omega * r_face * self.dt)[:, None]).all(axis=1)
         if len(others):
             d2 = ((points[:, None, :] - others[None]) ** 2).sum(axis=2)
-            clear = (d2 >= (radius[:, None] + other_r[None]) ** 2).all(axis=1)
-        rel = points[:, None, None, :] - self.d.geom_xpos[self.steel][:, None, :]
-        local = np.matmul(rel, self.d.geom_xmat[self.steel].reshape(-1, 3, 3))[:, :, 0]
-        gap = np.linalg.norm(np.maximum(np.abs(local) - self.steel_box, 0.0), axis=2)
-        r_face = np.sqrt(((points[:, None, :] - self.centres[None]) ** 2).sum(axis=2)).min(axis=1)
-        return clear & (gap > (radius + self.omega * r_face * self.dt)[:, None]).all(axis=1)
+            clear &= (d2 >= (radius[:, None] + other_r[None]) ** 2).all(axis=1)
+        return clear
 
     def _release(self, t: float) -> None:
         """Release the parcels due by ``t`` in order; one whose planned point and
@@ -450,7 +456,8 @@ class Stepper:
         plan = self.plan
         self.max_release_delay_s = max(self.max_release_delay_s, t - float(plan.time_s[ids[0]]))
         try:
-            slots = np.array([self.slots.take(int(d), int(c)) for d, c in zip(plan.disc[ids], plan.size_class[ids])])
+            slots = np.array([self.slots.take(d, c) for d, c in zip(plan.disc[ids].tolist(),
+                                                                    plan.size_class[ids].tolist())])
         except PoolExhausted as exc:
             raise GuardError("pool", t, str(exc)) from None
         self._place(slots, pos, vel, None)
@@ -480,17 +487,6 @@ class Stepper:
         self._look_q[0] = self._q_view
         self._look_t[0] = t
         self._looks = 1
-
-    def _look(self, t: float) -> None:
-        # The only per-step cost of the guards: two copies into the round's
-        # buffers and one number. Which side of each plate a centre is on is
-        # judged for the whole round at once, in _tunnel_guard.
-        k = self._looks
-        self._look_q[k] = self._q_view
-        self._look_t[k] = t
-        self._looks = k + 1
-        if self._sensordata[self._deepest] < self._deep_trigger:
-            self._penetration_guard(t)
 
     def _penetration_guard(self, t: float) -> None:
         """Stop the run on an overlap deeper than ``solver.max_penetration_ratio`` of a
@@ -646,8 +642,8 @@ class Stepper:
     def _state_guards(self, t: float, slots: np.ndarray, speed2: np.ndarray) -> None:
         # MuJoCo resets the whole state when it meets a non-finite or huge
         # value, and says so only in a warning counter: never let that pass.
-        if self._warnings[_UNSTABLE_INDEX].any():
-            warning = next(w for w in _UNSTABLE if self._warnings[w])
+        warning = next((w for w in _UNSTABLE if self._warnings[w]), None)
+        if warning is not None:
             raise GuardError("non_finite", t, f"MuJoCo reset the simulation ({warning.name}, "
                              f"first at step {self.d.warning[warning].lastinfo}); the step "
                              f"{self.dt:g} s is too large for these contacts, or a state was not finite")
@@ -928,15 +924,21 @@ class Stepper:
                 every = 1 if hooks else self.tunnel_every
                 self._refresh_watch(t)
                 chunks = [every] * (steps // every) + ([steps % every] if steps % every else [])
-                look, wall = self._look, 0.0
-                for k in chunks:
+                # The looks, inline: this loop is the only per-step cost of the guards.
+                looks, view, sensor, deepest = self._look_q, self._q_view, self._sensordata, self._deepest
+                first, wall = self._looks, 0.0
+                for row, k in enumerate(chunks, start=first):
                     w0 = clock()
                     mujoco.mj_step(m, d, nstep=k)
                     wall += clock() - w0
-                    look(d.time)
+                    looks[row] = view
+                    if sensor[deepest] < self._deep_trigger:
+                        self._penetration_guard(d.time)
                     if hooks:
                         for hook in hooks:
                             hook(d.time)
+                self._looks = first + len(chunks)
+                self._look_t[first:self._looks] = t + self.dt * np.cumsum(chunks)
                 self.wall_mujoco_s += wall
                 self.steps += steps
                 self._tunnel_guard()
