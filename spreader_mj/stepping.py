@@ -22,8 +22,8 @@ garbage:
 
 The tunnelling and penetration guards look at every step, or every few steps
 at small steps (``TUNNEL_CHECK_S``: a crossing cannot be mistaken for going
-round an edge): a look copies one span of ``qpos`` (the particles' centres and
-the disc angles, from which the plates' frames follow) and reads the deepest
+round an edge): a look gathers the watched centres and the disc angles out of
+``qpos`` (the plates' frames follow from the angles) and reads the deepest
 contact's distance (a MuJoCo sensor; overlaps are measured from the geometry
 only when it is deep enough to matter); a round's looks are judged for
 tunnelling together at its end, naming the time of the crossing.
@@ -237,20 +237,16 @@ class Stepper:
         self.round_time = np.zeros(pool.size)
         self._watch = np.zeros(0, int)
         self._plate_frames(model)
-        # A look copies one contiguous span of qpos (no gathers): the disc angles and
-        # the particles' positions, at the same instant (geom_xpos lags qpos by a step).
-        # The plates' frames follow from the angles.
-        ends = np.concatenate([self.spin_qpos, self._qpos_xyz.ravel()])
-        self._span = slice(int(ends.min()), int(ends.max()) + 1)
-        self._spin_rows = self.spin_qpos - self._span.start
-        self._xyz_rows = self._qpos_xyz - self._span.start  # (pool, 3)
-        self._w_rows = np.zeros((0, 3), int)
-        looks = self.interval + 1  # at most one look per step, plus the previous round's last
-        self._look_q = np.zeros((looks, self._span.stop - self._span.start))
+        # A look gathers the disc angles and the watched centres out of qpos into one
+        # compact row: qpos is in cache right after mj_step, and the round's judge then
+        # reads a few contiguous rows. Angles and centres are of the same instant
+        # (geom_xpos lags qpos by a step); the plates' frames follow from the angles.
+        looks = self.interval + 1  # at most one look per step, plus the round's first
+        self._look_q = np.zeros((looks, len(self.sides) + 3 * pool.size))
+        self._look_idx = self.spin_qpos.copy()  # the qpos each look gathers: angles, then centres
+        self._look_rows = self._look_q[:, :len(self._look_idx)]
         self._look_t = np.zeros(looks)
         self._looks = 1
-        # A view into MjData's buffer (allocated once with it): no attribute lookups per look.
-        self._q_view = data.qpos[self._span]
         self._sensordata = data.sensordata
         self.reach = [(c, self.R + config.flight.handoff_clearance_m) for c in self.centres]
         if config.run.scene == "full":
@@ -483,8 +479,9 @@ class Stepper:
         a parcel is watched from the state it entered in."""
         slots = self.active_slots()
         self._watch = slots[np.isnan(self.events.exit_time_s[self.slot_parcel[slots]])]
-        self._w_rows = self._xyz_rows[self._watch]
-        self._look_q[0] = self._q_view
+        self._look_idx = np.concatenate([self.spin_qpos, self._qpos_xyz[self._watch].ravel()])
+        self._look_rows = self._look_q[:, :len(self._look_idx)]
+        np.take(self._qpos, self._look_idx, out=self._look_rows[0])
         self._look_t[0] = t
         self._looks = 1
 
@@ -600,12 +597,11 @@ class Stepper:
         face); only they pay for the chord test."""
         n = self._looks
         if len(self._watch) and n > 1:
-            # np.take, not fancy indexing: 3x faster on a middle axis
-            looks = self._look_q[:n]
-            pos = np.take(looks, self._w_rows, axis=1)
+            looks, k = self._look_rows[:n], len(self.sides)
+            pos = looks[:, k:].reshape(n, len(self._watch), 3)
             if not self.free:
-                pos += self.pool.park_pos_m[self._watch]
-            disc = self._in_disc(pos, np.take(looks, self._spin_rows, axis=1))
+                pos = pos + self.pool.park_pos_m[self._watch]
+            disc = self._in_disc(pos, looks[:, :k])
             height = disc.reshape(-1, disc.shape[2] * 3) @ self._plates_mz  # above each plate's mid-plane, less its offset
             side = (height > self._plates_bz).reshape(n, len(self._watch), -1)
             flipped = np.flatnonzero(side[1:] != side[:-1])
@@ -925,13 +921,14 @@ class Stepper:
                 self._refresh_watch(t)
                 chunks = [every] * (steps // every) + ([steps % every] if steps % every else [])
                 # The looks, inline: this loop is the only per-step cost of the guards.
-                looks, view, sensor, deepest = self._look_q, self._q_view, self._sensordata, self._deepest
+                take, qpos, index, looks = np.take, self._qpos, self._look_idx, self._look_rows
+                sensor, deepest = self._sensordata, self._deepest
                 first, wall = self._looks, 0.0
                 for row, k in enumerate(chunks, start=first):
                     w0 = clock()
                     mujoco.mj_step(m, d, nstep=k)
                     wall += clock() - w0
-                    looks[row] = view
+                    take(qpos, index, out=looks[row])
                     if sensor[deepest] < self._deep_trigger:
                         self._penetration_guard(d.time)
                     if hooks:
