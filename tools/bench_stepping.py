@@ -12,9 +12,11 @@ That only counts if ``mj_step`` costs inside the core what it costs alone. A
 second, identical run (same plan and seed: runs are deterministic) copies the
 model and state at the start of every ``--every``-th round of the measured
 stretch, just before the core steps it, and a bare ``mj_step`` loop steps each
-copy through that round's steps: the same model (parked bodies' pairs as the
-core points them), state and steps as the first run's round. Copying disturbs
-the second run's caches, not the first's. For reference each copy is also
+copy through that round's steps: the same model (parked
+bodies' pairs as the core points them), state and steps as the first run's
+round; the median over rounds of mj_step's time inside the core over the bare
+loop's tells whether the overhead above is the overhead against a bare loop.
+Copying disturbs the second run's caches, not the first's. For reference each copy is also
 stepped with every particle-steel pair live (the model as compiled).
 
 Run it on an idle machine and read the ratios: timings on shared machines vary
@@ -28,6 +30,7 @@ import copy
 import time
 
 import mujoco
+import numpy as np
 
 from spreader_mj.feeding import plan_feed
 from spreader_mj.model import build_model
@@ -83,29 +86,29 @@ def main() -> None:
     if twin.steps != stepper.steps:
         raise RuntimeError("the twin run did not repeat the measured one")
 
-    # One model and one MjData for all bare loops, so they step warm memory as the core does.
+    # One model and one MjData for all bare loops, so they step warm memory as the core
+    # does; one loop per round, as the core stepped it once, and the median over rounds
+    # (a preempted round says nothing).
     bare_m, bare_d = copy.copy(model), mujoco.MjData(model)
-    inside = bare = live = 0.0
-    n_bare = 0
+    inside, bare, live = [], [], []
     for k, snapshot in enumerate(copies):
         if snapshot is None:
             continue
         (wall0, step0), (wall1, step1) = rounds[k], rounds[k + 1]
         n = step1 - step0
-        inside += wall1 - wall0
+        inside.append((wall1 - wall0) / n)
         pair1, pair2, gravcomp, d = snapshot
         bare_m.body_gravcomp[:] = gravcomp
-        times = []
-        for geom1, geom2 in ((pair1, pair2), (stepper._pair_built[:, 0], stepper._pair_built[:, 1])):
+        for geom1, geom2, out in ((pair1, pair2, bare),
+                                  (stepper._pair_built[:, 0], stepper._pair_built[:, 1], live)):
             bare_m.pair_geom1[:], bare_m.pair_geom2[:] = geom1, geom2
             mujoco.mj_copyData(bare_d, bare_m, d)
             w0 = time.perf_counter()
             mujoco.mj_step(bare_m, bare_d, nstep=n)
-            times.append(time.perf_counter() - w0)
-        bare += times[0]
-        live += times[1]
-        n_bare += n
+            out.append((time.perf_counter() - w0) / n)
         copies[k] = None
+    inside, bare, live = np.array(inside), np.array(bare), np.array(live)
+    ratio = float(np.median(inside / bare))
 
     us = 1e6
     active = len(stepper.active_slots())
@@ -114,12 +117,12 @@ def main() -> None:
     print(f"mj_step inside the core      : {us * mj / steps:8.1f} us/step  {mj / args.measure:6.2f} s wall per sim s")
     print(f"stepping core in all         : {us * core / steps:8.1f} us/step  {core / args.measure:6.2f} s wall per sim s")
     print(f"core overhead                : {100 * (core - mj) / mj:+.1f} %  over its own mj_step time (target < 10 %)")
-    print(f"1 round in {args.every} of the stretch, {n_bare} steps, the same model and state:")
-    print(f"  mj_step inside the core    : {us * inside / n_bare:8.1f} us/step")
-    print(f"  bare mj_step loop          : {us * bare / n_bare:8.1f} us/step  "
-          f"(inside the core / bare: {inside / bare:.3f})")
-    print(f"  same, every pair live      : {us * live / n_bare:8.1f} us/step  (the model as compiled)")
-    print(f"core against the bare loop   : {100 * (core / mj * inside / bare - 1):+.1f} %  "
+    print(f"{len(bare)} rounds (1 in {args.every}) of the stretch, the same model and state, median per round:")
+    print(f"  mj_step inside the core    : {us * np.median(inside):8.1f} us/step")
+    print(f"  bare mj_step loop          : {us * np.median(bare):8.1f} us/step  "
+          f"(inside the core / bare: {ratio:.3f})")
+    print(f"  same, every pair live      : {us * np.median(live):8.1f} us/step  (the model as compiled)")
+    print(f"core against the bare loop   : {100 * (core / mj * ratio - 1):+.1f} %  "
           f"(its overhead, times what mj_step costs inside it over alone)")
 
 
