@@ -578,8 +578,9 @@ class Stepper:
     def _in_disc(self, pos: np.ndarray, spin: np.ndarray) -> np.ndarray:
         """Coordinates of ``pos`` (S, N, 3) fixed in each disc, when the discs' angles are
         ``spin`` (S, sides): along the axis and in the plane turned back to the angle of
-        ``qpos0``, (S, N, sides, 3). ``@ self._plates_m + self._plates_b`` gives them in
-        every watched plate's axes (``self.steel``, 3 columns each)."""
+        ``qpos0``, (S, N, sides, 3). Plate ``j``'s axes are ``disc[..., _steel_side[j], :] @
+        _plates_m3[j] + _plates_b[j]``; its heights, all plates at once, ``disc.reshape(-1,
+        sides * 3) @ _plates_mz - _plates_bz``."""
         S, N = pos.shape[:2]
         c = (pos.reshape(S * N, 3) @ self._axes_t - self._axes_off).reshape(S, N, len(self.sides), 3)
         turn = (spin - self._spin0)[:, None, :]
@@ -655,8 +656,8 @@ class Stepper:
                                  f"the machine can give")
         if self.d.ncon:  # a few contacts at a time: plain Python beats array calls
             slot_of, unit = self._geom_slot_list, self._unit_geom_list
-            touching = [max(slot_of[g0], slot_of[g1]) for g0, g1 in self.d.contact.geom.tolist()
-                        if (unit[g0] or unit[g1]) and max(slot_of[g0], slot_of[g1]) >= 0]
+            touching = [slot for g0, g1 in self.d.contact.geom.tolist()
+                        if (unit[g0] or unit[g1]) and (slot := max(slot_of[g0], slot_of[g1])) >= 0]
             if touching:
                 parcels = self.slot_parcel[touching]
                 fresh = parcels[np.isnan(self.events.first_contact_time_s[parcels])]
@@ -766,7 +767,7 @@ class Stepper:
         # z = -H + r (drag changes that path by micrometres in one round).
         height = pos[:, 2] - self.radius[slots] - self.ground_z
         g = self.config.material.gravity_mps2
-        horizon = self.interval * self.dt
+        horizon = self._round_s
         vz = vel[:, 2]
         reach = height + vz * horizon - 0.5 * g * horizon ** 2
         landed = (height <= 1e-6) | (reach <= 0)
@@ -821,7 +822,7 @@ class Stepper:
         rim = np.where(c > 0, (-b - np.sqrt(np.maximum(b * b - 4 * a * c, 0))) / (2 * np.maximum(a, 1e-12)), 0)
         # ... and since the height passed the free edge; the earlier crossing is the exit.
         edge = np.where(height > top, (height - top) / np.maximum(v_h, 1e-9), 0)
-        dt_back = np.clip(np.maximum(rim, edge), 0, self.interval * self.dt)
+        dt_back = np.clip(np.maximum(rim, edge), 0, self._round_s)
         # Beyond the rim or the free edge the particle flies under gravity and the air
         # force held over the round: carry its state back to the exit with exactly
         # that (drag takes up to 0.6 m/s off a 1.25 mm sphere in a 4 ms round).
