@@ -47,6 +47,7 @@ flight model and its body back to the pool.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 import time
@@ -63,6 +64,7 @@ from .params import Config
 
 _UNSTABLE = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
              mujoco.mjtWarning.mjWARN_BADQACC)
+_UNSTABLE_SLICE = slice(int(_UNSTABLE[0]), int(_UNSTABLE[-1]) + 1)  # consecutive in mjtWarning
 TUNNEL_CHECK_S = 1e-4
 """The tunnelling guard looks at least this often. Going round a plate's edge
 from one face to the other takes a path of at least the plate's thickness plus
@@ -79,6 +81,11 @@ patch alone blocks it for up to half a period."""
 LOST_DISTANCE_M = 200.0
 
 
+def _dots(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot products of (n, 3) arrays."""
+    return (a * b).sum(axis=1)
+
+
 class GuardError(RuntimeError):
     """A guard stopped the run: ``guard`` names it, ``time_s`` says when."""
 
@@ -89,8 +96,8 @@ class GuardError(RuntimeError):
 
 @dataclasses.dataclass
 class Handoff:
-    """Particles handed to the flight model: parcel index and state at hand-off, one
-    array of each per round that handed any off (joined by :meth:`arrays`)."""
+    """Particles handed to the flight model: per round that handed any off, the parcel
+    indices, the round's time and the states at hand-off (joined by :meth:`arrays`)."""
 
     parcel: list = dataclasses.field(default_factory=list)
     time_s: list = dataclasses.field(default_factory=list)
@@ -100,7 +107,7 @@ class Handoff:
 
     def add(self, parcel: np.ndarray, t: float, pos: np.ndarray, vel: np.ndarray, angvel: np.ndarray) -> None:
         self.parcel.append(parcel)
-        self.time_s.append(np.full(len(parcel), t))
+        self.time_s.append(t)
         self.pos_m.append(pos)
         self.vel_mps.append(vel)
         self.angvel_radps.append(angvel)
@@ -109,8 +116,10 @@ class Handoff:
         """(parcel (n,), time_s (n,), pos_m (n, 3), vel_mps (n, 3), angvel_radps (n, 3))."""
         if not self.parcel:
             return np.zeros(0, int), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3))
-        return tuple(np.concatenate(part) for part in (self.parcel, self.time_s, self.pos_m, self.vel_mps,
-                                                       self.angvel_radps))
+        time_s = np.repeat(self.time_s, [len(p) for p in self.parcel])
+        parcel, pos, vel, angvel = (np.concatenate(part) for part in (self.parcel, self.pos_m, self.vel_mps,
+                                                                      self.angvel_radps))
+        return parcel, time_s, pos, vel, angvel
 
 
 @dataclasses.dataclass
@@ -196,6 +205,7 @@ class Stepper:
         self._deepest = model.sensor_adr[model.sensor(DEEPEST_CONTACT_SENSOR).id]
         self._deep_trigger = 0.0
         self.slot_parcel = np.full(pool.size, -1, int)
+        self._active = None
         # MjData's and MjModel's buffers, allocated once with them: no attribute lookups per round
         self._qpos, self._qvel, self._xfrc = data.qpos, data.qvel, data.xfrc_applied
         self._warnings = data.warning.number
@@ -276,17 +286,18 @@ class Stepper:
         self.events.count[:] = self.events.mass_kg / sphere_mass_kg(self.events.diameter_m,
                                                                     config.material.particle_density_kgpm3)
         self.next_release = 0
+        self._plan_times = plan.time_s.tolist()
         # What a release needs of each planned parcel, worked out once for the plan: its
         # disc, radius, and how long it may be advanced (half its way to the face).
         which = self._disc_index(plan.disc)
         normal = self.disc_axes[which, 0]
         self._plan_radius = self.events.diameter_m / 2
-        gap = np.einsum("ij,ij->i", plan.pos_m - self.centres[which], normal) - self._plan_radius
-        approach = np.maximum(-np.einsum("ij,ij->i", plan.vel_mps, normal), 1e-9)
+        gap = _dots(plan.pos_m - self.centres[which], normal) - self._plan_radius
+        approach = np.maximum(-_dots(plan.vel_mps, normal), 1e-9)
         self._plan_advance_s = 0.5 * np.maximum(gap, 0.0) / approach
         self._round_s = self.interval * self.dt
         if plan.size:  # a released parcel enters at most one round of free fall faster than planned
-            speed = math.sqrt(float(np.einsum("ij,ij->i", plan.vel_mps, plan.vel_mps).max()))
+            speed = math.sqrt(float(_dots(plan.vel_mps, plan.vel_mps).max()))
             self.v_max = max(self.v_max, self._v_machine + speed + config.material.gravity_mps2 * self._round_s)
         self.handoff = Handoff()
         self.frames: list[Frame] = []
@@ -325,7 +336,10 @@ class Stepper:
         return self._qvel[self._qvel_xyz[slots] + 3]
 
     def active_slots(self) -> np.ndarray:
-        return np.flatnonzero(self.slot_parcel >= 0)
+        """(A,) the slots in the scene, ascending (kept until a release or a park changes them)."""
+        if self._active is None:
+            self._active = (self.slot_parcel >= 0).nonzero()[0]
+        return self._active
 
     # -- pool -----------------------------------------------------------------
 
@@ -366,6 +380,7 @@ class Stepper:
         self.round_air[slots] = 0.0
         self._point_pairs(slots, self._pair_parked)
         self.slot_parcel[slots] = -1
+        self._active = None
         self.was_inside[slots] = False
         self.slots.give(slots)
 
@@ -401,7 +416,7 @@ class Stepper:
         """
         plan = self.plan
         i0 = self.next_release
-        i1 = int(np.searchsorted(plan.time_s, t, side="right"))
+        i1 = bisect.bisect_right(self._plan_times, t)
         if i1 <= i0:
             return
         active = self.active_slots()
@@ -441,7 +456,7 @@ class Stepper:
                                      f"inlet point stays inside a blade or another particle; move the feed "
                                      f"(feed.inlet_gap_m, feed.feed_radius_m) or widen feed.feed_spread_m")
                 break
-            taken.append(int(np.argmax(ok)))
+            taken.append(int(ok.argmax()))
         m = len(taken)
         self._put(np.arange(i0, i0 + m), cand[np.arange(m), taken], vel[:m], t)
 
@@ -461,6 +476,7 @@ class Stepper:
         # thrown off within its first round still has its exit booked.
         self.was_inside[slots] = ~self._beyond(slots, pos, self._disc_index(plan.disc[ids]))[0]
         self.slot_parcel[slots] = ids
+        self._active = None
         self.events.feed_time_s[ids] = t
         self.events.state[ids] = ev.ON_UNIT
         self.next_release = int(ids[-1]) + 1
@@ -468,6 +484,7 @@ class Stepper:
     def adopt(self, slot: int, parcel: int, t: float) -> None:
         """Track a body placed by someone else (e.g. the hopper's generator) as ``parcel``."""
         self.slot_parcel[slot] = parcel
+        self._active = None
         self.events.feed_time_s[parcel] = t
         self.events.state[parcel] = ev.ON_UNIT
 
@@ -481,7 +498,7 @@ class Stepper:
         self._watch = slots[np.isnan(self.events.exit_time_s[self.slot_parcel[slots]])]
         self._look_idx = np.concatenate([self.spin_qpos, self._qpos_xyz[self._watch].ravel()])
         self._look_rows = self._look_q[:, :len(self._look_idx)]
-        np.take(self._qpos, self._look_idx, out=self._look_rows[0])
+        self._qpos.take(self._look_idx, out=self._look_rows[0])
         self._look_t[0] = t
         self._looks = 1
 
@@ -605,7 +622,7 @@ class Stepper:
             disc = self._in_disc(pos, looks[:, :k])
             height = disc.reshape(-1, disc.shape[2] * 3) @ self._plates_mz  # above each plate's mid-plane, less its offset
             side = (height > self._plates_bz).reshape(n, len(self._watch), -1)
-            flipped = np.flatnonzero(side[1:] != side[:-1])
+            flipped = (side[1:] != side[:-1]).ravel().nonzero()[0]
             if len(flipped):
                 s, a, g = np.unravel_index(flipped, (n - 1,) + side.shape[1:])
                 self._check_crossings(s, a, g, pos, disc)
@@ -637,19 +654,17 @@ class Stepper:
                              f"lower solver.timestep_s or turn on contact.speculative")
 
     def _state_guards(self, t: float, slots: np.ndarray, speed2: np.ndarray) -> None:
-        # MuJoCo resets the whole state when it meets a non-finite or huge
-        # value, and says so only in a warning counter: never let that pass.
-        warning = next((w for w in _UNSTABLE if self._warnings[w]), None)
-        if warning is not None:
+        # MuJoCo checks qpos, qvel and qacc every step; when it meets a non-finite
+        # or huge value it resets the whole state and says so only in a warning
+        # counter: never let that pass. (So the state read here is always finite.)
+        counts = self._warnings[_UNSTABLE_SLICE].tolist()
+        if any(counts):
+            warning = _UNSTABLE[[bool(n) for n in counts].index(True)]
             raise GuardError("non_finite", t, f"MuJoCo reset the simulation ({warning.name}, "
                              f"first at step {self.d.warning[warning].lastinfo}); the step "
                              f"{self.dt:g} s is too large for these contacts, or a state was not finite")
-        if not math.isfinite(float(self._qpos.sum()) + float(self._qvel.sum())):  # a NaN or inf spreads to the sum
-            bad = np.flatnonzero(~np.isfinite(self._qvel))
-            raise GuardError("non_finite", t, f"non-finite state (dofs {bad[:5].tolist()}); "
-                             f"the step {self.dt:g} s is too large for these contacts")
         if len(slots):
-            worst = int(np.argmax(speed2))
+            worst = int(speed2.argmax())
             if speed2[worst] > self.v_max ** 2:
                 raise GuardError("energy", t, f"particle {self.slot_parcel[slots[worst]]} at "
                                  f"{math.sqrt(speed2[worst]):.1f} m/s exceeds the {self.v_max:.1f} m/s "
@@ -729,7 +744,7 @@ class Stepper:
         slots = self.active_slots()
         pos = self._positions(slots)
         vel = self._velocities(slots)
-        speed2 = np.einsum("ij,ij->i", vel, vel)
+        speed2 = _dots(vel, vel)
         self._state_guards(t, slots, speed2)
         for dof, sign in self._spin_dof_sign:
             self.disc_speed_error = max(self.disc_speed_error, abs(self._qvel[dof] * sign / self.omega - 1))
@@ -753,7 +768,7 @@ class Stepper:
         if exiting.any():
             # Booked now, carried back to the rim in _finish_exits for all exits at once:
             # the state it needs, one row per exit.
-            rows = np.flatnonzero(exiting)
+            rows = exiting.nonzero()[0]
             ids = parcels[rows]
             E.exit_time_s[ids] = t
             state = np.concatenate([pos, vel, rel_face, normal, self.round_air[slots], self._angvel(slots),
@@ -782,7 +797,7 @@ class Stepper:
             E.state[rows] = ev.LANDED
             done |= landed
         if not self.config.flight.handoff:  # with hand-off nothing stays in MuJoCo that far out
-            lost = (np.einsum("ij,ij->i", pos, pos) > LOST_DISTANCE_M ** 2) & ~done
+            lost = (_dots(pos, pos) > LOST_DISTANCE_M ** 2) & ~done
             if lost.any():
                 E.state[parcels[lost]] = ev.LOST
                 done |= lost
@@ -790,9 +805,9 @@ class Stepper:
             away = (speed2 > MIN_HANDOFF_SPEED_MPS ** 2) & ~done
             for centre, reach in self.reach:
                 rel = pos - centre
-                away &= (np.einsum("ij,ij->i", rel, rel) > reach ** 2) & (np.einsum("ij,ij->i", rel, vel) > 0)
+                away &= (_dots(rel, rel) > reach ** 2) & (_dots(rel, vel) > 0)
             if away.any():
-                rows = np.flatnonzero(away)
+                rows = away.nonzero()[0]
                 self.handoff.add(parcels[rows], t, pos[rows], vel[rows], self._angvel(slots[rows]))
                 E.state[parcels[rows]] = ev.AIRBORNE
                 done |= away
@@ -813,12 +828,12 @@ class Stepper:
         E = self.events
         pos, vel, rel_face, normal, air, w = (state[:, k:k + 3] for k in range(0, 18, 3))
         height, top = state[:, 18], state[:, 19]
-        v_h = np.einsum("ij,ij->i", vel, normal)
+        v_h = _dots(vel, normal)
         r, v = rel_face, vel - v_h[:, None] * normal
         # Time since |r - v·Δt| = R in the face plane (the most recent root)...
-        a = np.einsum("ij,ij->i", v, v)
-        b = -2 * np.einsum("ij,ij->i", r, v)
-        c = np.einsum("ij,ij->i", r, r) - self.R ** 2
+        a = _dots(v, v)
+        b = -2 * _dots(r, v)
+        c = _dots(r, r) - self.R ** 2
         rim = np.where(c > 0, (-b - np.sqrt(np.maximum(b * b - 4 * a * c, 0))) / (2 * np.maximum(a, 1e-12)), 0)
         # ... and since the height passed the free edge; the earlier crossing is the exit.
         edge = np.where(height > top, (height - top) / np.maximum(v_h, 1e-9), 0)
@@ -848,10 +863,10 @@ class Stepper:
         disc centre, height, the disc's normal, the height limit), each per particle."""
         rel = pos - self.centres[which]
         normal = self.disc_axes[which, 0]
-        height = np.einsum("ij,ij->i", rel, normal)
+        height = _dots(rel, normal)
         rel_face = rel - height[:, None] * normal
         top = self.config.geometry.blade_height_m + self.radius[slots]
-        beyond = (np.einsum("ij,ij->i", rel_face, rel_face) > self.R ** 2) | (height > top)
+        beyond = (_dots(rel_face, rel_face) > self.R ** 2) | (height > top)
         return beyond, rel_face, height, normal, top
 
     def _kinematic_contacts(self, t, slots, parcels, vel, rel_face, height, top) -> None:
@@ -865,9 +880,9 @@ class Stepper:
         """
         dt = t - self.round_time[slots]
         kick = vel - self.round_vel[slots] - (self.gravity + self.round_air[slots]) * dt[:, None]
-        near = ((np.einsum("ij,ij->i", rel_face, rel_face) < (self.R + 0.01) ** 2)
+        near = ((_dots(rel_face, rel_face) < (self.R + 0.01) ** 2)
                 & (height < top + 0.01))
-        struck = near & (np.einsum("ij,ij->i", kick, kick) > KICK_MPS ** 2)
+        struck = near & (_dots(kick, kick) > KICK_MPS ** 2)
         fresh = parcels[struck & np.isnan(self.events.first_contact_time_s[parcels])]
         self.events.first_contact_time_s[fresh] = t
         self.round_vel[slots] = vel
@@ -922,14 +937,15 @@ class Stepper:
                 self._refresh_watch(t)
                 chunks = [every] * (steps // every) + ([steps % every] if steps % every else [])
                 # The looks, inline: this loop is the only per-step cost of the guards.
-                take, qpos, index, looks = np.take, self._qpos, self._look_idx, self._look_rows
+                # (qpos.take, not np.take: the function's Python wrapper doubles a look's cost)
+                take, index, looks = self._qpos.take, self._look_idx, self._look_rows
                 sensor, deepest = self._sensordata, self._deepest
                 first, wall = self._looks, 0.0
-                for row, k in enumerate(chunks, start=first):
+                for row, k in zip(looks[first:first + len(chunks)], chunks):
                     w0 = clock()
                     mujoco.mj_step(m, d, nstep=k)
                     wall += clock() - w0
-                    take(qpos, index, out=looks[row])
+                    take(index, out=row)
                     if sensor[deepest] < self._deep_trigger:
                         self._penetration_guard(d.time)
                     if hooks:
