@@ -120,25 +120,31 @@ def _check_omega(model: FlightModel, omega, n: int):
     return w
 
 
-def acceleration_from_factors(model: FlightModel, vel: np.ndarray, k: np.ndarray, c: np.ndarray,
-                              omega: np.ndarray | None) -> np.ndarray:
-    """Acceleration (n, 3) with precomputed factors: ``k``, ``c`` (n, 1) columns of
-    :meth:`FlightModel.drag_factor` and :meth:`FlightModel.magnus_factor`, for
-    callers that evaluate the same particles many times."""
-    # Whole (n, 3) arrays rather than components: half the array calls, which is
+def air_acceleration_from_factors(model: FlightModel, vel: np.ndarray, k: np.ndarray, c: np.ndarray,
+                                  omega: np.ndarray | None) -> np.ndarray:
+    """The air's part (drag and Magnus lift) of the acceleration (n, 3), with precomputed
+    factors: ``k``, ``c`` (n, 1) columns of :meth:`FlightModel.drag_factor` and
+    :meth:`FlightModel.magnus_factor`, for callers that evaluate the same particles
+    many times (``c`` is not read without Magnus lift, ``omega`` (n, 3) only with it)."""
+    # Whole (n, 3) arrays rather than components: fewer array calls, which is
     # what costs for the few particles the stepper holds each round.
     rel = vel - model.air_velocity_mps
     if model.drag:
         a = (-k[:, 0] * np.sqrt((rel * rel).sum(axis=1)))[:, None] * rel
     else:
         a = np.zeros_like(vel)
-    a[:, 2] -= model.gravity_mps2
     if model.magnus and omega is not None:
-        rx, ry, rz = rel[:, 0], rel[:, 1], rel[:, 2]
-        cc = c[:, 0]
-        a[:, 0] += cc * (omega[:, 1] * rz - omega[:, 2] * ry)
-        a[:, 1] += cc * (omega[:, 2] * rx - omega[:, 0] * rz)
-        a[:, 2] += cc * (omega[:, 0] * ry - omega[:, 1] * rx)
+        # omega x rel, row-wise
+        a += c * (omega[:, [1, 2, 0]] * rel[:, [2, 0, 1]] - omega[:, [2, 0, 1]] * rel[:, [1, 2, 0]])
+    return a
+
+
+def acceleration_from_factors(model: FlightModel, vel: np.ndarray, k: np.ndarray, c: np.ndarray,
+                              omega: np.ndarray | None) -> np.ndarray:
+    """Acceleration (n, 3), gravity and air, with precomputed factors as
+    :func:`air_acceleration_from_factors`."""
+    a = air_acceleration_from_factors(model, vel, k, c, omega)
+    a[:, 2] -= model.gravity_mps2
     return a
 
 

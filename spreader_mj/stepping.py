@@ -58,7 +58,7 @@ import numpy as np
 from . import events as ev
 from . import frames
 from .feeding import FeedPlan, PoolSlots, PoolExhausted, parcel_mass_kg, sphere_mass_kg
-from .flight import FlightModel, acceleration_from_factors
+from .flight import FlightModel, air_acceleration_from_factors
 from .model import DEEPEST_CONTACT_SENSOR, Pool, scene_sides, side_name
 from .params import Config
 
@@ -143,7 +143,8 @@ def _pool_pairs(model: mujoco.MjModel, geom: np.ndarray, geom_to_slot: np.ndarra
     skipped once both sleep) and restored on release.
 
     Returns (built (npair, 2) geom ids, parked (npair, 2) geom ids, (P, K)
-    pair rows of each slot, -1 padded).
+    pair rows of each slot). Every pool body has the same K pairs (with its
+    disc's or the unit's steel).
     """
     size = len(geom)
     owner = np.maximum(geom_to_slot[model.pair_geom1], geom_to_slot[model.pair_geom2])
@@ -153,11 +154,10 @@ def _pool_pairs(model: mujoco.MjModel, geom: np.ndarray, geom_to_slot: np.ndarra
     if size > 1:  # a lone body would be paired with itself, which MuJoCo collides
         parked[mine] = np.stack([geom[owner[mine]], geom[(owner[mine] + 1) % size]], axis=1)
     counts = np.bincount(owner[mine], minlength=size)
+    if size and (counts != counts[0]).any():
+        raise ValueError("every pool body must have the same number of explicit contact pairs")
     rows = np.flatnonzero(mine)[np.argsort(owner[mine], kind="stable")]
-    start = np.cumsum(counts) - counts
-    slot_pairs = np.full((size, counts.max() if size else 0), -1, int)
-    slot_pairs[owner[rows], np.arange(len(rows)) - np.repeat(start, counts)] = rows
-    return built, parked, slot_pairs
+    return built, parked, rows.reshape(size, -1) if size else np.zeros((0, 0), int)
 
 
 class Stepper:
@@ -368,16 +368,15 @@ class Stepper:
 
     def _point_pairs(self, slots: np.ndarray, geoms: np.ndarray) -> None:
         rows = self._slot_pairs[slots].ravel()
-        rows = rows[rows >= 0]
         self._pair_geom1[rows] = geoms[rows, 0]
         self._pair_geom2[rows] = geoms[rows, 1]
 
     def _park(self, slots: np.ndarray) -> None:
         self._qpos[self._qpos_xyz[slots]] = self.pool.park_pos_m[slots] if self.free else 0.0
         self._qvel[self._qvel_dofs[slots]] = 0.0
-        self._gravcomp[self.body[slots]] = 1.0
-        self._xfrc[self.body[slots]] = 0.0
-        self.round_air[slots] = 0.0
+        body = self.body[slots]
+        self._gravcomp[body] = 1.0
+        self._xfrc[body] = 0.0
         self._point_pairs(slots, self._pair_parked)
         self.slot_parcel[slots] = -1
         self._active = None
@@ -586,11 +585,19 @@ class Stepper:
                 self._steel_side[j] = i
                 self._plates_m3[j] = basis @ rot
                 self._plates_b[j] = (anchor - ref.geom_xpos[self.steel[j]]) @ rot
-        # Heights above the mid-planes only, for every plate at once: (sides * 3, G), block per side.
-        self._plates_mz = np.zeros((3 * k, n_steel))
+        # Every plate's axes at once, (sides * 3, G * 3), a block per side:
+        # local = disc.reshape(-1, sides * 3) @ plates_m + plates_b; the heights alone are
+        # its z columns, plates_mz, less plates_bz.
+        self._plates_m = np.zeros((3 * k, n_steel, 3))
         for j, i in enumerate(self._steel_side):
-            self._plates_mz[3 * i:3 * i + 3, j] = self._plates_m3[j, :, 2]
+            self._plates_m[3 * i:3 * i + 3, j] = self._plates_m3[j]
+        self._plates_mz = self._plates_m[:, :, 2].copy()
         self._plates_bz = -self._plates_b[:, 2]
+        self._plates_m = self._plates_m.reshape(3 * k, 3 * n_steel)
+        self._plates_b_flat = self._plates_b.ravel()
+        # 1 / half extents in the plate plane: a crossing at (x, y) is inside a box's outline
+        # when max(|x|, |y|) scaled by them is below 1, inside a disc's when the hypotenuse is
+        self._steel_inv_half = 1.0 / self.steel_box[:, :2]
 
     def _in_disc(self, pos: np.ndarray, spin: np.ndarray) -> np.ndarray:
         """Coordinates of ``pos`` (S, N, 3) fixed in each disc, when the discs' angles are
@@ -631,21 +638,16 @@ class Stepper:
                          disc: np.ndarray) -> None:
         """Side changes (K,) between looks ``s`` and ``s + 1`` of watched row ``a`` and plate ``g``;
         ``pos`` (S, N, 3) the watched centres at each look, ``disc`` (S, N, sides, 3) fixed in the discs."""
-        own = self._steel_side[g]
-        m, b = self._plates_m3[g], self._plates_b[g]
-
-        def local(look):
-            return np.einsum("ki,kij->kj", disc[look, a, own], m) + b
-
-        before, after = local(s), local(s + 1)
+        K = len(g)
+        # the K centres before and after, in every plate's axes; then each in its own plate's
+        ends = disc[np.stack((s, s + 1)), a].reshape(2 * K, -1) @ self._plates_m + self._plates_b_flat
+        ends = ends.reshape(2, K, -1, 3)[:, np.arange(K), g]  # (2, K, 3)
+        before, after = ends[0], ends[1]
         frac = before[:, 2] / (before[:, 2] - after[:, 2])
-        cross = before + frac[:, None] * (after - before)
-        half = self.steel_box[g]
-        on_box = (np.abs(cross[:, 0]) < half[:, 0]) & (np.abs(cross[:, 1]) < half[:, 1])
-        on_disc = np.hypot(cross[:, 0], cross[:, 1]) < half[:, 0]
-        through = np.where(self.steel_is_box[g], on_box, on_disc)
+        cross = np.abs(before[:, :2] + frac[:, None] * (after[:, :2] - before[:, :2])) * self._steel_inv_half[g]
+        through = np.where(self.steel_is_box[g], cross.max(axis=1), (cross * cross).sum(axis=1)) < 1.0
         if through.any():
-            k = int(np.argmax(through))
+            k = int(through.argmax())
             slot = self._watch[a[k]]
             raise GuardError("tunnelling", float(self._look_t[s[k] + 1]),
                              f"particle {self.slot_parcel[slot]} (d = {2e3 * self.radius[slot]:.2f} mm) passed "
@@ -898,8 +900,10 @@ class Stepper:
         """
         if not (self.flight.drag or self.flight.magnus) or not len(slots):
             return
-        omega = self._angvel(slots) if self.flight.magnus else None
-        a = acceleration_from_factors(self.flight, vel, self._drag_k[slots], self._magnus_c[slots], omega) - self.gravity
+        magnus = self.flight.magnus
+        a = air_acceleration_from_factors(self.flight, vel, self._drag_k[slots],
+                                          self._magnus_c[slots] if magnus else None,
+                                          self._angvel(slots) if magnus else None)
         self._xfrc[self.body[slots], :3] = self.mass[slots, None] * a
         self.round_air[slots] = a
 

@@ -54,6 +54,36 @@ def test_tunnelling_guard_fires_for_a_thin_blade_without_speculative_contacts():
     assert info.value.guard == "tunnelling" and "disc_px_blade0" in str(info.value)
 
 
+@pytest.mark.parametrize("plate, x, y, through", [
+    ("disc_px_plate", 0.9, 0.0, True), ("disc_px_plate", 0.75, 0.75, False),  # inside the circle / its square only
+    ("disc_px_blade2", 0.9, -0.5, True), ("disc_px_blade2", 1.2, 0.0, False),  # inside the box / past its end
+])
+def test_the_chord_test_tells_a_crossing_through_a_plate_from_one_beside_it(plate, x, y, through):
+    # Two looks of one centre, on either side of a plate's mid-plane at (x, y) times the
+    # plate's half extents in its own axes, the disc turned 1 rad.
+    config = Config().replace(run={"scene": "single", "duration_s": 0.05})
+    model, _, pool = build_model(config)
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, 0)
+    stepper = Stepper(model, data, pool, config, FeedPlan.empty())
+    data.qpos[stepper.spin_qpos] = 1.0
+    mujoco.mj_kinematics(model, data)
+    g = model.geom(plate).id
+    half = model.geom_size[g, :2] if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX else model.geom_size[g, [0, 0]]
+    local = np.array([[x * half[0], y * half[1], 0.001], [x * half[0], y * half[1], -0.001]])
+    ends = data.geom_xpos[g] + local @ data.geom_xmat[g].reshape(3, 3).T
+    stepper._watch = np.array([0])
+    stepper._look_rows = stepper._look_q[:, :4]
+    stepper._look_rows[:2] = np.column_stack([np.full(2, 1.0), ends])
+    stepper._looks = 2
+    if through:
+        with pytest.raises(GuardError) as info:
+            stepper._tunnel_guard()
+        assert info.value.guard == "tunnelling" and plate in str(info.value)
+    else:
+        stepper._tunnel_guard()
+
+
 def test_same_shot_with_speculative_contacts_bounces():
     config = Config().replace(run={"scene": "particle"}, operation={"speed_rpm": 1.0},
                               geometry={"blade_thickness_m": 0.0005},
@@ -240,7 +270,7 @@ def test_parked_bodies_pairs_point_away_from_the_steel_and_come_back_on_release(
     steel = set(stepper.steel.tolist())
     now = np.stack([model.pair_geom1, model.pair_geom2], axis=1)
     assert not (set(now.ravel().tolist()) & steel)  # every pair of the parked pool points away
-    rows = stepper._slot_pairs[3][stepper._slot_pairs[3] >= 0]
+    rows = stepper._slot_pairs[3]
     assert len(rows) == 1 + config.geometry.blades_per_disc  # plate and blades of its disc
     stepper.place(3, [0.16, -0.1, 0.05], [0.0, 0.0, 0.0])
     np.testing.assert_array_equal(np.stack([model.pair_geom1, model.pair_geom2], axis=1)[rows], built[rows])
