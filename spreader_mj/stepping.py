@@ -255,7 +255,7 @@ class Stepper:
         self._look_q = np.zeros((looks, len(self.sides) + 3 * pool.size))
         self._look_idx = self.spin_qpos.copy()  # the qpos each look gathers: angles, then centres
         self._look_rows = self._look_q[:, :len(self._look_idx)]
-        self._look_t = np.zeros(looks)
+        self._look_clock = (0.0, 1, 0)  # the round's start, steps between looks, steps: when look i was taken
         self._looks = 1
         self._sensordata = data.sensordata
         self.reach = [(c, self.R + config.flight.handoff_clearance_m) for c in self.centres]
@@ -393,14 +393,14 @@ class Stepper:
         that reaches it later is an ordinary collision); the plan already
         spaced releases, but postponed ones may meet earlier ones.
         """
-        rel = points[:, None, None, :] - self._steel_xpos[:, None, :]
-        local = np.matmul(rel, self._steel_xmat)[:, :, 0]
-        gap = np.sqrt((np.maximum(np.abs(local) - self.steel_box, 0.0) ** 2).sum(axis=2))
-        r_face = np.sqrt(((points[:, None, :] - self.centres[None]) ** 2).sum(axis=2)).min(axis=1)
-        clear = (gap > (radius + self.omega * r_face * self.dt)[:, None]).all(axis=1)
+        rel = points[:, None, :] - self._steel_xpos  # (P, G, 3); in each plate's axes: rel @ xmat
+        out = np.maximum(np.abs((rel[..., None] * self._steel_xmat).sum(axis=2)) - self.steel_box, 0.0)
+        to_centre = points[:, None, :] - self.centres[None]
+        reach = radius + self.omega * self.dt * np.sqrt((to_centre * to_centre).sum(axis=2).min(axis=1))
+        clear = ((out * out).sum(axis=2) > (reach * reach)[:, None]).all(axis=1)  # squared distances to the plates
         if len(others):
-            d2 = ((points[:, None, :] - others[None]) ** 2).sum(axis=2)
-            clear &= (d2 >= (radius[:, None] + other_r[None]) ** 2).all(axis=1)
+            d = points[:, None, :] - others[None]
+            clear &= ((d * d).sum(axis=2) >= (radius[:, None] + other_r[None]) ** 2).all(axis=1)
         return clear
 
     def _release(self, t: float) -> None:
@@ -498,7 +498,6 @@ class Stepper:
         self._look_idx = np.concatenate([self.spin_qpos, self._qpos_xyz[self._watch].ravel()])
         self._look_rows = self._look_q[:, :len(self._look_idx)]
         self._qpos.take(self._look_idx, out=self._look_rows[0])
-        self._look_t[0] = t
         self._looks = 1
 
     def _penetration_guard(self, t: float) -> None:
@@ -649,7 +648,8 @@ class Stepper:
         if through.any():
             k = int(through.argmax())
             slot = self._watch[a[k]]
-            raise GuardError("tunnelling", float(self._look_t[s[k] + 1]),
+            t0, every, steps = self._look_clock
+            raise GuardError("tunnelling", t0 + self.dt * min((int(s[k]) + 1) * every, steps),
                              f"particle {self.slot_parcel[slot]} (d = {2e3 * self.radius[slot]:.2f} mm) passed "
                              f"through {self.m.geom(self.steel[g[k]]).name} near "
                              f"{np.round(pos[s[k] + 1, a[k]], 4).tolist()} m; "
@@ -956,7 +956,7 @@ class Stepper:
                         for hook in hooks:
                             hook(d.time)
                 self._looks = first + len(chunks)
-                self._look_t[first:self._looks] = t + self.dt * np.cumsum(chunks)
+                self._look_clock = (t, every, steps)
                 self.wall_mujoco_s += wall
                 self.steps += steps
                 self._tunnel_guard()
