@@ -201,6 +201,7 @@ class Stepper:
         self.geom_radius = np.full(model.ngeom, np.inf)  # particles' radii, inf elsewhere
         self.geom_radius[self.geom] = model.geom_size[self.geom, 0]
         self.r_min = float(self.geom_radius.min()) if pool.size else 0.0
+        self._r_max = float(self.radius.max()) if pool.size else 0.0
         self._geom_radius_list, self._geom_slot_list = self.geom_radius.tolist(), self.geom_to_slot.tolist()
         self._deepest = model.sensor_adr[model.sensor(DEEPEST_CONTACT_SENSOR).id]
         self._deep_trigger = 0.0
@@ -287,6 +288,7 @@ class Stepper:
                                                                     config.material.particle_density_kgpm3)
         self.next_release = 0
         self._plan_times = plan.time_s.tolist()
+        self._plan_kinds = list(zip(plan.disc.tolist(), plan.size_class.tolist()))  # what PoolSlots.take asks
         # What a release needs of each planned parcel, worked out once for the plan: its
         # disc, radius, and how long it may be advanced (half its way to the face).
         which = self._disc_index(plan.disc)
@@ -383,25 +385,25 @@ class Stepper:
         self.was_inside[slots] = False
         self.slots.give(slots)
 
-    def _clear_to_release(self, points: np.ndarray, radius: np.ndarray, others: np.ndarray,
-                          other_r: np.ndarray) -> np.ndarray:
-        """(P,) whether spheres of ``radius`` (P,) at ``points`` (P, 3) overlap no particle
-        at ``others`` (A, 3) of radii ``other_r`` (A,) and keep clear of every plate.
+    def _clear_of_plates(self, points: np.ndarray, radius: np.ndarray) -> np.ndarray:
+        """(P,) whether spheres of ``radius`` (P,) at ``points`` (P, 3) keep clear of every plate.
 
-        The plate clearance covers how far a blade sweeps in one step at the
-        release point, so a parcel is never released inside a blade (a blade
-        that reaches it later is an ordinary collision); the plan already
-        spaced releases, but postponed ones may meet earlier ones.
+        The clearance covers how far a blade sweeps in one step at the release
+        point, so a parcel is never released inside a blade (a blade that
+        reaches it later is an ordinary collision).
         """
         rel = points[:, None, :] - self._steel_xpos  # (P, G, 3); in each plate's axes: rel @ xmat
         out = np.maximum(np.abs((rel[..., None] * self._steel_xmat).sum(axis=2)) - self.steel_box, 0.0)
         to_centre = points[:, None, :] - self.centres[None]
         reach = radius + self.omega * self.dt * np.sqrt((to_centre * to_centre).sum(axis=2).min(axis=1))
-        clear = ((out * out).sum(axis=2) > (reach * reach)[:, None]).all(axis=1)  # squared distances to the plates
-        if len(others):
-            d = points[:, None, :] - others[None]
-            clear &= ((d * d).sum(axis=2) >= (radius[:, None] + other_r[None]) ** 2).all(axis=1)
-        return clear
+        return ((out * out).sum(axis=2) > (reach * reach)[:, None]).all(axis=1)  # squared distances to the plates
+
+    @staticmethod
+    def _overlaps(points: np.ndarray, radius: np.ndarray, others: np.ndarray, other_r: np.ndarray) -> np.ndarray:
+        """(P, A) whether spheres of ``radius`` (P,) at ``points`` (P, 3) overlap those of
+        ``other_r`` (A,) at ``others`` (A, 3)."""
+        d = points[:, None, :] - others[None]
+        return (d * d).sum(axis=2) < (radius[:, None] + other_r[None]) ** 2
 
     def _release(self, t: float) -> None:
         """Release the parcels due by ``t`` in order; one whose planned point and
@@ -423,30 +425,34 @@ class Stepper:
         vel = plan.vel_mps[i0:i1] + self.gravity * late
         shift = ((plan.vel_mps[i0:i1] + 0.5 * self.gravity * late) * late)[:, None, :]
         radius = self._plan_radius[i0:i1]
-        # Most rounds every planned point is clear and the points keep clear of each
-        # other: they are taken at once. Otherwise every candidate point (planned first,
-        # then the alternatives) of every due parcel is tested at once against the
-        # particles in the scene and the plates; then each parcel in turn takes its
-        # first clear one that misses those taken before it.
+        # Most rounds every planned point keeps clear of the particles in the scene, of
+        # the other planned points (the plan spaced them, but postponed parcels may meet
+        # later ones) and of the plates: they are taken at once. Otherwise every candidate
+        # point (planned first, then the alternatives) of every due parcel is tested at
+        # once against the particles in the scene and the plates; then each parcel in
+        # turn takes its first clear one that misses those taken before it.
         others, other_r = self._positions(active), self.radius[active]
         planned = plan.pos_m[i0:i1] + shift[:, 0]
         n = i1 - i0
-        d2 = ((planned[:, None, :] - planned[None]) ** 2).sum(axis=2)
-        # each point overlaps itself: the n on the diagonal
-        if (d2 < (radius[:, None] + radius[None]) ** 2).sum() == n and \
-                self._clear_to_release(planned, radius, others, other_r).all():
-            self._put(np.arange(i0, i1), planned, vel, t)
+        # each planned point overlaps itself: n overlaps when all are clear
+        if self._overlaps(planned, radius, np.concatenate([planned, others]),
+                          np.concatenate([radius, other_r])).sum() == n and \
+                self._clear_of_plates(planned, radius).all():
+            self._put(i0, i1, planned, vel, t)
             return
         cand = np.concatenate([plan.pos_m[i0:i1, None], plan.alt_pos_m[i0:i1]], axis=1) + shift
         c = cand.shape[1]
-        clear = self._clear_to_release(cand.reshape(-1, 3), np.repeat(radius, c), others, other_r).reshape(n, c)
+        points, radii = cand.reshape(-1, 3), np.repeat(radius, c)
+        clear = self._clear_of_plates(points, radii)
+        if len(others):
+            clear &= ~self._overlaps(points, radii, others, other_r).any(axis=1)
+        clear = clear.reshape(n, c)
         taken = []
         for k in range(n):
             ok = clear[k]
             if taken:
                 picked = cand[np.arange(len(taken)), taken]
-                d2 = ((cand[k][:, None, :] - picked[None]) ** 2).sum(axis=2)
-                ok = ok & (d2 >= (radius[k] + radius[:len(taken)]) ** 2).all(axis=1)
+                ok = ok & ~self._overlaps(cand[k], np.full(c, radius[k]), picked, radius[:len(taken)]).any(axis=1)
             if not ok.any():
                 wait = t - plan.time_s[i0 + k]
                 self.max_release_delay_s = max(self.max_release_delay_s, wait)
@@ -457,28 +463,27 @@ class Stepper:
                 break
             taken.append(int(ok.argmax()))
         m = len(taken)
-        self._put(np.arange(i0, i0 + m), cand[np.arange(m), taken], vel[:m], t)
+        self._put(i0, i0 + m, cand[np.arange(m), taken], vel[:m], t)
 
-    def _put(self, ids: np.ndarray, pos: np.ndarray, vel: np.ndarray, t: float) -> None:
-        """Release planned parcels ``ids`` (n,) at ``pos``, ``vel`` (n, 3) now (``t``)."""
-        if not len(ids):
+    def _put(self, i0: int, i1: int, pos: np.ndarray, vel: np.ndarray, t: float) -> None:
+        """Release planned parcels ``i0`` … ``i1 - 1`` at ``pos``, ``vel`` (n, 3) now (``t``)."""
+        if i1 <= i0:
             return
-        plan = self.plan
-        self.max_release_delay_s = max(self.max_release_delay_s, t - float(plan.time_s[ids[0]]))
+        self.max_release_delay_s = max(self.max_release_delay_s, t - self._plan_times[i0])
         try:
-            slots = np.array([self.slots.take(d, c) for d, c in zip(plan.disc[ids].tolist(),
-                                                                    plan.size_class[ids].tolist())])
+            slots = np.array([self.slots.take(d, c) for d, c in self._plan_kinds[i0:i1]])
         except PoolExhausted as exc:
             raise GuardError("pool", t, str(exc)) from None
         self._place(slots, pos, vel, None)
         # Released inside the unit (as inlets are) counts as having been inside, so a parcel
         # thrown off within its first round still has its exit booked.
-        self.was_inside[slots] = ~self._beyond(slots, pos, self._disc_index(plan.disc[ids]))[0]
-        self.slot_parcel[slots] = ids
+        which = self._disc_index(self.plan.disc[i0:i1]) if len(self.sides) > 1 else None
+        self.was_inside[slots] = ~self._beyond(self._plan_radius[i0:i1], pos, which)[0]
+        self.slot_parcel[slots] = np.arange(i0, i1)
         self._active = None
-        self.events.feed_time_s[ids] = t
-        self.events.state[ids] = ev.ON_UNIT
-        self.next_release = int(ids[-1]) + 1
+        self.events.feed_time_s[i0:i1] = t
+        self.events.state[i0:i1] = ev.ON_UNIT
+        self.next_release = i1
 
     def adopt(self, slot: int, parcel: int, t: float) -> None:
         """Track a body placed by someone else (e.g. the hopper's generator) as ``parcel``."""
@@ -753,16 +758,19 @@ class Stepper:
         if not len(slots):
             return
         parcels = self.slot_parcel[slots]
+        radius = self.radius[slots]
         E = self.events
         # Exit: first check beyond the rim of the parcel's disc, interpolated
         # back to the rim. In the full scene a parcel belongs to the disc it is nearest.
-        if self.config.run.scene == "full":
+        if len(self.sides) == 1:
+            which = None
+        elif self.config.run.scene == "full":
             which = np.argmin(np.linalg.norm(pos[:, None] - self.centres[None], axis=2), axis=1)
         else:
             which = self._disc_index(E.disc[parcels])
-        beyond, rel_face, height, normal, top = self._beyond(slots, pos, which)
+        beyond, rel_face, r2, height, normal, top = self._beyond(radius, pos, which)
         self.was_inside[slots[~beyond]] = True
-        self._kinematic_contacts(t, slots, parcels, vel, rel_face, height, top)
+        self._kinematic_contacts(t, slots, parcels, vel, r2, height, top)
         # A parcel the unit touched has been inside, even if no round saw it there
         # (struck and flung over the free edge within one round at high speeds).
         been_in = self.was_inside[slots] | ~np.isnan(E.first_contact_time_s[parcels])
@@ -773,24 +781,28 @@ class Stepper:
             rows = exiting.nonzero()[0]
             ids = parcels[rows]
             E.exit_time_s[ids] = t
-            state = np.concatenate([pos, vel, rel_face, normal, self.round_air[slots], self._angvel(slots),
-                                    height[:, None], top[:, None]], axis=1)[rows]
-            spin = which[rows]
+            state = np.concatenate([pos, vel, rel_face, np.broadcast_to(normal, pos.shape), self.round_air[slots],
+                                    self._angvel(slots), height[:, None], top[:, None]], axis=1)[rows]
+            spin = which[rows] if which is not None else np.zeros(len(rows), int)
             self._exits_pending.append((ids, spin, state, self._qpos[self.spin_qpos][spin],
                                         self._qvel[self.spin_dof][spin]))
         done = np.zeros(len(slots), bool)
         # Landing inside MuJoCo (no bounce): a sphere that will touch the
         # ground before the next round lands where its ballistic path meets
         # z = -H + r (drag changes that path by micrometres in one round).
-        height = pos[:, 2] - self.radius[slots] - self.ground_z
+        # None can while the lowest is higher than the fastest allowed fall in a round.
         g = self.config.material.gravity_mps2
         horizon = self._round_s
-        vz = vel[:, 2]
-        reach = height + vz * horizon - 0.5 * g * horizon ** 2
-        landed = (height <= 1e-6) | (reach <= 0)
+        fall = self.v_max * horizon + 0.5 * g * horizon ** 2
+        if float(pos[:, 2].min()) - self._r_max - self.ground_z > fall + 1e-6:
+            landed = done
+        else:
+            height = pos[:, 2] - radius - self.ground_z
+            vz = vel[:, 2]
+            landed = (height <= 1e-6) | (height + vz * horizon - 0.5 * g * horizon ** 2 <= 0)
         if landed.any():
             rows = parcels[landed]
-            h, w = np.maximum(height[landed], 0.0), vz[landed]
+            h, w = np.maximum(height[landed], 0.0), vel[landed, 2]
             tau = (w + np.sqrt(w * w + 2 * g * h)) / g  # root of h + w·τ - g τ²/2 = 0
             land = pos[landed] + vel[landed] * tau[:, None]
             E.land_time_s[rows] = t + tau
@@ -858,20 +870,25 @@ class Stepper:
         """Index into ``self.sides`` of each parcel's disc (``disc`` +1/-1)."""
         return (disc == -1).astype(int) if len(self.sides) > 1 else np.zeros(len(disc), int)
 
-    def _beyond(self, slots: np.ndarray, pos: np.ndarray, which: np.ndarray):
-        """Whether each particle has left the unit of disc ``self.sides[which]``: off the rim (its
-        radius in the disc plane passes R) or over the blades' free edge (its height above the
-        face passes the blade height plus its radius). Returns (beyond, in-plane offset from the
-        disc centre, height, the disc's normal, the height limit), each per particle."""
-        rel = pos - self.centres[which]
-        normal = self.disc_axes[which, 0]
+    def _beyond(self, radius: np.ndarray, pos: np.ndarray, which: np.ndarray | None):
+        """Whether each particle (radii ``radius``) has left the unit of disc ``self.sides[which]``
+        (None: the scene's one disc): off the rim (its radius in the disc plane passes R) or over
+        the blades' free edge (its height above the face passes the blade height plus its
+        radius). Returns (beyond, in-plane offset from the disc centre, its square, height,
+        the disc's normal (or the one disc's, (3,)), the height limit), per particle."""
+        if which is None:
+            centre, normal = self.centres[0], self.disc_axes[0, 0]
+        else:
+            centre, normal = self.centres[which], self.disc_axes[which, 0]
+        rel = pos - centre
         height = _dots(rel, normal)
         rel_face = rel - height[:, None] * normal
-        top = self.config.geometry.blade_height_m + self.radius[slots]
-        beyond = (_dots(rel_face, rel_face) > self.R ** 2) | (height > top)
-        return beyond, rel_face, height, normal, top
+        r2 = _dots(rel_face, rel_face)
+        top = self.config.geometry.blade_height_m + radius
+        beyond = (r2 > self.R ** 2) | (height > top)
+        return beyond, rel_face, r2, height, normal, top
 
-    def _kinematic_contacts(self, t, slots, parcels, vel, rel_face, height, top) -> None:
+    def _kinematic_contacts(self, t, slots, parcels, vel, r2, height, top) -> None:
         """First contact of parcels the unit struck between two rounds.
 
         Contacts are read from MuJoCo only at rounds, and a blade strike lasts
@@ -882,8 +899,7 @@ class Stepper:
         """
         dt = t - self.round_time[slots]
         kick = vel - self.round_vel[slots] - (self.gravity + self.round_air[slots]) * dt[:, None]
-        near = ((_dots(rel_face, rel_face) < (self.R + 0.01) ** 2)
-                & (height < top + 0.01))
+        near = (r2 < (self.R + 0.01) ** 2) & (height < top + 0.01)
         struck = near & (_dots(kick, kick) > KICK_MPS ** 2)
         fresh = parcels[struck & np.isnan(self.events.first_contact_time_s[parcels])]
         self.events.first_contact_time_s[fresh] = t

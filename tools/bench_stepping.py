@@ -1,12 +1,14 @@
 """Cost of the stepping core against a bare ``mj_step`` loop of the same model and state.
 
-    python tools/bench_stepping.py [--scene single] [--warmup 0.3] [--measure 0.3] [--every 3]
+    python tools/bench_stepping.py [--scene single] [--warmup 0.3] [--measure 0.3] [--repeat 3] [--every 3]
 
 Feeds the default single disc at 700 rpm for ``--warmup`` seconds so the unit
 is loaded, then runs the core (feed, guards, bookkeeping, hand-off) for
 ``--measure`` seconds, timing its ``mj_step`` calls apart from everything else
 (and each round's): the core's own overhead is the rest of its wall time over
-the ``mj_step`` time.
+the ``mj_step`` time. The run is deterministic, so it is repeated ``--repeat``
+times from the start: noise only ever adds time, and the figures are the
+median and the least of the repeats.
 
 That only counts if ``mj_step`` costs inside the core what it costs alone. A
 second, identical run (same plan and seed: runs are deterministic) copies the
@@ -52,22 +54,26 @@ def main() -> None:
     p.add_argument("--scene", default="single", choices=["single", "dual"])
     p.add_argument("--warmup", type=float, default=0.3)
     p.add_argument("--measure", type=float, default=0.3)
+    p.add_argument("--repeat", type=int, default=3, help="measured runs (each from the start)")
     p.add_argument("--every", type=int, default=3, help="copy every this many rounds for the bare loop")
     p.add_argument("--tau", type=float, default=80.0)
     args = p.parse_args()
-    if min(args.warmup, args.measure) <= 0 or args.every < 1:
-        p.error("--warmup and --measure must be > 0 s and --every >= 1")
+    if min(args.warmup, args.measure) <= 0 or args.every < 1 or args.repeat < 1:
+        p.error("--warmup and --measure must be > 0 s, --every and --repeat >= 1")
     config = Config().replace(geometry={"tau_deg": args.tau},
                               run={"scene": args.scene, "duration_s": args.warmup + args.measure})
     t_end = args.warmup + args.measure
 
-    stepper = _loaded(config, args.warmup)
-    rounds = [(stepper.wall_mujoco_s, stepper.steps)]  # mj_step wall time and steps at each round's end
-    steps0, mj0 = stepper.steps, stepper.wall_mujoco_s
-    w0 = time.perf_counter()
-    stepper.run_until(t_end, progress=lambda t: rounds.append((stepper.wall_mujoco_s, stepper.steps)))
-    core = time.perf_counter() - w0
-    steps, mj = stepper.steps - steps0, stepper.wall_mujoco_s - mj0
+    runs = []  # (core wall, mj_step wall, steps) of each repeat
+    for _ in range(args.repeat):
+        stepper = _loaded(config, args.warmup)
+        rounds = [(stepper.wall_mujoco_s, stepper.steps)]  # mj_step wall time and steps at each round's end
+        steps0, mj0 = stepper.steps, stepper.wall_mujoco_s
+        w0 = time.perf_counter()
+        stepper.run_until(t_end, progress=lambda t: rounds.append((stepper.wall_mujoco_s, stepper.steps)))
+        runs.append((time.perf_counter() - w0, stepper.wall_mujoco_s - mj0, stepper.steps - steps0))
+    overhead = np.array([(core - mj) / mj for core, mj, _ in runs])
+    core, mj, steps = runs[int(np.argsort(overhead)[len(runs) // 2])]  # the median repeat
     model, pool = stepper.m, stepper.pool
 
     # The same rounds again, copied where each round's steps begin.
@@ -116,7 +122,8 @@ def main() -> None:
           f"at the end, pool {pool.size}")
     print(f"mj_step inside the core      : {us * mj / steps:8.1f} us/step  {mj / args.measure:6.2f} s wall per sim s")
     print(f"stepping core in all         : {us * core / steps:8.1f} us/step  {core / args.measure:6.2f} s wall per sim s")
-    print(f"core overhead                : {100 * (core - mj) / mj:+.1f} %  over its own mj_step time (target < 10 %)")
+    print(f"core overhead                : {100 * (core - mj) / mj:+.1f} %  over its own mj_step time (target < 10 %); "
+          f"median of {len(runs)} repeats, least {100 * overhead.min():+.1f} %")
     print(f"{len(bare)} rounds (1 in {args.every}) of the stretch, the same model and state, median per round:")
     print(f"  mj_step inside the core    : {us * np.median(inside):8.1f} us/step")
     print(f"  bare mj_step loop          : {us * np.median(bare):8.1f} us/step  "
