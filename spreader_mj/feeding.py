@@ -302,7 +302,7 @@ class PoolSlots:
         return free.pop()
 
     def give(self, slots) -> None:
-        for slot in np.atleast_1d(slots).tolist():
+        for slot in np.asarray(slots).ravel().tolist():
             self._free[self._key[slot]].append(slot)
 
     @property

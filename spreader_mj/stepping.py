@@ -72,6 +72,7 @@ twice the sphere's diameter (> 6.5 mm for the 4 mm blades and 1.25 mm spheres),
 more than 0.2 ms even at 30 m/s relative speed: a side change between two
 looks 0.1 ms apart whose chord meets the plate inside its outline is
 tunnelling, not an edge."""
+_THIS_AND_NEXT = np.array([[0], [1]])  # (s + it: looks s and s + 1; np.stack's Python costs 35 us cold)
 KICK_MPS = 0.5
 MIN_HANDOFF_SPEED_MPS = 0.5
 FEED_BLOCK_PERIODS = 2.0
@@ -211,6 +212,8 @@ class Stepper:
         self._qpos, self._qvel, self._xfrc = data.qpos, data.qvel, data.xfrc_applied
         self._warnings = data.warning.number
         self._gravcomp, self._pair_geom1, self._pair_geom2 = model.body_gravcomp, model.pair_geom1, model.pair_geom2
+        self._geom_size, self._geom_type = model.geom_size, model.geom_type
+        self._geom_xpos, self._geom_xmat = data.geom_xpos, data.geom_xmat.reshape(-1, 3, 3)
         self._qvel_dofs = self.vadr[:, None] + np.arange(6 if self.free else 3)  # (pool, dofs) of each body
         self._pair_built, self._pair_parked, self._slot_pairs = _pool_pairs(model, self.geom, self.geom_to_slot)
         self._point_pairs(np.arange(pool.size), self._pair_parked)  # the whole pool starts parked
@@ -442,7 +445,7 @@ class Stepper:
             return
         cand = np.concatenate([plan.pos_m[i0:i1, None], plan.alt_pos_m[i0:i1]], axis=1) + shift
         c = cand.shape[1]
-        points, radii = cand.reshape(-1, 3), np.repeat(radius, c)
+        points, radii = cand.reshape(-1, 3), radius.repeat(c)
         clear = self._clear_of_plates(points, radii)
         if len(others):
             clear &= ~self._overlaps(points, radii, others, other_r).any(axis=1)
@@ -452,7 +455,7 @@ class Stepper:
             ok = clear[k]
             if taken:
                 picked = cand[np.arange(len(taken)), taken]
-                ok = ok & ~self._overlaps(cand[k], np.full(c, radius[k]), picked, radius[:len(taken)]).any(axis=1)
+                ok = ok & ~self._overlaps(cand[k], radius[k:k + 1], picked, radius[:len(taken)]).any(axis=1)
             if not ok.any():
                 wait = t - plan.time_s[i0 + k]
                 self.max_release_delay_s = max(self.max_release_delay_s, wait)
@@ -644,14 +647,14 @@ class Stepper:
         ``pos`` (S, N, 3) the watched centres at each look, ``disc`` (S, N, sides, 3) fixed in the discs."""
         K = len(g)
         # the K centres before and after, in every plate's axes; then each in its own plate's
-        ends = disc[np.stack((s, s + 1)), a].reshape(2 * K, -1) @ self._plates_m + self._plates_b_flat
+        ends = disc[s + _THIS_AND_NEXT, a].reshape(2 * K, -1) @ self._plates_m + self._plates_b_flat
         ends = ends.reshape(2, K, -1, 3)[:, np.arange(K), g]  # (2, K, 3)
         before, after = ends[0], ends[1]
         frac = before[:, 2] / (before[:, 2] - after[:, 2])
         cross = np.abs(before[:, :2] + frac[:, None] * (after[:, :2] - before[:, :2])) * self._steel_inv_half[g]
-        through = np.where(self.steel_is_box[g], cross.max(axis=1), (cross * cross).sum(axis=1)) < 1.0
-        if through.any():
-            k = int(through.argmax())
+        through = (np.where(self.steel_is_box[g], cross.max(axis=1), (cross * cross).sum(axis=1)) < 1.0).nonzero()[0]
+        if len(through):
+            k = int(through[0])
             slot = self._watch[a[k]]
             t0, every, steps = self._look_clock
             raise GuardError("tunnelling", t0 + self.dt * min((int(s[k]) + 1) * every, steps),
@@ -680,10 +683,11 @@ class Stepper:
             slot_of, unit = self._geom_slot_list, self._unit_geom_list
             touching = [slot for g0, g1 in self.d.contact.geom.tolist()
                         if (unit[g0] or unit[g1]) and (slot := max(slot_of[g0], slot_of[g1])) >= 0]
-            if touching:
-                parcels = self.slot_parcel[touching]
-                fresh = parcels[np.isnan(self.events.first_contact_time_s[parcels])]
-                self.events.first_contact_time_s[fresh] = t
+            first = self.events.first_contact_time_s
+            for slot in touching:
+                parcel = self.slot_parcel[slot]
+                if first[parcel] != first[parcel]:  # NaN: none yet
+                    first[parcel] = t
 
     def _penetration(self, pairs: np.ndarray):
         """True overlap of each contact pair (with at least one particle), from the geometry.
@@ -695,26 +699,29 @@ class Stepper:
         particle geom id, other geom id); of two particles the smaller is the
         particle, the one whose radius scales the ratio.
         """
+        # Array methods and ufuncs only, on views made once: this runs when a record
+        # falls, right after mj_step, where each Python-level numpy function is slow.
         g0, g1 = pairs[:, 0], pairs[:, 1]
-        swap = (self.geom_to_slot[g0] < 0) | ((self.geom_to_slot[g1] >= 0)
-                                              & (self.m.geom_size[g1, 0] < self.m.geom_size[g0, 0]))
-        part = np.where(swap, pairs[:, 1], pairs[:, 0])
-        other = np.where(swap, pairs[:, 0], pairs[:, 1])
-        r = self.m.geom_size[part, 0]
-        centre = self.d.geom_xpos[part]
-        local = np.einsum("ai,aij->aj", centre - self.d.geom_xpos[other],
-                          self.d.geom_xmat[other].reshape(-1, 3, 3))
-        size = self.m.geom_size[other]
-        kind = self.m.geom_type[other]
+        slot_of, sizes = self.geom_to_slot, self._geom_size
+        swap = (slot_of[g0] < 0) | ((slot_of[g1] >= 0) & (sizes[g1, 0] < sizes[g0, 0]))
+        part = np.where(swap, g1, g0)
+        other = np.where(swap, g0, g1)
+        r = sizes[part, 0]
+        rel = self._geom_xpos[part] - self._geom_xpos[other]
+        local = (rel[:, :, None] * self._geom_xmat[other]).sum(axis=1)  # rel @ xmat
+        size = sizes[other]
+        kind = self._geom_type[other]
         q = np.abs(local) - size
-        q_cyl = np.column_stack([np.hypot(local[:, 0], local[:, 1]) - size[:, 0], np.abs(local[:, 2]) - size[:, 1],
-                                 np.full(len(r), -np.inf)])
-        q = np.where((kind == mujoco.mjtGeom.mjGEOM_CYLINDER)[:, None], q_cyl, q)
-        outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
-        sdf = outside + np.minimum(q.max(axis=1), 0.0)
+        cyl = kind == mujoco.mjtGeom.mjGEOM_CYLINDER
+        if cyl.any():  # a cylinder's radial and axial excess
+            q[cyl, 0] = np.hypot(local[cyl, 0], local[cyl, 1]) - size[cyl, 0]
+            q[cyl, 1] = np.abs(local[cyl, 2]) - size[cyl, 1]
+            q[cyl, 2] = -np.inf
+        out = np.maximum(q, 0.0)
+        sdf = np.sqrt((out * out).sum(axis=1)) + np.minimum(q.max(axis=1), 0.0)
         sdf = np.where(kind == mujoco.mjtGeom.mjGEOM_PLANE, local[:, 2], sdf)
         sphere = kind == mujoco.mjtGeom.mjGEOM_SPHERE
-        depth = np.where(sphere, r + size[:, 0] - np.linalg.norm(local, axis=1), r - sdf)
+        depth = np.where(sphere, r + size[:, 0] - np.sqrt((local * local).sum(axis=1)), r - sdf)
         return depth, depth / r, part, other
 
     # -- bookkeeping ----------------------------------------------------------
@@ -768,21 +775,21 @@ class Stepper:
             which = np.argmin(np.linalg.norm(pos[:, None] - self.centres[None], axis=2), axis=1)
         else:
             which = self._disc_index(E.disc[parcels])
-        beyond, rel_face, r2, height, normal, top = self._beyond(radius, pos, which)
+        beyond, rel_face, r2, height, top = self._beyond(radius, pos, which)
         self.was_inside[slots[~beyond]] = True
         self._kinematic_contacts(t, slots, parcels, vel, r2, height, top)
         # A parcel the unit touched has been inside, even if no round saw it there
         # (struck and flung over the free edge within one round at high speeds).
         been_in = self.was_inside[slots] | ~np.isnan(E.first_contact_time_s[parcels])
-        exiting = beyond & np.isnan(E.exit_time_s[parcels]) & been_in
-        if exiting.any():
+        # (index arrays' lengths, not .any(): each kind of numpy call costs ~20 us cold)
+        rows = (beyond & np.isnan(E.exit_time_s[parcels]) & been_in).nonzero()[0]
+        if len(rows):
             # Booked now, carried back to the rim in _finish_exits for all exits at once:
             # the state it needs, one row per exit.
-            rows = exiting.nonzero()[0]
             ids = parcels[rows]
             E.exit_time_s[ids] = t
-            state = np.concatenate([pos, vel, rel_face, np.broadcast_to(normal, pos.shape), self.round_air[slots],
-                                    self._angvel(slots), height[:, None], top[:, None]], axis=1)[rows]
+            state = np.concatenate([pos, vel, rel_face, self.round_air[slots], self._angvel(slots),
+                                    height[:, None], top[:, None]], axis=1)[rows]
             spin = which[rows] if which is not None else np.zeros(len(rows), int)
             self._exits_pending.append((ids, spin, state, self._qpos[self.spin_qpos][spin],
                                         self._qvel[self.spin_dof][spin]))
@@ -795,39 +802,42 @@ class Stepper:
         horizon = self._round_s
         fall = self.v_max * horizon + 0.5 * g * horizon ** 2
         if float(pos[:, 2].min()) - self._r_max - self.ground_z > fall + 1e-6:
-            landed = done
+            rows = ()
         else:
             height = pos[:, 2] - radius - self.ground_z
             vz = vel[:, 2]
-            landed = (height <= 1e-6) | (height + vz * horizon - 0.5 * g * horizon ** 2 <= 0)
-        if landed.any():
-            rows = parcels[landed]
-            h, w = np.maximum(height[landed], 0.0), vel[landed, 2]
+            rows = ((height <= 1e-6) | (height + vz * horizon - 0.5 * g * horizon ** 2 <= 0)).nonzero()[0]
+        if len(rows):
+            ids = parcels[rows]
+            h, w = np.maximum(height[rows], 0.0), vel[rows, 2]
             tau = (w + np.sqrt(w * w + 2 * g * h)) / g  # root of h + w·τ - g τ²/2 = 0
-            land = pos[landed] + vel[landed] * tau[:, None]
-            E.land_time_s[rows] = t + tau
-            E.land_pos_m[rows, :2] = land[:, :2]
-            E.land_pos_m[rows, 2] = self.ground_z
-            E.state[rows] = ev.LANDED
-            done |= landed
+            land = pos[rows] + vel[rows] * tau[:, None]
+            E.land_time_s[ids] = t + tau
+            E.land_pos_m[ids, :2] = land[:, :2]
+            E.land_pos_m[ids, 2] = self.ground_z
+            E.state[ids] = ev.LANDED
+            done[rows] = True
+        some_done = bool(len(rows))
         if not self.config.flight.handoff:  # with hand-off nothing stays in MuJoCo that far out
-            lost = (_dots(pos, pos) > LOST_DISTANCE_M ** 2) & ~done
-            if lost.any():
-                E.state[parcels[lost]] = ev.LOST
-                done |= lost
+            rows = ((_dots(pos, pos) > LOST_DISTANCE_M ** 2) & ~done).nonzero()[0]
+            if len(rows):
+                E.state[parcels[rows]] = ev.LOST
+                done[rows] = some_done = True
         else:
             away = (speed2 > MIN_HANDOFF_SPEED_MPS ** 2) & ~done
             for centre, reach in self.reach:
                 rel = pos - centre
                 away &= (_dots(rel, rel) > reach ** 2) & (_dots(rel, vel) > 0)
-            if away.any():
-                rows = away.nonzero()[0]
+            rows = away.nonzero()[0]
+            if len(rows):
                 self.handoff.add(parcels[rows], t, pos[rows], vel[rows], self._angvel(slots[rows]))
                 E.state[parcels[rows]] = ev.AIRBORNE
-                done |= away
-        if done.any():
+                done[rows] = some_done = True
+        if some_done:
             self._park(slots[done])
-        self._apply_air(slots[~done], vel[~done])
+            self._apply_air(slots[~done], vel[~done])
+        else:
+            self._apply_air(slots, vel)
 
     def _finish_exits(self) -> None:
         """Carry the exits booked since the last call back to the rim (or the free edge),
@@ -840,8 +850,9 @@ class Stepper:
         ids, which, state, spin_angle, spin_rate = (np.concatenate(part) for part in zip(*self._exits_pending))
         self._exits_pending.clear()
         E = self.events
-        pos, vel, rel_face, normal, air, w = (state[:, k:k + 3] for k in range(0, 18, 3))
-        height, top = state[:, 18], state[:, 19]
+        pos, vel, rel_face, air, w = (state[:, k:k + 3] for k in range(0, 15, 3))
+        height, top = state[:, 15], state[:, 16]
+        normal = self.disc_axes[which, 0]
         v_h = _dots(vel, normal)
         r, v = rel_face, vel - v_h[:, None] * normal
         # Time since |r - v·Δt| = R in the face plane (the most recent root)...
@@ -875,7 +886,7 @@ class Stepper:
         (None: the scene's one disc): off the rim (its radius in the disc plane passes R) or over
         the blades' free edge (its height above the face passes the blade height plus its
         radius). Returns (beyond, in-plane offset from the disc centre, its square, height,
-        the disc's normal (or the one disc's, (3,)), the height limit), per particle."""
+        the height limit), per particle."""
         if which is None:
             centre, normal = self.centres[0], self.disc_axes[0, 0]
         else:
@@ -886,7 +897,7 @@ class Stepper:
         r2 = _dots(rel_face, rel_face)
         top = self.config.geometry.blade_height_m + radius
         beyond = (r2 > self.R ** 2) | (height > top)
-        return beyond, rel_face, r2, height, normal, top
+        return beyond, rel_face, r2, height, top
 
     def _kinematic_contacts(self, t, slots, parcels, vel, r2, height, top) -> None:
         """First contact of parcels the unit struck between two rounds.
