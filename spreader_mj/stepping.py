@@ -25,10 +25,8 @@ at small steps (``TUNNEL_CHECK_S``: a crossing cannot be mistaken for going
 round an edge): a look gathers the watched centres and the disc angles out of
 ``qpos`` (the plates' frames follow from the angles) and reads the deepest
 contact's distance (a MuJoCo sensor; overlaps are measured from the geometry
-only when it is deep enough to matter); the looks of ``JUDGE_ROUNDS`` rounds
-are judged for tunnelling together, and those taken so far whenever the run
-ends or another guard fires (a tunnelling before it is the one named), naming
-the time of the crossing.
+only when it is deep enough to matter); a round's looks are judged for
+tunnelling together at its end, naming the time of the crossing.
 ``non_finite`` and ``energy`` (states that persist: MuJoCo's warning counters
 stay set, a too-fast particle stays fast), the bookkeeping and the feed run
 every ``solver.guard_interval_steps`` steps, so event times have that
@@ -75,9 +73,6 @@ more than 0.2 ms even at 30 m/s relative speed: a side change between two
 looks 0.1 ms apart whose chord meets the plate inside its outline is
 tunnelling, not an edge."""
 _THIS_AND_NEXT = np.array([[0], [1]])  # (s + it: looks s and s + 1; np.stack's Python costs 35 us cold)
-JUDGE_ROUNDS = 2
-"""The tunnelling guard judges the looks of this many bookkeeping rounds at once
-(and those taken so far when a run stops or another guard fires)."""
 KICK_MPS = 0.5
 MIN_HANDOFF_SPEED_MPS = 0.5
 FEED_BLOCK_PERIODS = 2.0
@@ -257,18 +252,15 @@ class Stepper:
         self._watch = np.zeros(0, int)
         self._plate_frames(model)
         # A look gathers the disc angles and the watched centres out of qpos into one
-        # compact row: qpos is in cache right after mj_step, and the judge then reads a
-        # few contiguous rows. Angles and centres are of the same instant (geom_xpos
-        # lags qpos by a step); the plates' frames follow from the angles. The judge
-        # costs per call, not per look: it takes JUDGE_ROUNDS rounds' looks at once.
-        looks = JUDGE_ROUNDS * (self.interval + 1)  # at most one look per step, plus each round's first
+        # compact row: qpos is in cache right after mj_step, and the round's judge then
+        # reads a few contiguous rows. Angles and centres are of the same instant
+        # (geom_xpos lags qpos by a step); the plates' frames follow from the angles.
+        looks = self.interval + 1  # at most one look per step, plus the round's first
         self._look_q = np.zeros((looks, len(self.sides) + 3 * pool.size))
         self._look_idx = self.spin_qpos.copy()  # the qpos each look gathers: angles, then centres
         self._look_rows = self._look_q[:, :len(self._look_idx)]
-        self._looks = 0  # rows of the window taken
-        self._look_rounds: list = []  # the window's rounds: (first row, start, first slot watched
-        # from it (its index in _watch), steps between looks, steps)
-        self._watched = np.zeros(pool.size, bool)  # the window's watched slots
+        self._look_clock = (0.0, 1, 0)  # the round's start, steps between looks, steps: when look i was taken
+        self._looks = 1
         self._sensordata = data.sensordata
         self.reach = [(c, self.R + config.flight.handoff_clearance_m) for c in self.centres]
         if config.run.scene == "full":
@@ -506,30 +498,15 @@ class Stepper:
     # -- guards ---------------------------------------------------------------
 
     def _refresh_watch(self, t: float) -> None:
-        """Watch the slots released and not yet exited, besides those the window watches
-        already, and take the round's first look, after this round's releases: a parcel
-        is watched from the state it entered in.
-
-        The judge compares a slot's looks only from the round it was first watched in,
-        and no look with the one before it across a round's start (no time passes
-        between them: only releases and parks move bodies there).
-        """
+        """Choose the slots the tunnelling guard watches this round (released and not
+        yet exited) and take the round's first look, after this round's releases:
+        a parcel is watched from the state it entered in."""
         slots = self.active_slots()
-        watch = slots[np.isnan(self.events.exit_time_s[self.slot_parcel[slots]])]
-        row = self._looks
-        if not row:
-            self._watched[self._watch] = False
-            self._watch = watch
-        else:
-            watch = watch[~self._watched[watch]]
-            self._watch = np.concatenate([self._watch, watch])
-        self._watched[watch] = True
-        if len(watch) or not row:
-            self._look_idx = np.concatenate([self.spin_qpos, self._qpos_xyz[self._watch].ravel()])
-            self._look_rows = self._look_q[:, :len(self._look_idx)]
-        self._qpos.take(self._look_idx, out=self._look_rows[row])
-        self._looks = row + 1
-        self._look_rounds.append((row, t, len(self._watch) - len(watch)))
+        self._watch = slots[np.isnan(self.events.exit_time_s[self.slot_parcel[slots]])]
+        self._look_idx = np.concatenate([self.spin_qpos, self._qpos_xyz[self._watch].ravel()])
+        self._look_rows = self._look_q[:, :len(self._look_idx)]
+        self._qpos.take(self._look_idx, out=self._look_rows[0])
+        self._looks = 1
 
     def _penetration_guard(self, t: float) -> None:
         """Stop the run on an overlap deeper than ``solver.max_penetration_ratio`` of a
@@ -646,12 +623,11 @@ class Stepper:
         return disc
 
     def _tunnel_guard(self) -> None:
-        """Judge the window's looks and start a new window: a centre that changed sides
-        of a steel plate's mid-plane between two looks of a round, along a chord that
-        meets the plate inside its outline, tunnelled. Side changes are common (a
-        blade's plane sweeps the whole face); only they pay for the chord test."""
-        n, rounds = self._looks, self._look_rounds
-        self._looks, self._look_rounds = 0, []
+        """Judge the round's looks: a centre that changed sides of a steel plate's
+        mid-plane between two looks, along a chord that meets the plate inside its
+        outline, tunnelled. Side changes are common (a blade's plane sweeps the whole
+        face); only they pay for the chord test."""
+        n = self._looks
         if len(self._watch) and n > 1:
             looks, k = self._look_rows[:n], len(self.sides)
             pos = looks[:, k:].reshape(n, len(self._watch), 3)
@@ -660,20 +636,15 @@ class Stepper:
             disc = self._in_disc(pos, looks[:, :k])
             height = disc.reshape(-1, disc.shape[2] * 3) @ self._plates_mz  # above each plate's mid-plane, less its offset
             side = (height > self._plates_bz).reshape(n, len(self._watch), -1)
-            changed = side[1:] != side[:-1]
-            for first, _, new, *_ in rounds[1:]:
-                changed[first - 1] = False  # across a round's start
-                changed[:first, new:] = False  # slots not yet watched
-            flipped = changed.ravel().nonzero()[0]
+            flipped = (side[1:] != side[:-1]).ravel().nonzero()[0]
             if len(flipped):
                 s, a, g = np.unravel_index(flipped, (n - 1,) + side.shape[1:])
-                self._check_crossings(s, a, g, pos, disc, rounds)
+                self._check_crossings(s, a, g, pos, disc)
 
     def _check_crossings(self, s: np.ndarray, a: np.ndarray, g: np.ndarray, pos: np.ndarray,
-                         disc: np.ndarray, rounds: list) -> None:
+                         disc: np.ndarray) -> None:
         """Side changes (K,) between looks ``s`` and ``s + 1`` of watched row ``a`` and plate ``g``;
-        ``pos`` (S, N, 3) the watched centres at each look, ``disc`` (S, N, sides, 3) fixed in the
-        discs, ``rounds`` the window's rounds (as ``_look_rounds``)."""
+        ``pos`` (S, N, 3) the watched centres at each look, ``disc`` (S, N, sides, 3) fixed in the discs."""
         K = len(g)
         # the K centres before and after, in every plate's axes; then each in its own plate's
         ends = disc[s + _THIS_AND_NEXT, a].reshape(2 * K, -1) @ self._plates_m + self._plates_b_flat
@@ -683,10 +654,10 @@ class Stepper:
         cross = np.abs(before[:, :2] + frac[:, None] * (after[:, :2] - before[:, :2])) * self._steel_inv_half[g]
         through = (np.where(self.steel_is_box[g], cross.max(axis=1), (cross * cross).sum(axis=1)) < 1.0).nonzero()[0]
         if len(through):
-            k = int(through[np.argmin(s[through])])  # the earliest
-            slot, look = self._watch[a[k]], int(s[k]) + 1
-            first, t0, _, every, steps = next(r for r in reversed(rounds) if r[0] <= look)
-            raise GuardError("tunnelling", t0 + self.dt * min((look - first) * every, steps),
+            k = int(through[0])
+            slot = self._watch[a[k]]
+            t0, every, steps = self._look_clock
+            raise GuardError("tunnelling", t0 + self.dt * min((int(s[k]) + 1) * every, steps),
                              f"particle {self.slot_parcel[slot]} (d = {2e3 * self.radius[slot]:.2f} mm) passed "
                              f"through {self.m.geom(self.steel[g[k]]).name} near "
                              f"{np.round(pos[s[k] + 1, a[k]], 4).tolist()} m; "
@@ -995,7 +966,6 @@ class Stepper:
                 hooks = self.step_hooks
                 every = 1 if hooks else self.tunnel_every
                 self._refresh_watch(t)
-                self._look_rounds[-1] += (every, steps)
                 chunks = [every] * (steps // every) + ([steps % every] if steps % every else [])
                 # The looks, inline: this loop is the only per-step cost of the guards.
                 # (qpos.take, not np.take: the function's Python wrapper doubles a look's cost)
@@ -1013,16 +983,13 @@ class Stepper:
                         for hook in hooks:
                             hook(d.time)
                 self._looks = first + len(chunks)
+                self._look_clock = (t, every, steps)
                 self.wall_mujoco_s += wall
                 self.steps += steps
-                if len(self._look_rounds) == JUDGE_ROUNDS or d.time >= t_end - 0.5 * self.dt:
-                    self._tunnel_guard()
+                self._tunnel_guard()
                 self._bookkeeping(d.time)
                 if progress is not None:
                     progress(d.time)
-        except GuardError:
-            self._tunnel_guard()  # a tunnelling in the window's looks came first: name it
-            raise
         finally:
             self._finish_exits()  # the events are whole however the run ends
         self._record_frame(d.time)

@@ -42,37 +42,18 @@ def _shoot_at_blade(config, speed):
     return stepper
 
 
-def _thin_blade(**solver):
-    return Config().replace(run={"scene": "particle"}, operation={"speed_rpm": 1.0},
-                            geometry={"blade_thickness_m": 0.0005},
-                            material={"reference_particle_mass_kg": 1e-6},
-                            contact={"speculative": False, "friction_timeconst_s": 8e-4},
-                            solver={"timestep_s": 4e-4, **solver})
-
-
-@pytest.mark.parametrize("interval", [80, 5])  # the run in one round; a window of two 2 ms rounds
+@pytest.mark.parametrize("interval", [80, 5])  # the run in one round; in five 2 ms rounds
 def test_tunnelling_guard_fires_for_a_thin_blade_without_speculative_contacts(interval):
-    stepper = _shoot_at_blade(_thin_blade(guard_interval_steps=interval), 60.0)
+    config = Config().replace(run={"scene": "particle"}, operation={"speed_rpm": 1.0},
+                              geometry={"blade_thickness_m": 0.0005},
+                              material={"reference_particle_mass_kg": 1e-6},
+                              contact={"speculative": False, "friction_timeconst_s": 8e-4},
+                              solver={"timestep_s": 4e-4, "guard_interval_steps": interval})
+    stepper = _shoot_at_blade(config, 60.0)
     with pytest.raises(GuardError) as info:
         stepper.run_until(0.01)
     assert info.value.guard == "tunnelling" and "disc_px_blade0" in str(info.value)
     assert info.value.time_s == pytest.approx(4e-4)  # 2 cm at 60 m/s: through in the first step
-
-
-def test_a_tunnelling_is_named_before_a_later_guard_of_its_window():
-    # Sped up past anything the machine can give before the first step: through the blade
-    # in it, and the first round's bookkeeping finds the energy from nowhere before the
-    # window (two rounds) is judged. The tunnelling came first and is the one reported.
-    stepper = _shoot_at_blade(_thin_blade(guard_interval_steps=5), 60.0)
-
-    def speed_up(t):
-        stepper.d.qvel[stepper.vadr[0]:stepper.vadr[0] + 3] *= 20.0
-
-    stepper.round_hooks.append(speed_up)
-    with pytest.raises(GuardError) as info:
-        stepper.run_until(0.01)
-    assert info.value.guard == "tunnelling" and info.value.time_s == pytest.approx(4e-4)
-    assert isinstance(info.value.__context__, GuardError) and info.value.__context__.guard == "energy"
 
 
 @pytest.mark.parametrize("plate, x, y, through", [
@@ -96,7 +77,7 @@ def test_the_chord_test_tells_a_crossing_through_a_plate_from_one_beside_it(plat
     stepper._watch = np.array([0])
     stepper._look_rows = stepper._look_q[:, :4]
     stepper._look_rows[:2] = np.column_stack([np.full(2, 1.0), ends])
-    stepper._looks, stepper._look_rounds = 2, [(0, 0.0, 0, 1, 1)]  # one round of one step
+    stepper._looks = 2
     if through:
         with pytest.raises(GuardError) as info:
             stepper._tunnel_guard()
