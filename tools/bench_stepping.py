@@ -23,6 +23,13 @@ stepped with every particle-steel pair live (the model as compiled).
 
 Run it on an idle machine and read the ratios: timings on shared machines vary
 by 10-20 % from run to run.
+
+What the overhead is made of: a round's 80 steps of ``mj_step`` push numpy's
+code out of the CPU's caches, and the first call of each kind after them costs
+15-110 us instead of 1-4 (measured on this project's machine: an add 17 us,
+fancy indexing 23, einsum 85, matmul 109; after 2 steps all are warm again). A
+round makes some 200 small array calls for its ~40 particles, so its cost
+follows the number and the kinds of its calls far more than the particles.
 """
 
 from __future__ import annotations
