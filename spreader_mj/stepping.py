@@ -804,12 +804,12 @@ class Stepper:
         if float(pos[:, 2].min()) - self._r_max - self.ground_z > fall + 1e-6:
             rows = ()
         else:
-            height = pos[:, 2] - radius - self.ground_z
+            above = pos[:, 2] - radius - self.ground_z  # the sphere's lowest point above the ground
             vz = vel[:, 2]
-            rows = ((height <= 1e-6) | (height + vz * horizon - 0.5 * g * horizon ** 2 <= 0)).nonzero()[0]
+            rows = ((above <= 1e-6) | (above + vz * horizon - 0.5 * g * horizon ** 2 <= 0)).nonzero()[0]
         if len(rows):
             ids = parcels[rows]
-            h, w = np.maximum(height[rows], 0.0), vel[rows, 2]
+            h, w = np.maximum(above[rows], 0.0), vel[rows, 2]
             tau = (w + np.sqrt(w * w + 2 * g * h)) / g  # root of h + w·τ - g τ²/2 = 0
             land = pos[rows] + vel[rows] * tau[:, None]
             E.land_time_s[ids] = t + tau
