@@ -87,6 +87,13 @@ def _dots(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return (a * b).sum(axis=1)
 
 
+def _in_axes(rel: np.ndarray, xmat: np.ndarray) -> np.ndarray:
+    """``rel @ xmat`` row by row: offsets (..., 3) in the frames ``xmat`` (..., 3, 3) (MuJoCo's
+    geom_xmat, columns the axes). A broadcast product: numpy's batched matmul is a cold code
+    path of its own right after mj_step."""
+    return (rel[..., None] * xmat).sum(axis=-2)
+
+
 class GuardError(RuntimeError):
     """A guard stopped the run: ``guard`` names it, ``time_s`` says when."""
 
@@ -395,8 +402,8 @@ class Stepper:
         point, so a parcel is never released inside a blade (a blade that
         reaches it later is an ordinary collision).
         """
-        rel = points[:, None, :] - self._steel_xpos  # (P, G, 3); in each plate's axes: rel @ xmat
-        out = np.maximum(np.abs((rel[..., None] * self._steel_xmat).sum(axis=2)) - self.steel_box, 0.0)
+        local = _in_axes(points[:, None, :] - self._steel_xpos, self._steel_xmat)  # (P, G, 3)
+        out = np.maximum(np.abs(local) - self.steel_box, 0.0)
         to_centre = points[:, None, :] - self.centres[None]
         reach = radius + self.omega * self.dt * np.sqrt((to_centre * to_centre).sum(axis=2).min(axis=1))
         return ((out * out).sum(axis=2) > (reach * reach)[:, None]).all(axis=1)  # squared distances to the plates
@@ -707,8 +714,7 @@ class Stepper:
         part = np.where(swap, g1, g0)
         other = np.where(swap, g0, g1)
         r = sizes[part, 0]
-        rel = self._geom_xpos[part] - self._geom_xpos[other]
-        local = (rel[:, :, None] * self._geom_xmat[other]).sum(axis=1)  # rel @ xmat
+        local = _in_axes(self._geom_xpos[part] - self._geom_xpos[other], self._geom_xmat[other])
         size = sizes[other]
         kind = self._geom_type[other]
         q = np.abs(local) - size
