@@ -137,6 +137,29 @@ def test_pool_guard_fires_when_the_pool_is_too_small():
     assert result.stopped["guard"] == "pool" and "feed.pool_size" in result.stopped["message"]
 
 
+def test_feed_guard_fires_when_the_inlet_stays_blocked():
+    # Every release point of the first parcel put inside blade 0, whose frame is held
+    # (no steps): the parcel waits, and once it has waited longer than the guard allows
+    # the release stops the run naming the feed parameters to move.
+    config = Config().replace(run={"scene": "single", "duration_s": 0.05})
+    model, _, pool = build_model(config)
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, 0)
+    mujoco.mj_kinematics(model, data)
+    plan = plan_feed(config, duration_s=0.05, seed=3)
+    blade = data.geom_xpos[model.geom("disc_px_blade0").id]
+    plan.pos_m[0] = blade
+    plan.alt_pos_m[0] = blade
+    stepper = Stepper(model, data, pool, config, plan)
+    t0 = float(plan.time_s[0])
+    stepper._release(t0)  # blocked: it waits
+    assert stepper.next_release == 0 and stepper.max_release_delay_s == 0.0
+    late = t0 + stepper.max_release_delay_allowed_s + 1e-3
+    with pytest.raises(GuardError) as info:
+        stepper._release(late)
+    assert info.value.guard == "feed" and "parcel 0" in str(info.value) and "feed.inlet_gap_m" in str(info.value)
+
+
 def test_pool_reuse_loses_nothing():
     config = Config().replace(run={"scene": "single", "duration_s": 0.6}, feed={"pool_size": 100})
     result = simulate(config)
