@@ -10,12 +10,12 @@ import math
 import numpy as np
 import pytest
 
-from spreader_mj import accuracy as A
-from spreader_mj import frames
+from spreader_mj.study import accuracy as A
+from spreader_mj.machine import frames
 from spreader_mj.cli import main
-from spreader_mj.params import Config
-from spreader_mj.summary import NUMERICAL_ERROR_FILE, numerical_error
-from spreader_mj.sweep import numerical_errors
+from spreader_mj.config.params import Config
+from spreader_mj.study.summary import NUMERICAL_ERROR_FILE, numerical_error
+from spreader_mj.study.sweep import numerical_errors
 
 SOFT = 100.0  # friction time constant in steps that removes the hop (docs/accuracy.md)
 

@@ -16,9 +16,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from spreader_mj import calibration as cal
-from spreader_mj import model as spreader_model
-from spreader_mj.params import Config
+from spreader_mj.study import calibration as cal
+from spreader_mj.machine import parts
+from spreader_mj.config.params import Config
 
 DEFAULTS = Config()
 PHASES = (0.1, 0.5, 0.9)
@@ -149,14 +149,14 @@ def test_friction_time_constant_must_scale_with_the_timestep():
 
 def test_probes_use_the_model_settings():
     m, _, _ = cal._surface_scene(DEFAULTS, "steel", 0.00375, 0.01)
-    pair = spreader_model.steel_pair_settings(DEFAULTS)
+    pair = parts.steel_pair_settings(DEFAULTS)
     assert m.npair == 1
     np.testing.assert_allclose(m.pair_solref[0], pair["solref"])
     np.testing.assert_allclose(m.pair_solreffriction[0], pair["solreffriction"])
     np.testing.assert_allclose(m.pair_solimp[0], pair["solimp"])
     np.testing.assert_allclose(m.pair_friction[0], pair["friction"])
     assert m.pair_dim[0] == pair["condim"]
-    geom = spreader_model.particle_geom_settings(DEFAULTS)
+    geom = parts.particle_geom_settings(DEFAULTS)
     g = m.geom("p0").id
     np.testing.assert_allclose(m.geom_solref[g], geom["solref"])
     np.testing.assert_allclose(m.geom_friction[g], geom["friction"])

@@ -5,9 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from spreader_mj import frames
-from spreader_mj.feeding import RELEASE_ALTERNATIVES, class_probabilities, parcel_mass_kg, plan_feed, release_times
-from spreader_mj.params import Config
+from spreader_mj.machine import frames
+from spreader_mj.config.derived import class_probabilities, parcel_mass_kg
+from spreader_mj.sim.feeding import RELEASE_ALTERNATIVES, plan_feed, release_times
+from spreader_mj.config.params import Config
 
 
 def test_mass_fractions_hold_within_sampling_error():

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from spreader_mj import params
-from spreader_mj.flight import (FlightModel, acceleration, fly_to_ground, reference_trajectory,
+from spreader_mj.config import params
+from spreader_mj.sim.flight import (FlightModel, acceleration, fly_to_ground, reference_trajectory,
                                 step, vacuum_landing)
 
 G = 9.81

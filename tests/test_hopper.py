@@ -12,13 +12,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from spreader_mj import events as ev
+from spreader_mj.sim import events as ev
 from spreader_mj.cli import main
-from spreader_mj.hopper import (HopperRun, baffle_schedule, build_hopper_model, check_hopper, feed_settings,
-                                hopper_layout, landing_stats)
-from spreader_mj.landings import read_landings
-from spreader_mj.model import build_model
-from spreader_mj.params import Config, ParameterError, load_config
+from spreader_mj.machine.hopper import build_hopper_model, check_hopper, hopper_layout
+from spreader_mj.sim.hopper import HopperRun, baffle_schedule, feed_settings, landing_stats
+from spreader_mj.config.landings import read_landings
+from spreader_mj.machine.model import build_model
+from spreader_mj.config.params import Config, ParameterError, load_config
 
 SETTLED_KE_J = 1e-3
 """A settled pile: kinetic energy below this (the fill brings ~2 J of falling parcels)."""
@@ -264,8 +264,8 @@ def test_dual_fed_from_the_measurement_reproduces_the_full_run(tmp_path):
     probability of ~0.3 %. (The earlier fixed 2 deg is about one standard error of an inner edge
     resting on ~120 parcels.)
     """
-    from spreader_mj.hopper import resampled_feed_settings
-    from spreader_mj.jobs import run_job
+    from spreader_mj.sim.hopper import resampled_feed_settings
+    from spreader_mj.study.jobs import run_job
 
     base = Config().replace(camera={"snapshot_after_s": 0.6})
     full_cfg = base.replace(run={"scene": "full", "duration_s": 1.5},

@@ -12,8 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from spreader_mj import image_analysis as ia
-from spreader_mj.commands import angle as angle_cmd
+from spreader_mj.measure import image_analysis as ia
+from spreader_mj.cli import angle as angle_cmd
 
 # ---------------------------------------------------------------------------
 # accuracy over a varied set of synthetic fans

@@ -6,11 +6,12 @@ import math
 import numpy as np
 import pytest
 
-from spreader_mj import frames
+from spreader_mj.machine import frames
 from spreader_mj.cli import main
-from spreader_mj.feeding import RELEASE_ALTERNATIVES, parcel_mass_kg, plan_feed
-from spreader_mj.landings import LandingSet, read_landings, write_landings
-from spreader_mj.params import Config, ParameterError, load_config
+from spreader_mj.config.derived import parcel_mass_kg
+from spreader_mj.sim.feeding import RELEASE_ALTERNATIVES, plan_feed
+from spreader_mj.config.landings import LandingSet, read_landings, write_landings
+from spreader_mj.config.params import Config, ParameterError, load_config
 
 TILT = math.radians(75.0)
 SPACING = 0.32

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from scipy.special import erfinv
 
-from spreader_mj import events as ev
-from spreader_mj.events import Events, load_events, mirror_events, save_events
-from spreader_mj.flight import FlightModel, fly_to_ground
-from spreader_mj.metrics import (DEFINITIONS, density_edges, dual_fan_angles, exit_speed_stats,
+from spreader_mj.sim import events as ev
+from spreader_mj.sim.events import Events, load_events, mirror_events, save_events
+from spreader_mj.sim.flight import FlightModel, fly_to_ground
+from spreader_mj.measure.metrics import (DEFINITIONS, density_edges, dual_fan_angles, exit_speed_stats,
                                  fan_angles, fan_edge_spread, mass_balance, mirrored_fan_angles, outlet_point,
                                  stream_fan_angles, throw_distance, weighted_percentile)
 

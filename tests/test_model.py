@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from spreader_mj.cli import main
-from spreader_mj.model import build_model, build_spec, model_filename, write_model
-from spreader_mj.params import Config
+from spreader_mj.machine.model import build_model, build_spec, model_filename, write_model
+from spreader_mj.config.params import Config
 
 STUDY_TAUS = (65, 70, 75, 80, 85, 90)
 ROOT = Path(__file__).resolve().parent.parent

@@ -3,8 +3,8 @@
 import pytest
 
 from spreader_mj.cli import main
-from spreader_mj.commands.common import parse_values
-from spreader_mj.params import Config, ParameterError, load_config, to_toml
+from spreader_mj.config.values import parse_values
+from spreader_mj.config.params import Config, ParameterError, load_config, to_toml
 
 
 def test_params_command_prints_toml_that_reads_back(tmp_path, capsys):

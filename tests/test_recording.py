@@ -12,10 +12,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from spreader_mj import events as ev
-from spreader_mj.params import Config
-from spreader_mj.recording import edge_lines, geom_mesh, write_recording
-from spreader_mj.simulation import simulate
+from spreader_mj.sim import events as ev
+from spreader_mj.config.params import Config
+from spreader_mj.measure.recording import edge_lines, geom_mesh, write_recording
+from spreader_mj.sim.simulation import simulate
 
 RATE_HZ = 50
 
@@ -297,8 +297,8 @@ def test_stopped_run_says_so(tmp_path):
 
 def test_full_scene_geometry(tmp_path):
     """Hopper (with its baffle) and housing meshes, from a full-scene model with no frames."""
-    from spreader_mj.model import build_model
-    from spreader_mj.simulation import SimulationResult
+    from spreader_mj.machine.model import build_model
+    from spreader_mj.sim.simulation import SimulationResult
 
     config = Config().replace(run={"scene": "full", "duration_s": 0.1}, geometry={"housing": True})
     model, spec, pool = build_model(config)
@@ -317,7 +317,7 @@ def test_full_scene_geometry(tmp_path):
 
 
 def test_recording_does_not_change_the_physics(tmp_path):
-    from spreader_mj.jobs import run_job
+    from spreader_mj.study.jobs import run_job
 
     config = Config().replace(run={"scene": "single", "duration_s": 0.3})
     plain = run_job(config, tmp_path / "plain")

@@ -11,10 +11,10 @@ import math
 import numpy as np
 import pytest
 
-from spreader_mj import frames
-from spreader_mj.commands import reference as cmd
-from spreader_mj.params import ParameterError, load_config
-from spreader_mj.reference import (EXIT_REASONS, STATE_NAMES, BladeProblem, constraint_residual,
+from spreader_mj.machine import frames
+from spreader_mj.cli import reference as cmd
+from spreader_mj.config.params import ParameterError, load_config
+from spreader_mj.study.reference import (EXIT_REASONS, STATE_NAMES, BladeProblem, constraint_residual,
                                    jacobi_integral, solve_euler, solve_reference)
 
 SPEC_START = dict(r0_m=0.08, height0_m=0.02, phi0_deg=95.0)

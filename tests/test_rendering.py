@@ -9,13 +9,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from spreader_mj import events as ev
-from spreader_mj import metrics
-from spreader_mj import rendering as R
-from spreader_mj import image_analysis as ia
-from spreader_mj.params import Config
-from spreader_mj.simulation import simulate
-from spreader_mj.summary import fan_particles
+from spreader_mj.sim import events as ev
+from spreader_mj.measure import metrics
+from spreader_mj.measure import rendering as R
+from spreader_mj.measure import image_analysis as ia
+from spreader_mj.config.params import Config
+from spreader_mj.sim.simulation import simulate
+from spreader_mj.study.summary import fan_particles
 
 # A wider orthographic view than the default (6 m tall): the synthetic 3 m fans whole.
 ORTHO_CAMERA = {"orthographic": True, "distance_m": 20.0, "height_m": 2.0, "view_height_m": 6.0}

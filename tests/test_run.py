@@ -6,16 +6,16 @@ import mujoco
 import numpy as np
 import pytest
 
-from spreader_mj import events as ev
-from spreader_mj import metrics
+from spreader_mj.sim import events as ev
+from spreader_mj.measure import metrics
 from spreader_mj.cli import main
-from spreader_mj.events import load_events
-from spreader_mj.flight import FlightModel, fly_to_ground
-from spreader_mj.model import build_model
-from spreader_mj.params import Config, load_config
-from spreader_mj.feeding import plan_feed
-from spreader_mj.simulation import simulate
-from spreader_mj.stepping import Stepper
+from spreader_mj.sim.events import load_events
+from spreader_mj.sim.flight import FlightModel, fly_to_ground
+from spreader_mj.machine.model import build_model
+from spreader_mj.config.params import Config, load_config
+from spreader_mj.sim.feeding import plan_feed
+from spreader_mj.sim.simulation import simulate
+from spreader_mj.sim.stepping import Stepper
 
 SHORT = {"run": {"scene": "single", "duration_s": 0.35}}
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from spreader_mj import events as ev
+from spreader_mj.sim import events as ev
 
 _PATH = Path(__file__).resolve().parent.parent / "tools" / "stability.py"
 _spec = importlib.util.spec_from_file_location("stability_tool", _PATH)

@@ -6,14 +6,14 @@ import mujoco
 import numpy as np
 import pytest
 
-from spreader_mj import events as ev
-from spreader_mj import frames
-from spreader_mj.feeding import FeedPlan
-from spreader_mj.model import build_model
-from spreader_mj.params import Config
-from spreader_mj.simulation import simulate
-from spreader_mj.feeding import plan_feed
-from spreader_mj.stepping import GuardError, Stepper
+from spreader_mj.sim import events as ev
+from spreader_mj.machine import frames
+from spreader_mj.sim.feeding import FeedPlan
+from spreader_mj.machine.model import build_model
+from spreader_mj.config.params import Config
+from spreader_mj.sim.simulation import simulate
+from spreader_mj.sim.feeding import plan_feed
+from spreader_mj.sim.stepping import GuardError, Stepper
 
 
 def _one_particle(config):

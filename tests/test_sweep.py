@@ -15,9 +15,9 @@ from pathlib import Path
 import pytest
 
 from spreader_mj.cli import main
-from spreader_mj.params import Config, ParameterError
-from spreader_mj.rundir import is_complete
-from spreader_mj.sweep import (RPM, TAU, Sweep, base_config, execute_run, expand_grid, stale_staging_dirs,
+from spreader_mj.config.params import Config, ParameterError
+from spreader_mj.study.rundir import is_complete
+from spreader_mj.study.sweep import (RPM, TAU, Sweep, base_config, execute_run, expand_grid, stale_staging_dirs,
                                summary_metrics)
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -207,7 +207,7 @@ def test_dask_executor_gives_the_same_results(reference, tmp_path):
 
 
 def test_numerical_error_lookup():
-    from spreader_mj.sweep import _lookup_error, numerical_errors
+    from spreader_mj.study.sweep import _lookup_error, numerical_errors
     errors = numerical_errors({"throw_distance_m": {"p95": 0.3}, "exit_speed_mps_mean": 0.05,
                                "fan_particles.inner_edge_deg": {"abs": 1.5, "rel": 0.1}, "note": "text"})
     assert _lookup_error(errors, "throw_distance_m.p95") == 0.3
@@ -230,7 +230,7 @@ def _crash_or_succeed(task):
 
 
 def test_a_dead_worker_fails_only_its_own_run():
-    from spreader_mj.sweep import run_local
+    from spreader_mj.study.sweep import run_local
     records = []
     run_local([{"name": n} for n in ("a", "crash", "b", "c")], records.append, jobs=2, fn=_crash_or_succeed)
     status = {r["name"]: (r["status"], r["reason"]) for r in records}

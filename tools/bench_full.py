@@ -4,7 +4,7 @@
                                [--inlet landings|patch] [--timing steady|measured] [--set SECTION.FIELD=VALUE ...]
 
 1. A ``full`` run with the study's phase times (fill 0-2 s at 6 kg/s behind
-   the closed baffle, throw 2-6.5 s) through :func:`spreader_mj.jobs.run_job`;
+   the closed baffle, throw 2-6.5 s) through :func:`spreader_mj.study.jobs.run_job`;
    its wall time split into fill and throw, each into the hopper's model, the
    unit's model and the rest (from ``feed_measured.json``'s ``cost``).
 2. ``spreader-mj feed`` on it (by default the inlet that draws from the
@@ -29,10 +29,10 @@ import platform
 import time
 from pathlib import Path
 
-from spreader_mj.commands.common import overrides_from_sets
-from spreader_mj.hopper import ARRIVALS_FILE, feed_settings, resampled_feed_settings
-from spreader_mj.jobs import RunFailed, run_job
-from spreader_mj.params import Config
+from spreader_mj.cli.common import overrides_from_sets
+from spreader_mj.sim.hopper import ARRIVALS_FILE, feed_settings, resampled_feed_settings
+from spreader_mj.study.jobs import RunFailed, run_job
+from spreader_mj.config.params import Config
 
 
 def _figures(summary: dict) -> dict:

@@ -29,7 +29,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from spreader_mj import image_analysis as ia  # noqa: E402
+from spreader_mj.measure import image_analysis as ia  # noqa: E402
 
 
 def make_cases(n: int, seed: int) -> list[dict]:

@@ -1,6 +1,6 @@
 """Overhead of ``run --rerun``: run time with the recording over run time without.
 
-Each variant runs ``spreader_mj.jobs.run_job`` in a fresh Python process (so
+Each variant runs ``spreader_mj.study.jobs.run_job`` in a fresh Python process (so
 the recording's imports are counted), alternating, ``--repeat`` times; the
 best of each is compared, in CPU time of the process (all its threads; wall
 time is printed too but means little on a shared machine). The overhead has
@@ -11,7 +11,7 @@ three parts; the last two are measured separately in a further process:
 * imports: ``import rerun`` (and the recording module) in a process that
   already ran the simulator (trimesh is imported only for geom types the
   spreader does not use);
-* writing: :func:`spreader_mj.recording.write_recording` itself.
+* writing: :func:`spreader_mj.measure.recording.write_recording` itself.
 
 Usage::
 
@@ -36,8 +36,8 @@ _CHILD_RUN = r"""
 import json, sys, time
 t0 = time.perf_counter()
 from pathlib import Path
-from spreader_mj.jobs import RunFailed, run_job
-from spreader_mj.params import Config
+from spreader_mj.study.jobs import RunFailed, run_job
+from spreader_mj.config.params import Config
 a = json.loads(sys.argv[1])
 config = Config().replace(run={"scene": a["scene"], "duration_s": a["duration"], "seed": a["seed"]})
 stopped = None
@@ -53,13 +53,13 @@ print(json.dumps({"wall_s": time.perf_counter() - t0, "cpu_s": ru.ru_utime + ru.
 _CHILD_PARTS = r"""
 import json, sys, time
 from pathlib import Path
-from spreader_mj.params import Config
-from spreader_mj.simulation import simulate
+from spreader_mj.config.params import Config
+from spreader_mj.sim.simulation import simulate
 a = json.loads(sys.argv[1])
 config = Config().replace(run={"scene": a["scene"], "duration_s": a["duration"], "seed": a["seed"]})
 t = time.perf_counter(); simulate(config, frame_rate_hz=0.0); plain = time.perf_counter() - t
 t = time.perf_counter(); result = simulate(config, frame_rate_hz=a["rate"]); framed = time.perf_counter() - t
-t = time.perf_counter(); import rerun; from spreader_mj.recording import write_recording; imports = time.perf_counter() - t
+t = time.perf_counter(); import rerun; from spreader_mj.measure.recording import write_recording; imports = time.perf_counter() - t
 out = Path(a["out"])
 t = time.perf_counter(); write_recording(result, out); write = time.perf_counter() - t
 print(json.dumps({"imports_s": imports, "write_s": write,

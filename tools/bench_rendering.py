@@ -23,11 +23,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from spreader_mj import image_analysis as ia  # noqa: E402
-from spreader_mj import metrics  # noqa: E402
-from spreader_mj import rendering as R  # noqa: E402
-from spreader_mj.model import build_model  # noqa: E402
-from spreader_mj.params import Config  # noqa: E402
+from spreader_mj.measure import image_analysis as ia  # noqa: E402
+from spreader_mj.measure import metrics  # noqa: E402
+from spreader_mj.measure import rendering as R  # noqa: E402
+from spreader_mj.machine.model import build_model  # noqa: E402
+from spreader_mj.config.params import Config  # noqa: E402
 
 ORTHO = {"orthographic": True, "distance_m": 20.0, "height_m": 2.0, "view_height_m": 6.0}
 
@@ -106,7 +106,7 @@ def main(argv=None) -> int:
         _analyse(img, tuple(R.project_points(c, apex[None])[0]), max(3, args.frames // 4))
 
     if not args.no_run:
-        from spreader_mj.simulation import simulate
+        from spreader_mj.sim.simulation import simulate
         t0 = time.perf_counter()
         result = simulate(cfg, keep_snapshot_qpos=True)
         print(f"real run: simulated 1.05 s in {time.perf_counter() - t0:.1f} s", end="")

@@ -2,7 +2,7 @@
 
     python tools/bench_run.py [--scene single] [--duration 2.0] [--seed 1]
 
-Runs ``spreader_mj.jobs.run_job`` once (what ``spreader-mj run`` does, without
+Runs ``spreader_mj.study.jobs.run_job`` once (what ``spreader-mj run`` does, without
 the progress bar) into a temporary directory, then times the metrics and the
 writing of the run directory again on the same result so their share can be
 shown. Prints the figures; the target for the default single-disc 700 rpm
@@ -17,11 +17,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from spreader_mj.events import save_events
-from spreader_mj.jobs import run_job
-from spreader_mj.params import Config, to_toml
-from spreader_mj.simulation import simulate
-from spreader_mj.summary import build_summary
+from spreader_mj.sim.events import save_events
+from spreader_mj.study.jobs import run_job
+from spreader_mj.config.params import Config, to_toml
+from spreader_mj.sim.simulation import simulate
+from spreader_mj.study.summary import build_summary
 
 
 def main() -> None:

@@ -41,10 +41,10 @@ import time
 import mujoco
 import numpy as np
 
-from spreader_mj.feeding import plan_feed
-from spreader_mj.model import build_model
-from spreader_mj.params import Config
-from spreader_mj.stepping import Stepper
+from spreader_mj.sim.feeding import plan_feed
+from spreader_mj.machine.model import build_model
+from spreader_mj.config.params import Config
+from spreader_mj.sim.stepping import Stepper
 
 
 def _loaded(config, warmup_s):

@@ -3,7 +3,7 @@
     python tools/calibrate_contact.py [--quick] [--config FILE] [--section NAME ...]
 
 Every probe is built from the model's own contact settings
-(:mod:`spreader_mj.calibration`). Sections (all by default):
+(:mod:`spreader_mj.study.calibration`). Sections (all by default):
 
 ``restitution``  normal restitution, steel / particle–particle / soil, 1–30 m/s,
                  1.25–25 mm spheres, min–max over where in a step the contact falls
@@ -27,8 +27,8 @@ import dataclasses
 import sys
 import time
 
-from spreader_mj import calibration as cal
-from spreader_mj.params import Config, load_config
+from spreader_mj.study import calibration as cal
+from spreader_mj.config.params import Config, load_config
 
 RESTITUTION_TOL = 0.05
 TANGENTIAL_TARGET = 0.82

@@ -12,8 +12,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from spreader_mj.model import build_spec, model_filename
-from spreader_mj.params import Config
+from spreader_mj.machine.model import build_spec, model_filename
+from spreader_mj.config.params import Config
 
 STUDY_TAUS_DEG = (65, 70, 75, 80, 85, 90)
 MODELS_DIR = Path(__file__).resolve().parent.parent / "models"

@@ -31,8 +31,8 @@ VOLATILE_KEYS = ("wall_time_s", "timings_s")
 
 def golden_run(out: Path) -> Path:
     """Run the golden configuration into ``out`` (a run directory); return it."""
-    from spreader_mj.params import Config
-    from spreader_mj.jobs import run_job
+    from spreader_mj.config.params import Config
+    from spreader_mj.study.jobs import run_job
 
     config = Config().replace(run={"duration_s": GOLDEN_DURATION_S})
     run_job(config, out)

@@ -5,7 +5,7 @@
     python tools/stability.py --case rpm1500 --case dt4e-4_rpm1500
     python tools/stability.py --json out.json --md docs-table.md
 
-Each case is a ``single`` scene run (:func:`spreader_mj.simulation.simulate`)
+Each case is a ``single`` scene run (:func:`spreader_mj.sim.simulation.simulate`)
 with some parameters pushed: disc speed 300–1500 rpm, the time step up to
 4e-4 s, the smallest and largest particles together (1.25 and 25 mm, mass ratio
 8000), a dense feed (20 kg/s), contact time constants near the step, τ from
@@ -45,10 +45,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from spreader_mj import events as ev  # noqa: E402
-from spreader_mj import metrics  # noqa: E402
-from spreader_mj.params import Config  # noqa: E402
-from spreader_mj.simulation import simulate  # noqa: E402
+from spreader_mj.sim import events as ev  # noqa: E402
+from spreader_mj.measure import metrics  # noqa: E402
+from spreader_mj.config.params import Config  # noqa: E402
+from spreader_mj.sim.simulation import simulate  # noqa: E402
 
 DISC_SPEED_TOL = 0.005
 ENERGY_DRIFT_TOL = 0.01
@@ -179,14 +179,15 @@ def exit_speed_figures(result) -> dict[str, float]:
 def energy_drift(config: Config) -> dict[str, float]:
     """Drift of the Jacobi integral on a frictionless blade, gravity off, at the case's numerics.
 
-    The single particle of ``spreader_mj.accuracy`` (point mass, blades aligned
+    The single particle of ``spreader_mj.study.accuracy`` (point mass, blades aligned
     with the reference's plane) slides out from SPEC §5's start with μ = 0 and
     g = 0, for the smallest and the largest size of the case; in the rotating
     frame J = ½|v_rel|² − ½|Ω × p|² is then constant except for what a normal
     impact removes (the face, for τ > 90°). The drift is J(exit) − J(0) over
     ½|v_rel(exit)|²: positive is energy made by the integration.
     """
-    from spreader_mj import accuracy, frames
+    from spreader_mj.study import accuracy
+    from spreader_mj.machine import frames
 
     out = {}
     sizes = config.material.size_classes_mm

@@ -1,0 +1,36 @@
+"""``spreader-mj model``: write the MJCF of a scene for each τ."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from spreader_mj.machine.model import build_spec, model_filename, write_model
+from spreader_mj.config.params import SCENES
+from spreader_mj.cli.common import add_config_arguments, config_from_args
+from spreader_mj.config.values import parse_values
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "model", help="write the MJCF model of a scene",
+        description="Build a scene with mujoco.MjSpec and write models/spreader_<scene>_tau<τ>.xml, "
+                    "which plain MuJoCo (and its viewer) loads; reset to keyframe 'spinning' the discs "
+                    "run at the set speed.")
+    p.add_argument("--tau", default="80", help="blade–disc angle(s) in degrees: 80, 65,80 or 65:90:5")
+    p.add_argument("--scene", choices=SCENES, default="dual")
+    p.add_argument("--rpm", type=float, default=None, help="disc speed (default 700)")
+    p.add_argument("--out", default="models", help="output directory (default models/)")
+    add_config_arguments(p)
+    p.set_defaults(func=run_model)
+
+
+def run_model(args: argparse.Namespace) -> int:
+    taus = parse_values(args.tau, name="tau")  # the range is checked once, by params.validate
+    configs = [config_from_args(args, geometry={"tau_deg": t}, operation={"speed_rpm": args.rpm},
+                                run={"scene": args.scene}) for t in taus]
+    for config in configs:
+        spec, pool = build_spec(config)
+        path = write_model(spec, Path(args.out) / model_filename(args.scene, config.geometry.tau_deg))
+        print(f"wrote {path} ({pool.size} pool particles)")
+    return 0

@@ -1,1 +1,0 @@
-"""Sub-commands of ``spreader-mj``; each module defines ``register(subparsers)``."""

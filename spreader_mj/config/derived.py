@@ -1,0 +1,32 @@
+"""Quantities that follow from the parameters alone (no model, no simulation).
+
+*Parcel*: one simulated sphere standing for ``parcel_mass_kg`` of real
+material (SPEC §5: the stream may be represented by fewer, heavier-counted
+parcels).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from spreader_mj.config.params import Config
+
+def disc_feed_rate_kgps(config: Config) -> float:
+    """Mass rate onto one disc: ``feed.feed_rate_kgps`` is both discs together."""
+    return config.feed.feed_rate_kgps / 2.0
+
+
+def parcel_mass_kg(config: Config) -> float:
+    """Real mass each parcel stands for."""
+    return disc_feed_rate_kgps(config) / config.feed.parcels_per_second
+
+
+def class_probabilities(config: Config) -> np.ndarray:
+    f = np.asarray(config.material.mass_fractions, float)
+    return f / f.sum()
+
+
+def sphere_mass_kg(diameter_m, density_kgpm3: float):
+    return density_kgpm3 * math.pi / 6.0 * np.asarray(diameter_m, float) ** 3

@@ -1,0 +1,1 @@
+"""Measurements made from a simulation result: metrics, renders, image analysis, recordings."""

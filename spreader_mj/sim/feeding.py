@@ -1,0 +1,296 @@
+"""What is fed, when and where: parcels, their release schedule, and the pool's free slots.
+
+A *parcel* is one simulated sphere standing for ``count`` real particles of its
+size class. Parcels all carry the same mass, ``parcel_mass_kg``, and their size
+class is drawn with the class's mass fraction as its probability, so the mass
+fractions of the SPEC's table hold in the fed stream by construction (and the
+number of real particles each parcel stands for follows from its size).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from spreader_mj.machine import frames
+from spreader_mj.config.landings import LandingSet, read_landings
+from spreader_mj.machine.model import Pool, scene_sides
+from spreader_mj.config.derived import class_probabilities
+from spreader_mj.config.params import Config, ParameterError
+
+
+def fed_discs(config: Config) -> tuple[int, ...]:
+    """Discs fed directly at their inlets (none in the ``full`` scene: the hopper feeds)."""
+    return () if config.run.scene in ("full", "particle") else scene_sides(config.run.scene)
+
+
+@dataclasses.dataclass(frozen=True)
+class FeedPlan:
+    """Every parcel to be fed, in release order.
+
+    Attributes (length F):
+      time_s: release time.
+      disc: +1/-1, the disc whose inlet releases it.
+      size_class: index into the SPEC size classes.
+      pos_m: (F, 3) release position (world).
+      vel_mps: (F, 3) release velocity (world).
+      alt_pos_m: (F, K, 3) other release points of the parcel's inlet, tried
+        in order (with ``vel_mps``) when a blade or an earlier parcel sits on
+        ``pos_m`` at release time (K = 0: none): other points of the square
+        patch at the same height, or other resampled positions of a landing set.
+    """
+
+    time_s: np.ndarray
+    disc: np.ndarray
+    size_class: np.ndarray
+    pos_m: np.ndarray
+    vel_mps: np.ndarray
+    alt_pos_m: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return len(self.time_s)
+
+    @classmethod
+    def empty(cls) -> "FeedPlan":
+        """A plan that feeds nothing (scenes fed some other way)."""
+        return cls(np.zeros(0), np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)),
+                   np.zeros((0, 0, 3)))
+
+
+def _place_without_overlap(t, candidate, *, horizon_s: float, failure: str, attempts: int = 200):
+    """Release states that clear every parcel still near the inlet.
+
+    ``candidate(i)`` draws a release state ``(position (3,), velocity (3,),
+    radius)`` for parcel ``i`` (released at ``t[i]``); parcels released
+    earlier, up to ``horizon_s`` before (after that they have left every
+    release point), have moved ``vel·Δt`` since, and a new one is drawn again
+    (up to ``attempts`` times, else :class:`ParameterError` with ``failure``)
+    until it overlaps none of them: spawning overlapped spheres would start a
+    contact deep inside the other sphere. Runs once, before stepping. Returns
+    (pos (n, 3), vel (n, 3), radius (n,)).
+    """
+    n = len(t)
+    pos, vel, radii = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n)
+    first = 0
+    for i in range(n):
+        while t[i] - t[first] > horizon_s:
+            first += 1
+        near = slice(first, i)
+        earlier = pos[near] + vel[near] * (t[i] - t[near])[:, None]
+        for _ in range(attempts):
+            p, v, r = candidate(i)
+            if not len(earlier) or np.all(np.linalg.norm(earlier - p, axis=1) > radii[near] + r + 1e-4):
+                break
+        else:
+            raise ParameterError(failure)
+        pos[i], vel[i], radii[i] = p, v, r
+    return pos, vel, radii
+
+
+def release_times(config: Config, *, duration_s: float, rng: np.random.Generator) -> np.ndarray:
+    """Release times on one inlet over ``[0, duration_s)``.
+
+    Continuous feed: one parcel every 1/rate, each jittered uniformly within its
+    interval (no clumping, no gaps). Pulsed feed: the same number of parcels,
+    released in the first 20 % of each blade-passing period, so every blade
+    receives a pulse.
+    """
+    rate = config.feed.parcels_per_second
+    n = int(math.floor(duration_s * rate))
+    t = (np.arange(n) + rng.random(n)) / rate
+    if config.feed.pulsed:
+        period = 2 * math.pi / (config.geometry.blades_per_disc * config.operation.speed_rpm * math.pi / 30)
+        t = np.floor(t / period) * period + (t % period) * 0.2
+    return t
+
+
+RELEASE_ALTERNATIVES = 12
+"""Other release points planned per parcel, for releases that find their point blocked."""
+
+
+def plan_feed(config: Config, *, duration_s: float, seed: int) -> FeedPlan:
+    """Parcels released at each fed disc's inlet, sorted by time.
+
+    The inlet is the square patch (:func:`_patch_inlet`) or, with
+    ``feed.landings_file``, a measured landing set: resampled at
+    :func:`release_times` (:func:`_resampled_inlet`, timing "steady") or
+    replayed at its measured times (:func:`_replayed_inlet`, "measured").
+    With a landing set t = 0 is the measured run's spreading start (the
+    baffle's opening), so the steady inlet starts releasing when the first
+    measured parcel arrived: the material's fall from the hopper delays the
+    stream, and the fan at the snapshot depends on how long it has run.
+    """
+    rng = np.random.default_rng(seed)
+    alt_rng = np.random.default_rng(seed + 7919)
+    f = config.feed
+    landings = read_landings(f.landings_file) if f.landings_file else None
+    parts = []
+    for side in fed_discs(config):
+        if landings is not None and f.landings_timing == "measured":
+            parts.append(_replayed_inlet(config, landings.for_disc(side), side=side, duration_s=duration_s,
+                                         alt_rng=alt_rng))
+            continue
+        onset = float(max(landings.time_s.min(), 0.0)) if landings is not None else 0.0
+        t = onset + release_times(config, duration_s=max(duration_s - onset, 0.0), rng=rng)
+        if landings is None:
+            parts.append(_patch_inlet(config, side=side, t=t, rng=rng, alt_rng=alt_rng))
+        else:
+            parts.append(_resampled_inlet(config, landings.steady().for_disc(side), side=side, t=t, rng=rng,
+                                          alt_rng=alt_rng))
+    if not parts:
+        return FeedPlan.empty()
+    t, disc, cls, pos, vel, alt = (np.concatenate(x) for x in zip(*parts))
+    order = np.argsort(t, kind="stable")
+    return FeedPlan(t[order], disc[order].astype(int), cls[order].astype(int), pos[order], vel[order], alt[order])
+
+
+def _patch_inlet(config: Config, *, side: int, t: np.ndarray, rng, alt_rng) -> tuple:
+    """One disc's releases from the square patch: (t, disc, size class, pos, vel, alt_pos), length n.
+
+    Release points are spread uniformly over a square patch of half-width
+    ``feed_spread_m`` in the disc plane around the feed point (φ_f, r_f),
+    with a gap of ``inlet_gap_m`` between each sphere and the face; parcels
+    move toward the face at ``inlet_speed_mps``; size classes are drawn by
+    mass fraction. Each parcel also gets ``RELEASE_ALTERNATIVES`` other uniform
+    points of its patch at its height (``alt_pos_m``): the patch's point is
+    random anyway, and drawing again keeps material flowing when a blade or
+    earlier parcels sit on the planned one.
+    """
+    g, f = config.geometry, config.feed
+    tilt = math.radians(g.disc_tilt_deg)
+    probs = class_probabilities(config)
+    n = len(t)
+    axes = frames.disc_axes(side=side, tilt_rad=tilt)
+    radial = frames.face_direction(side=side, tilt_rad=tilt, phi_rad=math.radians(f.feed_phi_deg))
+    tangent = np.cross(axes[0], radial)
+    centre = (frames.disc_centre(side=side, spacing_m=g.disc_spacing_m)
+              + radial * f.feed_radius_m + axes[0] * f.inlet_gap_m)
+    vel = -axes[0] * f.inlet_speed_mps
+    classes = rng.choice(len(probs), size=n, p=probs)
+    radii = np.asarray(config.material.size_classes_mm)[classes] / 2000
+
+    def candidate(i):
+        du, dv = rng.uniform(-f.feed_spread_m, f.feed_spread_m, 2)
+        return centre + du * radial + dv * tangent + radii[i] * axes[0], vel, radii[i]
+
+    failure = (f"feed.feed_spread_m = {f.feed_spread_m} is too small to release {f.parcels_per_second:g} "
+               f"parcels/s without overlap at feed.inlet_speed_mps = {f.inlet_speed_mps}; widen it or release faster")
+    # every release point lies in one plane, which parcels leave at inlet_speed_mps
+    horizon = (2 * float(radii.max()) + 0.002) / max(f.inlet_speed_mps, 1e-3) if n else 0.0
+    pos, vels, _ = _place_without_overlap(t, candidate, horizon_s=horizon, failure=failure)
+    du, dv = alt_rng.uniform(-f.feed_spread_m, f.feed_spread_m, (2, n, RELEASE_ALTERNATIVES, 1))
+    alt = (centre + radii[:, None] * axes[0])[:, None, :] + du * radial + dv * tangent
+    return t, np.full(n, side), classes, pos, vels, alt
+
+
+def _resampled_inlet(config: Config, landings: LandingSet, *, side: int, t: np.ndarray, rng, alt_rng) -> tuple:
+    """One disc's releases resampled from a measured landing set: (t, disc, size class, pos, vel, alt_pos).
+
+    Each parcel is one of the set's states (``landings``, this disc's or the
+    other disc's, in disc axes), drawn with replacement with probability
+    proportional to its mass, put in this disc's axes: its size, position and
+    velocity together, so their correlations (small spheres fall slower
+    through the air) hold. A draw that would overlap an earlier parcel is
+    drawn again. ``alt_pos_m`` holds other drawn positions of the set.
+    """
+    f = config.feed
+    world_pos, world_vel, state_class = _world_states(config, landings, side=side)
+    draw = _resampler(landings)
+    chosen = np.zeros(len(t), int)
+
+    def candidate(i):
+        j = int(draw(rng.random()))
+        chosen[i] = j
+        return world_pos[j], world_vel[j], landings.diameter_m[j] / 2
+
+    failure = (f"feed.landings_file = {f.landings_file!r}: cannot release {f.parcels_per_second:g} parcels/s from "
+               f"its states without overlap; lower feed.parcels_per_second")
+    pos, vel, _ = _place_without_overlap(t, candidate, horizon_s=_clearing_time_s(landings), failure=failure)
+    alt = world_pos[draw(alt_rng.random((len(t), RELEASE_ALTERNATIVES)))]
+    return t, np.full(len(t), side), state_class[chosen], pos, vel, alt
+
+
+def _replayed_inlet(config: Config, landings: LandingSet, *, side: int, duration_s: float, alt_rng) -> tuple:
+    """One disc's releases replaying a landing set: every state at its measured time (< ``duration_s``).
+
+    ``landings`` holds this disc's states (or the other disc's, mirrored);
+    the run's t = 0 stands for the measured run's spreading start, so the
+    feed's delay from the hopper, its rise and its fall are the measured
+    ones. The states are released as measured (the stepper postpones one
+    whose point is taken); ``alt_pos_m`` holds resampled positions of the set.
+    """
+    world_pos, world_vel, state_class = _world_states(config, landings, side=side)
+    rows = np.flatnonzero((landings.time_s >= 0) & (landings.time_s < duration_s))
+    draw = _resampler(landings)
+    alt = world_pos[draw(alt_rng.random((len(rows), RELEASE_ALTERNATIVES)))]
+    return (landings.time_s[rows], np.full(len(rows), side), state_class[rows], world_pos[rows], world_vel[rows],
+            alt)
+
+
+def _clearing_time_s(landings: LandingSet) -> float:
+    """How long a released parcel may still overlap a later release point of the set.
+
+    Measured states lie on a shell around the bladed volume (where the full
+    scene hands falling parcels to MuJoCo), spread over it, and parcels leave
+    it toward the face: a parcel is clear of every release point once it has
+    moved the largest two radii (and 2 mm) off it at the speed toward the face;
+    the 1st percentile of that speed, at least 0.1 m/s (a state moving along
+    the shell would otherwise keep every later one waiting).
+    """
+    toward = np.percentile(np.abs(landings.vel_disc_mps[:, 0]), 1.0)
+    return (float(landings.diameter_m.max()) + 0.002) / max(float(toward), 0.1)
+
+
+def _world_states(config: Config, landings: LandingSet, *, side: int) -> tuple:
+    """A landing set's states put on disc ``side``: (pos (N, 3), vel (N, 3)) in world, size class (N,)."""
+    g = config.geometry
+    axes = frames.disc_axes(side=side, tilt_rad=math.radians(g.disc_tilt_deg))
+    centre = frames.disc_centre(side=side, spacing_m=g.disc_spacing_m)
+    diameters = np.asarray(config.material.size_classes_mm, float) / 1000
+    classes = np.argmin(np.abs(landings.diameter_m[:, None] - diameters[None, :]), axis=1)
+    # rows of axes are x', y', z' in world: local @ axes is the world vector
+    return centre + landings.pos_disc_m @ axes, landings.vel_disc_mps @ axes, classes
+
+
+def _resampler(landings: LandingSet):
+    """``draw(u)``: indices of the set's states for uniforms ``u`` in [0, 1), mass-weighted (inverse CDF)."""
+    cdf = np.cumsum(landings.mass_kg) / landings.mass_kg.sum()
+    return lambda u: np.minimum(np.searchsorted(cdf, u, side="right"), landings.size - 1)
+
+
+class PoolSlots:
+    """Free-slot bookkeeping of a :class:`~spreader_mj.machine.model.Pool`, per (disc, size class).
+
+    ``take`` hands out a free slot of the requested kind (slots of disc 0 serve
+    either disc); ``give`` returns slots. Running out raises
+    :class:`PoolExhausted` rather than silently dropping or delaying feed.
+    """
+
+    def __init__(self, pool: Pool):
+        self._key = list(zip(pool.disc.tolist(), pool.size_class.tolist()))
+        self._free: dict[tuple[int, int], list[int]] = {}
+        for slot in range(pool.size - 1, -1, -1):
+            self._free.setdefault(self._key[slot], []).append(slot)
+
+    def take(self, disc: int, size_class: int) -> int:
+        free = self._free.get((disc, size_class)) or self._free.get((0, size_class))
+        if not free:
+            raise PoolExhausted(
+                f"particle pool exhausted for disc {disc:+d}, size class {size_class}; "
+                f"raise feed.pool_size or lower feed.parcels_per_second")
+        return free.pop()
+
+    def give(self, slots) -> None:
+        for slot in np.asarray(slots).ravel().tolist():
+            self._free[self._key[slot]].append(slot)
+
+    @property
+    def free_count(self) -> int:
+        return sum(len(v) for v in self._free.values())
+
+
+class PoolExhausted(RuntimeError):
+    """More parcels alive at once than the pool holds."""

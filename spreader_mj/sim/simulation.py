@@ -1,0 +1,169 @@
+"""One simulated run: model → feed → stepping → flight → events and snapshots.
+
+:func:`simulate` composes the pieces and returns a :class:`SimulationResult`;
+it writes nothing. Metrics, images and recordings are made from the result by
+the modules downstream.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Callable
+
+import mujoco
+import numpy as np
+
+from spreader_mj.sim import events as ev
+from spreader_mj.sim.feeding import plan_feed
+from spreader_mj.sim.flight import FlightModel, fly_to_ground
+from spreader_mj.machine.model import Pool, build_model
+from spreader_mj.config.params import Config
+from spreader_mj.sim.stepping import Frame, GuardError, Stepper
+
+FLIGHT_DT_S = 2e-3
+"""Flight step: RK4 at 2 ms lands within 1e-8 m of DOP853 for 25 m/s launches."""
+
+
+def spreading_start_s(config: Config) -> float:
+    """When material starts reaching the discs: at once, or when the hopper's baffle opens."""
+    return config.hopper.baffle_open_time_s if config.run.scene == "full" else 0.0
+
+
+def snapshot_time_s(config: Config) -> float:
+    """The study's photograph: ``camera.snapshot_after_s`` after spreading starts."""
+    return spreading_start_s(config) + config.camera.snapshot_after_s
+
+
+@dataclasses.dataclass
+class SimulationResult:
+    """What one run produced.
+
+    Attributes:
+      config: the parameters it ran with.
+      events: one row per fed parcel.
+      snapshot_time_s: the photograph time (may exceed the run: then no snapshot).
+      snapshot_pos_m: (N, 3) positions of airborne parcels at the snapshot, NaN
+        for the rest; None when the run ended before the snapshot.
+      frames: recorded frames; each holds every airborne or on-unit parcel,
+        whether inside MuJoCo or carried by the flight model.
+      snapshot_qpos: MuJoCo's qpos at the snapshot (for renders), or None.
+      model, spec, pool: the compiled scene, the spec it was compiled from, its pool layout.
+      timings_s: wall time of each phase.
+      stats: disc speed error, deepest penetration, steps, hand-offs.
+      handoff: (parcel, time_s, pos_m, vel_mps, angvel_radps) of every hand-off
+        to the flight model, in the order they happened.
+      stopped: None for a complete run; else {"reason": "guard"|"interrupted",
+        "guard", "time_s", "message"} — the result then holds what happened
+        up to that time.
+    """
+
+    config: Config
+    events: ev.Events
+    snapshot_time_s: float
+    snapshot_pos_m: np.ndarray | None
+    frames: list[Frame]
+    snapshot_qpos: np.ndarray | None
+    model: mujoco.MjModel
+    spec: mujoco.MjSpec
+    pool: Pool
+    timings_s: dict
+    stats: dict
+    handoff: tuple = ()
+    stopped: dict | None = None
+
+
+def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: bool = False,
+             progress: Callable[[float], None] | None = None, stepper_hook=None) -> SimulationResult:
+    """Run one simulation.
+
+    Args:
+      config: validated parameters (``run.scene``, ``run.duration_s``, ``run.seed``).
+      frame_rate_hz: record frames of every parcel at this rate (0: none).
+      keep_snapshot_qpos: keep MuJoCo's state at the snapshot for a render.
+      progress: called with the simulated time as the run advances.
+      stepper_hook: called with the :class:`Stepper` before stepping (the hopper
+        scene uses it to drive its fill and baffle).
+    """
+    t0 = time.perf_counter()
+    model, spec, pool = build_model(config)
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, model.key("spinning").id)
+    duration = config.run.duration_s
+    plan = plan_feed(config, duration_s=duration, seed=config.run.seed)
+    t_snap = snapshot_time_s(config)
+    frame_times = (list(np.arange(0.0, duration + 1e-9, 1.0 / frame_rate_hz)) if frame_rate_hz > 0 else [])
+    has_snapshot = t_snap <= duration + 1e-9
+    if has_snapshot:
+        frame_times.append(t_snap)
+    frame_times = sorted({round(float(t), 9) for t in frame_times})
+    stepper = Stepper(model, data, pool, config, plan, frame_times=frame_times,
+                      keep_qpos_at=[t_snap] if keep_snapshot_qpos and has_snapshot else [])
+    if stepper_hook is not None:
+        stepper_hook(stepper)
+    t_build = time.perf_counter()
+    stopped = None
+    try:
+        stepper.run_until(duration, progress=progress)
+    except GuardError as exc:
+        stopped = {"reason": "guard", "guard": exc.guard, "time_s": exc.time_s, "message": str(exc)}
+    except KeyboardInterrupt:
+        stopped = {"reason": "interrupted", "guard": None, "time_s": float(data.time),
+                   "message": f"interrupted at t = {data.time:.4f} s"}
+    stepper.finish()
+    t_step = time.perf_counter()
+
+    events = stepper.events
+    parcel, t_hand, pos, vel, angvel = stepper.handoff.arrays()
+    times = sorted({round(f.time_s, 9) for f in stepper.frames})
+    flight = FlightModel.from_config(config)
+    if len(parcel):
+        # The flight model lands a point on z = -H; a sphere touches down when
+        # its centre is r above that, as it does inside MuJoCo: fly the lowest
+        # point of each sphere and add r back to positions in the air.
+        lift = np.zeros((len(parcel), 3))
+        lift[:, 2] = events.diameter_m[parcel] / 2
+        result = fly_to_ground(flight, pos - lift, vel, events.diameter_m[parcel],
+                               config.material.particle_density_kgpm3, t0=t_hand, dt=FLIGHT_DT_S,
+                               t_max=max(data.time - float(t_hand.min()), 0.0) + 1.0,
+                               snapshot_times=times, omega=angvel if config.flight.magnus else None)
+        landed = result.landed & (result.land_time_s <= data.time)
+        ids = parcel[landed]
+        events.land_time_s[ids] = result.land_time_s[landed]
+        events.land_pos_m[ids] = result.land_pos_m[landed]
+        events.state[ids] = ev.LANDED
+        flying = {t: result.snapshots[t] + lift for t in times}
+    else:
+        flying = {}
+    t_flight = time.perf_counter()
+
+    frames = []
+    snapshot_pos = None
+    snapshot_qpos = None
+    for f in stepper.frames:
+        key = round(f.time_s, 9)
+        ids, p = f.parcel, f.pos_m
+        if key in flying:
+            ok = np.all(np.isfinite(flying[key]), axis=1)
+            ids = np.concatenate([ids, parcel[ok]])
+            p = np.concatenate([p, flying[key][ok]])
+        merged = Frame(time_s=f.time_s, parcel=ids, pos_m=p, disc_angle_rad=f.disc_angle_rad, qpos=f.qpos)
+        if has_snapshot and math.isclose(f.time_s, t_snap, abs_tol=1e-9) and snapshot_pos is None:
+            snapshot_pos = np.full((len(events), 3), np.nan)
+            airborne = events.exit_time_s[ids] <= t_snap + 1e-12  # left the unit by the snapshot
+            snapshot_pos[ids[airborne]] = p[airborne]
+            snapshot_qpos = f.qpos
+        frames.append(merged)
+    stats = {"disc_speed_max_rel_error": stepper.disc_speed_error,
+             "max_penetration_ratio": stepper.max_penetration_ratio,
+             "max_squeeze_ratio": stepper.max_squeeze_ratio,
+             "max_release_delay_s": stepper.max_release_delay_s,
+             "mujoco_steps": stepper.steps, "handoffs": int(len(parcel)),
+             "pool_size": pool.size}
+    timings = {"build_s": t_build - t0, "stepping_s": t_step - t_build, "mujoco_s": stepper.wall_mujoco_s,
+               "flight_s": t_flight - t_step}
+    return SimulationResult(config=config, events=events, snapshot_time_s=t_snap, snapshot_pos_m=snapshot_pos,
+                            frames=frames, snapshot_qpos=snapshot_qpos, model=model, spec=spec, pool=pool,
+                            timings_s=timings, stats=stats, handoff=(parcel, t_hand, pos, vel, angvel),
+                            stopped=stopped)

@@ -1,0 +1,1 @@
+"""Studies built on runs: the reference model, accuracy, calibration, run directories, sweeps."""

@@ -1,0 +1,105 @@
+"""One job = one run directory: simulate, measure, and write every file, atomically.
+
+Layout of ``runs/NAME/`` (it appears only when complete):
+
+================  ==========================================================
+``summary.json``  every metric with its definition (written last)
+``events.npz``    one row per parcel (:mod:`spreader_mj.sim.events`)
+``config.toml``   all parameters: ``spreader-mj run --config`` repeats the run
+``landings.npz``  with ``feed.landings_file``: the landing set the inlets
+                  resampled (config.toml names this copy)
+``model.xml``     the compiled scene's MJCF
+``snapshot.png``  with ``--render``: the study's view at the snapshot, and
+                  ``snapshot_angles.png`` with the detected edges
+``recording.rrd`` with ``--rerun``: the Rerun recording
+================  ==========================================================
+
+Scene ``full`` adds ``feed_measured.json``: the hopper's outlet flow and where
+the feed lands on the discs (:mod:`spreader_mj.sim.hopper`), and ``feed_landings.npz``:
+the states in which the feed arrived at the unit (a landing set,
+:mod:`spreader_mj.config.landings`, which ``feed.landings_file`` resamples).
+
+A run stopped by a guard or interrupted leaves ``runs/NAME.failed/`` with
+``error.json`` (and the recording, if asked for) and never ``runs/NAME``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import time
+from pathlib import Path
+from typing import Callable
+
+from spreader_mj.sim.events import save_events
+from spreader_mj.config.landings import RUN_COPY, landing_record, write_landings
+from spreader_mj.config.params import Config, to_toml
+from spreader_mj.study.rundir import staged_directory, write_json
+from spreader_mj.sim.simulation import simulate
+from spreader_mj.study.summary import build_summary
+
+RECORDING_RATE_HZ = 50.0
+"""Default rate of recorded frames (recordings only; renders need only the snapshot)."""
+
+
+class RunFailed(RuntimeError):
+    """The simulation stopped early; ``info`` is its ``stopped`` record, ``path`` the .failed directory."""
+
+    def __init__(self, info: dict, path: Path):
+        super().__init__(f"{info['message']} (details in {path})")
+        self.info, self.path = info, path
+
+
+def run_job(config: Config, out: str | Path, *, render: bool = False, rerun: bool = False,
+            recording_rate_hz: float = RECORDING_RATE_HZ,
+            progress: Callable[[float], None] | None = None) -> dict:
+    """Simulate ``config`` and write its run directory at ``out``; returns the summary.
+
+    Raises:
+      RunFailed: a guard stopped the run or it was interrupted; ``out`` is not
+        created, ``out.failed`` holds ``error.json``.
+    """
+    out = Path(out)
+    t0 = time.perf_counter()
+    with staged_directory(out) as tmp:
+        hopper = None
+        if config.run.scene == "full":  # the hopper fills, opens and feeds (spreader_mj.sim.hopper)
+            from spreader_mj.sim.hopper import ARRIVALS_FILE, HopperRun
+            hopper = HopperRun(config)
+        result = simulate(config, frame_rate_hz=recording_rate_hz if rerun else 0.0,
+                          keep_snapshot_qpos=render, progress=progress,
+                          stepper_hook=hopper.attach if hopper is not None else None)
+        if hopper is not None:
+            measured = hopper.measurement(result)
+            write_json(tmp / "feed_measured.json", measured)
+            write_landings(tmp / ARRIVALS_FILE, hopper.arrivals())
+        landings = None
+        if config.feed.landings_file:  # the run directory keeps the landing set its inlets resampled
+            landings = landing_record(config.feed.landings_file)
+            shutil.copyfile(config.feed.landings_file, tmp / RUN_COPY)
+            repeat = dataclasses.replace(config, feed=dataclasses.replace(config.feed, landings_file=RUN_COPY))
+            (tmp / "config.toml").write_text(to_toml(repeat))
+        else:
+            (tmp / "config.toml").write_text(to_toml(config))
+        (tmp / "model.xml").write_text(result.spec.to_xml())
+        save_events(tmp / "events.npz", result.events)
+        fan_image = image = None
+        if render and result.stopped is None:
+            from spreader_mj.measure.rendering import render_run
+            fan_image, image = render_run(result, tmp)
+        if rerun:
+            from spreader_mj.measure.recording import write_recording
+            write_recording(result, tmp / "recording.rrd", image=image, fan_image=fan_image)
+        if result.stopped is not None:
+            write_json(tmp / "error.json", result.stopped)
+            raise RunFailed(result.stopped, out.with_name(out.name + ".failed"))
+        summary = build_summary(result, wall_time_s=time.perf_counter() - t0)
+        if render:
+            summary["fan_image"] = fan_image
+        if hopper is not None:
+            from spreader_mj.sim.hopper import feed_summary
+            summary["feed_measured"] = feed_summary(measured)
+        if landings is not None:
+            summary["feed_landings"] = landings
+        write_json(tmp / "summary.json", summary)
+    return summary

@@ -1,0 +1,817 @@
+"""Parameter sweeps: a grid of runs → run directories, ``summary.csv``, ``curves.csv``, plots.
+
+Layout of ``sweeps/NAME/``:
+
+=================  ==========================================================
+``sweep.json``     the grid, the preset, the base configuration, the run names
+``runs/RUN/``      one ordinary run directory per run (:mod:`spreader_mj.study.jobs`),
+                   named ``tau80_rpm700_r0`` (grid values, then the repeat)
+``summary.csv``    one row per run: the varied parameters, every numeric
+                   figure of its summary.json (dotted names), status and reason,
+                   and the worker's wall and CPU time for runs made this time
+``curves.csv``     one row per grid point: ``METRIC.mean``, ``.std``, ``.n``
+                   over the repeats and ``.numerical_error`` when measured
+``failures.json``  every failed run with its reason (an empty list if none)
+``plots/*.png``    the study's figures against τ
+=================  ==========================================================
+
+Safety: each run directory appears only when complete (``summary.json`` last,
+staged and renamed by :func:`~spreader_mj.study.jobs.run_job`), so a sweep killed at
+any moment loses at most its runs in flight; running the same sweep again
+skips complete runs and redoes the rest, after deleting their stale staging
+directories. The CSV and JSON files are replaced atomically after every
+finished run and at the end. A lock file keeps two sweeps out of one directory.
+
+Runs execute in worker processes (:func:`execute_run`, a plain top-level
+function): locally in a :class:`concurrent.futures.ProcessPoolExecutor`
+(forkserver, else spawn), or on a Dask distributed cluster whose workers see
+the same file system.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import itertools
+import json
+import math
+import os
+import re
+import shutil
+import statistics
+import sys
+import time
+import tomllib
+import traceback
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+from spreader_mj.config.values import parse_values
+from spreader_mj.config.params import Config, ParameterError, from_dict, load_config, to_dict, validate
+from spreader_mj.study.rundir import COMPLETE_MARKER, is_complete, write_json
+
+TAU = "geometry.tau_deg"
+RPM = "operation.speed_rpm"
+AXIS_LABELS = {TAU: "tau", RPM: "rpm"}
+"""Short names of the two study axes in run names; other axes use their field name."""
+AXIS_COLUMNS = {TAU: "tau_deg", RPM: "speed_rpm"}
+"""CSV column of each axis; other axes use their dotted ``section.field`` name."""
+
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "default": {"run": {"scene": "dual"}, "flight": {"drag": True}},
+    "study": {"run": {"scene": "single"}, "flight": {"drag": False}, "camera": {"snapshot_after_s": 1.0}},
+}
+"""Sweep presets, applied under the config file, ``--set`` and the flags.
+
+``default``: the most faithful physics, air drag on and both discs simulated
+together. ``study``: the study's conditions, no drag, one disc mirrored in
+x = 0 for the two-disc angles, the snapshot 1 s after spreading starts.
+"""
+
+PRESET_NOTES = {
+    "default": "drag on; both discs simulated together (two-disc angles direct)",
+    "study": "no drag; one disc, mirrored in x = 0 for the two-disc angles; snapshot 1 s after spreading starts",
+}
+
+SUMMARY_CSV, CURVES_CSV, SWEEP_JSON, FAILURES_JSON = "summary.csv", "curves.csv", "sweep.json", "failures.json"
+LOCK_FILE = ".sweep.lock"
+PLOTS_DIR = "plots"
+
+_SKIP_SUMMARY_KEYS = {"scene", "tau_deg", "speed_rpm", "seed", "definitions", "stopped", "numerical_error"}
+"""Top-level summary.json keys that are not metrics (parameters, texts, or reported elsewhere)."""
+_TIMING_PREFIXES = ("wall_time_s", "timings_s.")
+WORKER_COLUMNS = {"worker_wall_s": "wall_time_s", "worker_cpu_s": "cpu_time_s"}
+"""summary.csv columns measured around each run by its worker process in this invocation
+(empty for runs completed earlier, failed runs included); ``wall_time_s`` is summary.json's."""
+
+
+# --------------------------------------------------------------------- grid
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """One run of a sweep: a grid point, a repeat, its seed and its directory name."""
+
+    name: str
+    point: tuple[tuple[str, Any], ...]
+    """``((section.field, value), ...)`` in axis order."""
+    repeat: int
+    seed: int
+
+    def overrides(self) -> dict[str, dict[str, Any]]:
+        out: dict[str, dict[str, Any]] = {}
+        for key, value in self.point:
+            section, _, name = key.partition(".")
+            out.setdefault(section, {})[name] = value
+        out.setdefault("run", {})["seed"] = self.seed
+        return out
+
+
+def format_value(value: Any) -> str:
+    """A grid value as it appears in run names: ``80``, ``82.5``, ``0.001``, ``true``."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return f"{value:g}"
+    return re.sub(r"[^A-Za-z0-9.+-]", "-", str(value))
+
+
+def axis_label(key: str) -> str:
+    return AXIS_LABELS.get(key, key.partition(".")[2] or key)
+
+
+def axis_column(key: str) -> str:
+    return AXIS_COLUMNS.get(key, key)
+
+
+def run_name(point: Sequence[tuple[str, Any]], repeat: int) -> str:
+    """``tau80_rpm700_r0``: each axis's short label and value, then the repeat (always last)."""
+    return "_".join([f"{axis_label(k)}{format_value(v)}" for k, v in point] + [f"r{repeat}"])
+
+
+def expand_grid(axes: Mapping[str, Sequence[Any]], *, repeats: int, base_seed: int) -> list[RunSpec]:
+    """Every combination of the axis values (first axis slowest), each repeated.
+
+    Repeat ``r`` of every point uses seed ``base_seed + r``: distinct per repeat,
+    deterministic, and common to all points so that curves compare like with like.
+    Duplicate values of an axis are dropped (first kept).
+    """
+    if repeats < 1:
+        raise ParameterError(f"--repeats = {repeats} is out of range; allowed: >= 1")
+    if base_seed + repeats - 1 > 2**32 - 1:
+        raise ParameterError(f"run.seed = {base_seed} leaves no room for {repeats} repeats (seeds <= 2**32 - 1)")
+    keys = list(axes)
+    values = [list(dict.fromkeys(axes[k])) for k in keys]
+    for k, v in zip(keys, values):
+        if not v:
+            raise ParameterError(f"sweep axis {k} has no values")
+    runs = []
+    for combo in itertools.product(*values):
+        point = tuple(zip(keys, combo))
+        for r in range(repeats):
+            runs.append(RunSpec(run_name(point, r), point, r, base_seed + r))
+    names = [r.name for r in runs]
+    if len(set(names)) != len(names):
+        raise ParameterError("two grid points format to the same run name; use values that differ at 6 digits")
+    return runs
+
+
+def parse_vary(items: Iterable[str]) -> dict[str, list[Any]]:
+    """``--vary SECTION.FIELD=VALUES``: numbers as a list or range (as ``--tau``), else a comma list."""
+    out: dict[str, list[Any]] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        section, dot, name = key.partition(".")
+        if not sep or not dot or not name or not text.strip():
+            raise ParameterError(f"--vary {item!r}: expected SECTION.FIELD=VALUES, e.g. contact.steel_friction=0.1,0.2")
+        if key == "run.seed":
+            raise ParameterError("--vary run.seed: seeds come from --repeats (seed = run.seed + repeat)")
+        if key in out:
+            raise ParameterError(f"--vary {key} given twice")
+        try:
+            values: list[Any] = parse_values(text, name=f"--vary {key}")
+        except ParameterError:
+            if ":" in text:
+                raise
+            values = [v.strip() for v in text.split(",") if v.strip()]
+        out[key] = values
+    return out
+
+
+# ------------------------------------------------------------------- config
+
+def _merge(into: dict, more: Mapping) -> dict:
+    for section, values in more.items():
+        if isinstance(values, Mapping):
+            into.setdefault(section, {}).update(values)
+        else:
+            into[section] = values
+    return into
+
+
+def base_config(preset: str, config_path: str | Path | None,
+                overrides: Mapping[str, Mapping[str, Any]]) -> Config:
+    """Defaults ← ``preset`` ← the TOML file ← ``overrides`` (``--set``, then the flags); validated."""
+    if preset not in PRESETS:
+        raise ParameterError(f"--preset {preset!r}; allowed: {', '.join(PRESETS)}")
+    data = _merge({}, {s: dict(v) for s, v in PRESETS[preset].items()})
+    if config_path is not None:
+        p = Path(config_path)
+        try:
+            _merge(data, tomllib.loads(p.read_text()))
+        except FileNotFoundError:
+            raise ParameterError(f"config file {p} does not exist") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ParameterError(f"config file {p} is not valid TOML: {exc}") from None
+    _merge(data, overrides)
+    config = validate(from_dict(data))
+    if config.run.scene == "particle":
+        raise ParameterError("run.scene = 'particle' cannot be swept here; allowed: single, dual, full")
+    return config
+
+
+def _diff(a: Config, b: Config) -> str:
+    da, db = to_dict(a), to_dict(b)
+    for section in da:
+        for name in da[section]:
+            if da[section][name] != db[section][name]:
+                return f"{section}.{name}: {da[section][name]!r} there, {db[section][name]!r} now"
+    return "no difference"
+
+
+# -------------------------------------------------------------------- sweep
+
+@dataclasses.dataclass
+class Sweep:
+    """A planned sweep: where it goes, its base configuration, its axes and runs."""
+
+    out: Path
+    base: Config
+    axes: dict[str, list[Any]]
+    repeats: int
+    preset: str
+    runs: list[RunSpec]
+    render: bool = False
+    rerun: bool = False
+    configs: dict[str, Config] = dataclasses.field(default_factory=dict)
+
+    @classmethod
+    def plan(cls, out: str | Path, base: Config, axes: Mapping[str, Sequence[Any]], *, repeats: int,
+             preset: str, render: bool = False, rerun: bool = False) -> "Sweep":
+        """Expand the grid and validate every run's configuration before anything runs."""
+        axes = {k: list(v) for k, v in axes.items()}
+        for key in (TAU, RPM):  # the study's axes are always columns, varied or not
+            if key not in axes:
+                section, _, name = key.partition(".")
+                axes[key] = [getattr(getattr(base, section), name)]
+        axes = {TAU: axes.pop(TAU), RPM: axes.pop(RPM), **axes}
+        runs = expand_grid(axes, repeats=repeats, base_seed=base.run.seed)
+        sweep = cls(Path(out), base, axes, repeats, preset, runs, render, rerun)
+        for spec in runs:
+            sweep.configs[spec.name] = base.replace(**spec.overrides())
+        return sweep
+
+    @property
+    def runs_dir(self) -> Path:
+        return self.out / "runs"
+
+    def run_dir(self, spec: RunSpec) -> Path:
+        return self.runs_dir / spec.name
+
+    def description(self) -> dict:
+        return {"preset": self.preset, "preset_note": PRESET_NOTES.get(self.preset, ""),
+                "axes": self.axes, "repeats": self.repeats, "base_seed": self.base.run.seed,
+                "seeds": "seed = base_seed + repeat", "render": self.render, "rerun": self.rerun,
+                "runs": [s.name for s in self.runs], "config": to_dict(self.base)}
+
+
+def stale_staging_dirs(runs_dir: Path, name: str) -> list[Path]:
+    """Staging directories ``.NAME.XXXX.tmp`` left by killed runs of ``name``."""
+    pattern = re.compile(rf"^\.{re.escape(name)}\.[A-Za-z0-9_]+\.tmp$")
+    if not runs_dir.is_dir():
+        return []
+    return [p for p in runs_dir.iterdir() if pattern.match(p.name) and p.is_dir()]
+
+
+def execute_run(task: Mapping[str, Any]) -> dict:
+    """Worker entry point: run one job, never raise; returns a small status record.
+
+    ``task``: ``{"name", "out", "config": to_dict(config), "render", "rerun"}``.
+    """
+    t0, c0 = time.perf_counter(), time.process_time()
+    record: dict[str, Any] = {"name": task["name"], "status": "ok", "reason": "", "message": ""}
+    try:
+        from spreader_mj.study.jobs import RunFailed, run_job
+
+        config = validate(from_dict(task["config"]))
+        try:
+            run_job(config, task["out"], render=bool(task.get("render")), rerun=bool(task.get("rerun")))
+        except RunFailed as exc:
+            info = exc.info
+            record.update(status="failed", reason=f"{info.get('reason', 'stopped')}:{info.get('guard') or ''}".rstrip(":"),
+                          message=str(info.get("message", exc)), guard=info.get("guard"),
+                          time_s=info.get("time_s"), failed_dir=str(exc.path))
+    except Exception as exc:  # any error in the worker is this run's failure, not the sweep's
+        record.update(status="failed", reason=f"exception:{type(exc).__name__}", message=str(exc),
+                      traceback=traceback.format_exc())
+    record["wall_time_s"] = time.perf_counter() - t0
+    record["cpu_time_s"] = time.process_time() - c0
+    return record
+
+
+class SweepProgress:
+    """Overall progress on stderr: runs done/failed/total, elapsed and ETA, a line per finished run."""
+
+    def __init__(self, total: int, skipped: int, *, stream=None):
+        self.total, self.skipped, self.stream = total, skipped, stream or sys.stderr
+        self.done = self.failed = 0
+        self.start = time.perf_counter()
+
+    def begin(self, to_run: int, workers: str) -> None:
+        self.stream.write(f"sweep: {self.total} runs, {self.skipped} already complete (skipped), "
+                          f"{to_run} to run on {workers}\n")
+        self.stream.flush()
+
+    def __call__(self, record: Mapping[str, Any]) -> None:
+        self.done += 1
+        self.failed += record["status"] != "ok"
+        finished = self.skipped + self.done
+        elapsed = time.perf_counter() - self.start
+        left = self.total - finished
+        eta = elapsed / self.done * left
+        status = "ok" if record["status"] == "ok" else f"FAILED ({record['reason']})"
+        self.stream.write(f"[{finished:>{len(str(self.total))}}/{self.total} done, {self.failed} failed] "
+                          f"{record['name']} {status} in {record.get('wall_time_s', 0.0):.1f} s; "
+                          f"elapsed {_duration(elapsed)}, eta {_duration(eta)}\n")
+        self.stream.flush()
+
+
+def _duration(s: float) -> str:
+    if not math.isfinite(s):
+        return "?"
+    return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min"
+
+
+# ---------------------------------------------------------------- executors
+
+def _mp_context():
+    import multiprocessing as mp
+    return mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
+
+
+def run_local(tasks: list[dict], on_result: Callable[[dict], None], *, jobs: int,
+              fn: Callable[[Mapping[str, Any]], dict] = execute_run) -> None:
+    """Run ``fn(task)`` (:func:`execute_run`) for every task in a process pool of ``jobs`` workers,
+    calling ``on_result`` with each record as it finishes.
+
+    A worker that dies (a crash, out of memory) breaks the pool and every run in
+    flight or queued: those runs are retried once, one at a time in a fresh
+    single-worker pool, so only the culprit is recorded as failed.
+    """
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    # One thread per worker: the workers already fill the cores.
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    context = _mp_context()
+    broken: list[dict] = []
+    pool = ProcessPoolExecutor(max_workers=max(1, min(jobs, len(tasks))), mp_context=context)
+    try:
+        futures = {pool.submit(fn, t): t for t in tasks}
+        for fut in as_completed(futures):
+            try:
+                record = fut.result()
+            except BrokenProcessPool:
+                broken.append(futures[fut])
+                continue
+            except Exception as exc:  # e.g. the task could not be sent to the worker
+                record = _executor_failure(futures[fut], exc)
+            on_result(record)
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
+    # Runs caught in a broken pool: again, one at a time, so a crash is pinned on its own run.
+    pool = None
+    try:
+        for task in sorted(broken, key=lambda t: tasks.index(t)):
+            pool = pool or ProcessPoolExecutor(max_workers=1, mp_context=context)
+            try:
+                record = pool.submit(fn, task).result()
+            except BrokenProcessPool:
+                pool.shutdown(wait=True)
+                pool = None
+                record = {"name": task["name"], "status": "failed", "reason": "worker-died",
+                          "message": "the worker process died (a crash, or killed for memory)"}
+            except Exception as exc:
+                record = _executor_failure(task, exc)
+            on_result(record)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _executor_failure(task: Mapping[str, Any], exc: BaseException) -> dict:
+    return {"name": task["name"], "status": "failed", "reason": f"executor:{type(exc).__name__}",
+            "message": str(exc)}
+
+
+def run_dask(tasks: list[dict], on_result: Callable[[dict], None], *, scheduler: str) -> None:
+    """Run ``tasks`` on the Dask cluster at ``scheduler``; workers write to the same paths."""
+    try:
+        from dask.distributed import Client, as_completed
+    except ImportError:
+        raise ParameterError("--executor dask needs dask[distributed]: pip install 'spreader-mj[dask]'") from None
+    try:
+        client = Client(scheduler, timeout="20s")
+    except (OSError, TimeoutError) as exc:
+        raise ParameterError(f"--scheduler {scheduler}: cannot connect to a Dask scheduler ({exc})") from None
+    futures = []
+    try:
+        tag = f"{os.getpid()}-{time.time_ns()}"
+        futures = [client.submit(execute_run, t, key=f"spreader-mj-{t['name']}-{tag}", pure=False)
+                   for t in tasks]
+        by_key = {f.key: t for f, t in zip(futures, tasks)}
+        for fut in as_completed(futures):
+            task = by_key[fut.key]
+            try:
+                record = fut.result()
+            except Exception as exc:  # KilledWorker, lost connection...
+                record = _executor_failure(task, exc)
+            on_result(record)
+    except BaseException:
+        if futures:
+            client.cancel(futures)
+        raise
+    finally:
+        client.close()
+
+
+# ------------------------------------------------------------------ results
+
+def flatten_numbers(data: Mapping[str, Any], prefix: str = "") -> dict[str, float | int | None]:
+    """Numeric leaves of nested dicts (and lists) under dotted names; null stays (as None), texts go."""
+    out: dict[str, float | int | None] = {}
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(flatten_numbers(value, name + "."))
+        elif isinstance(value, (list, tuple)):
+            if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+                out.update({f"{name}.{i}": v for i, v in enumerate(value)})
+        elif isinstance(value, bool) or isinstance(value, str):
+            continue
+        elif value is None or isinstance(value, (int, float)):
+            out[name] = value
+    return out
+
+
+def summary_metrics(summary: Mapping[str, Any]) -> dict[str, float | int | None]:
+    """Every numeric figure of a summary.json, flattened, less the parameters and the texts."""
+    return flatten_numbers({k: v for k, v in summary.items() if k not in _SKIP_SUMMARY_KEYS})
+
+
+def _order_metrics(names: Iterable[str]) -> list[str]:
+    names = list(names)
+    timing = [n for n in names if n.startswith(_TIMING_PREFIXES)]
+    return [n for n in names if n not in timing] + timing
+
+
+def _cell(value: Any) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value) if math.isfinite(value) else ""
+    return str(value)
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _csv_text(header: list[str], rows: list[Mapping[str, Any]]) -> str:
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(header)
+    for row in rows:
+        writer.writerow([_cell(row.get(h)) for h in header])
+    return buf.getvalue()
+
+
+class Results:
+    """What is known of every run of a sweep; writes the CSV and JSON files from it."""
+
+    def __init__(self, sweep: Sweep):
+        self.sweep = sweep
+        self.summaries: dict[str, dict] = {}
+        self.records: dict[str, dict] = {}
+
+    def load_complete(self, spec: RunSpec, record: Mapping[str, Any] | None = None) -> None:
+        summary = json.loads((self.sweep.run_dir(spec) / COMPLETE_MARKER).read_text())
+        self.summaries[spec.name] = summary
+        self.records[spec.name] = {"name": spec.name, "status": "ok", "reason": "", "message": ""}
+        for key in ("wall_time_s", "cpu_time_s"):
+            if record and key in record:
+                self.records[spec.name][key] = record[key]
+
+    def add(self, record: dict) -> None:
+        spec = next(s for s in self.sweep.runs if s.name == record["name"])
+        if record["status"] == "ok":
+            try:
+                self.load_complete(spec, record)
+                return
+            except (OSError, ValueError) as exc:  # the worker said ok but the run is not there
+                record = dict(record, status="failed", reason="missing-output",
+                              message=f"the run reported success but {self.sweep.run_dir(spec)} is not complete: {exc}")
+        self.summaries.pop(spec.name, None)
+        self.records[spec.name] = record
+
+    # -- tables
+    def _params(self, spec: RunSpec) -> dict[str, Any]:
+        row = {axis_column(k): v for k, v in spec.point}
+        row.update(repeat=spec.repeat, seed=spec.seed)
+        return row
+
+    def metric_names(self) -> list[str]:
+        names: dict[str, None] = {}
+        for spec in self.sweep.runs:
+            if spec.name in self.summaries:
+                names.update(dict.fromkeys(summary_metrics(self.summaries[spec.name])))
+        return _order_metrics(names)
+
+    def summary_rows(self) -> tuple[list[str], list[dict]]:
+        metrics = self.metric_names()
+        params = [axis_column(k) for k in self.sweep.axes] + ["repeat", "seed"]
+        header = ["run", "status", "reason"] + params + metrics + list(WORKER_COLUMNS) + ["message"]
+        rows = []
+        for spec in self.sweep.runs:
+            rec = self.records.get(spec.name, {"status": "pending", "reason": "", "message": ""})
+            row = {"run": spec.name, "status": rec["status"], "reason": rec.get("reason", ""),
+                   "message": rec.get("message", ""), **self._params(spec)}
+            if spec.name in self.summaries:
+                row.update(summary_metrics(self.summaries[spec.name]))
+            for column, key in WORKER_COLUMNS.items():
+                row[column] = rec.get(key)
+            rows.append(row)
+        return header, rows
+
+    def curve_rows(self) -> tuple[list[str], list[dict]]:
+        """Per grid point: mean, sample std (n >= 2), n, and the numerical error of every metric."""
+        metrics = self.metric_names()
+        params = [axis_column(k) for k in self.sweep.axes]
+        header = params + ["runs", "ok", "failed"]
+        for m in metrics:
+            header += [f"{m}.mean", f"{m}.std", f"{m}.n", f"{m}.numerical_error"]
+        rows = []
+        for point, group in itertools.groupby(self.sweep.runs, key=lambda s: s.point):
+            group = list(group)
+            row: dict[str, Any] = {axis_column(k): v for k, v in point}
+            ok = [self.summaries[s.name] for s in group if s.name in self.summaries]
+            row.update(runs=len(group), ok=len(ok),
+                       failed=sum(self.records.get(s.name, {}).get("status") == "failed" for s in group))
+            flat = [summary_metrics(s) for s in ok]
+            errors = numerical_errors(ok[0].get("numerical_error")) if ok else {}
+            for m in metrics:
+                values = [float(f[m]) for f in flat if f.get(m) is not None]
+                row[f"{m}.n"] = len(values)
+                row[f"{m}.mean"] = math.fsum(values) / len(values) if values else None
+                row[f"{m}.std"] = statistics.stdev(values) if len(values) >= 2 else None
+                row[f"{m}.numerical_error"] = _lookup_error(errors, m)
+            rows.append(row)
+        return header, rows
+
+    def failures(self) -> list[dict]:
+        out = []
+        for spec in self.sweep.runs:
+            rec = self.records.get(spec.name)
+            if rec and rec["status"] == "failed":
+                entry = {"run": spec.name, **self._params(spec)}
+                entry.update({k: v for k, v in rec.items() if k not in ("name", "status")})
+                out.append(entry)
+        return out
+
+    def counts(self) -> dict[str, int]:
+        states = [self.records.get(s.name, {}).get("status", "pending") for s in self.sweep.runs]
+        return {k: states.count(k) for k in ("ok", "failed", "pending")}
+
+    def write(self) -> None:
+        """Replace summary.csv, curves.csv and failures.json atomically."""
+        out = self.sweep.out
+        _write_atomic(out / SUMMARY_CSV, _csv_text(*self.summary_rows()))
+        _write_atomic(out / CURVES_CSV, _csv_text(*self.curve_rows()))
+        write_json(out / FAILURES_JSON, self.failures())
+
+
+def numerical_errors(entry: Any) -> dict[str, float]:
+    """summary.json's ``numerical_error`` as ``{dotted metric name: error}``.
+
+    The entry's keys may be the dotted names of summary.csv
+    (``throw_distance_m.p95``), the same with underscores
+    (``throw_distance_m_p95``), or nested tables, the error itself or under ``abs``/``error``/
+    ``abs_error`` (:func:`_lookup_error`); non-numeric entries (notes) are ignored.
+    """
+    if not isinstance(entry, Mapping):
+        return {}
+    out: dict[str, float] = {}
+    for key, value in flatten_numbers(entry).items():
+        if value is None:
+            continue
+        out[key] = float(value)
+    return out
+
+
+_ERROR_SUFFIXES = ("", ".abs", ".error", ".abs_error")
+
+
+def _lookup_error(errors: Mapping[str, float], metric: str) -> float | None:
+    """The error of ``metric``: keyed by its dotted or underscored name, bare or as ``.abs``/``.error``."""
+    for name in (metric, metric.replace(".", "_")):
+        for suffix in _ERROR_SUFFIXES:
+            if name + suffix in errors:
+                return errors[name + suffix]
+    return None
+
+
+# -------------------------------------------------------------------- plots
+
+PLOT_FILES = {"single": "single_disc_angles.png", "dual": "two_disc_angles.png",
+              "throw": "throw_distance.png", "speed": "exit_speed.png"}
+ERRORBAR_NOTE = "error bars: √(std over repeats² + numerical error²)"
+
+
+def _series(header: list[str], rows: list[dict], sweep: Sweep, metric: str):
+    """Curves against τ: one per combination of the other axes → (label, τ, mean, error, n)."""
+    others = [k for k in sweep.axes if k != TAU]
+    key = lambda r: tuple(r[axis_column(k)] for k in others)  # noqa: E731
+    out = []
+    for combo, group in itertools.groupby(sorted(rows, key=lambda r: (key(r), r["tau_deg"])), key=key):
+        group = list(group)
+        xs, ys, es = [], [], []
+        for r in group:
+            mean = r.get(f"{metric}.mean")
+            if mean is None:
+                continue
+            std = r.get(f"{metric}.std") or 0.0
+            num = r.get(f"{metric}.numerical_error") or 0.0
+            xs.append(r["tau_deg"]), ys.append(mean), es.append(math.hypot(std, num))
+        parts = []
+        for k, v in zip(others, combo):
+            parts.append(f"{format_value(v)} rpm" if k == RPM else f"{axis_label(k)} = {format_value(v)}")
+        ns = [r.get(f"{metric}.n", 0) for r in group if r.get(f"{metric}.n")]
+        n = "" if not ns else f"n = {min(ns)}" if min(ns) == max(ns) else f"n = {min(ns)}–{max(ns)}"
+        out.append((", ".join(parts), xs, ys, es, n))
+    return out
+
+
+def write_plots(results: Results) -> list[Path]:
+    """The study's figures against τ, as PNG under ``plots/`` (matplotlib, Agg)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sweep = results.sweep
+    header, rows = results.curve_rows()
+    directory = sweep.out / PLOTS_DIR
+    directory.mkdir(parents=True, exist_ok=True)
+    scene = sweep.base.run.scene
+    drag = "drag on" if sweep.base.flight.drag else "no drag"
+    reps = f"{sweep.repeats} repeat{'s' if sweep.repeats != 1 else ''}"
+    subtitle = f"preset {sweep.preset}, scene {scene}, {drag}, {reps}; {ERRORBAR_NOTE}"
+    two_disc = ("direct two-disc simulation" if scene in ("dual", "full")
+                else "one disc mirrored in x = 0 (as the study)")
+    figures = [
+        ("single", "Single disc: fan angles at the snapshot", "angle (deg)",
+         [("fan_particles.scattering_angle_deg", "scattering angle", "-"),
+          ("fan_particles.inner_edge_deg", "inner-edge angle", "--")], ""),
+        ("dual", f"Two discs ({two_disc})", "angle (deg)",
+         [("fan_particles.overall_scattering_angle_deg", "overall scattering angle", "-"),
+          ("fan_particles.overlap_separation_deg", "overlap (<0) / separation (>0)", "--")]
+         + ([("fan_particles.mirrored.overall_scattering_angle_deg", "overall, mirrored disc_px", ":"),
+             ("fan_particles.mirrored.overlap_separation_deg", "overlap/separation, mirrored", "-.")]
+            if scene in ("dual", "full") else []), ""),
+        ("throw", "Effective throwing distance", "p95 of landing y (m)",
+         [("throw_distance_m.p95", "p95", "-")],
+         "effective throwing distance = mass-weighted 95th percentile of the landing y of landed parcels"),
+        ("speed", "Exit speed from the throwing unit", "speed (m/s)",
+         [("exit_speed_mps.mean", "mean", "-")],
+         "mean over parcels of the world-frame speed on leaving the unit"),
+    ]
+    written = []
+    for tag, title, ylabel, metrics, caption in figures:
+        fig, ax = plt.subplots(figsize=(7.5, 5.0))
+        drawn = 0
+        colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+        for mi, (metric, what, style) in enumerate(metrics):
+            for si, (label, xs, ys, es, n) in enumerate(_series(header, rows, sweep, metric)):
+                if not xs:
+                    continue
+                name = f"{what}, {label}" if len(metrics) > 1 else label
+                name += f" ({n} per point)" if n else ""
+                ax.errorbar(xs, ys, yerr=es, fmt=style, marker="o", capsize=3,
+                            color=colours[si % len(colours)], label=name)
+                drawn += 1
+        if drawn == 0:
+            ax.text(0.5, 0.5, "no data (no run produced this metric)", ha="center", va="center",
+                    transform=ax.transAxes)
+        else:
+            ax.legend(fontsize=8, title="no error bar: a single run and no numerical error",
+                      title_fontsize=7)
+        ax.set_xlabel("blade–disc angle τ (deg)")
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"{title}\n{subtitle}", fontsize=9)
+        ax.grid(alpha=0.3)
+        if caption:
+            fig.text(0.01, 0.01, caption, fontsize=7, ha="left", va="bottom")
+        fig.tight_layout(rect=(0, 0.03, 1, 1))
+        path = directory / PLOT_FILES[tag]
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        fig.savefig(tmp, format="png", dpi=110)
+        plt.close(fig)
+        os.replace(tmp, path)
+        written.append(path)
+    return written
+
+
+# ---------------------------------------------------------------------- run
+
+class _Lock:
+    """An exclusive, non-blocking lock on ``sweeps/NAME/.sweep.lock`` (released when the process dies)."""
+
+    def __init__(self, directory: Path):
+        self.path = directory / LOCK_FILE
+        self.fd: int | None = None
+
+    def __enter__(self):
+        import fcntl
+        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(self.fd)
+            raise ParameterError(f"--out {self.path.parent}: another sweep is writing there now") from None
+        return self
+
+    def __exit__(self, *exc):
+        os.close(self.fd)
+
+
+def run_sweep(sweep: Sweep, *, executor: str = "local", jobs: int | None = None, scheduler: str | None = None,
+              plots: bool = True, stream=None, arguments: Mapping[str, Any] | None = None) -> Results:
+    """Run every incomplete run of ``sweep`` and write its files; returns the results.
+
+    Raises:
+      ParameterError: a complete run in ``sweep.out`` was made with other
+        parameters, another sweep holds the directory, or the executor is unusable.
+    """
+    stream = stream or sys.stderr
+    if executor not in ("local", "dask"):
+        raise ParameterError(f"--executor {executor!r}; allowed: local, dask")
+    if executor == "dask" and not scheduler:
+        raise ParameterError("--executor dask needs --scheduler tcp://HOST:PORT")
+    sweep.out.mkdir(parents=True, exist_ok=True)
+    sweep.runs_dir.mkdir(exist_ok=True)
+    with _Lock(sweep.out):
+        results = Results(sweep)
+        todo = []
+        for spec in sweep.runs:
+            path = sweep.run_dir(spec)
+            if is_complete(path):
+                made = load_config(path / "config.toml")
+                if made != sweep.configs[spec.name]:
+                    raise ParameterError(
+                        f"--out {sweep.out}: run {spec.name} there was made with other parameters "
+                        f"({_diff(made, sweep.configs[spec.name])}); use another --out")
+                results.load_complete(spec)
+            else:
+                todo.append(spec)
+        for leftover in [*sweep.out.glob("*.tmp"), *sweep.out.glob(f"{PLOTS_DIR}/.*.tmp")]:
+            if leftover.is_file():  # half-written CSV/JSON/PNG of a killed sweep
+                leftover.unlink()
+        for spec in todo:  # stale staging of killed runs; run_job replaces .failed itself
+            for stale in stale_staging_dirs(sweep.runs_dir, spec.name):
+                shutil.rmtree(stale, ignore_errors=True)
+            if sweep.run_dir(spec).exists():  # a directory without its summary is not a run
+                shutil.rmtree(sweep.run_dir(spec))
+        description = sweep.description()
+        description.update(executor=executor, scheduler=scheduler, arguments=dict(arguments or {}),
+                           started=time.strftime("%Y-%m-%dT%H:%M:%S%z"), finished=None)
+        write_json(sweep.out / SWEEP_JSON, description)
+        results.write()
+
+        progress = SweepProgress(len(sweep.runs), len(sweep.runs) - len(todo), stream=stream)
+        out_root = sweep.runs_dir.resolve()
+        tasks = [{"name": s.name, "out": str(out_root / s.name), "config": to_dict(sweep.configs[s.name]),
+                  "render": sweep.render, "rerun": sweep.rerun} for s in todo]
+
+        def on_result(record: dict) -> None:
+            results.add(record)
+            progress(results.records[record["name"]])
+            results.write()
+
+        try:
+            if tasks:
+                jobs = jobs or os.cpu_count() or 1
+                where = (f"the Dask cluster at {scheduler}" if executor == "dask"
+                         else f"{min(jobs, len(tasks))} local worker process(es)")
+                progress.begin(len(tasks), where)
+                if executor == "dask":
+                    run_dask(tasks, on_result, scheduler=scheduler)
+                else:
+                    run_local(tasks, on_result, jobs=jobs)
+            else:
+                progress.begin(0, "no workers")
+        finally:
+            results.write()
+            counts = results.counts()
+            description.update(finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"), counts=counts,
+                               wall_time_s=time.perf_counter() - progress.start)
+            write_json(sweep.out / SWEEP_JSON, description)
+        if plots:
+            write_plots(results)
+    return results
