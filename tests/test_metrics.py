@@ -287,11 +287,11 @@ def test_mirrored_single_equals_dual_of_symmetric_pair():
     assert f_px["outer_edge_deg"] == pytest.approx(19.0, abs=0.15)
     mir = mirrored_fan_angles(f_px)
     dual = dual_fan_angles(f_px, f_nx)
-    assert mir["overall_scattering_angle_deg"] == pytest.approx(2 * f_px["outer_edge_deg"])
-    assert mir["overlap_separation_deg"] == pytest.approx(2 * f_px["inner_edge_deg"])  # negative: overlap
-    assert mir["overlap_separation_deg"] == pytest.approx(2 * -6.0, abs=0.3)
-    assert dual["overall_scattering_angle_deg"] == pytest.approx(mir["overall_scattering_angle_deg"])
-    assert dual["overlap_separation_deg"] == pytest.approx(mir["overlap_separation_deg"])
+    assert mir["study_2x_outer_edge_deg"] == pytest.approx(2 * f_px["outer_edge_deg"])
+    assert mir["study_2x_inner_edge_deg"] == pytest.approx(2 * f_px["inner_edge_deg"])  # negative: overlap
+    assert mir["study_2x_inner_edge_deg"] == pytest.approx(2 * -6.0, abs=0.3)
+    assert dual["outer_px_plus_outer_nx_deg"] == pytest.approx(mir["study_2x_outer_edge_deg"])
+    assert dual["overlap_separation_deg"] == pytest.approx(mir["study_2x_inner_edge_deg"])
     assert dual["particles"] == 2 * mir["particles"]
 
 
@@ -299,7 +299,7 @@ def test_dual_fan_angles_asymmetric():
     px = {"inner_edge_deg": 4.0, "outer_edge_deg": 25.0, "particles": 30}
     nx = {"inner_edge_deg": -1.0, "outer_edge_deg": 20.0, "particles": 40}
     d = dual_fan_angles(px, nx)
-    assert d == {"overall_scattering_angle_deg": 45.0, "overlap_separation_deg": 3.0, "particles": 70}
+    assert d == {"outer_px_plus_outer_nx_deg": 45.0, "overlap_separation_deg": 3.0, "particles": 70}
 
 
 def test_outlet_point_median_per_disc():
@@ -319,23 +319,27 @@ def test_outlet_point_median_per_disc():
 
 
 def test_mass_balance_sums():
-    e = Events.allocate(6)
-    e.mass_kg[:] = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
-    e.state[:] = [ev.LANDED, ev.LANDED, ev.AIRBORNE, ev.ON_UNIT, ev.PENDING, ev.LOST]
-    mb = mass_balance(e)
-    assert mb == {"fed": 21.0, "pending": 5.0, "on_unit": 4.0, "airborne": 3.0, "landed": 3.0, "lost": 6.0}
-    mb = mass_balance(e, fed_mass=25.0)  # 4 kg fed that the table does not hold
+    e = Events.allocate(7)
+    e.mass_kg[:] = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0]
+    e.state[:] = [ev.LANDED, ev.LANDED, ev.AIRBORNE, ev.ON_UNIT, ev.PENDING, ev.LOST, ev.LANDED]
+    e.land_time_s[:] = [0.5, 1.0, np.nan, np.nan, np.nan, np.nan, 1.7]  # the last landed after the end
+    mb = mass_balance(e, end_time_s=1.0)
+    assert mb == {"fed": 28.0, "pending": 5.0, "on_unit": 4.0, "landed_by_end": 3.0,
+                  "airborne_at_end_flown_on": 7.0, "airborne": 3.0, "lost": 6.0}
+    mb = mass_balance(e, end_time_s=1.0, fed_mass=32.0)  # 4 kg fed that the table does not hold
     assert mb["lost"] == pytest.approx(10.0)
-    assert math.isclose(sum(mb[k] for k in ("pending", "on_unit", "airborne", "landed", "lost")), mb["fed"])
-    assert mass_balance(Events.empty()) == {"fed": 0.0, "pending": 0.0, "on_unit": 0.0,
-                                            "airborne": 0.0, "landed": 0.0, "lost": 0.0}
+    assert math.isclose(sum(v for k, v in mb.items() if k != "fed"), mb["fed"])
+    assert mass_balance(Events.empty(), end_time_s=1.0) == {
+        "fed": 0.0, "pending": 0.0, "on_unit": 0.0, "landed_by_end": 0.0, "airborne_at_end_flown_on": 0.0,
+        "airborne": 0.0, "lost": 0.0}
 
 
 def test_definitions_cover_reported_metrics():
     for key in ("throw_distance_p95_m", "exit_speed_mean_mps", "inner_edge_deg", "outer_edge_deg",
                 "scattering_angle_deg", "overall_scattering_angle_deg", "overlap_separation_deg",
                 "outlet_point_m", "mass_lost_kg", "weighted_percentile", "fan_band", "fan_density",
-                "axis_deg"):
+                "axis_deg", "steady_window", "block_bootstrap_se", "long_exposure", "combined_fan",
+                "outer_px_plus_outer_nx_deg", "mass_landed_by_end_kg", "mass_airborne_at_end_flown_on_kg"):
         assert isinstance(DEFINITIONS[key], str) and DEFINITIONS[key].endswith(".")
 
 

@@ -224,9 +224,9 @@ def test_tracks_scalars_and_status(run):
 def test_landings_accumulate(run):
     result, path = run
     e = result.events.copy()
-    # give four parcels that left the unit landings, to see them accumulate
-    # (whatever the short run itself landed stays)
-    ids = np.flatnonzero(np.isfinite(e.exit_time_s) & ~np.isfinite(e.land_time_s))[:4]
+    # give four parcels that left the unit and landed after the run's end landings within it, to see
+    # them accumulate (whatever the short run itself landed stays)
+    ids = np.flatnonzero(np.isfinite(e.exit_time_s) & (e.land_time_s > result.end_time_s))[:4]
     e.land_time_s[ids] = [0.05, 0.05, 0.15, 0.25]
     e.land_pos_m[ids] = [[0, 5, -1], [1, 6, -1], [0, 7, -1], [2, 8, -1]]
     e.state[ids] = ev.LANDED

@@ -15,7 +15,7 @@ from spreader_mj.measure import rendering as R
 from spreader_mj.measure import image_analysis as ia
 from spreader_mj.config.params import Config
 from spreader_mj.sim.simulation import simulate
-from spreader_mj.study.summary import fan_particles
+from spreader_mj.study.summary import fan_snapshot
 
 # A wider orthographic view than the default (6 m tall): the synthetic 3 m fans whole.
 ORTHO_CAMERA = {"orthographic": True, "distance_m": 20.0, "height_m": 2.0, "view_height_m": 6.0}
@@ -206,7 +206,7 @@ def test_render_run_writes_both_pngs_and_reports_both_measurements(result, tmp_p
 
 def test_particle_projected_fan_is_fan_particles_for_the_default_camera(result):
     """Orthographic and framing the whole band: the projection changes nothing."""
-    fp = fan_particles(result)
+    fp = fan_snapshot(result)
     apex = metrics.outlet_point(result.events.exit_pos_m, result.events.disc, side=1)
     air = R.airborne_at_snapshot(result) & (result.events.disc == 1)
     pp = R.particle_projected_angles(result.config, result.snapshot_pos_m[air], apex, side=1)
@@ -303,7 +303,7 @@ def _image_vs_particles(run, tmp_path):
     assert fan["inner_edge_deg"] == pytest.approx(pp["inner_edge_deg"], abs=1.5)
     assert fan["outer_edge_deg"] == pytest.approx(pp["outer_edge_deg"], abs=1.5)
     # ... and, the default camera being orthographic, summary.json's fan_particles.
-    fp = fan_particles(run)
+    fp = fan_snapshot(run)
     assert pp["inner_edge_deg"] == pytest.approx(fp["inner_edge_deg"], abs=1e-6)
     assert pp["outer_edge_deg"] == pytest.approx(fp["outer_edge_deg"], abs=1e-6)
     return fan

@@ -31,10 +31,45 @@ def test_every_particle_is_accounted_for(short_run):
     released = e.state != ev.PENDING
     assert released.sum() > 300
     assert not np.any(e.state == ev.LOST)
-    balance = metrics.mass_balance(e.subset(np.flatnonzero(released)))
-    assert balance["lost"] == 0.0
-    assert balance["fed"] == pytest.approx(balance["on_unit"] + balance["airborne"] + balance["landed"])
+    balance = metrics.mass_balance(e.subset(np.flatnonzero(released)), end_time_s=short_run.end_time_s)
+    assert balance["lost"] == 0.0 and balance["airborne"] == 0.0
+    assert balance["fed"] == pytest.approx(balance["on_unit"] + balance["landed_by_end"]
+                                           + balance["airborne_at_end_flown_on"])
+    assert balance["airborne_at_end_flown_on"] > 0  # a 0.35 s run ends with most of its stream in the air
     assert short_run.stats["disc_speed_max_rel_error"] < 0.005
+
+
+def test_all_thrown_mass_has_a_landing_point(short_run):
+    e = short_run.events
+    left = np.isfinite(e.exit_time_s)  # left the unit, thrown or not
+    assert left.sum() > 300
+    assert np.all(np.isfinite(e.land_pos_m[left])) and np.all(e.state[left] == ev.LANDED)
+    assert np.all(e.land_pos_m[left, 2] == FlightModel.from_config(short_run.config).ground_z_m)
+    assert np.all(e.land_time_s[left] > e.exit_time_s[left])
+    late = e.land_time_s[left] > short_run.end_time_s
+    assert late.sum() > 0 and short_run.stats["airborne_at_end_flown_on"] > 0
+    # What had not left the unit is reported there, not in the air.
+    assert np.all(e.state[~left & (e.state != ev.PENDING)] == ev.ON_UNIT)
+
+
+@pytest.mark.slow
+def test_throw_distance_does_not_depend_on_when_the_run_stops():
+    """A run stopped at 1.2 s and one at 3 s, same seed: the parcels thrown in the first 1.2 s land
+    as far (p50/p90/p95 within 3 combined block-bootstrap SEs; before every parcel was landed, the
+    1.2 s run's p95 was half the 3 s run's). The feed plan draws a run's releases for its whole
+    duration at once, so the two runs' first 1.2 s are different draws of the same stream."""
+    stats = []
+    for duration in (1.2, 3.0):
+        r = simulate(Config().replace(run={"scene": "single", "duration_s": duration, "seed": 1}))
+        e = r.events
+        thrown = np.isfinite(e.exit_time_s) & np.isfinite(e.first_contact_time_s) & (e.exit_time_s <= 1.2)
+        assert np.all(np.isfinite(e.land_pos_m[thrown]))
+        stats.append(metrics.throw_distance(e.land_pos_m[thrown, 1], e.mass_kg[thrown],
+                                            feed_time_s=e.feed_time_s[thrown]))
+    short, long = stats
+    assert short["parcels"] == pytest.approx(long["parcels"], rel=0.05)
+    for q in ("p50", "p90", "p95"):
+        assert abs(short[q] - long[q]) < 3 * np.hypot(short[f"{q}_se"], long[f"{q}_se"]), (q, short, long)
 
 
 def test_exit_speeds_are_physical_at_700_rpm(short_run):
@@ -105,10 +140,14 @@ def test_run_command_writes_a_complete_directory(tmp_path):
     assert main(["run", "--scene", "single", "--duration", "0.2", "--out", str(out), "--json"]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["config.toml", "events.npz", "model.xml", "summary.json"]
     summary = json.loads((out / "summary.json").read_text())
-    for key in ("throw_distance_m", "exit_speed_mps", "fan_particles", "mass_balance_kg", "particles_simulated",
-                "wall_time_s", "sim_time_s", "numerical_error"):
+    for key in ("throw_distance_m", "exit_speed_mps", "fan_particles", "fan_snapshot", "mass_balance_kg",
+                "particles_simulated", "wall_time_s", "sim_time_s", "numerical_error", "on_unit_at_end"):
         assert key in summary
-    assert set(summary["mass_balance_kg"]) == {"fed", "landed", "airborne", "on_unit", "lost"}
+    # 0.2 s is shorter than the steady window's start-up and end margin: no stream metric, said so.
+    assert summary["steady_window_s"]["start"] == 0.2 and summary["steady_window_s"]["end"] < 0.2
+    assert summary["throw_distance_m"]["p95"] is None and summary["fan_particles"]["inner_edge_deg"] is None
+    assert set(summary["mass_balance_kg"]) == {"fed", "landed_by_end", "airborne_at_end_flown_on", "airborne",
+                                               "on_unit", "lost"}
     assert summary["mass_balance_kg"]["lost"] == 0.0
     events = load_events(out / "events.npz")
     assert (events.state != ev.PENDING).sum() == summary["particles_simulated"]
@@ -144,3 +183,20 @@ def test_run_takes_lists_of_tau_and_speed_like_every_command(tmp_path):
                  "--set", "feed.parcels_per_second=200"]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["tau70_rpm700", "tau90_rpm700"]
     assert all((out / name / "summary.json").is_file() for name in ("tau70_rpm700", "tau90_rpm700"))
+
+
+@pytest.mark.slow
+def test_stream_metrics_of_a_2s_and_a_4s_run_agree_within_their_errors():
+    """Exit speed and throwing distance over the steady window: a 2 s and a 4 s run, same seed,
+    agree within 3 combined block-bootstrap SEs (the window leaves out the start-up and the parcels
+    fed too late to be thrown, and every thrown parcel is landed)."""
+    from spreader_mj.study.summary import build_summary
+
+    runs = [build_summary(simulate(Config().replace(run={"scene": "single", "duration_s": d, "seed": 1})),
+                          wall_time_s=0.0) for d in (2.0, 4.0)]
+    for metric, keys in (("exit_speed_mps", ("mean", "p5", "p95")), ("throw_distance_m", ("p50", "p90", "p95"))):
+        a, b = (r[metric] for r in runs)
+        for k in keys:
+            assert abs(a[k] - b[k]) < 3 * np.hypot(a[f"{k}_se"], b[f"{k}_se"]), (metric, k, a, b)
+    assert runs[1]["throw_distance_m"]["parcels"] > 2 * runs[0]["throw_distance_m"]["parcels"]
+    assert all(r["on_unit_at_end"]["in_steady_window"] == 0 for r in runs)

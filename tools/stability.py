@@ -232,7 +232,7 @@ def run_case(case: Case, base: Config | None = None, *, duration_s: float | None
     cpu, wall = time.thread_time() - c0, time.perf_counter() - w0
     e = result.events
     stopped = result.stopped
-    balance = metrics.mass_balance(e.subset(np.flatnonzero(e.state != ev.PENDING)))
+    balance = metrics.mass_balance(e.subset(np.flatnonzero(e.state != ev.PENDING)), end_time_s=result.end_time_s)
     finite, why = _finite_events(e)
     disc = float(result.stats["disc_speed_max_rel_error"])
     row: dict[str, Any] = {

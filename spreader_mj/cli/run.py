@@ -106,19 +106,43 @@ def _fmt(value, unit="") -> str:
     return "n/a" if value is None else f"{value:.2f}{unit}"
 
 
+def _se(value, se, unit="") -> str:
+    return _fmt(value, unit) if value is None or se is None else f"{value:.2f} ± {se:.2f}{unit}"
+
+
 def _print_summary(s: dict, out: Path) -> None:
     t, v, f, m = s["throw_distance_m"], s["exit_speed_mps"], s["fan_particles"], s["mass_balance_kg"]
+    w = s["steady_window_s"]
     print(f"run written to {out}/ ({s['particles_simulated']} parcels, {s['wall_time_s']:.1f} s wall "
-          f"for {s['sim_time_s']:.2f} s simulated)")
-    print(f"  throw distance p50/p90/p95: {_fmt(t['p50'])} / {_fmt(t['p90'])} / {_fmt(t['p95'], ' m')}"
-          f"  (mass-weighted landing y, {t.get('parcels', 0)} landed parcels)")
-    print(f"  exit speed mean (p5–p95): {_fmt(v['mean'])} ({_fmt(v['p5'])}–{_fmt(v['p95'], ' m/s')})")
-    print(f"  fan (particles): inner {_fmt(f['inner_edge_deg'], '°')}, outer {_fmt(f['outer_edge_deg'], '°')}, "
-          f"scattering {_fmt(f['scattering_angle_deg'], '°')}; two discs: overall "
-          f"{_fmt(f['overall_scattering_angle_deg'], '°')}, overlap/separation {_fmt(f['overlap_separation_deg'], '°')}")
+          f"for {s['sim_time_s']:.2f} s simulated); stream metrics over parcels fed in "
+          f"{w['start']:.2f}–{w['end']:.2f} s")
+    print(f"  throw distance p50/p90/p95: {_se(t['p50'], t.get('p50_se'))} / {_se(t['p90'], t.get('p90_se'))} / "
+          f"{_se(t['p95'], t.get('p95_se'), ' m')}  (mass-weighted landing y, {t.get('parcels', 0)} thrown parcels)")
+    print(f"  exit speed mean (p5–p95): {_se(v['mean'], v.get('mean_se'))} ({_fmt(v['p5'])}–{_fmt(v['p95'], ' m/s')})")
+    print(f"  fan (particles, long exposure): inner {_se(f['inner_edge_deg'], f.get('inner_edge_se_deg'), '°')}, "
+          f"outer {_se(f['outer_edge_deg'], f.get('outer_edge_se_deg'), '°')}, "
+          f"scattering {_se(f['scattering_angle_deg'], f.get('scattering_angle_se_deg'), '°')}")
+    if f.get("nx"):
+        n = f["nx"]
+        print(f"  fan nx (particles): inner {_se(n['inner_edge_deg'], n.get('inner_edge_se_deg'), '°')}, "
+              f"outer {_se(n['outer_edge_deg'], n.get('outer_edge_se_deg'), '°')}")
+    print(f"  two discs: overall (combined fan) {_se(f.get('overall_scattering_angle_deg'), f.get('overall_scattering_angle_se_deg'), '°')}; "
+          f"study's outer+outer {_fmt(f.get('outer_px_plus_outer_nx_deg'), '°')}, "
+          f"overlap/separation {_fmt(f.get('overlap_separation_deg'), '°')}")
     if "fan_image" in s and s["fan_image"]:
-        fi = s["fan_image"]
-        print(f"  fan (image): inner {_fmt(fi.get('inner_edge_deg'), '°')}, outer {_fmt(fi.get('outer_edge_deg'), '°')}, "
-              f"scattering {_fmt(fi.get('scattering_angle_deg'), '°')}")
-    print(f"  mass (kg): fed {m['fed']:.3f} = landed {m['landed']:.3f} + airborne {m['airborne']:.3f} "
-          f"+ on unit {m['on_unit']:.3f} + lost {m['lost']:.3f}")
+        _print_image_fan(s["fan_image"])
+    print(f"  mass (kg): fed {m['fed']:.3f} = landed by the end {m['landed_by_end']:.3f} + in the air at the end "
+          f"(flown on) {m['airborne_at_end_flown_on']:.3f} + on unit {m['on_unit']:.3f} + lost {m['lost']:.3f}")
+
+
+def _print_image_fan(fi: dict) -> None:
+    """The image's fan: per disc for two discs, as summary.json's fan_image holds it."""
+    for name, part in ((("px", fi.get("px")), ("nx", fi.get("nx"))) if "px" in fi else (("", fi),)):
+        if not part:
+            continue
+        label = f"fan (image{', ' + name if name else ''})"
+        if "error" in part:
+            print(f"  {label}: n/a ({part['error']})")
+            continue
+        print(f"  {label}: inner {_fmt(part.get('inner_edge_deg'), '°')}, outer {_fmt(part.get('outer_edge_deg'), '°')}, "
+              f"scattering {_fmt(part.get('scattering_angle_deg'), '°')}")

@@ -312,6 +312,27 @@ class Run:
 
 
 @dataclass(frozen=True)
+class Measure:
+    """What the stream metrics rest on: a steady window of the feed, seen at many instants.
+
+    Every stream metric counts the parcels fed in the window
+    [spreading start + steady_start_s, run end - steady_end_margin_s]
+    (``spreader_mj.measure.metrics.steady_window_s``).
+    """
+
+    steady_start_s: float = 0.2
+    """Start-up left out, after spreading starts: at 700 rpm the first parcels leave the unit
+    0.02-0.06 s after they are fed and cross the fan's band within 0.2 s, so by 0.2 s the
+    blades carry their steady load."""
+    steady_end_margin_s: float = 0.25
+    """Parcels fed in the last steady_end_margin_s are left out: they may not yet have been thrown
+    (residence on the unit <= 0.06 s at 700 rpm) or crossed the fan's band (2 m at >= 10 m/s)."""
+    exposure_rate_hz: float = 100.0
+    """Rate of the instants the long-exposure fan composites (over the window, to the run's end):
+    a parcel crosses the band in about 0.08 s, so each is seen about 8 times."""
+
+
+@dataclass(frozen=True)
 class Config:
     """All parameters of one run."""
 
@@ -324,6 +345,7 @@ class Config:
     flight: Flight = field(default_factory=Flight)
     hopper: Hopper = field(default_factory=Hopper)
     camera: Camera = field(default_factory=Camera)
+    measure: Measure = field(default_factory=Measure)
     run: Run = field(default_factory=Run)
 
     def replace(self, **sections: Mapping[str, Any]) -> "Config":
@@ -387,6 +409,8 @@ _RANGES: dict[str, dict[str, tuple]] = {
                "lateral_m": (-100.0, 100.0, True, True), "min_dot_px": (0.0, 100.0, True, True),
                "width_px": (16, 8192, True, True),
                "height_px": (16, 8192, True, True), "snapshot_after_s": _NONNEG},
+    "measure": {"steady_start_s": _NONNEG, "steady_end_margin_s": _NONNEG,
+                "exposure_rate_hz": (1.0, 10000.0, True, True)},
     "run": {"duration_s": (0.0, 600.0, False, True), "seed": (0, 2**32 - 1, True, True)},
 }
 LANDINGS_TIMINGS = ("steady", "measured")

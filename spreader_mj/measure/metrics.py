@@ -15,7 +15,9 @@ import math
 
 import numpy as np
 
+from spreader_mj.config.params import Config
 from spreader_mj.sim.events import AIRBORNE, LANDED, ON_UNIT, PENDING, Events
+from spreader_mj.sim.simulation import spreading_start_s
 
 FAN_BAND_M = (0.5, 2.0)
 """Near-outlet band of the fan: x-z distance from the apex (m) of the particles whose angles count.
@@ -39,20 +41,39 @@ image-based and particle-based edges agreed within 1.3 deg in every case; with 1
 differed by more than 1.5 deg, below 100 the density's peak jumped between lobes by up to 19 deg)."""
 FAN_SE_RESAMPLES = 200
 """Bootstrap resamples behind the standard errors of the fan edges (:func:`fan_edge_spread`)."""
+SE_RESAMPLES = 200
+"""Block-bootstrap resamples behind the standard errors of the stream metrics (:func:`block_multiplicities`)."""
+SE_BLOCK_S = 0.05
+"""Feed-time block of the block bootstrap (s): parcels fed within one block are drawn together, so
+that what they share (the blade that took them, each other's company on it: the residence on the
+unit is 0.02-0.06 s at 700 rpm, a blade passes every 0.02 s) is not counted as independent."""
 
 DEFINITIONS: dict[str, str] = {
     "weighted_percentile": (
         "The p-th mass-weighted percentile of values x_i with masses m_i is the smallest x_k such that "
         "the mass of parcels with x_i <= x_k is at least p/100 of the total mass (the inverse of the "
         "cumulative mass distribution, no interpolation)."),
+    "steady_window": (
+        "The parcels every stream metric counts: those fed in [start, end] (s on the run's clock), "
+        "start = spreading start + measure.steady_start_s (the start-up transient left out), end = run "
+        "duration - measure.steady_end_margin_s (parcels fed later may not have been thrown or crossed the "
+        "fan's band by the run's end). Every parcel that left the unit has been flown to the ground."),
+    "block_bootstrap_se": (
+        "Standard error of a stream metric (*_se keys): the standard deviation of the metric over 200 "
+        "resamples (seed 0) that draw, with replacement, the window's 0.05 s blocks of feed time, each "
+        "block with all its parcels (and, for fans, every instant each parcel was seen at), so that "
+        "correlated parcels and instants are not counted as independent."),
     "throw_distance_p50_m": (
         "Mass-weighted 50th percentile of the landing y (metres along the throw side from the "
-        "central point between the discs) over the parcels that have landed."),
-    "throw_distance_p90_m": "Mass-weighted 90th percentile of landing y over the landed parcels.",
+        "central point between the discs) over the thrown parcels fed in the steady window, all of them "
+        "flown to the ground (those still in the air at the run's end by the flight model)."),
+    "throw_distance_p90_m": "Mass-weighted 90th percentile of landing y over the thrown parcels of the window.",
     "throw_distance_p95_m": (
-        "Mass-weighted 95th percentile of landing y over the landed parcels: the effective throwing distance."),
+        "Mass-weighted 95th percentile of landing y over the thrown parcels of the window: the effective "
+        "throwing distance."),
     "exit_speed_mean_mps": (
-        "Unweighted mean over parcels of the world-frame speed |v| at which each parcel left the throwing unit."),
+        "Unweighted mean over the thrown parcels fed in the steady window of the world-frame speed |v| at "
+        "which each left the throwing unit."),
     "exit_speed_p5_mps": (
         "Unweighted 5th percentile over parcels of the exit speed (numpy linear interpolation)."),
     "exit_speed_p95_mps": (
@@ -91,20 +112,45 @@ DEFINITIONS: dict[str, str] = {
         "parcels; two runs of the same stream differ by more than 3 x sqrt(se_1^2 + se_2^2) with a "
         "probability of about 0.3 %."),
     "scattering_angle_deg": "Single-disc scattering angle: outer edge angle minus inner edge angle.",
+    "long_exposure": (
+        "fan_particles is measured as a long exposure: the disc's parcels fed in the steady window, seen "
+        "at every instant of measure.exposure_rate_hz from the window's start to the run's end, all their "
+        "sightings in the band summed into one angular density (each sighting weighted as in fan_band), "
+        "about the apex of the window's parcels; 'particles' counts the distinct parcels seen in the band, "
+        "'sightings' their sightings. fan_snapshot is the study's one instant (camera.snapshot_after_s "
+        "after spreading starts) from all the disc's airborne parcels, measured the same way."),
+    "combined_fan": (
+        "The two-disc stream's fan measured directly: the sightings of every parcel of both streams (for "
+        "one disc mirrored, the stream and its mirror image in x = 0) about a common apex, the midpoint "
+        "of the two discs' apexes (on x = 0), in the band 0.5-2 m from it; angles from the vertical "
+        "toward the disc_px side. The sightings are split at their median angle; each edge is the "
+        "outermost angle at which the angular density of its side's sightings reaches half that density's "
+        "peak. overall_scattering_angle_deg is the angle between the edges (>= 0 whether or not the "
+        "streams cross); px_outer_edge_deg / nx_outer_edge_deg each lean away from the central plane "
+        "toward that disc's side when positive."),
     "overall_scattering_angle_deg": (
-        "Angle spanned by the two-disc stream from one outer edge to the other: outer_px + outer_nx "
-        "(2 x outer edge when the second disc is the mirror image of the first)."),
+        "Angle spanned by the two-disc stream from one outermost edge to the other, measured directly on "
+        "the combined fan (combined_fan)."),
+    "outer_px_plus_outer_nx_deg": (
+        "The study's formula for the overall scattering angle: outer_px + outer_nx (2 x outer edge for a "
+        "mirrored stream, study_2x_outer_edge_deg). Where the outer edges lean past the vertical toward "
+        "the other disc the streams cross and this comes out small or negative: it is then not the angle "
+        "the stream spans (that is overall_scattering_angle_deg)."),
     "overlap_separation_deg": (
-        "Angle between the two discs' inner edges: inner_px + inner_nx (2 x inner edge for a mirrored "
-        "stream); negative means the streams overlap by that angle, positive that they separate."),
+        "Angle between the two discs' inner edges: inner_px + inner_nx (the study's 2 x inner edge for a "
+        "mirrored stream, study_2x_inner_edge_deg); negative means the streams overlap by that angle, "
+        "positive that they separate."),
     "mass_fed_kg": "Mass fed to the throwing unit: the given fed mass, else the sum of all parcel masses.",
     "mass_pending_kg": "Mass of parcels fed but not yet released (state pending).",
     "mass_on_unit_kg": "Mass of parcels on or about the throwing unit (state on_unit).",
-    "mass_airborne_kg": "Mass of parcels in flight (state airborne).",
-    "mass_landed_kg": "Mass of parcels on the ground (state landed).",
+    "mass_landed_by_end_kg": "Mass of parcels on the ground when the simulated time ended.",
+    "mass_airborne_at_end_flown_on_kg": (
+        "Mass of parcels in the air when the simulated time ended, flown on to the ground afterwards by "
+        "the flight model (they have a landing point)."),
+    "mass_airborne_kg": "Mass of parcels left in flight that never reached the ground (state airborne).",
     "mass_lost_kg": (
-        "Fed mass not accounted for: fed - (pending + on_unit + airborne + landed); includes parcels "
-        "flagged lost and any fed mass missing from the table."),
+        "Fed mass not accounted for: fed - (pending + on_unit + landed_by_end + airborne_at_end_flown_on + "
+        "airborne); includes parcels flagged lost and any fed mass missing from the table."),
 }
 
 
@@ -139,37 +185,106 @@ def weighted_percentile(values, weights, p):
     return float(out) if np.ndim(out) == 0 else out
 
 
-def throw_distance(land_y, mass) -> dict:
-    """Mass-weighted 50th, 90th, 95th percentiles of landing y (``DEFINITIONS``).
+def steady_window_s(config: Config) -> tuple[float, float]:
+    """The steady window (``DEFINITIONS["steady_window"]``): (start, end) of the feed times, s.
+
+    start = spreading start + ``measure.steady_start_s``; end = ``run.duration_s`` −
+    ``measure.steady_end_margin_s``. The window is empty when end <= start (a run too
+    short to have a steady stream); callers then report null.
+    """
+    start = spreading_start_s(config) + config.measure.steady_start_s
+    return float(start), float(config.run.duration_s - config.measure.steady_end_margin_s)
+
+
+def in_window(feed_time_s, window_s) -> np.ndarray:
+    """(N,) bool: fed within ``window_s`` = (start, end), ends included."""
+    t = np.asarray(feed_time_s, dtype=float)
+    with np.errstate(invalid="ignore"):
+        return (t >= window_s[0]) & (t <= window_s[1])
+
+
+def block_multiplicities(feed_time_s, *, block_s: float = SE_BLOCK_S, resamples: int = SE_RESAMPLES,
+                         seed: int = 0):
+    """Block-bootstrap resamples of N parcels (``DEFINITIONS["block_bootstrap_se"]``).
+
+    The parcels' feed times ``feed_time_s`` (N,) are cut into blocks of
+    ``block_s``; each resample draws as many blocks as there are, with
+    replacement. Yields, per resample, the (N,) integer number of times each
+    parcel was drawn, which a statistic takes as weights.
+    """
+    t = np.asarray(feed_time_s, dtype=float).reshape(-1)
+    if not block_s > 0:
+        raise ValueError(f"block_s must be positive, got {block_s}")
+    if not len(t):
+        return
+    _, block = np.unique(np.floor((t - t.min()) / block_s).astype(np.int64), return_inverse=True)
+    n_blocks = int(block.max()) + 1
+    rng = np.random.default_rng(seed)
+    for _ in range(resamples):
+        yield np.bincount(rng.integers(0, n_blocks, n_blocks), minlength=n_blocks)[block]
+
+
+def _spread(values) -> np.ndarray:
+    """Standard deviation (ddof 1) of each column of resampled statistics; NaN with fewer than 2."""
+    v = np.asarray(values, dtype=float)
+    v = v.reshape(len(v), -1)
+    v = v[np.all(np.isfinite(v), axis=1)]
+    return v.std(axis=0, ddof=1) if len(v) > 1 else np.full(v.shape[1], np.nan)
+
+
+def throw_distance(land_y, mass, *, feed_time_s=None, resamples: int = SE_RESAMPLES) -> dict:
+    """Mass-weighted 50th, 90th, 95th percentiles of landing y (``DEFINITIONS``), with SEs.
 
     ``land_y`` (N,) landing y of each parcel (NaN for parcels that have not
-    landed, which are left out), ``mass`` (N,) or scalar parcel mass. Returns
-    ``{"p50", "p90", "p95"}`` in metres plus ``"parcels"`` (landed parcels used)
-    and ``"mass_kg"`` (their mass). Raises ``ValueError`` when none has landed.
+    landed, which are left out), ``mass`` (N,) or scalar parcel mass,
+    ``feed_time_s`` (N,) their feed times for the block-bootstrap standard
+    errors (None: no SEs). Returns ``{"p50", "p90", "p95"}`` in metres,
+    ``"p50_se", "p90_se", "p95_se"`` (m, with ``feed_time_s``) plus
+    ``"parcels"`` (landed parcels used) and ``"mass_kg"`` (their mass).
+    Raises ``ValueError`` when none has landed.
     """
     y = np.asarray(land_y, dtype=float).reshape(-1)
     m = np.broadcast_to(np.asarray(mass, dtype=float), y.shape)
     ok = np.isfinite(y) & np.isfinite(m)
-    p50, p90, p95 = weighted_percentile(y[ok], m[ok], [50.0, 90.0, 95.0])
-    return {"p50": float(p50), "p90": float(p90), "p95": float(p95),
-            "parcels": int(ok.sum()), "mass_kg": float(m[ok].sum())}
+    qs = [50.0, 90.0, 95.0]
+    p50, p90, p95 = weighted_percentile(y[ok], m[ok], qs)
+    out = {"p50": float(p50), "p90": float(p90), "p95": float(p95),
+           "parcels": int(ok.sum()), "mass_kg": float(m[ok].sum())}
+    if feed_time_s is not None:
+        t = np.asarray(feed_time_s, dtype=float).reshape(-1)[ok]
+        se = _spread([weighted_percentile(y[ok], m[ok] * k, qs)
+                      for k in block_multiplicities(t, resamples=resamples)])
+        out.update(p50_se=float(se[0]), p90_se=float(se[1]), p95_se=float(se[2]))
+    return out
 
 
-def exit_speed_stats(exit_vel) -> dict:
-    """Exit speed |v| per parcel: unweighted mean, 5th and 95th percentiles.
+def exit_speed_stats(exit_vel, *, feed_time_s=None, resamples: int = SE_RESAMPLES) -> dict:
+    """Exit speed |v| per parcel: unweighted mean, 5th and 95th percentiles, with SEs.
 
     ``exit_vel`` (N,3); rows with NaN (not exited) are left out. Percentiles
     use numpy's default linear interpolation; every parcel counts once,
-    whatever its mass. Returns ``{"mean", "p5", "p95", "parcels"}`` (m/s).
-    Raises ``ValueError`` when no parcel has exited.
+    whatever its mass. ``feed_time_s`` (N,): feed times for the
+    block-bootstrap standard errors (None: none). Returns ``{"mean", "p5",
+    "p95", "parcels"}`` (m/s) and, with ``feed_time_s``, ``"mean_se",
+    "p5_se", "p95_se"``. Raises ``ValueError`` when no parcel has exited.
     """
     v = np.asarray(exit_vel, dtype=float).reshape(-1, 3)
     ok = np.all(np.isfinite(v), axis=1)
     if not np.any(ok):
         raise ValueError("no parcel has left the unit")
     s = np.linalg.norm(v[ok], axis=1)
-    p5, p95 = np.percentile(s, [5.0, 95.0])
-    return {"mean": float(s.mean()), "p5": float(p5), "p95": float(p95), "parcels": int(ok.sum())}
+
+    def stats(x):
+        p5, p95 = np.percentile(x, [5.0, 95.0])
+        return float(x.mean()), float(p5), float(p95)
+
+    mean, p5, p95 = stats(s)
+    out = {"mean": mean, "p5": p5, "p95": p95, "parcels": int(ok.sum())}
+    if feed_time_s is not None:
+        t = np.asarray(feed_time_s, dtype=float).reshape(-1)[ok]
+        se = _spread([stats(np.repeat(s, k)) for k in block_multiplicities(t, resamples=resamples)])
+        out.update(mean_se=float(se[0]), p5_se=float(se[1]), p95_se=float(se[2]))
+    return out
 
 
 def _side(disc) -> int:
@@ -249,26 +364,54 @@ def density_edges(theta_deg, weights=None, *, bandwidth_deg: float = FAN_BANDWID
         raise ValueError("no angles with positive weight")
     if not (bandwidth_deg > 0 and 0.0 < edge_fraction < 1.0):
         raise ValueError("need bandwidth_deg > 0 and 0 < edge_fraction < 1")
-    n_bins = int(round(180.0 / _GRID_STEP_DEG))
-    hist, _ = np.histogram(th[ok], bins=n_bins, range=(-90.0, 90.0), weights=w[ok])
-    centres = -90.0 + _GRID_STEP_DEG * (np.arange(n_bins) + 0.5)
+    hist = np.bincount(_grid_bins(th[ok]), weights=w[ok], minlength=_N_BINS)
+    return _edges_about_peak(_smooth(hist, bandwidth_deg), edge_fraction)
+
+
+_N_BINS = int(round(180.0 / _GRID_STEP_DEG))
+_CENTRES = -90.0 + _GRID_STEP_DEG * (np.arange(_N_BINS) + 0.5)
+
+
+def _grid_bins(theta_deg: np.ndarray) -> np.ndarray:
+    """Index on the 0.05 deg grid over [-90, 90] deg of each angle (as np.histogram bins them)."""
+    return np.clip(((theta_deg + 90.0) / _GRID_STEP_DEG).astype(np.int64), 0, _N_BINS - 1)
+
+
+def _smooth(hist: np.ndarray, bandwidth_deg: float) -> np.ndarray:
+    """The grid histogram convolved with a Gaussian of sigma ``bandwidth_deg``: the angular density."""
     half = int(math.ceil(4.0 * bandwidth_deg / _GRID_STEP_DEG))
     k = np.arange(-half, half + 1) * _GRID_STEP_DEG
-    dens = np.convolve(hist, np.exp(-0.5 * (k / bandwidth_deg) ** 2), mode="same")
+    return np.convolve(hist, np.exp(-0.5 * (k / bandwidth_deg) ** 2), mode="same")
+
+
+def _crossing(dens: np.ndarray, i: int, step: int, level: float) -> float:
+    """Angle between grid point ``i`` (above ``level``) and ``i + step`` (not above), interpolated."""
+    j = i + step
+    if not 0 <= j < len(dens):
+        return float(np.clip(_CENTRES[i] + 0.5 * step * _GRID_STEP_DEG, -90.0, 90.0))
+    return float(_CENTRES[i] + step * _GRID_STEP_DEG * (dens[i] - level) / (dens[i] - dens[j]))
+
+
+def _edges_about_peak(dens: np.ndarray, edge_fraction: float) -> dict:
+    """Axis and the first crossings of ``edge_fraction`` of the peak going each way from it."""
     i_max = int(np.argmax(dens))
     level = edge_fraction * dens[i_max]
 
-    def crossing(step: int) -> float:
+    def walk(step: int) -> float:
         i = i_max
-        while 0 <= i + step < n_bins and dens[i + step] > level:
+        while 0 <= i + step < len(dens) and dens[i + step] > level:
             i += step
-        j = i + step
-        if not 0 <= j < n_bins:
-            return float(np.clip(centres[i] + 0.5 * step * _GRID_STEP_DEG, -90.0, 90.0))
-        # dens[i] > level >= dens[j]: interpolate between the two grid points.
-        return float(centres[i] + step * _GRID_STEP_DEG * (dens[i] - level) / (dens[i] - dens[j]))
+        return _crossing(dens, i, step, level)
 
-    return {"inner_edge_deg": crossing(-1), "outer_edge_deg": crossing(+1), "axis_deg": float(centres[i_max])}
+    return {"inner_edge_deg": walk(-1), "outer_edge_deg": walk(+1), "axis_deg": float(_CENTRES[i_max])}
+
+
+def _outermost_crossing(dens: np.ndarray, edge_fraction: float, step: int) -> float:
+    """The outermost angle (lowest for ``step`` -1, highest for +1) at which ``dens`` reaches
+    ``edge_fraction`` of its peak."""
+    level = edge_fraction * dens.max()
+    above = np.flatnonzero(dens > level)
+    return _crossing(dens, int(above[0] if step < 0 else above[-1]), step, level)
 
 
 def fan_angles(positions, *, disc, apex, band_m=FAN_BAND_M, bandwidth_deg: float = FAN_BANDWIDTH_DEG,
@@ -302,28 +445,163 @@ def fan_angles(positions, *, disc, apex, band_m=FAN_BAND_M, bandwidth_deg: float
     fewer than ``min_particles`` particles in the band.
     """
     s = _side(disc)
+    p = np.asarray(positions, dtype=float).reshape(-1, 3)
+    w = np.ones(len(p)) if weights is None else np.broadcast_to(np.asarray(weights, dtype=float), (len(p),))
+    rows, theta, wb, inside = band_points(p, side=s, apex=apex, band_m=band_m)
+    wb = wb * w[rows]
+    n = int(np.count_nonzero(inside))
+    lo, hi = (float(v) for v in band_m)
+    if n < max(1, min_particles):
+        raise ValueError(f"only {n} particles above the apex between {lo:g} and {hi:g} m from it "
+                         f"(need {min_particles})")
+    keep = wb > 0
+    edges = density_edges(theta[keep], wb[keep], bandwidth_deg=bandwidth_deg, edge_fraction=edge_fraction)
+    return {"inner_edge_deg": edges["inner_edge_deg"], "outer_edge_deg": edges["outer_edge_deg"],
+            "scattering_angle_deg": edges["outer_edge_deg"] - edges["inner_edge_deg"],
+            "axis_deg": edges["axis_deg"], "particles": n, "band_m": [lo, hi],
+            "bandwidth_deg": float(bandwidth_deg), "edge_fraction": float(edge_fraction)}
+
+
+def band_points(positions, *, side, apex, band_m=FAN_BAND_M):
+    """The points of ``positions`` (M, 3) in the fan band about ``apex`` (``DEFINITIONS["fan_band"]``).
+
+    ``side`` +1/-1 turns angles so that positive leans away from the central
+    plane; ``side`` 0 measures them toward +x (the combined fan of both discs).
+    Returns (rows (K,) int: which points, theta_deg (K,), band weight (K,) in
+    (0, 1], inside (K,) bool: within the hard limits). NaN rows are skipped.
+    """
+    s = 1 if side == 0 else _side(side)
     lo, hi = (float(v) for v in band_m)
     if not 0.0 <= lo < hi:
         raise ValueError(f"band_m must satisfy 0 <= lo < hi, got {band_m}")
     p = np.asarray(positions, dtype=float).reshape(-1, 3)
     a = np.asarray(apex, dtype=float).reshape(3)
-    w = np.ones(len(p)) if weights is None else np.broadcast_to(np.asarray(weights, dtype=float), (len(p),))
     dx, dz = s * (p[:, 0] - a[0]), p[:, 2] - a[2]
     with np.errstate(invalid="ignore"):
         r = np.hypot(dx, dz)
-        ok = np.all(np.isfinite(p), axis=1) & np.isfinite(w) & (dz > 0)
-    n = int(np.count_nonzero(ok & (r >= lo) & (r <= hi)))
+        ok = np.all(np.isfinite(p), axis=1) & (dz > 0)
+    wb = np.zeros(len(p))
+    wb[ok] = band_weights(r[ok], (lo, hi))
+    rows = np.flatnonzero(wb > 0)
+    theta = np.degrees(np.arctan2(dx[rows], dz[rows]))
+    return rows, theta, wb[rows], (r[rows] >= lo) & (r[rows] <= hi)
+
+
+def exposure_samples(frames, rows) -> tuple[np.ndarray, np.ndarray]:
+    """Every sighting, over the long exposure's instants, of the parcels ``rows`` selects.
+
+    ``frames``: the run's exposure frames (each with ``parcel`` (n,) and
+    ``pos_m`` (n, 3)); ``rows`` (N,) bool over the event table. Returns
+    (parcel (K,) int, pos_m (K, 3)): one row per parcel per instant.
+    """
+    rows = np.asarray(rows, bool)
+    ids = [np.asarray(f.parcel, np.int64) for f in frames]
+    pos = [np.asarray(f.pos_m, float).reshape(-1, 3) for f in frames]
+    if not ids:
+        return np.zeros(0, np.int64), np.zeros((0, 3))
+    parcel, p = np.concatenate(ids), np.concatenate(pos)
+    keep = rows[parcel]
+    return parcel[keep], p[keep]
+
+
+def _bootstrap_hists(bins, weights, parcel, feed_time_s, *, resamples: int, seed: int):
+    """Per block-bootstrap resample (:func:`block_multiplicities` over the parcels seen), the grid
+    histogram of sightings at grid ``bins`` (K,) with ``weights`` (K,) of ``parcel`` (K,)."""
+    used, inverse = np.unique(parcel, return_inverse=True)
+    for k in block_multiplicities(np.asarray(feed_time_s, float)[used], resamples=resamples, seed=seed):
+        yield np.bincount(bins, weights=weights * k[inverse], minlength=_N_BINS)
+
+
+def long_exposure_fan(parcel, pos_m, feed_time_s, *, side, apex, band_m=FAN_BAND_M,
+                      bandwidth_deg: float = FAN_BANDWIDTH_DEG, edge_fraction: float = FAN_EDGE_FRACTION,
+                      resamples: int = FAN_SE_RESAMPLES, seed: int = 0,
+                      min_particles: int = MIN_FAN_PARTICLES) -> dict:
+    """One disc's fan from the sightings of its parcels over many instants (a long exposure).
+
+    ``parcel`` (K,), ``pos_m`` (K, 3): sightings (:func:`exposure_samples`) of
+    disc ``side``'s parcels; ``feed_time_s`` (N,): the event table's feed
+    times (indexed by ``parcel``); ``apex`` (3,). The angular density is that
+    of :func:`fan_angles`, summed over every sighting in the band: a parcel
+    counts once per instant it is seen in the band, as a photograph of a
+    dense stream counts every particle in the frame. The edges' standard
+    errors are block-bootstrap ones (``DEFINITIONS["block_bootstrap_se"]``):
+    each resample redraws feed-time blocks of parcels with all their
+    sightings, so the instants at which one parcel is seen again are not
+    counted as independent. ``particles`` counts the distinct parcels seen
+    inside the band's hard limits, ``sightings`` their sightings there; fewer
+    than ``min_particles`` parcels raise ``ValueError``.
+    """
+    s = _side(side)
+    parcel = np.asarray(parcel, np.int64).reshape(-1)
+    rows, theta, wb, inside = band_points(pos_m, side=s, apex=apex, band_m=band_m)
+    n = int(len(np.unique(parcel[rows][inside])))
     if n < max(1, min_particles):
-        raise ValueError(f"only {n} particles above the apex between {lo:g} and {hi:g} m from it "
+        raise ValueError(f"only {n} parcels seen in the band {band_m[0]:g}-{band_m[1]:g} m from the apex "
                          f"(need {min_particles})")
-    wb = w[ok] * band_weights(r[ok], (lo, hi))
-    keep = wb > 0
-    edges = density_edges(np.degrees(np.arctan2(dx[ok][keep], dz[ok][keep])), wb[keep],
-                          bandwidth_deg=bandwidth_deg, edge_fraction=edge_fraction)
+    bins = _grid_bins(theta)
+    hist = np.bincount(bins, weights=wb, minlength=_N_BINS)
+    edges = _edges_about_peak(_smooth(hist, bandwidth_deg), edge_fraction)
+    again = []
+    for h in _bootstrap_hists(bins, wb, parcel[rows], feed_time_s, resamples=resamples, seed=seed):
+        e = _edges_about_peak(_smooth(h, bandwidth_deg), edge_fraction) if h.any() else None
+        again.append((e["inner_edge_deg"], e["outer_edge_deg"]) if e else (np.nan, np.nan))
+    se = _spread(again) if again else np.full(2, np.nan)
+    scatter_se = _spread(np.diff(np.asarray(again).reshape(-1, 2), axis=1)) if again else [np.nan]
     return {"inner_edge_deg": edges["inner_edge_deg"], "outer_edge_deg": edges["outer_edge_deg"],
             "scattering_angle_deg": edges["outer_edge_deg"] - edges["inner_edge_deg"],
-            "axis_deg": edges["axis_deg"], "particles": n, "band_m": [lo, hi],
-            "bandwidth_deg": float(bandwidth_deg), "edge_fraction": float(edge_fraction)}
+            "axis_deg": edges["axis_deg"], "inner_edge_se_deg": float(se[0]), "outer_edge_se_deg": float(se[1]),
+            "scattering_angle_se_deg": float(scatter_se[0]),
+            "particles": n, "sightings": int(np.count_nonzero(inside)), "apex_m": [float(v) for v in apex],
+            "band_m": [float(band_m[0]), float(band_m[1])], "bandwidth_deg": float(bandwidth_deg),
+            "edge_fraction": float(edge_fraction)}
+
+
+def combined_fan(parcel, pos_m, feed_time_s, *, apex, band_m=FAN_BAND_M, bandwidth_deg: float = FAN_BANDWIDTH_DEG,
+                 edge_fraction: float = FAN_EDGE_FRACTION, resamples: int = FAN_SE_RESAMPLES, seed: int = 0,
+                 min_particles: int = MIN_FAN_PARTICLES) -> dict:
+    """The combined fan of both discs' streams, measured directly (``DEFINITIONS["combined_fan"]``).
+
+    ``parcel`` (K,), ``pos_m`` (K, 3): sightings of the parcels of both
+    streams (a mirrored one-disc stream: its sightings and their mirror
+    images in x = 0, under the same parcel ids); ``apex`` (3,): the common
+    apex. Angles are taken about it toward +x (the disc_px side), over the
+    band about it; the combined fan's edges are the outermost angles at which
+    the angular density of the sightings on that side of their median angle
+    reaches ``edge_fraction`` of its peak (so that each side's stream is
+    measured against its own peak, as one disc's is), so crossing streams
+    give the angle the two streams span together, never a negative one. Returns ``overall_scattering_angle_deg`` (px edge − nx edge, always
+    ≥ 0), ``px_outer_edge_deg`` and ``nx_outer_edge_deg`` (each positive when
+    it leans away from the central plane toward its own disc's side), their
+    block-bootstrap SEs (``*_se_deg``), ``particles``, ``apex_m``.
+    """
+    parcel = np.asarray(parcel, np.int64).reshape(-1)
+    rows, theta, wb, inside = band_points(pos_m, side=0, apex=apex, band_m=band_m)
+    n = int(len(np.unique(parcel[rows][inside])))
+    if n < max(1, min_particles):
+        raise ValueError(f"only {n} parcels seen in the band about the common apex (need {min_particles})")
+    bins = _grid_bins(theta)
+    upper = theta >= weighted_percentile(theta, wb, 50.0)
+
+    def measure(h_lower, h_upper):
+        lo = _outermost_crossing(_smooth(h_lower, bandwidth_deg), edge_fraction, -1)
+        hi = _outermost_crossing(_smooth(h_upper, bandwidth_deg), edge_fraction, +1)
+        return hi - lo, hi, -lo
+
+    def hists(w):
+        return (np.bincount(bins[~upper], weights=w[~upper], minlength=_N_BINS),
+                np.bincount(bins[upper], weights=w[upper], minlength=_N_BINS))
+
+    overall, px, nx = measure(*hists(wb))
+    used, inverse = np.unique(parcel[rows], return_inverse=True)
+    again = []
+    for k in block_multiplicities(np.asarray(feed_time_s, float)[used], resamples=resamples, seed=seed):
+        h = hists(wb * k[inverse])
+        again.append(measure(*h) if h[0].any() and h[1].any() else (np.nan,) * 3)
+    se = _spread(again)
+    return {"overall_scattering_angle_deg": overall, "overall_scattering_angle_se_deg": float(se[0]),
+            "px_outer_edge_deg": px, "px_outer_edge_se_deg": float(se[1]),
+            "nx_outer_edge_deg": nx, "nx_outer_edge_se_deg": float(se[2]),
+            "particles": n, "apex_m": [float(v) for v in apex], "band_m": [float(band_m[0]), float(band_m[1])]}
 
 
 def stream_fan_angles(events: Events, positions, *, side, mass_weighted: bool = False, **kwargs) -> dict:
@@ -376,46 +654,50 @@ def fan_edge_spread(events: Events, positions, *, side, resamples: int = FAN_SE_
 
 
 def dual_fan_angles(px: dict, nx: dict) -> dict:
-    """Two-disc angles from each disc's :func:`fan_angles` (``DEFINITIONS``).
+    """The study's two-disc formulas on each disc's edges (``DEFINITIONS``).
 
-    overall_scattering_angle_deg = outer_px + outer_nx;
-    overlap_separation_deg = inner_px + inner_nx (negative: overlap, positive: separation).
+    outer_px_plus_outer_nx_deg = outer_px + outer_nx (what the study calls the
+    overall scattering angle; not the angle the stream spans where the streams
+    cross, which :func:`combined_fan` measures); overlap_separation_deg =
+    inner_px + inner_nx (negative: overlap, positive: separation).
     """
-    return {"overall_scattering_angle_deg": float(px["outer_edge_deg"] + nx["outer_edge_deg"]),
+    return {"outer_px_plus_outer_nx_deg": float(px["outer_edge_deg"] + nx["outer_edge_deg"]),
             "overlap_separation_deg": float(px["inner_edge_deg"] + nx["inner_edge_deg"]),
             "particles": int(px.get("particles", 0) + nx.get("particles", 0))}
 
 
 def mirrored_fan_angles(single: dict) -> dict:
-    """Two-disc angles of a stream mirrored in x = 0, as the study reconstructs them.
+    """The study's two-disc formulas for a stream mirrored in x = 0: 2·outer and 2·inner.
 
-    overall_scattering_angle_deg = 2·outer; overlap_separation_deg = 2·inner.
     ``particles`` is the single disc's count (the mirror adds no information).
     """
-    return {"overall_scattering_angle_deg": float(2.0 * single["outer_edge_deg"]),
-            "overlap_separation_deg": float(2.0 * single["inner_edge_deg"]),
+    return {"study_2x_outer_edge_deg": float(2.0 * single["outer_edge_deg"]),
+            "study_2x_inner_edge_deg": float(2.0 * single["inner_edge_deg"]),
             "particles": int(single.get("particles", 0))}
 
 
-def mass_balance(events: Events, *, fed_mass: float | None = None) -> dict:
-    """Where the fed mass is, in kg, from the state codes (``DEFINITIONS``).
+def mass_balance(events: Events, *, end_time_s: float, fed_mass: float | None = None) -> dict:
+    """Where the fed mass is, in kg, from the state codes and landing times (``DEFINITIONS``).
 
-    Returns ``{"fed", "pending", "on_unit", "airborne", "landed", "lost"}``:
-    per-state sums of ``mass_kg``; ``fed`` is ``fed_mass`` if given, else the
-    sum over all rows; ``lost`` = fed − (pending + on_unit + airborne + landed),
-    which covers parcels in state LOST and fed mass the table lacks.
+    Returns ``{"fed", "pending", "on_unit", "landed_by_end",
+    "airborne_at_end_flown_on", "airborne", "lost"}``: per-state sums of
+    ``mass_kg``, the landed ones split at ``end_time_s`` (s) into those on the
+    ground when the simulated time ended and those still in the air then and
+    flown on to the ground; ``fed`` is ``fed_mass`` if given, else the sum over
+    all rows; ``lost`` = fed − the rest, which covers parcels in state LOST and
+    fed mass the table lacks.
     """
     m = np.asarray(events.mass_kg, dtype=float)
     st = np.asarray(events.state)
     mm = np.where(np.isfinite(m), m, 0.0)
-
-    def total(code: int) -> float:
-        return float(mm[st == code].sum())
-
+    landed = st == LANDED
+    by_end = landed & (events.land_time_s <= end_time_s)
     out = {"fed": float(mm.sum()) if fed_mass is None else float(fed_mass),
-           "pending": total(PENDING), "on_unit": total(ON_UNIT),
-           "airborne": total(AIRBORNE), "landed": total(LANDED)}
-    out["lost"] = out["fed"] - (out["pending"] + out["on_unit"] + out["airborne"] + out["landed"])
+           "pending": float(mm[st == PENDING].sum()), "on_unit": float(mm[st == ON_UNIT].sum()),
+           "landed_by_end": float(mm[by_end].sum()),
+           "airborne_at_end_flown_on": float(mm[landed & ~by_end].sum()),
+           "airborne": float(mm[st == AIRBORNE].sum())}
+    out["lost"] = out["fed"] - sum(v for k, v in out.items() if k != "fed")
     if math.isclose(out["lost"], 0.0, abs_tol=1e-12 * max(1.0, abs(out["fed"]))):
         out["lost"] = 0.0
     return out

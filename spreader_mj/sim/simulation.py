@@ -24,11 +24,25 @@ from spreader_mj.sim.stepping import Frame, GuardError, Stepper
 
 FLIGHT_DT_S = 2e-3
 """Flight step: RK4 at 2 ms lands within 1e-8 m of DOP853 for 25 m/s launches."""
+FLIGHT_TIME_LIMIT_S = 30.0
+"""Longest flight the flight model follows (s): a 40 m/s throw 45 deg up in vacuum lands within 6 s,
+so a parcel still in the air after this is reported airborne (it never is in a sane run)."""
 
 
 def spreading_start_s(config: Config) -> float:
     """When material starts reaching the discs: at once, or when the hopper's baffle opens."""
     return config.hopper.baffle_open_time_s if config.run.scene == "full" else 0.0
+
+
+def exposure_times_s(config: Config) -> np.ndarray:
+    """Instants of the long exposure (s): from the steady window's start to the run's end at
+    ``measure.exposure_rate_hz`` (none when the window starts after the run ends).
+
+    They run past the window's end so that the parcels fed late in it are seen
+    all the way through the fan's band."""
+    start = spreading_start_s(config) + config.measure.steady_start_s
+    step = 1.0 / config.measure.exposure_rate_hz
+    return np.arange(start, config.run.duration_s + 1e-9, step)
 
 
 def snapshot_time_s(config: Config) -> float:
@@ -48,15 +62,21 @@ class SimulationResult:
         for the rest; None when the run ended before the snapshot.
       frames: recorded frames; each holds every airborne or on-unit parcel,
         whether inside MuJoCo or carried by the flight model.
+      exposure: frames at :func:`exposure_times_s`, each holding only the
+        parcels that had left the unit by then (the long exposure's instants).
       snapshot_qpos: MuJoCo's qpos at the snapshot (for renders), or None.
       model, spec, pool: the compiled scene, the spec it was compiled from, its pool layout.
       timings_s: wall time of each phase.
       stats: disc speed error, deepest penetration, steps, hand-offs.
       handoff: (parcel, time_s, pos_m, vel_mps, angvel_radps) of every hand-off
-        to the flight model, in the order they happened.
+        to the flight model, in the order they happened, then those airborne
+        inside MuJoCo at the end, handed over at ``end_time_s``.
       stopped: None for a complete run; else {"reason": "guard"|"interrupted",
         "guard", "time_s", "message"} — the result then holds what happened
         up to that time.
+      end_time_s: the simulated time at which stepping ended. Every parcel
+        that left the unit has been flown to the ground (``land_time_s`` may
+        exceed it: it was still in the air then).
     """
 
     config: Config
@@ -72,6 +92,8 @@ class SimulationResult:
     stats: dict
     handoff: tuple = ()
     stopped: dict | None = None
+    end_time_s: float = math.nan
+    exposure: list[Frame] = dataclasses.field(default_factory=list)
 
 
 def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: bool = False,
@@ -97,8 +119,9 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
     has_snapshot = t_snap <= duration + 1e-9
     if has_snapshot:
         frame_times.append(t_snap)
-    frame_times = sorted({round(float(t), 9) for t in frame_times})
-    stepper = Stepper(model, data, pool, config, plan, frame_times=frame_times,
+    frame_times = {round(float(t), 9) for t in frame_times}
+    exposure_times = {round(float(t), 9) for t in exposure_times_s(config)}
+    stepper = Stepper(model, data, pool, config, plan, frame_times=sorted(frame_times | exposure_times),
                       keep_qpos_at=[t_snap] if keep_snapshot_qpos and has_snapshot else [])
     if stepper_hook is not None:
         stepper_hook(stepper)
@@ -111,11 +134,17 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
     except KeyboardInterrupt:
         stopped = {"reason": "interrupted", "guard": None, "time_s": float(data.time),
                    "message": f"interrupted at t = {data.time:.4f} s"}
-    stepper.finish()
+    at_end = stepper.finish()
     t_step = time.perf_counter()
 
     events = stepper.events
     parcel, t_hand, pos, vel, angvel = stepper.handoff.arrays()
+    n_run = len(parcel)
+    # Every parcel that has left the unit is flown to the ground, also those
+    # still in the air when the simulated time ends (inside MuJoCo, handed over
+    # now; their rows are left out of the frames, which MuJoCo's last one holds).
+    parcel, t_hand, pos, vel, angvel = (np.concatenate([a, b]) for a, b in zip((parcel, t_hand, pos, vel, angvel),
+                                                                             at_end.arrays()))
     times = sorted({round(f.time_s, 9) for f in stepper.frames})
     flight = FlightModel.from_config(config)
     if len(parcel):
@@ -126,19 +155,19 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
         lift[:, 2] = events.diameter_m[parcel] / 2
         result = fly_to_ground(flight, pos - lift, vel, events.diameter_m[parcel],
                                config.material.particle_density_kgpm3, t0=t_hand, dt=FLIGHT_DT_S,
-                               t_max=max(data.time - float(t_hand.min()), 0.0) + 1.0,
-                               snapshot_times=times, omega=angvel if config.flight.magnus else None)
-        landed = result.landed & (result.land_time_s <= data.time)
+                               t_max=FLIGHT_TIME_LIMIT_S, snapshot_times=times,
+                               omega=angvel if config.flight.magnus else None)
+        landed = result.landed
         ids = parcel[landed]
         events.land_time_s[ids] = result.land_time_s[landed]
         events.land_pos_m[ids] = result.land_pos_m[landed]
         events.state[ids] = ev.LANDED
-        flying = {t: result.snapshots[t] + lift for t in times}
+        flying = {t: result.snapshots[t][:n_run] + lift[:n_run] for t in times}
     else:
         flying = {}
     t_flight = time.perf_counter()
 
-    frames = []
+    frames, exposure = [], []
     snapshot_pos = None
     snapshot_qpos = None
     for f in stepper.frames:
@@ -146,7 +175,7 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
         ids, p = f.parcel, f.pos_m
         if key in flying:
             ok = np.all(np.isfinite(flying[key]), axis=1)
-            ids = np.concatenate([ids, parcel[ok]])
+            ids = np.concatenate([ids, parcel[:n_run][ok]])
             p = np.concatenate([p, flying[key][ok]])
         merged = Frame(time_s=f.time_s, parcel=ids, pos_m=p, disc_angle_rad=f.disc_angle_rad, qpos=f.qpos)
         if has_snapshot and math.isclose(f.time_s, t_snap, abs_tol=1e-9) and snapshot_pos is None:
@@ -154,16 +183,21 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
             airborne = events.exit_time_s[ids] <= t_snap + 1e-12  # left the unit by the snapshot
             snapshot_pos[ids[airborne]] = p[airborne]
             snapshot_qpos = f.qpos
-        frames.append(merged)
+        if key in frame_times:
+            frames.append(merged)
+        if key in exposure_times:
+            out = events.exit_time_s[ids] <= f.time_s + 1e-12
+            exposure.append(Frame(time_s=f.time_s, parcel=ids[out], pos_m=p[out], disc_angle_rad=f.disc_angle_rad))
     stats = {"disc_speed_max_rel_error": stepper.disc_speed_error,
              "max_penetration_ratio": stepper.max_penetration_ratio,
              "max_squeeze_ratio": stepper.max_squeeze_ratio,
              "max_release_delay_s": stepper.max_release_delay_s,
-             "mujoco_steps": stepper.steps, "handoffs": int(len(parcel)),
+             "mujoco_steps": stepper.steps, "handoffs": int(n_run),
+             "airborne_at_end_flown_on": int(len(parcel) - n_run),
              "pool_size": pool.size}
     timings = {"build_s": t_build - t0, "stepping_s": t_step - t_build, "mujoco_s": stepper.wall_mujoco_s,
                "flight_s": t_flight - t_step}
     return SimulationResult(config=config, events=events, snapshot_time_s=t_snap, snapshot_pos_m=snapshot_pos,
-                            frames=frames, snapshot_qpos=snapshot_qpos, model=model, spec=spec, pool=pool,
+                            frames=frames, exposure=exposure, snapshot_qpos=snapshot_qpos, model=model, spec=spec, pool=pool,
                             timings_s=timings, stats=stats, handoff=(parcel, t_hand, pos, vel, angvel),
-                            stopped=stopped)
+                            stopped=stopped, end_time_s=float(data.time))

@@ -1001,10 +1001,23 @@ class Stepper:
             self._finish_exits()  # the events are whole however the run ends
         self._record_frame(d.time)
 
-    def finish(self) -> None:
-        """Mark parcels still in MuJoCo: on the unit, or in the air near it."""
+    def finish(self) -> Handoff:
+        """Mark parcels still in MuJoCo at the end: on the unit, or in the air near it.
+
+        Those that have left the unit are returned as a :class:`Handoff` at the
+        end time, for the flight model to carry to the ground: nothing but air
+        acts on them once they are beyond the rim (a blade could in principle
+        still catch one within ``flight.handoff_clearance_m`` of the rim, which
+        the run's end cannot show). Parcels that have not left stay ON_UNIT.
+        """
         slots = self.active_slots()
         parcels = self.slot_parcel[slots]
         airborne = ~np.isnan(self.events.exit_time_s[parcels])
         self.events.state[parcels[airborne]] = ev.AIRBORNE
         self.events.state[parcels[~airborne]] = ev.ON_UNIT
+        at_end = Handoff()
+        if np.any(airborne):
+            rows = slots[airborne]
+            at_end.add(parcels[airborne], float(self.d.time), self._positions(rows).copy(),
+                       self._velocities(rows).copy(), self._angvel(rows).copy())
+        return at_end

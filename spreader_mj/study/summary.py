@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from spreader_mj.measure import metrics
-from spreader_mj.sim.events import PENDING
+from spreader_mj.sim.events import ON_UNIT, PENDING
 from spreader_mj.machine.model import scene_sides
 from spreader_mj.config.params import to_dict
 from spreader_mj.sim.simulation import SimulationResult
@@ -28,7 +28,14 @@ def numerical_error_table() -> dict | None:
 """Written by ``spreader-mj accuracy``: measured error of each metric per solver setting."""
 
 
-def _fan(result: SimulationResult, side: int) -> dict | None:
+def _note_if_sparse(fan: dict) -> dict:
+    if fan["particles"] < metrics.RELIABLE_FAN_PARTICLES:
+        fan["note"] = (f"only {fan['particles']} particles in the band (fewer than "
+                       f"{metrics.RELIABLE_FAN_PARTICLES}): the edges are uncertain by degrees")
+    return fan
+
+
+def _snapshot_fan(result: SimulationResult, side: int) -> dict | None:
     if result.snapshot_pos_m is None:
         return None
     try:
@@ -37,45 +44,120 @@ def _fan(result: SimulationResult, side: int) -> dict | None:
         return None
     spread = metrics.fan_edge_spread(result.events, result.snapshot_pos_m, side=side)
     fan["inner_edge_se_deg"], fan["outer_edge_se_deg"] = spread["inner_edge_se_deg"], spread["outer_edge_se_deg"]
-    if fan["particles"] < metrics.RELIABLE_FAN_PARTICLES:
-        fan["note"] = (f"only {fan['particles']} particles in the band (fewer than "
-                       f"{metrics.RELIABLE_FAN_PARTICLES}): the edges are uncertain by degrees")
-    return fan
+    return _note_if_sparse(fan)
 
 
-def fan_particles(result: SimulationResult) -> dict:
-    """Particle-based fan angles at the snapshot (``metrics.fan_angles``); two-disc angles direct and mirrored.
+def _two_disc(px: dict | None, nx: dict | None, combined: dict | None, *, direct: bool) -> dict:
+    """Two-disc figures: the combined fan measured directly, and the study's formulas by name."""
+    out = {"overall_scattering_angle_deg": combined["overall_scattering_angle_deg"] if combined else None,
+           "overall_scattering_angle_se_deg": combined["overall_scattering_angle_se_deg"] if combined else None,
+           "combined_fan": combined}
+    if px is None:
+        return out
+    mirrored = metrics.mirrored_fan_angles(px)
+    out["mirrored"] = mirrored
+    if direct:
+        study = metrics.dual_fan_angles(px, nx) if nx is not None else None
+        out["outer_px_plus_outer_nx_deg"] = study["outer_px_plus_outer_nx_deg"] if study else None
+        out["overlap_separation_deg"] = study["overlap_separation_deg"] if study else None
+        out["two_disc_source"] = ("direct two-disc simulation (the study's 2 x outer / 2 x inner of the "
+                                  "disc_px stream under 'mirrored')")
+    else:
+        out["outer_px_plus_outer_nx_deg"] = mirrored["study_2x_outer_edge_deg"]
+        out["overlap_separation_deg"] = mirrored["study_2x_inner_edge_deg"]
+        out["two_disc_source"] = "mirroring the +x disc's stream in x = 0, as the study did"
+    return out
+
+
+def fan_snapshot(result: SimulationResult) -> dict:
+    """The study's one-instant fan: particle-based angles at the snapshot (``metrics.fan_angles``).
 
     Every figure rests on the parcels in the near-outlet band (``particles``);
     each edge comes with its bootstrap standard error (``inner_edge_se_deg``,
     ``outer_edge_se_deg``, ``metrics.fan_edge_spread``); with fewer than
     ``metrics.RELIABLE_FAN_PARTICLES`` a ``note`` says so, with fewer than
-    ``metrics.MIN_FAN_PARTICLES`` the angles are null.
+    ``metrics.MIN_FAN_PARTICLES`` the angles are null. Two-disc figures are
+    the study's formulas (``metrics.dual_fan_angles``, ``mirrored_fan_angles``).
     """
     sides = scene_sides(result.config.run.scene)
-    px = _fan(result, 1)
+    px = _snapshot_fan(result, 1)
     out: dict = {"snapshot_time_s": result.snapshot_time_s}
     if px is None:
         out.update(inner_edge_deg=None, outer_edge_deg=None, scattering_angle_deg=None, particles=0,
-                   overall_scattering_angle_deg=None, overlap_separation_deg=None,
                    note=("no snapshot: the run ended before it" if result.snapshot_pos_m is None else
                          f"fewer than {metrics.MIN_FAN_PARTICLES} airborne particles in the band "
                          f"{metrics.FAN_BAND_M[0]:g}-{metrics.FAN_BAND_M[1]:g} m from the outlet"))
         return out
     out.update(px)
-    mirrored = metrics.mirrored_fan_angles(px)
-    out["mirrored"] = mirrored
+    out["mirrored"] = metrics.mirrored_fan_angles(px)
     if len(sides) == 2:
-        nx = _fan(result, -1)
+        nx = _snapshot_fan(result, -1)
         out["nx"] = nx
-        direct = metrics.dual_fan_angles(px, nx) if nx is not None else None
-        out["overall_scattering_angle_deg"] = direct["overall_scattering_angle_deg"] if direct else None
-        out["overlap_separation_deg"] = direct["overlap_separation_deg"] if direct else None
-        out["two_disc_source"] = "direct two-disc simulation (mirrored one-disc values under 'mirrored')"
-    else:
-        out["overall_scattering_angle_deg"] = mirrored["overall_scattering_angle_deg"]
-        out["overlap_separation_deg"] = mirrored["overlap_separation_deg"]
-        out["two_disc_source"] = "mirroring the +x disc's stream in x = 0, as the study did"
+        if nx is not None:
+            out.update({k: v for k, v in metrics.dual_fan_angles(px, nx).items() if k != "particles"})
+    return out
+
+
+def exposure_sightings(result: SimulationResult, window_s) -> tuple:
+    """(parcel (K,), pos_m (K, 3)) of every sighting of the window's parcels over the exposure's instants."""
+    rows = metrics.in_window(result.events.feed_time_s, window_s)
+    return metrics.exposure_samples(result.exposure, rows)
+
+
+def common_apex(apexes: dict) -> np.ndarray:
+    """The combined fan's apex (``metrics.DEFINITIONS["combined_fan"]``): midway between the two
+    discs' apexes, on the central plane; for one disc, its apex mirrored onto the plane."""
+    a = np.mean([np.asarray(v, float) for v in apexes.values()], axis=0)
+    a[0] = 0.0
+    return a
+
+
+def fan_particles(result: SimulationResult, window_s) -> dict:
+    """The long-exposure fan (``metrics.long_exposure_fan``) of the parcels fed in ``window_s``.
+
+    Per disc: edges, scattering angle, each with its block-bootstrap SE; for
+    two discs ``nx`` holds the second disc's; the two-disc figures are the
+    combined fan measured directly (``overall_scattering_angle_deg``,
+    ``metrics.combined_fan``) and the study's formulas under their own names.
+    Angles are null (with a ``note``) where fewer than
+    ``metrics.MIN_FAN_PARTICLES`` parcels cross the band.
+    """
+    e = result.events
+    sides = scene_sides(result.config.run.scene)
+    parcel, pos = exposure_sightings(result, window_s)
+    rows = metrics.in_window(e.feed_time_s, window_s)
+    fans, apexes = {}, {}
+    for side in sides:
+        try:
+            apexes[side] = metrics.outlet_point(e.exit_pos_m[rows], e.disc[rows], side=side)
+            mine = e.disc[parcel] == side
+            fans[side] = _note_if_sparse(metrics.long_exposure_fan(parcel[mine], pos[mine], e.feed_time_s,
+                                                                   side=side, apex=apexes[side]))
+        except ValueError as exc:
+            fans[side] = None
+            apexes.pop(side, None)
+            reason = str(exc)
+    out: dict = {"window_s": list(window_s), "instants": len(result.exposure),
+                 "exposure_rate_hz": result.config.measure.exposure_rate_hz}
+    px = fans.get(1)
+    if px is None:
+        out.update(inner_edge_deg=None, outer_edge_deg=None, scattering_angle_deg=None, particles=0,
+                   overall_scattering_angle_deg=None, note=f"no fan: {reason}")
+        return out
+    out.update(px)
+    combined = None
+    if len(apexes) == len(sides):
+        apex = common_apex(apexes)
+        if len(sides) == 1:  # the study's mirror image: the stream and its reflection in x = 0
+            mine = e.disc[parcel] == 1
+            parcel, pos = np.concatenate([parcel[mine]] * 2), np.concatenate([pos[mine], pos[mine] * (-1, 1, 1)])
+        try:
+            combined = metrics.combined_fan(parcel, pos, e.feed_time_s, apex=apex)
+        except ValueError:
+            combined = None
+    if len(sides) == 2:
+        out["nx"] = fans.get(-1)
+    out.update(_two_disc(px, fans.get(-1), combined, direct=len(sides) == 2))
     return out
 
 
@@ -119,31 +201,53 @@ def _clean(value):
     return value
 
 
+def on_unit_at_end(result: SimulationResult) -> dict:
+    """Parcels released but not thrown when the run ended (on or about the unit): they are in no
+    stream metric; a steady window that ends early enough holds none of them."""
+    e = result.events
+    on_unit = e.state == ON_UNIT
+    window = metrics.steady_window_s(result.config)
+    return {"parcels": int(on_unit.sum()), "mass_kg": float(e.mass_kg[on_unit].sum()),
+            "in_steady_window": int((on_unit & metrics.in_window(e.feed_time_s, window)).sum())}
+
+
 def build_summary(result: SimulationResult, *, wall_time_s: float) -> dict:
-    """Every figure of a run with its definition; NaN becomes null."""
+    """Every figure of a run with its definition; NaN becomes null.
+
+    Stream metrics count the thrown parcels fed in the steady window
+    (``metrics.steady_window_s``); every thrown parcel has been flown to the ground.
+    """
     e = result.events
     released = e.state != PENDING
-    landed = np.isfinite(e.land_time_s)
+    window = metrics.steady_window_s(result.config)
     # Thrown: left the unit after touching it (a parcel that only falls past is not thrown).
-    exited = np.all(np.isfinite(e.exit_vel_mps), axis=1) & np.isfinite(e.first_contact_time_s)
+    thrown = np.all(np.isfinite(e.exit_vel_mps), axis=1) & np.isfinite(e.first_contact_time_s)
+    steady = thrown & metrics.in_window(e.feed_time_s, window)
     try:
-        throw = metrics.throw_distance(e.land_pos_m[landed, 1], e.mass_kg[landed])
+        throw = metrics.throw_distance(e.land_pos_m[steady, 1], e.mass_kg[steady], feed_time_s=e.feed_time_s[steady])
+        throw["unconverged_parcels"] = int((steady & ~np.isfinite(e.land_time_s)).sum()
+                                           + on_unit_at_end(result)["in_steady_window"])
     except ValueError:
         throw = {"p50": None, "p90": None, "p95": None, "parcels": 0}
     try:
-        speed = metrics.exit_speed_stats(e.exit_vel_mps[exited])
+        speed = metrics.exit_speed_stats(e.exit_vel_mps[steady], feed_time_s=e.feed_time_s[steady])
     except ValueError:
         speed = {"mean": None, "p5": None, "p95": None, "parcels": 0}
-    balance = metrics.mass_balance(e.subset(np.flatnonzero(released)))
+    balance = metrics.mass_balance(e.subset(np.flatnonzero(released)), end_time_s=result.end_time_s)
     summary = {
         "scene": result.config.run.scene,
         "tau_deg": result.config.geometry.tau_deg,
         "speed_rpm": result.config.operation.speed_rpm,
         "seed": result.config.run.seed,
+        "steady_window_s": {"start": window[0], "end": window[1],
+                            "definition": metrics.DEFINITIONS["steady_window"]},
         "throw_distance_m": throw,
         "exit_speed_mps": speed,
-        "fan_particles": fan_particles(result),
-        "mass_balance_kg": {k: balance[k] for k in ("fed", "landed", "airborne", "on_unit", "lost")},
+        "fan_particles": fan_particles(result, window),
+        "fan_snapshot": fan_snapshot(result),
+        "mass_balance_kg": {k: balance[k] for k in ("fed", "landed_by_end", "airborne_at_end_flown_on",
+                                                    "airborne", "on_unit", "lost")},
+        "on_unit_at_end": on_unit_at_end(result),
         "particles_simulated": int(released.sum()),
         "parcel_mass_kg": float(e.mass_kg[0]) if len(e) else None,
         "real_particles_represented": float(np.nansum(e.count[released])),
@@ -157,7 +261,13 @@ def build_summary(result: SimulationResult, *, wall_time_s: float) -> dict:
             "Number of parcels released; every figure rests on the parcels named in its own 'parcels' "
             "or 'particles' field. Each parcel stands for parcel_mass_kg of real material."),
             mass_balance_fed_kg="Mass of the parcels released up to the end of the run.",
-            exit_speed_population=("Exit speeds are over thrown parcels: those that left the rim's sphere "
-                                   "after touching the unit at a bookkeeping round.")),
+            throw_distance_unconverged_parcels=(
+                "Parcels of the steady window the throwing distance cannot count: thrown but not landed, or "
+                "still on the unit at the end. Zero: the distance is converged (every parcel of the window "
+                "thrown and landed); sweeps call it the effective throwing distance only then."),
+            on_unit_at_end=("Parcels released but still on or about the unit when the simulated time ended "
+                            "(not thrown: in no stream metric); in_steady_window counts those fed in the window."),
+            exit_speed_population=("Exit speeds are over thrown parcels fed in the steady window: those that "
+                                   "left the rim's sphere after touching the unit at a bookkeeping round.")),
     }
     return _clean(summary)
