@@ -22,7 +22,8 @@ from spreader_mj.study.sweep import (RPM, TAU, Sweep, base_config, execute_run, 
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["--tau", "70,90", "--rpm", "700", "--repeats", "2", "--duration", "0.2", "--preset", "study",
-        "--set", "feed.parcels_per_second=200"]
+        "--set", "feed.parcels_per_second=200", "--set", "measure.steady_start_s=0.05",
+        "--set", "measure.steady_end_margin_s=0.05"]
 RUNS = ["tau70_rpm700_r0", "tau70_rpm700_r1", "tau90_rpm700_r0", "tau90_rpm700_r1"]
 
 
@@ -107,7 +108,7 @@ def test_tiny_sweep_writes_every_file(reference):
         assert float(row["mass_balance_kg.fed"]) == flat["mass_balance_kg.fed"]
         assert float(row["wall_time_s"]) == summary["wall_time_s"]
         assert float(row["worker_wall_s"]) >= summary["wall_time_s"] and float(row["worker_cpu_s"]) > 0
-        assert "fan_particles.mirrored.overall_scattering_angle_deg" in row or \
+        assert "fan_particles.mirrored.study_2x_outer_edge_deg" in row or \
             summary["fan_particles"].get("mirrored") is None
     # Repeats differ (distinct seeds); the curves average them.
     assert rows[0]["exit_speed_mps.mean"] != rows[1]["exit_speed_mps.mean"]
@@ -119,6 +120,16 @@ def test_tiny_sweep_writes_every_file(reference):
     assert float(curves[0]["exit_speed_mps.mean.std"]) == pytest.approx(abs(v[0] - v[1]) / 2 ** 0.5)
     assert curves[0]["exit_speed_mps.mean.n"] == "2"
     assert "exit_speed_mps.mean.numerical_error" in curves[0]
+    # The error bar of the mean: the larger of the repeats' spread and the runs' own SE, over sqrt(n).
+    se = [float(r["exit_speed_mps.mean_se"]) for r in rows[:2]]
+    assert float(curves[0]["exit_speed_mps.mean.se"]) == pytest.approx(((se[0] ** 2 + se[1] ** 2) / 2) ** 0.5)
+    std, run_se = float(curves[0]["exit_speed_mps.mean.std"]), float(curves[0]["exit_speed_mps.mean.se"])
+    numerical = curves[0]["exit_speed_mps.mean.numerical_error"]
+    bar = max(std, run_se) / 2 ** 0.5
+    bar = (bar ** 2 + float(numerical) ** 2) ** 0.5 if numerical else bar
+    assert float(curves[0]["exit_speed_mps.mean.error_bar"]) == pytest.approx(bar)
+    assert curves[0]["exit_speed_mps.mean.error_bar_source"].split("+")[0] == ("repeats" if std > run_se else "run_se")
+    assert "exit_speed_mps.mean_se.mean" not in curves[0]  # SEs feed the error bars, not curves of their own
     meta = json.loads((out / "sweep.json").read_text())
     assert meta["preset"] == "study" and meta["repeats"] == 2 and meta["runs"] == RUNS
     assert meta["axes"] == {TAU: [70.0, 90.0], RPM: [700.0]}
@@ -171,7 +182,8 @@ def test_failed_run_is_reported_and_the_rest_go_on(tmp_path):
     out = tmp_path / "fail"
     # A guard that any contact trips (a physical failure), next to the default that passes.
     rc = main(["sweep", "--preset", "study", "--tau", "80", "--duration", "0.2", "--set",
-               "feed.parcels_per_second=200", "--vary", "solver.max_penetration_ratio=0.001,0.9",
+               "feed.parcels_per_second=200", "--set", "measure.steady_start_s=0.05", "--set",
+               "measure.steady_end_margin_s=0.05", "--vary", "solver.max_penetration_ratio=0.001,0.9",
                "--no-plots", "--out", str(out)])
     assert rc == 1
     bad, good = "tau80_rpm700_max_penetration_ratio0.001_r0", "tau80_rpm700_max_penetration_ratio0.9_r0"
@@ -204,6 +216,21 @@ def test_dask_executor_gives_the_same_results(reference, tmp_path):
     assert rc == 0
     assert _run_dirs(out) == RUNS
     assert _results(out) == _results(ref)
+
+
+def test_error_bar_is_the_larger_spread_of_the_mean():
+    from spreader_mj.study.sweep import error_bar
+    assert error_bar(std=0.4, se=0.2, n=4, numerical=None) == (pytest.approx(0.2), "repeats")
+    assert error_bar(std=0.1, se=0.3, n=1, numerical=None) == (pytest.approx(0.3), "run_se")
+    assert error_bar(std=None, se=0.3, n=1, numerical=0.4) == (pytest.approx(0.5), "run_se+numerical")
+    assert error_bar(std=None, se=None, n=1, numerical=None) == (None, "")
+
+
+def test_throwing_distance_is_effective_only_where_converged():
+    from spreader_mj.study.sweep import converged
+    assert converged({"throw_distance_m.unconverged_parcels.mean": 0})
+    assert not converged({"throw_distance_m.unconverged_parcels.mean": 0.5})
+    assert not converged({})  # no parcels counted: nothing converged
 
 
 def test_numerical_error_lookup():

@@ -542,12 +542,16 @@ class Results:
         return header, rows
 
     def curve_rows(self) -> tuple[list[str], list[dict]]:
-        """Per grid point: mean, sample std (n >= 2), n, and the numerical error of every metric."""
-        metrics = self.metric_names()
+        """Per grid point and metric: mean, sample std over repeats (n >= 2), n, the runs' own
+        standard error (root mean square of their ``*_se``, where they state one), the numerical
+        error, and the error bar of the mean (:func:`error_bar`) with the source it came from."""
+        metrics = [m for m in self.metric_names() if not is_se_name(m)]
+        names = set(self.metric_names())
         params = [axis_column(k) for k in self.sweep.axes]
         header = params + ["runs", "ok", "failed"]
         for m in metrics:
-            header += [f"{m}.mean", f"{m}.std", f"{m}.n", f"{m}.numerical_error"]
+            header += [f"{m}.mean", f"{m}.std", f"{m}.n", f"{m}.se", f"{m}.numerical_error", f"{m}.error_bar",
+                       f"{m}.error_bar_source"]
         rows = []
         for point, group in itertools.groupby(self.sweep.runs, key=lambda s: s.point):
             group = list(group)
@@ -559,10 +563,15 @@ class Results:
             errors = numerical_errors(ok[0].get("numerical_error")) if ok else {}
             for m in metrics:
                 values = [float(f[m]) for f in flat if f.get(m) is not None]
+                se_key = se_name(m)
+                ses = [float(f[se_key]) for f in flat if se_key in names and f.get(se_key) is not None]
                 row[f"{m}.n"] = len(values)
                 row[f"{m}.mean"] = math.fsum(values) / len(values) if values else None
                 row[f"{m}.std"] = statistics.stdev(values) if len(values) >= 2 else None
+                row[f"{m}.se"] = math.sqrt(math.fsum(v * v for v in ses) / len(ses)) if ses else None
                 row[f"{m}.numerical_error"] = _lookup_error(errors, m)
+                row[f"{m}.error_bar"], row[f"{m}.error_bar_source"] = error_bar(
+                    std=row[f"{m}.std"], se=row[f"{m}.se"], n=len(values), numerical=row[f"{m}.numerical_error"])
             rows.append(row)
         return header, rows
 
@@ -609,6 +618,37 @@ def numerical_errors(entry: Any) -> dict[str, float]:
 _ERROR_SUFFIXES = ("", ".abs", ".error", ".abs_error")
 
 
+def se_name(metric: str) -> str:
+    """The dotted name under which a run states ``metric``'s standard error: ``…_deg`` →
+    ``…_se_deg`` (``fan_particles.inner_edge_se_deg``), else ``…_se`` (``throw_distance_m.p95_se``)."""
+    return metric[:-len("_deg")] + "_se_deg" if metric.endswith("_deg") else metric + "_se"
+
+
+def is_se_name(metric: str) -> bool:
+    return metric.endswith(("_se", "_se_deg"))
+
+
+def error_bar(*, std: float | None, se: float | None, n: int, numerical: float | None) -> tuple[float | None, str]:
+    """Error bar of a grid point's mean over ``n`` repeats, and where it came from.
+
+    The spread of one run's value is the larger of the repeats' sample
+    standard deviation ``std`` and the runs' own standard error ``se`` (a few
+    repeats can agree by chance; one run's SE says how far it could be
+    off); the mean's is that over √n, combined in quadrature with the
+    measured ``numerical`` error (which repeats do not average away).
+    Returns (error bar or None when nothing is known, "repeats" | "run_se",
+    with "+numerical" when the numerical error is included, or "").
+    """
+    spread = [(v, name) for v, name in ((std, "repeats"), (se, "run_se")) if v is not None]
+    if not spread or n < 1:
+        return (numerical, "numerical") if numerical is not None else (None, "")
+    value, source = max(spread)
+    bar = value / math.sqrt(n)
+    if numerical is not None:
+        return math.hypot(bar, numerical), source + "+numerical"
+    return bar, source
+
+
 def _lookup_error(errors: Mapping[str, float], metric: str) -> float | None:
     """The error of ``metric``: keyed by its dotted or underscored name, bare or as ``.abs``/``.error``."""
     for name in (metric, metric.replace(".", "_")):
@@ -622,11 +662,19 @@ def _lookup_error(errors: Mapping[str, float], metric: str) -> float | None:
 
 PLOT_FILES = {"single": "single_disc_angles.png", "dual": "two_disc_angles.png",
               "throw": "throw_distance.png", "speed": "exit_speed.png"}
-ERRORBAR_NOTE = "error bars: √(std over repeats² + numerical error²)"
+ERRORBAR_NOTE = ("error bars: max(std over repeats, runs' own SE)/√n ⊕ numerical error "
+                 "(curves.csv error_bar_source says which)")
 
 
-def _series(header: list[str], rows: list[dict], sweep: Sweep, metric: str):
-    """Curves against τ: one per combination of the other axes → (label, τ, mean, error, n)."""
+def converged(row: Mapping[str, Any]) -> bool:
+    """A grid point's throwing distance is converged: every repeat counted every parcel of its
+    steady window (``throw_distance_m.unconverged_parcels`` zero)."""
+    return row.get("throw_distance_m.unconverged_parcels.mean") == 0
+
+
+def _series(header: list[str], rows: list[dict], sweep: Sweep, metric: str, keep=lambda row: True):
+    """Curves against τ: one per combination of the other axes → (label, τ, mean, error bar, n),
+    over the grid points ``keep`` accepts."""
     others = [k for k in sweep.axes if k != TAU]
     key = lambda r: tuple(r[axis_column(k)] for k in others)  # noqa: E731
     out = []
@@ -635,11 +683,9 @@ def _series(header: list[str], rows: list[dict], sweep: Sweep, metric: str):
         xs, ys, es = [], [], []
         for r in group:
             mean = r.get(f"{metric}.mean")
-            if mean is None:
+            if mean is None or not keep(r):
                 continue
-            std = r.get(f"{metric}.std") or 0.0
-            num = r.get(f"{metric}.numerical_error") or 0.0
-            xs.append(r["tau_deg"]), ys.append(mean), es.append(math.hypot(std, num))
+            xs.append(r["tau_deg"]), ys.append(mean), es.append(r.get(f"{metric}.error_bar") or 0.0)
         parts = []
         for k, v in zip(others, combo):
             parts.append(f"{format_value(v)} rpm" if k == RPM else f"{axis_label(k)} = {format_value(v)}")
@@ -666,20 +712,24 @@ def write_plots(results: Results) -> list[Path]:
     two_disc = ("direct two-disc simulation" if scene in ("dual", "full")
                 else "one disc mirrored in x = 0 (as the study)")
     figures = [
-        ("single", "Single disc: fan angles at the snapshot", "angle (deg)",
-         [("fan_particles.scattering_angle_deg", "scattering angle", "-"),
-          ("fan_particles.inner_edge_deg", "inner-edge angle", "--")], ""),
+        ("single", "Single disc: fan angles over the steady window (long exposure)", "angle (deg)",
+         [("fan_particles.scattering_angle_deg", "scattering angle", "o-"),
+          ("fan_particles.inner_edge_deg", "inner-edge angle", "o--")], ""),
         ("dual", f"Two discs ({two_disc})", "angle (deg)",
-         [("fan_particles.overall_scattering_angle_deg", "overall scattering angle", "-"),
-          ("fan_particles.overlap_separation_deg", "overlap (<0) / separation (>0)", "--")]
-         + ([("fan_particles.mirrored.overall_scattering_angle_deg", "overall, mirrored disc_px", ":"),
-             ("fan_particles.mirrored.overlap_separation_deg", "overlap/separation, mirrored", "-.")]
+         [("fan_particles.overall_scattering_angle_deg", "overall scattering angle (combined fan)", "o-"),
+          ("fan_particles.outer_px_plus_outer_nx_deg", "study's outer + outer", "s:"),
+          ("fan_particles.overlap_separation_deg", "overlap (<0) / separation (>0)", "o--")]
+         + ([("fan_particles.mirrored.study_2x_outer_edge_deg", "study's 2 x outer, mirrored disc_px", "^-."),
+             ("fan_particles.mirrored.study_2x_inner_edge_deg", "study's 2 x inner, mirrored disc_px", "v:")]
             if scene in ("dual", "full") else []), ""),
-        ("throw", "Effective throwing distance", "p95 of landing y (m)",
-         [("throw_distance_m.p95", "p95", "-")],
-         "effective throwing distance = mass-weighted 95th percentile of the landing y of landed parcels"),
+        ("throw", "Effective throwing distance" if all(converged(r) for r in rows) else
+         "Throwing distance p95 (open markers: not converged, not an effective throwing distance)",
+         "p95 of landing y (m)",
+         [("throw_distance_m.p95", "p95", "o-")],
+         "effective throwing distance = mass-weighted 95th percentile of the landing y of the thrown parcels of "
+         "the steady window, where every one of them was thrown and landed"),
         ("speed", "Exit speed from the throwing unit", "speed (m/s)",
-         [("exit_speed_mps.mean", "mean", "-")],
+         [("exit_speed_mps.mean", "mean", "o-")],
          "mean over parcels of the world-frame speed on leaving the unit"),
     ]
     written = []
@@ -688,14 +738,18 @@ def write_plots(results: Results) -> list[Path]:
         drawn = 0
         colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
         for mi, (metric, what, style) in enumerate(metrics):
-            for si, (label, xs, ys, es, n) in enumerate(_series(header, rows, sweep, metric)):
-                if not xs:
-                    continue
-                name = f"{what}, {label}" if len(metrics) > 1 else label
-                name += f" ({n} per point)" if n else ""
-                ax.errorbar(xs, ys, yerr=es, fmt=style, marker="o", capsize=3,
-                            color=colours[si % len(colours)], label=name)
-                drawn += 1
+            # Throwing distance: converged points as the curve, the others as open markers only.
+            parts = ([(converged, style, ""), (lambda r: not converged(r), "o", "not converged, ")]
+                     if tag == "throw" else [(lambda r: True, style, "")])
+            for keep, fmt, prefix in parts:
+                for si, (label, xs, ys, es, n) in enumerate(_series(header, rows, sweep, metric, keep)):
+                    if not xs:
+                        continue
+                    name = f"{what}, {label}" if len(metrics) > 1 else label
+                    name = prefix + name + (f" ({n} per point)" if n else "")
+                    ax.errorbar(xs, ys, yerr=es, fmt=fmt, capsize=3, color=colours[si % len(colours)],
+                                label=name, mfc="none" if prefix else None)
+                    drawn += 1
         if drawn == 0:
             ax.text(0.5, 0.5, "no data (no run produced this metric)", ha="center", va="center",
                     transform=ax.transAxes)
