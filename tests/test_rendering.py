@@ -15,7 +15,7 @@ from spreader_mj.measure import rendering as R
 from spreader_mj.measure import image_analysis as ia
 from spreader_mj.config.params import Config
 from spreader_mj.sim.simulation import simulate
-from spreader_mj.study.summary import fan_snapshot
+from spreader_mj.study.summary import fan_particles, fan_snapshot
 
 # A wider orthographic view than the default (6 m tall): the synthetic 3 m fans whole.
 ORTHO_CAMERA = {"orthographic": True, "distance_m": 20.0, "height_m": 2.0, "view_height_m": 6.0}
@@ -185,66 +185,112 @@ def test_show_machine_adds_the_unit_and_ground_dim(result):
     assert machine[stream.max(axis=2) == 0].max() < 100
 
 
-def test_render_run_writes_both_pngs_and_reports_both_measurements(result, tmp_path):
+def test_render_run_writes_the_composite_and_reports_both_measurements(result, tmp_path):
     fan, image = R.render_run(result, tmp_path)
     cfg = result.config
-    for name in ("snapshot.png", "snapshot_angles.png"):
+    for name in ("composite.png", "composite_angles.png", "snapshot.png"):
         png = cv2.imread(str(tmp_path / name))
         assert png is not None and png.shape == (cfg.camera.height_px, cfg.camera.width_px, 3)
-    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "snapshot.png"))[:, :, ::-1], image)
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "composite.png"))[:, :, ::-1], image)
     assert "error" not in fan, fan.get("error")
     keys = {"inner_edge_deg", "outer_edge_deg", "scattering_angle_deg", "axis_deg", "band_m"}
-    assert keys | {"pixels", "particles"} <= fan.keys()
+    assert keys | {"pixels", "parcels"} <= fan.keys() and fan["image"] == "composite.png"
     pp = fan["particle_projected"]
-    assert keys | {"particles", "in_view"} <= pp.keys()
-    assert fan["particles"] == pp["particles"] >= metrics.RELIABLE_FAN_PARTICLES
-    # The study's method is reported beside it: its angles, or why it could not measure.
-    assert "error" in fan["edge_fit"] or {"inner_edge_deg", "outer_edge_deg"} <= fan["edge_fit"].keys()
+    assert keys | {"particles", "parcels", "in_view"} <= pp.keys()
+    assert fan["parcels"] == pp["parcels"] >= metrics.RELIABLE_FAN_PARTICLES
+    assert pp["particles"] > 5 * pp["parcels"]  # sightings: each parcel seen at several instants
     assert fan["camera"]["pos_m"] == [0.0, cfg.camera.distance_m, cfg.camera.height_m]
     json.dumps(fan, allow_nan=False)  # goes into summary.json as it is
 
 
-def test_particle_projected_fan_is_fan_particles_for_the_default_camera(result):
-    """Orthographic and framing the whole band: the projection changes nothing."""
-    fp = fan_snapshot(result)
-    apex = metrics.outlet_point(result.events.exit_pos_m, result.events.disc, side=1)
-    air = R.airborne_at_snapshot(result) & (result.events.disc == 1)
-    pp = R.particle_projected_angles(result.config, result.snapshot_pos_m[air], apex, side=1)
-    assert pp["particles"] == fp["particles"] >= metrics.RELIABLE_FAN_PARTICLES
+def test_composite_fan_is_the_long_exposure_fan_particles(result, tmp_path):
+    """The composite is drawn from the sightings fan_particles rests on: through the default
+    (orthographic) camera its particles' fan is fan_particles, and the image's agrees within 1 deg."""
+    fan, _ = R.render_run(result, tmp_path)
+    fp = fan_particles(result, metrics.steady_window_s(result.config))
+    pp = fan["particle_projected"]
     for key in ("inner_edge_deg", "outer_edge_deg", "axis_deg"):
         assert pp[key] == pytest.approx(fp[key], abs=1e-6)
+    for key in ("inner_edge_deg", "outer_edge_deg"):
+        assert fan[key] == pytest.approx(fp[key], abs=1.0)
+
+
+def test_edge_fit_finds_the_composite_fan(result, tmp_path):
+    """The study's edge-line method finds a fan on the composite. Only that is asserted: its edges are
+    an outline of the lit pixels, not half-peak ones, and on composites they were measured 4-9 deg
+    from the particles' either way (docs/measurements.md), so they are reported, not compared."""
+    fan, _ = R.render_run(result, tmp_path)
+    fit = fan["edge_fit"]
+    assert "error" not in fit, fit.get("error")
+    assert fit["inner_edge_deg"] < fit["outer_edge_deg"]
+
+
+def test_photo_shows_the_shaded_machine_and_the_stream(result, tmp_path):
+    """photo.png: the blades (orange), the steel and hopper shaded (several levels each, not flat),
+    the stream (white dots) above the discs, on the grey background."""
+    R.render_run(result, tmp_path)
+    photo = cv2.imread(str(tmp_path / "photo.png"))[:, :, ::-1].astype(int)
+    pc = R.photo_config(result.config).camera
+    assert photo.shape == (pc.height_px, pc.width_px, 3)
+    r, g, b = photo[..., 0], photo[..., 1], photo[..., 2]
+    blade = (r > 120) & (r > g + 40) & (g > b + 20)
+    hopper = (g > r + 15) & (g > b + 15)
+    assert blade.sum() > 200 and hopper.sum() > 2000
+    assert len(np.unique(g[hopper] // 8)) >= 3  # shaded faces, not one flat colour
+    white = (photo.min(axis=2) > 150) & (np.ptp(photo, axis=2) < 30)
+    rows = np.nonzero(white)[0]
+    assert white.sum() > 2000 and np.median(rows) < np.median(np.nonzero(blade)[0])  # the stream rises above
+    background = np.all(photo == R.PHOTO_BACKGROUND_RGB, axis=2)
+    assert background.mean() > 0.3
+
+
+def test_overlay_caption_quotes_the_reported_numbers(result, tmp_path):
+    fan, _ = R.render_run(result, tmp_path)
+    caption = R.fan_caption(fan, fan["particle_projected"], [1])
+    image, particles = caption.split(": ", 1)[1].split(" | ")
+    assert image == f"px {fan['inner_edge_deg']:+.1f}/{fan['outer_edge_deg']:+.1f}"
+    pp = fan["particle_projected"]
+    assert particles == f"{pp['inner_edge_deg']:+.1f}/{pp['outer_edge_deg']:+.1f}"
+
+
+def _thinned(result, keep_every: int):
+    """The run with only every ``keep_every``-th parcel in the exposure's frames."""
+    frames = [dataclasses.replace(f, parcel=f.parcel[f.parcel % keep_every == 0],
+                                  pos_m=f.pos_m[f.parcel % keep_every == 0]) for f in result.exposure]
+    return dataclasses.replace(result, exposure=frames)
 
 
 def test_render_run_reports_too_sparse_a_band_as_an_error(result, tmp_path):
-    # Keep ~1/3 of the airborne parcels: the band then holds fewer than the image measurement needs.
-    pos = result.snapshot_pos_m.copy()
-    pos[np.random.default_rng(0).random(len(pos)) > 0.35] = np.nan
-    fan, image = R.render_run(dataclasses.replace(result, snapshot_pos_m=pos), tmp_path)
+    # Keep 1/8 of the parcels: the band then holds fewer than the image measurement needs.
+    fan, image = R.render_run(_thinned(result, 8), tmp_path)
     assert image is not None
     assert "inner_edge_deg" not in fan and str(metrics.RELIABLE_FAN_PARTICLES) in fan["error"]
-    assert 0 < fan["particles"] < metrics.RELIABLE_FAN_PARTICLES
+    assert 0 < fan["parcels"] < metrics.RELIABLE_FAN_PARTICLES
     assert "inner_edge_deg" in fan["particle_projected"]  # the particles' own fan is still reported
     json.dumps(fan, allow_nan=False)
 
 
-def test_render_run_without_a_snapshot_reports_why(result, tmp_path):
+def test_render_run_without_a_snapshot_still_renders_the_composite(result, tmp_path):
     fan, image = R.render_run(dataclasses.replace(result, snapshot_qpos=None, snapshot_pos_m=None), tmp_path)
-    assert image is None and set(fan) == {"error"} and "no snapshot" in fan["error"]
+    assert image is not None and "error" not in fan and not (tmp_path / "snapshot.png").exists()
     with pytest.raises(ValueError, match="no snapshot"):
         R.render_snapshot(dataclasses.replace(result, snapshot_qpos=None))
+    fan, image = R.render_run(dataclasses.replace(result, exposure=[]), tmp_path / "none")
+    assert image is None and set(fan) == {"error"} and "steady window" in fan["error"]
 
 
 def test_render_run_of_a_dual_scene(result, tmp_path):
-    # Two mirror-image streams from the one-disc run; the mirrored parcels
-    # have no MuJoCo bodies, so they are drawn as flight spheres. The image
-    # is split at the central plane, and so are the particles compared with it.
+    # Two mirror-image streams from the one-disc run. The image is split at the central plane, and
+    # so are the particles compared with it.
+    n = len(result.events)
     events = ev.concatenate([result.events, ev.mirror_events(result.events)])
-    pos = result.snapshot_pos_m
-    mirrored = pos * np.array([-1.0, 1.0, 1.0])
+    exposure = [dataclasses.replace(f, parcel=np.concatenate([f.parcel, f.parcel + n]),
+                                    pos_m=np.vstack([f.pos_m, f.pos_m * np.array([-1.0, 1.0, 1.0])]))
+                for f in result.exposure]
     config = result.config.replace(run={"scene": "dual"})
-    dual = dataclasses.replace(result, config=config, events=events, snapshot_pos_m=np.vstack([pos, mirrored]))
+    dual = dataclasses.replace(result, config=config, events=events, exposure=exposure, snapshot_qpos=None)
     fan, image = R.render_run(dual, tmp_path)
-    assert (tmp_path / "snapshot_angles.png").is_file() and image.max() == 255
+    assert (tmp_path / "composite_angles.png").is_file() and image.max() == 255
     pp = fan["particle_projected"]
     assert pp["px"]["particles"] == pp["nx"]["particles"]
     # The mirror image has the same angles, so the dual ones are twice the single ones.
@@ -253,8 +299,10 @@ def test_render_run_of_a_dual_scene(result, tmp_path):
     assert "error" not in fan["px"] and "error" not in fan["nx"]
     for d in ("px", "nx"):
         for key in ("inner_edge_deg", "outer_edge_deg"):
-            assert fan[d][key] == pytest.approx(pp[d][key], abs=1.5)
+            assert fan[d][key] == pytest.approx(pp[d][key], abs=1.0)
     assert fan["overlap_separation_deg"] == pytest.approx(fan["px"]["inner_edge_deg"] + fan["nx"]["inner_edge_deg"])
+    caption = R.fan_caption(fan, pp, [1, -1])
+    assert f"nx {fan['nx']['inner_edge_deg']:+.1f}/{fan['nx']['outer_edge_deg']:+.1f} | " in caption
     json.dumps(fan, allow_nan=False)
 
 
@@ -299,18 +347,14 @@ def _image_vs_particles(run, tmp_path):
     fan, _ = R.render_run(run, tmp_path)
     assert "error" not in fan, fan.get("error")
     pp = fan["particle_projected"]
-    assert fan["particles"] == pp["particles"] >= metrics.RELIABLE_FAN_PARTICLES
-    assert fan["inner_edge_deg"] == pytest.approx(pp["inner_edge_deg"], abs=1.5)
-    assert fan["outer_edge_deg"] == pytest.approx(pp["outer_edge_deg"], abs=1.5)
-    # ... and, the default camera being orthographic, summary.json's fan_particles.
-    fp = fan_snapshot(run)
-    assert pp["inner_edge_deg"] == pytest.approx(fp["inner_edge_deg"], abs=1e-6)
-    assert pp["outer_edge_deg"] == pytest.approx(fp["outer_edge_deg"], abs=1e-6)
+    assert fan["parcels"] == pp["parcels"] >= metrics.RELIABLE_FAN_PARTICLES
+    assert fan["inner_edge_deg"] == pytest.approx(pp["inner_edge_deg"], abs=1.0)
+    assert fan["outer_edge_deg"] == pytest.approx(pp["outer_edge_deg"], abs=1.0)
     return fan
 
 
 def test_real_run_image_edges_agree_with_projected_particles(result, tmp_path):
-    """The default run (tau 80, seed 1): the image's fan and the particles' within 1.5 deg."""
+    """The default run (tau 80, seed 1): the composite's fan and the particles' within 1 deg."""
     _image_vs_particles(result, tmp_path)
 
 

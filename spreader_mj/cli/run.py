@@ -30,7 +30,7 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=None, help="random seed of the feed (default 1)")
     p.add_argument("--out", required=True, help="run directory to create, e.g. runs/NAME")
     p.add_argument("--no-drag", action="store_true", help="flight in vacuum, as the study's EDEM model")
-    p.add_argument("--render", action="store_true", help="render the snapshot and measure angles from it")
+    p.add_argument("--render", action="store_true", help="render the long exposure (composite.png, measured), photo.png and snapshot.png")
     p.add_argument("--rerun", action="store_true", help="write a Rerun recording (recording.rrd)")
     p.add_argument("--force", action="store_true", help="replace an existing run directory")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")

@@ -66,7 +66,7 @@ from spreader_mj.machine.parts import PARK_HEIGHT_M
 from spreader_mj.config.params import Config
 
 __all__ = ["RenderingUnavailable", "select_backend", "choose_backend", "camera_matrix", "project_points",
-           "visible", "render_snapshot", "render_points", "render_run", "particle_projected_angles",
+           "visible", "render_snapshot", "render_points", "render_composite", "render_photo", "render_run", "fan_caption", "particle_projected_angles",
            "image_band_angles", "foreground_pixels", "central_column", "NEAR_M", "FAR_M"]
 
 NEAR_M = 0.05
@@ -485,6 +485,166 @@ def render_snapshot(result, *, show_machine: bool = False) -> np.ndarray:
     return _render(config, model, rm, data, fpos, frad, show_machine=show_machine)
 
 
+COMPOSITE_PEAK_QUANTILE = 0.999
+"""The composite's exposure: the sightings per pixel at this quantile of the band's lit pixels map to
+full white (a few brighter pixels clip), so brightness is linear in sightings over the band."""
+
+
+def composite_sightings(result, window_s) -> tuple[np.ndarray, np.ndarray]:
+    """(parcel (K,), pos_m (K, 3)): every sighting of the steady window's parcels at the exposure's
+    instants, the sightings summary.json's long-exposure ``fan_particles`` rests on."""
+    rows = metrics.in_window(result.events.feed_time_s, window_s)
+    return metrics.exposure_samples(result.exposure, rows)
+
+
+def render_composite(config: Config, pos_m, *, apexes=(), project=None) -> np.ndarray:
+    """The long exposure: every sighting ``pos_m`` (K, 3) drawn as a dot through the study's camera,
+    summed. (H, W, 3) uint8 RGB, white on black.
+
+    Each sighting adds one count on its pixel, spread over a disc
+    ``camera.min_dot_px`` across (a 3 px dot, as the snapshot draws a
+    parcel); brightness is linear in the count, scaled so that
+    :data:`COMPOSITE_PEAK_QUANTILE` of the lit pixels 0.5-2 m from the
+    ``apexes`` (world points; all lit pixels when none) stay below full white. A
+    pixel's brightness is then the number of sightings on it, as a long
+    exposure of the stream records them: an image of the same angular
+    density as the particles' (the band's pixels weighted by brightness
+    give the particles' fan, :func:`image_band_angles`). ``project``: world
+    points (M, 3) -> pixels (M, 2) of another orthographic view of the same
+    size and scale (the photo's, :func:`render_photo`); default the study's
+    camera, :func:`project_points`.
+    """
+    c = config.camera
+    project = project or (lambda q: project_points(config, q))
+    acc = np.zeros(c.height_px * c.width_px)
+    p = np.asarray(pos_m, float).reshape(-1, 3)
+    uv = project(p)
+    with np.errstate(invalid="ignore"):
+        seen = ((uv[:, 0] >= -0.5) & (uv[:, 0] < c.width_px - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < c.height_px - 0.5))
+    if np.any(seen):
+        uv = np.rint(uv[seen]).astype(np.int64)
+        acc = np.bincount(uv[:, 1] * c.width_px + uv[:, 0], minlength=acc.size).astype(float)
+    acc = acc.reshape(c.height_px, c.width_px)
+    d = max(1, int(round(c.min_dot_px)))
+    yy, xx = np.mgrid[:d, :d] - (d - 1) / 2
+    kernel = ((xx ** 2 + yy ** 2) <= (d / 2) ** 2 + 1e-9).astype(np.float32)
+    dots = cv2.filter2D(acc.astype(np.float32), -1, kernel, borderType=cv2.BORDER_CONSTANT)
+    lit = dots > 0
+    if len(apexes):
+        v, u = np.mgrid[:c.height_px, :c.width_px]
+        near = np.zeros(lit.shape, bool)
+        for a in apexes:
+            auv = project(np.asarray(a, float).reshape(1, 3))[0]
+            r = np.hypot(u - auv[0], v - auv[1]) / _apex_scale(config, a)
+            near |= (r >= metrics.FAN_BAND_M[0]) & (r <= metrics.FAN_BAND_M[1])
+        lit &= near
+    peak = float(np.quantile(dots[lit], COMPOSITE_PEAK_QUANTILE)) if np.any(lit) else 1.0
+    grey = np.clip(np.rint(255.0 * dots / max(peak, 1e-9)), 0, 255).astype(np.uint8)
+    return np.repeat(grey[:, :, None], 3, axis=2)
+
+
+PHOTO_BACKGROUND_RGB = (38, 42, 48)
+"""The photo's background: a dull overcast grey, darker than the lit steel and the stream."""
+_PHOTO_STEEL_RGBA = (0.62, 0.64, 0.68, 1.0)
+_PHOTO_BLADE_RGBA = (0.85, 0.42, 0.10, 1.0)
+_PHOTO_HOPPER_RGBA = (0.20, 0.36, 0.22, 1.0)
+
+
+def _hopper_boxes(config: Config) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(centre (3,), half sizes (3,)) of the hopper's walls as ``hopper`` places them over the gap:
+    drawn in the photo of every scene (single and dual runs feed the discs directly, without a
+    hopper in the physics, but a spreader has one)."""
+    h, t = config.hopper, config.hopper.wall_thickness_m
+    z0, hx, hy, hz = h.outlet_height_m, h.width_m / 2, h.depth_m / 2, h.height_m / 2
+    zc = z0 + hz
+    return [(np.array([0.0, 0.0, z0 - t / 2]), np.array([hx + t, hy + t, t / 2])),  # floor
+            (np.array([0.0, hy + t / 2, zc]), np.array([hx + t, t / 2, hz])),  # walls: front, back, ends
+            (np.array([0.0, -hy - t / 2, zc]), np.array([hx + t, t / 2, hz])),
+            (np.array([hx + t / 2, 0.0, zc]), np.array([t / 2, hy, hz])),
+            (np.array([-hx - t / 2, 0.0, zc]), np.array([t / 2, hy, hz]))]
+
+
+PHOTO_TURN_DEG = (15.0, -8.0)
+"""The photo's view turned from the study's (azimuth, elevation, degrees): a little to the side
+and from above, so the discs, blades and hopper show as solids, not edge-on."""
+PHOTO_BELOW_M = 0.6
+"""How much lower than the measured image the photo's frame reaches: the discs (0.25 m in
+radius about the outlet's height) come into it whole."""
+
+
+def photo_config(config: Config) -> Config:
+    """The photo's camera: the study's, its frame reaching :data:`PHOTO_BELOW_M` lower (same scale
+    and centre line), so the machine stands under the stream as a person would frame it."""
+    c = config.camera
+    return config.replace(camera={"height_m": c.height_m - PHOTO_BELOW_M / 2,
+                                  "view_height_m": c.view_height_m + PHOTO_BELOW_M,
+                                  "height_px": int(round(c.height_px * (1 + PHOTO_BELOW_M / c.view_height_m)))})
+
+
+def render_photo(result, sightings_pos_m, *, apexes=()) -> np.ndarray:
+    """A picture like a photograph of the machine at work: (H, W, 3) uint8 RGB, not measured.
+
+    The discs and blades at the snapshot's pose (the spinning keyframe's
+    when the run has none) and the hopper (:func:`_hopper_boxes`), shaded by
+    a headlight and the model's lights on a grey background, with the
+    long exposure of ``sightings_pos_m`` (K, 3) (:func:`render_composite`)
+    laid over them as the stream (screen blend: the stream lightens what is
+    behind it). The camera is :func:`photo_config`'s.
+    """
+    model = result.model
+    config = photo_config(result.config)
+    data = mujoco.MjData(model)
+    if result.snapshot_qpos is not None:
+        data.qpos[:] = result.snapshot_qpos
+    else:
+        mujoco.mj_resetDataKeyframe(model, data, model.key("spinning").id)
+    mujoco.mj_forward(model, data)
+    rm = _prepare_model(model, config, show_machine=True)
+    for i in range(model.ngeom):
+        name = model.geom(i).name
+        if name == "ground" or name.startswith("particle_"):
+            rm.geom_group[i] = _HIDDEN_GROUP
+        else:
+            rm.geom_rgba[i] = _PHOTO_BLADE_RGBA if "_blade" in name else _PHOTO_STEEL_RGBA
+    rm.light_active[:] = 1
+    rm.vis.global_.fovy = config.camera.view_height_m
+    rm.vis.headlight.ambient[:] = 0.25
+    rm.vis.headlight.diffuse[:] = 0.65
+    rm.vis.headlight.specular[:] = 0.25
+    c = config.camera
+    renderer = _renderer(model, rm, c.width_px, c.height_px, max_geom=model.ngeom + 16)
+    scene = renderer.scene
+    cam = _mjv_camera(config)
+    cam.azimuth += PHOTO_TURN_DEG[0]
+    cam.elevation = PHOTO_TURN_DEG[1]
+    mujoco.mjv_updateScene(rm, data, _option(True), None, cam, mujoco.mjtCatBit.mjCAT_ALL, scene)
+    _set_flags(scene)
+    eye = np.eye(3).reshape(-1)
+    for centre, half in _hopper_boxes(config):
+        g = scene.geoms[scene.ngeom]
+        mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_BOX, half, centre, eye, np.asarray(_PHOTO_HOPPER_RGBA, np.float32))
+        g.category = mujoco.mjtCatBit.mjCAT_STATIC
+        scene.ngeom += 1
+    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0
+    machine = renderer.render().astype(float)
+    # MuJoCo clears to black: where nothing was drawn, the background.
+    empty = machine.max(axis=2) == 0
+    machine[empty] = PHOTO_BACKGROUND_RGB
+    az, el = np.radians(cam.azimuth), np.radians(cam.elevation)
+    forward = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    up = np.array([-np.sin(el) * np.cos(az), -np.sin(el) * np.sin(az), np.cos(el)])
+    right = np.cross(forward, up)
+    scale = c.height_px / c.view_height_m
+    lookat = np.array(cam.lookat)
+
+    def project(q):  # MuJoCo's orthographic free camera, as project_points for the unturned one
+        d = np.asarray(q, float).reshape(-1, 3) - lookat
+        return np.column_stack([c.width_px / 2 + scale * (d @ right) - 0.5, c.height_px / 2 - scale * (d @ up) - 0.5])
+
+    stream = render_composite(config, sightings_pos_m, apexes=apexes, project=project).astype(float)
+    return np.clip(np.rint(255.0 - (255.0 - machine) * (255.0 - stream) / 255.0), 0, 255).astype(np.uint8)
+
+
 # ----------------------------------------------------------------------------
 # measurement
 # ----------------------------------------------------------------------------
@@ -513,7 +673,7 @@ def central_column(config: Config) -> float:
     return float(project_points(config, np.array([[0.0, 0.0, config.camera.height_m]]))[0, 0])
 
 
-def _band_angles(uv, apex_uv, scale, *, side: int, band_m, split_u=None, what: str) -> dict:
+def _band_angles(uv, apex_uv, scale, *, side: int, band_m, split_u=None, what: str, weights=None) -> dict:
     """The fan (``metrics.DEFINITIONS``) of image points ``uv`` (N, 2) about ``apex_uv``.
 
     Distances are image-plane metres (pixels / ``scale``); an angle is
@@ -521,8 +681,10 @@ def _band_angles(uv, apex_uv, scale, *, side: int, band_m, split_u=None, what: s
     so for an orthographic view this is exactly :func:`metrics.fan_angles`
     of the world points. ``split_u``: keep only points on ``side``'s side of
     that column (a dual image, where the discs' streams cannot be told apart).
+    ``weights`` (N,): each point's weight (a pixel's brightness), else 1.
     """
     uv = np.asarray(uv, float).reshape(-1, 2)
+    wp = np.ones(len(uv)) if weights is None else np.asarray(weights, float).reshape(-1)
     du, dv = uv[:, 0] - apex_uv[0], uv[:, 1] - apex_uv[1]
     dx, dz = -side * du / scale, -dv / scale
     keep = dz > 0
@@ -533,7 +695,7 @@ def _band_angles(uv, apex_uv, scale, *, side: int, band_m, split_u=None, what: s
     n = int(np.count_nonzero(keep & (r >= lo) & (r <= hi)))
     if n < metrics.MIN_FAN_PARTICLES:
         raise ValueError(f"only {n} {what} in the band {lo:g}-{hi:g} m from the apex")
-    w = metrics.band_weights(r[keep], band_m)
+    w = metrics.band_weights(r[keep], band_m) * wp[keep]
     e = metrics.density_edges(np.degrees(np.arctan2(dx[keep][w > 0], dz[keep][w > 0])), w[w > 0])
     return {"inner_edge_deg": e["inner_edge_deg"], "outer_edge_deg": e["outer_edge_deg"],
             "scattering_angle_deg": e["outer_edge_deg"] - e["inner_edge_deg"], "axis_deg": e["axis_deg"],
@@ -568,26 +730,41 @@ def particle_projected_angles(config: Config, points_world, apex_world, *, side:
     return out
 
 
-def foreground_pixels(image_bgr) -> np.ndarray:
-    """(N, 2) (u, v) of the stream's pixels: image_analysis's grayscale, background removal and noise threshold.
+RENDER_FLOOR_GREY = 2.0
+"""Least brightness (0..255 grey levels) of a stream pixel in a render: renders
+are noise-free, so every pixel a dot lights counts with its brightness (the study's noise threshold,
+8 grey levels after a blur, would drop the long exposure's single sightings far from the apex, where
+the density per pixel is lowest, and narrow its fan)."""
 
-    Isolated dots are kept (the stray-dot removal of the study's method
-    would drop the sparse fringe that the particles keep).
+
+def foreground_pixels(image_bgr) -> tuple[np.ndarray, np.ndarray]:
+    """The stream's pixels of a render: image_analysis's grayscale, every pixel brighter than
+    :data:`RENDER_FLOOR_GREY`.
+
+    Returns ((N, 2) (u, v), (N,) brightness). A render's background is
+    black by construction, so no background is fitted (on a long exposure
+    whose faint fringe lights much of the frame, a fitted background
+    surface rises under the fringe and takes the faint outer sightings
+    away). Isolated dots are kept (the stray-dot removal of the study's
+    method would drop the sparse fringe that the particles keep).
     """
-    gray = ia.to_gray(image_bgr)
-    raw, _, _ = ia.threshold_foreground(ia.remove_background(gray, polarity="bright"))
-    v, u = np.nonzero(raw)
-    return np.column_stack([u, v]).astype(float)
+    residual = np.asarray(ia.to_gray(image_bgr), float)
+    v, u = np.nonzero(residual > RENDER_FLOOR_GREY)
+    return np.column_stack([u, v]).astype(float), residual[v, u]
 
 
 def image_band_angles(image_bgr, config: Config, apex_world, *, side: int, band_m=metrics.FAN_BAND_M,
                       split_u=None, pixels=None) -> dict:
     """The fan measured on an image: the definition of :func:`metrics.fan_angles` on its stream pixels.
 
-    Every foreground pixel (:func:`foreground_pixels`) counts once, as a
-    particle does: band about the projected apex, angular density, edges at
-    half its peak. Raises ValueError (an apex out of view, too few pixels, a
-    band too small in the image: :data:`MIN_BAND_INNER_PX`).
+    Every foreground pixel (:func:`foreground_pixels`) counts with its
+    brightness, as the particles count with their sightings: on a snapshot
+    of equal dots that is once per pixel; on the long-exposure composite a
+    pixel's brightness is the number of sightings on it. Band about the
+    projected apex, angular density, edges at half its peak. ``pixels``: the
+    (uv, brightness) of :func:`foreground_pixels`, if already found. Raises
+    ValueError (an apex out of view, too few pixels, a band too small in the
+    image: :data:`MIN_BAND_INNER_PX`).
     """
     apex = np.asarray(apex_world, float).reshape(3)
     apex_uv = project_points(config, apex.reshape(1, 3))[0]
@@ -597,32 +774,34 @@ def image_band_angles(image_bgr, config: Config, apex_world, *, side: int, band_
     if band_m[0] * scale < MIN_BAND_INNER_PX:
         raise ValueError(f"the band's inner limit is only {band_m[0] * scale:.0f} px from the apex (at least "
                          f"{MIN_BAND_INNER_PX:g} px needed: the dots' own size would widen the edges)")
-    px = foreground_pixels(image_bgr) if pixels is None else pixels
-    return _band_angles(px, apex_uv, scale, side=side, band_m=band_m, split_u=split_u, what="pixels")
+    uv, brightness = foreground_pixels(image_bgr) if pixels is None else pixels
+    return _band_angles(uv, apex_uv, scale, side=side, band_m=band_m, split_u=split_u, what="pixels",
+                        weights=brightness)
 
 
-def _apexes(result, sides) -> dict:
+def _apexes(result, sides, rows) -> dict:
+    """Each disc's apex from the parcels ``rows`` (the steady window's, as ``fan_particles``)."""
     out = {}
     for s in sides:
         try:
-            out[s] = metrics.outlet_point(result.events.exit_pos_m, result.events.disc, side=s)
+            out[s] = metrics.outlet_point(result.events.exit_pos_m[rows], result.events.disc[rows], side=s)
         except ValueError:
             out[s] = None
     return out
 
 
-def _particle_projected(result, sides, apexes, split_u) -> dict:
-    ev = result.events
-    air = airborne_at_snapshot(result)
+def _particle_projected(config, sides, apexes, split_u, parcel, pos, disc) -> dict:
+    """The fan of the composite's sightings through the camera, per disc: one disc its own
+    parcels; two discs every sighting on that disc's side of the split, as the image shows them."""
     out = {}
     for s in sides:
-        # One disc: its own parcels. Two: every parcel on that disc's side of the split, as the image shows.
-        rows = air & (ev.disc == s) if len(sides) == 1 else air
+        rows = disc[parcel] == s if len(sides) == 1 else np.ones(len(parcel), bool)
         try:
             if apexes[s] is None:
                 raise ValueError("no parcel of that disc has left the unit")
-            out[_DISC[s]] = particle_projected_angles(result.config, result.snapshot_pos_m[rows], apexes[s],
-                                                      side=s, split_u=split_u)
+            out[_DISC[s]] = particle_projected_angles(config, pos[rows], apexes[s], side=s, split_u=split_u)
+            band, _, _, inside = metrics.band_points(pos[rows], side=s, apex=apexes[s])
+            out[_DISC[s]]["parcels"] = int(len(np.unique(parcel[rows][band][inside])))
         except ValueError as exc:
             out[_DISC[s]] = {"error": str(exc)}
     if len(sides) == 1:
@@ -632,33 +811,32 @@ def _particle_projected(result, sides, apexes, split_u) -> dict:
     return out
 
 
-def _image_fan(bgr, result, sides, apexes, split_u, pp) -> dict:
-    """The image's fan per disc, or why it is not measured (too few particles in the band included)."""
+def _image_fan(bgr, config, sides, apexes, split_u, pp) -> dict:
+    """The image's fan per disc, or why it is not measured (too few parcels in the band included)."""
     pixels = foreground_pixels(bgr)
     out = {}
     for s in sides:
         ppi = pp if len(sides) == 1 else pp[_DISC[s]]
-        n = ppi.get("particles", 0)
+        n = ppi.get("parcels", 0)
         if "error" in ppi:
             out[_DISC[s]] = {"error": f"no fan: {ppi['error']}"}
         elif n < metrics.RELIABLE_FAN_PARTICLES:
             out[_DISC[s]] = {"error": (
-                f"only {n} particles in the band {metrics.FAN_BAND_M[0]:g}-{metrics.FAN_BAND_M[1]:g} m from the "
+                f"only {n} parcels in the band {metrics.FAN_BAND_M[0]:g}-{metrics.FAN_BAND_M[1]:g} m from the "
                 f"apex; the image measurement needs at least {metrics.RELIABLE_FAN_PARTICLES} "
                 "(metrics.RELIABLE_FAN_PARTICLES): with fewer its edges and the particles' can differ by "
-                "more than 1.5 deg"), "particles": n}
+                "more than 1.5 deg"), "parcels": n}
         else:
             try:
-                out[_DISC[s]] = image_band_angles(bgr, result.config, apexes[s], side=s, split_u=split_u,
-                                                  pixels=pixels)
-                out[_DISC[s]]["particles"] = n
+                out[_DISC[s]] = image_band_angles(bgr, config, apexes[s], side=s, split_u=split_u, pixels=pixels)
+                out[_DISC[s]]["parcels"] = n
             except ValueError as exc:
-                out[_DISC[s]] = {"error": str(exc), "particles": n}
+                out[_DISC[s]] = {"error": str(exc), "parcels": n}
     if len(sides) == 1:
         return out[_DISC[sides[0]]]
     if "error" not in out["px"] and "error" not in out["nx"]:
         out.update(metrics.dual_fan_angles(out["px"], out["nx"]))
-        out["particles"] = out["px"]["particles"] + out["nx"]["particles"]
+        out["parcels"] = out["px"]["parcels"] + out["nx"]["parcels"]
     return out
 
 
@@ -697,54 +875,79 @@ def _draw_fan_edges(image_bgr: np.ndarray, fan: dict, disc: str, colour, dashed:
                     (90, 90, 90), 1, cv2.LINE_AA)
 
 
-def render_run(result, out_dir) -> tuple[dict, np.ndarray | None]:
-    """Render the snapshot, write ``snapshot.png`` and ``snapshot_angles.png``, measure the fan on the image.
+def fan_caption(fan_image: dict, particles: dict, sides) -> str:
+    """One line for the overlay: the image's edges and the particles' (the same numbers as
+    summary.json's ``fan_image`` and ``fan_image.particle_projected``)."""
+    def part(f):
+        return "n/a" if "error" in f else f"{f['inner_edge_deg']:+.1f}/{f['outer_edge_deg']:+.1f}"
 
-    Returns ``(fan_image, image)``: ``image`` the RGB render (None when the
-    run has no snapshot); ``fan_image`` the fan of :func:`metrics.fan_angles`
-    measured on the image's pixels (:func:`image_band_angles`: the same band,
-    density and half-peak edges as summary.json's ``fan_particles``), with
-    ``"particles"`` (parcels in the band, which it rests on) and ``"pixels"``;
-    per disc (``"px"``, ``"nx"``) and two-disc angles for dual scenes, whose
-    image is split at the central plane. Alongside:
+    pairs = ([(_DISC[sides[0]], fan_image, particles)] if len(sides) == 1 else
+             [(d, fan_image[d], particles[d]) for d in ("px", "nx")])
+    return "inner/outer deg, image (cyan) | particles (dashed): " + "; ".join(
+        f"{d} {part(f)} | {part(p)}" for d, f, p in pairs)
+
+
+def render_run(result, out_dir) -> tuple[dict, np.ndarray | None]:
+    """Render the long exposure and the snapshot, measure the fan on the long exposure.
+
+    Writes ``composite.png`` (:func:`render_composite` of the sightings
+    summary.json's long-exposure ``fan_particles`` rests on: the steady
+    window's parcels at every exposure instant), ``composite_angles.png``
+    (its measured edges and the particles'), and ``snapshot.png`` (the
+    study's one instant, :func:`render_snapshot`, a picture that is not
+    measured) when the run reached the snapshot.
+
+    Returns ``(fan_image, image)``: ``image`` the composite (RGB);
+    ``fan_image`` the fan of :func:`metrics.fan_angles`' definition measured
+    on the composite's pixels weighted by brightness
+    (:func:`image_band_angles`), about the window's apexes, with
+    ``"parcels"`` (the window's parcels seen in the band); per disc
+    (``"px"``, ``"nx"``) and the study's two-disc formulas for dual scenes,
+    whose image is split at the central plane (where the streams overlap
+    each side then holds both discs' sightings). Alongside:
 
     * ``"particle_projected"``: the same definition on the projected
-      particles (:func:`particle_projected_angles`); for the default
-      orthographic camera it equals ``fan_particles`` of a single scene;
+      sightings (:func:`particle_projected_angles`), split like the image;
+      for the default orthographic camera and one disc it equals
+      ``fan_particles``;
     * ``"edge_fit"``: the study's own method (Canny, contours, edge-line
-      fits: :func:`image_analysis.measure_fan` / ``measure_dual``). On a
-      fan of uniform density it finds the same edges; on the simulated
-      streams, which are densest at the axis and fade out, its edges move
-      with how many parcels stand for the stream, so it is reported, not
-      compared;
+      fits: :func:`image_analysis.measure_fan` / ``measure_dual``) on the
+      composite. It fits the outline of every lit pixel, so on a long
+      exposure it follows the sparse fringe of slowed parcels that a
+      half-peak edge leaves out: it is reported, not compared;
     * ``"camera"``: the projection used.
 
-    If the fan cannot be measured on the image — fewer than
-    ``metrics.RELIABLE_FAN_PARTICLES`` particles in the band, the apex out of
-    view — ``fan_image["error"]`` (per disc in dual scenes) says why and no
-    image angle is reported.
+    If the fan cannot be measured on the image, ``fan_image["error"]`` (per
+    disc in dual scenes) says why and no image angle is reported.
     """
     out_dir = Path(out_dir)
-    if result.snapshot_qpos is None or result.snapshot_pos_m is None:
-        return {"error": f"no snapshot: the run ended before t = {result.snapshot_time_s:g} s"}, None
     config = result.config
     sides = scene_sides(config.run.scene)
-    image = render_snapshot(result)
+    window = metrics.steady_window_s(config)
+    parcel, pos = composite_sightings(result, window)
+    apexes = _apexes(result, sides, metrics.in_window(result.events.feed_time_s, window))
+    found = [a for a in apexes.values() if a is not None]
+    if not found or not len(pos):
+        return {"error": f"no parcel fed in the steady window {window[0]:g}-{window[1]:g} s was seen in the air "
+                         "at the exposure's instants"}, None
+    image = render_composite(config, pos, apexes=found)
     bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
-    cv2.imwrite(str(out_dir / "snapshot.png"), bgr)
+    cv2.imwrite(str(out_dir / "composite.png"), bgr)
+    if result.snapshot_qpos is not None and result.snapshot_pos_m is not None:
+        cv2.imwrite(str(out_dir / "snapshot.png"), cv2.cvtColor(render_snapshot(result), cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(out_dir / "photo.png"), cv2.cvtColor(render_photo(result, pos, apexes=found), cv2.COLOR_RGB2BGR))
 
-    pos, xmat, fovy = camera_matrix(config)
-    camera = {"pos_m": pos.tolist(), "xmat": xmat.tolist(), "fovy": fovy,
+    cam_pos, xmat, fovy = camera_matrix(config)
+    camera = {"pos_m": cam_pos.tolist(), "xmat": xmat.tolist(), "fovy": fovy,
               "orthographic": bool(config.camera.orthographic),
               "width_px": config.camera.width_px, "height_px": config.camera.height_px}
-    apexes = _apexes(result, sides)
     apex_uv = {}
     for s in sides:
         uv = project_points(config, apexes[s].reshape(1, 3))[0] if apexes[s] is not None else None
         apex_uv[s] = tuple(float(v) for v in uv) if uv is not None and np.all(np.isfinite(uv)) else None
     split_u = central_column(config) if len(sides) == 2 else None
-    pp = _particle_projected(result, sides, apexes, split_u)
-    fan_image = _image_fan(bgr, result, sides, apexes, split_u, pp)
+    pp = _particle_projected(config, sides, apexes, split_u, parcel, pos, result.events.disc)
+    fan_image = _image_fan(bgr, config, sides, apexes, split_u, pp)
     edge_fit, m = _edge_fit(bgr, sides, apex_uv)
 
     overlay = ia.draw_overlay(bgr, m) if m is not None else bgr.copy()
@@ -756,15 +959,12 @@ def render_run(result, out_dir) -> tuple[dict, np.ndarray | None]:
         _draw_fan_edges(overlay, pp_fan, d, (200, 200, 200), dashed=True)
     errors = [f.get("error") for f in ([fan_image] if len(sides) == 1 else [fan_image["px"], fan_image["nx"]])]
     note = next((e for e in errors if e), None)
-    text = (f"not measured: {note}" if note else
-            "band fan (cyan: image, dashed: particles): " + ", ".join(
-                f"{d} {f['inner_edge_deg']:+.1f}/{f['outer_edge_deg']:+.1f} deg"
-                for d, f in ([("px" if sides[0] == 1 else "nx", fan_image)] if len(sides) == 1
-                             else [("px", fan_image["px"]), ("nx", fan_image["nx"])])))
-    cv2.putText(overlay, text[:110], (10, overlay.shape[0] - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+    text = f"not measured: {note}" if note else fan_caption(fan_image, pp, sides)
+    cv2.putText(overlay, text[:120], (10, overlay.shape[0] - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
                 (0, 0, 255) if note else (255, 255, 0), 1, cv2.LINE_AA)
-    cv2.imwrite(str(out_dir / "snapshot_angles.png"), overlay)
+    cv2.imwrite(str(out_dir / "composite_angles.png"), overlay)
     fan_image["particle_projected"] = pp
     fan_image["edge_fit"] = edge_fit
     fan_image["camera"] = camera
+    fan_image["image"] = "composite.png"
     return fan_image, image

@@ -9,8 +9,12 @@ Layout of ``runs/NAME/`` (it appears only when complete):
 ``landings.npz``  with ``feed.landings_file``: the landing set the inlets
                   resampled (config.toml names this copy)
 ``model.xml``     the compiled scene's MJCF
-``snapshot.png``  with ``--render``: the study's view at the snapshot, and
-                  ``snapshot_angles.png`` with the detected edges
+``composite.png`` with ``--render``: the long exposure of the steady window
+                  (the measured image, summary.json's ``fan_image``), and
+                  ``composite_angles.png`` with the measured edges;
+                  ``photo.png``: a picture of the machine (shaded discs,
+                  blades, hopper) with the stream; ``snapshot.png``: the
+                  study's one instant
 ``recording.rrd`` with ``--rerun``: the Rerun recording
 ================  ==========================================================
 
