@@ -1,8 +1,7 @@
 """The compiled model's geometry, measured from geom frames (not from the parameters)."""
 
 import math
-import subprocess
-import sys
+import re
 from pathlib import Path
 
 import mujoco
@@ -10,6 +9,7 @@ import numpy as np
 import pytest
 
 from spreader_mj.cli import main
+from spreader_mj.machine import frames
 from spreader_mj.machine.model import build_model, build_spec, model_filename, write_model
 from spreader_mj.config.params import Config
 
@@ -178,7 +178,100 @@ def test_unknown_key_in_toml_is_refused(tmp_path, capsys):
     assert "geometry.blade_lenght_m" in capsys.readouterr().err
 
 
-def test_committed_models_are_fresh():
-    result = subprocess.run([sys.executable, str(ROOT / "tools" / "generate_models.py"), "--check"],
-                            capture_output=True, text=True)
-    assert result.returncode == 0, result.stdout + result.stderr
+MODELS = sorted((ROOT / "models").glob("*.xml"))
+
+MJCF_ANGLE_TOL_RAD = 4e-6
+"""How far an angle read back from MJCF can be off: the file prints 6 significant digits, so
+each quaternion component is off by up to 5e-7 and a frame by up to 2·|δq| ≤ 2e-6 rad;
+a blade's τ and a disc's α go through two of them (the disc body's and the geom's)."""
+
+
+def _tau_of(path: Path) -> float:
+    match = re.fullmatch(r"spreader_full_nopool_tau(\d+(?:\.\d+)?)\.xml", path.name)
+    assert match, f"{path.name}: not a machine model name (spreader_full_nopool_tau<τ>.xml)"
+    return float(match.group(1))
+
+
+def test_models_holds_one_machine_model_per_study_tau():
+    assert [_tau_of(p) for p in MODELS] == [65.0, 70.0, 75.0, 80.0, 85.0, 90.0]
+
+
+def _names(model, kind: mujoco.mjtObj, count: int) -> set[str]:
+    return {mujoco.mj_id2name(model, kind, i) for i in range(count)}
+
+
+@pytest.mark.parametrize("path", MODELS, ids=[p.name for p in MODELS])
+def test_committed_model_is_the_machine_alone(path):
+    model = mujoco.MjModel.from_xml_path(str(path))  # plain MuJoCo, nothing of this package
+    bodies = _names(model, mujoco.mjtObj.mjOBJ_BODY, model.nbody)
+    assert {"disc_px", "disc_nx", "hopper", "baffle"} <= bodies
+    assert not [b for b in bodies if b.startswith("particle_")] and model.npair == 0  # no pool, no pool pairs
+    hinge, slide = mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE
+    for joint, kind in (("disc_px_spin", hinge), ("disc_nx_spin", hinge), ("baffle_slide", slide)):
+        assert model.jnt_type[model.joint(joint).id] == kind, joint
+    geoms = _names(model, mujoco.mjtObj.mjOBJ_GEOM, model.ngeom)
+    blades = {f"{d}_blade{k}" for d in ("disc_px", "disc_nx") for k in range(4)}
+    assert blades | {"disc_px_plate", "disc_nx_plate", "ground"} <= geoms
+
+
+def _measured_angles(model) -> list[tuple[float, float, float]]:
+    """(α, φ, τ) in rad of every blade, from the geoms' frames at the model's rest pose.
+
+    α: the disc's tilt from its plate's cylinder axis (x′ = (−side sin α, 0, cos α));
+    φ: the blade's root line (its box x axis) in the disc's axes (SPEC §2);
+    τ: the blade plane's up direction (its box y axis) in the blade's axes, which is
+    (sin τ, −cos τ, 0) (:func:`frames.blade_up`).
+    """
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    out = []
+    for side, name in ((1, "disc_px"), (-1, "disc_nx")):
+        spin = data.geom_xmat[model.geom(f"{name}_plate").id].reshape(3, 3)[:, 2]
+        alpha = math.atan2(-side * spin[0], spin[2])
+        disc = frames.disc_axes(side=side, tilt_rad=alpha)
+        for k in range(4):
+            rot = data.geom_xmat[model.geom(f"{name}_blade{k}").id].reshape(3, 3)
+            radial, up = rot[:, 0], rot[:, 1]
+            assert abs(radial @ disc[0]) < 1e-6  # the root line lies in the disc plane
+            phi = math.atan2(-radial @ disc[1], radial @ disc[2])
+            u = frames.blade_axes(side=side, tilt_rad=alpha, phi_rad=phi) @ up
+            assert abs(u[2]) < 1e-6  # the blade plane holds the root line
+            out.append((alpha, phi, math.atan2(u[0], -u[1])))
+    return out
+
+
+@pytest.mark.parametrize("path", MODELS, ids=[p.name for p in MODELS])
+def test_committed_model_has_the_tau_of_its_name_and_the_default_tilt(path):
+    model = mujoco.MjModel.from_xml_path(str(path))
+    tau, tilt = math.radians(_tau_of(path)), math.radians(Config().geometry.disc_tilt_deg)
+    angles = _measured_angles(model)
+    assert len(angles) == 8
+    for alpha, phi, blade_tau in angles:
+        assert abs(alpha - tilt) < MJCF_ANGLE_TOL_RAD and abs(blade_tau - tau) < MJCF_ANGLE_TOL_RAD, (alpha, blade_tau)
+    # Four blades a quarter turn apart on each disc.
+    for disc in (angles[:4], angles[4:]):
+        for k, (_, phi, _) in enumerate(disc):
+            assert abs(math.remainder(phi - k * math.pi / 2, 2 * math.pi)) < MJCF_ANGLE_TOL_RAD
+
+
+@pytest.mark.parametrize("path", MODELS, ids=[p.name for p in MODELS])
+def test_committed_model_keyframe_spins_the_discs_at_the_default_speed(path):
+    model = mujoco.MjModel.from_xml_path(str(path))
+    omega = Config().operation.speed_rpm * math.pi / 30
+    key = model.key("spinning").id
+    for name, sense in (("disc_px", 1), ("disc_nx", -1)):
+        dof = model.jnt_dofadr[model.joint(f"{name}_spin").id]
+        assert model.key_qvel[key, dof] == pytest.approx(sense * omega, rel=1e-6)
+        assert model.key_ctrl[key, model.actuator(f"{name}_motor").id] == pytest.approx(sense * omega, rel=1e-6)
+
+
+def test_model_command_writes_the_machine_alone_or_with_its_pool(tmp_path):
+    args = ["model", "--tau", "70", "--scene", "full", "--out", str(tmp_path), "--set", "feed.pool_size=8"]
+    assert main(args + ["--no-pool"]) == 0 and main(args) == 0
+    alone = mujoco.MjModel.from_xml_path(str(tmp_path / "spreader_full_nopool_tau70.xml"))
+    pooled = mujoco.MjModel.from_xml_path(str(tmp_path / "spreader_full_tau70.xml"))
+    assert alone.npair == 0 and pooled.npair > 0
+    assert [p for p in _names(pooled, mujoco.mjtObj.mjOBJ_BODY, pooled.nbody) if p.startswith("particle_")]
+    # The pool is all that differs: the same machine, body for body.
+    assert pooled.nbody - alone.nbody == len([i for i in range(pooled.nbody)
+                                              if pooled.body(i).name.startswith("particle_")])

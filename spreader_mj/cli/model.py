@@ -21,6 +21,9 @@ def register(subparsers) -> None:
     p.add_argument("--scene", choices=SCENES, default="dual")
     p.add_argument("--rpm", type=float, default=None, help="disc speed (default 700)")
     p.add_argument("--out", default="models", help="output directory (default models/)")
+    p.add_argument("--no-pool", dest="pool", action="store_false",
+                   help="leave the particle pool and its contact pairs out: the machine alone, for the viewer "
+                        "(writes spreader_<scene>_nopool_tau<τ>.xml)")
     add_config_arguments(p)
     p.set_defaults(func=run_model)
 
@@ -30,7 +33,7 @@ def run_model(args: argparse.Namespace) -> int:
     configs = [config_from_args(args, geometry={"tau_deg": t}, operation={"speed_rpm": args.rpm},
                                 run={"scene": args.scene}) for t in taus]
     for config in configs:
-        spec, pool = build_spec(config)
-        path = write_model(spec, Path(args.out) / model_filename(args.scene, config.geometry.tau_deg))
+        spec, pool = build_spec(config, pool=args.pool)
+        path = write_model(spec, Path(args.out) / model_filename(args.scene, config.geometry.tau_deg, pool=args.pool))
         print(f"wrote {path} ({pool.size} pool particles)")
     return 0

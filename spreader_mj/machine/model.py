@@ -11,6 +11,12 @@ needs"):
              a particle pool, and (``geometry.housing``) the ejection chamber
 ========== ===================================================================
 
+``build_spec(..., pool=False)`` leaves a scene's particle pool out, and with it
+every particle–steel ``<pair>``: the machine alone, a small file to open in
+MuJoCo's viewer (``spreader-mj model --no-pool``; the committed ``models/`` are
+scene ``full`` built so, by ``tools/generate_models.py``). Such a model cannot
+be simulated: the stepping core needs the pool.
+
 Names other tools rely on: bodies ``disc_px``/``disc_nx``, hinges
 ``disc_px_spin``/``disc_nx_spin``, blade geoms ``disc_px_blade0`` …, disc plates
 ``disc_px_plate``, inlet sites ``disc_px_inlet``, motors ``disc_px_motor``, body
@@ -64,6 +70,11 @@ class Pool:
     @property
     def size(self) -> int:
         return len(self.diameter_m)
+
+
+NO_POOL = Pool(diameter_m=np.zeros(0), size_class=np.zeros(0, int), disc=np.zeros(0, int),
+               park_pos_m=np.zeros((0, 3)))
+"""The layout of a scene built without its pool (``build_spec(..., pool=False)``)."""
 
 
 def scene_sides(scene: str) -> tuple[int, ...]:
@@ -306,7 +317,8 @@ def _add_deepest_contact_sensor(spec: mujoco.MjSpec) -> None:
                     intprm=[8, 1, 1])  # data = dist, reduce = mindist, num = 1
 
 
-def build_spec(config: Config, *, scene: str | None = None, point_mass: bool = False) -> tuple[mujoco.MjSpec, Pool]:
+def build_spec(config: Config, *, scene: str | None = None, point_mass: bool = False,
+               pool: bool = True) -> tuple[mujoco.MjSpec, Pool]:
     """Compose the MjSpec of a scene.
 
     Args:
@@ -315,15 +327,18 @@ def build_spec(config: Config, *, scene: str | None = None, point_mass: bool = F
         ``config.run.scene``.
       point_mass: give pool particles three slide joints instead of a free
         joint, so they cannot rotate (the study's point-mass model).
+      pool: False leaves the particle pool and its steel pairs out (the
+        machine alone, for viewing; nothing can be fed to it).
 
     Returns:
-      (spec, pool): the spec (not compiled) and the particle pool layout.
+      (spec, pool): the spec (not compiled) and the particle pool layout
+      (empty without the pool).
     """
     scene = scene or config.run.scene
     if scene not in ("particle", "single", "dual", "full"):
         raise ParameterError(f"scene = {scene!r}; allowed: particle, single, dual, full")
     spec = mujoco.MjSpec()
-    spec.modelname = f"spreader_{scene}_tau{config.geometry.tau_deg:g}"
+    spec.modelname = model_name(scene, config.geometry.tau_deg, pool=pool)
     set_options(spec, config)
     spec.worldbody.add_light(name="sun", pos=[0, 3, 4], dir=[0, -0.6, -0.8], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
                              castshadow=0)
@@ -335,22 +350,28 @@ def build_spec(config: Config, *, scene: str | None = None, point_mass: bool = F
         add_hopper(spec, config)
     if scene == "full" and config.geometry.housing:
         _add_housing(spec, config)
-    pool = _add_pool(spec, config, scene, steel, point_mass=point_mass)
+    layout = _add_pool(spec, config, scene, steel, point_mass=point_mass) if pool else NO_POOL
     _add_deepest_contact_sensor(spec)
     model = spec.compile()
     _add_keyframe(spec, model, config, sides)
-    return spec, pool
+    return spec, layout
 
 
-def build_model(config: Config, *, scene: str | None = None,
-                point_mass: bool = False) -> tuple[mujoco.MjModel, mujoco.MjSpec, Pool]:
-    """Compile a scene; returns (model, spec, pool)."""
-    spec, pool = build_spec(config, scene=scene, point_mass=point_mass)
-    return spec.compile(), spec, pool
+def build_model(config: Config, *, scene: str | None = None, point_mass: bool = False,
+                pool: bool = True) -> tuple[mujoco.MjModel, mujoco.MjSpec, Pool]:
+    """Compile a scene; returns (model, spec, pool). Arguments as :func:`build_spec`."""
+    spec, layout = build_spec(config, scene=scene, point_mass=point_mass, pool=pool)
+    return spec.compile(), spec, layout
 
 
-def model_filename(scene: str, tau_deg: float) -> str:
-    return f"spreader_{scene}_tau{tau_deg:g}.xml"
+def model_name(scene: str, tau_deg: float, *, pool: bool = True) -> str:
+    """``spreader_<scene>_tau<τ>``, with ``_nopool`` before ``_tau`` for a scene without its pool."""
+    return f"spreader_{scene}{'' if pool else '_nopool'}_tau{tau_deg:g}"
+
+
+def model_filename(scene: str, tau_deg: float, *, pool: bool = True) -> str:
+    """The file :func:`write_model` is given for a scene: :func:`model_name` + ``.xml``."""
+    return model_name(scene, tau_deg, pool=pool) + ".xml"
 
 
 def write_model(spec: mujoco.MjSpec, path: str | Path) -> Path:
