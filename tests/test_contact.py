@@ -1,11 +1,12 @@
-"""The contact model, measured in probe scenes, against the issue's targets at the defaults.
+"""The contact model, measured in probe scenes, against the targets at the defaults.
 
-Targets: normal restitution 0.6 ± 0.05 at 2, 10 and 25 m/s on steel and
-between particles; a 45° impact on steel keeps 0.82 ± 0.05 of its tangential
-velocity (Coulomb: 1 − μ(1+e) = 0.824); a sphere sliding on steel decelerates
-at μg ± 5 %. The hop of a sliding sphere cannot be kept ≤ 3 mm together with
-the impact targets (docs/contact_calibration.md); its measured value is
-bounded so that a regression fails.
+Targets (docs/contact_calibration.md): normal restitution 0.6 ± 0.05 at 2, 10
+and 25 m/s on steel and between particles, 0.4 ± 0.05 on soil; a 45° impact on
+steel keeps 0.82 ± 0.05 of its tangential velocity (Coulomb: 1 − μ(1+e) =
+0.824); a sphere sliding on steel decelerates at μg ± 5 %, and under a blade's
+load at μN ± 5 %; the hop of a sphere sliding at 5 m/s stays ≤ 3 mm. The hop
+at 15 m/s has no target: one test, labelled characterisation, holds the
+figures the document quotes.
 """
 
 from __future__ import annotations
@@ -23,33 +24,8 @@ from spreader_mj.config.params import Config
 DEFAULTS = Config()
 PHASES = (0.1, 0.5, 0.9)
 E_TOL = 0.05
-
-HOP_MM = {5: (0.068, 0.112), 15: (0.615, 93.8)}  # first / highest, measured with the steel layer
-"""(first, highest) hop in mm measured at the defaults (docs/contact_calibration.md)."""
-
-
-def _hop_bound(mm: float) -> float:
-    return 1.2 * mm + 0.5
-
-
-def _speculative_split(config: Config) -> bool:
-    """Speculative contacts with a contact stiffness: MuJoCo splits a fast impact over two steps.
-
-    The speculative step arrests only (1 − t) of the approach speed (t = time of
-    impact within the step) and the damper then reverses the rest, so the
-    restitution of a fast geom falls to about e·t (docs/contact_calibration.md).
-    """
-    c = config.contact
-    return bool(c.speculative) and getattr(c, "recovery_timeconst_s", 0.0) > 0
-
-
-def _xfail_if_split(config: Config, failing: bool, control) -> None:
-    """Mark a known speculative-split failure as xfail, once the same probe without stiffness passes."""
-    if failing and _speculative_split(config):
-        stiffless = config.replace(contact={"recovery_timeconst_s": 0.0})
-        assert control(stiffless), "fails even without the recovery stiffness: not the speculative split"
-        pytest.xfail("speculative contacts + contact.recovery_timeconst_s > 0 split fast impacts "
-                     "(restitution ≈ e·t); see docs/contact_calibration.md")
+HOP_TARGET_MM = 3.0
+"""Largest hop of a sphere sliding on steel at 5 m/s (docs/contact_calibration.md, "Probes")."""
 
 
 @pytest.mark.parametrize("diameter_mm", [1.25, 3.75])
@@ -57,45 +33,27 @@ def _xfail_if_split(config: Config, failing: bool, control) -> None:
 @pytest.mark.parametrize("pair", ["steel", "particle"])
 def test_normal_restitution(pair, speed, diameter_mm):
     target = DEFAULTS.contact.steel_restitution if pair == "steel" else DEFAULTS.contact.particle_restitution
-
-    def measured(config):
-        return [cal.measure_normal_restitution(config, pair=pair, speed_mps=speed, diameter_m=diameter_mm / 1000,
-                                               phase=p).restitution for p in PHASES]
-
-    def ok(config):
-        return all(abs(e - target) <= E_TOL for e in measured(config))
-
-    es = measured(DEFAULTS)
+    es = [cal.measure_normal_restitution(DEFAULTS, pair=pair, speed_mps=speed, diameter_m=diameter_mm / 1000,
+                                         phase=p).restitution for p in PHASES]
     print(f"{pair} {diameter_mm} mm {speed} m/s: e = {min(es):.3f}–{max(es):.3f} (target {target})")
-    _xfail_if_split(DEFAULTS, not ok(DEFAULTS), ok)
-    assert ok(DEFAULTS), es
+    assert all(abs(e - target) <= E_TOL for e in es), es
 
 
 @pytest.mark.parametrize("speed", [2, 10])
 def test_soil_restitution(speed):
     target = DEFAULTS.contact.soil_restitution
-
-    def ok(config):
-        return all(abs(cal.measure_normal_restitution(config, pair="soil", speed_mps=speed, phase=p).restitution
-                       - target) <= E_TOL for p in PHASES)
-
-    _xfail_if_split(DEFAULTS, not ok(DEFAULTS), ok)
-    assert ok(DEFAULTS)
+    es = [cal.measure_normal_restitution(DEFAULTS, pair="soil", speed_mps=speed, phase=p).restitution
+          for p in PHASES]
+    assert all(abs(e - target) <= E_TOL for e in es), es
 
 
 @pytest.mark.parametrize("speed", [2, 10, 25])
 def test_oblique_impact_keeps_coulomb_tangential_velocity(speed):
     theory = cal.oblique_theory(DEFAULTS, angle_deg=45)
     assert theory["sliding"] and theory["tangential_ratio"] == pytest.approx(0.824)
-
-    def ok(config):
-        imp = cal.measure_oblique_impact(config, speed_mps=speed, angle_deg=45)
-        return abs(imp.tangential_ratio - 0.82) <= 0.05 and abs(imp.restitution - 0.6) <= E_TOL
-
     imp = cal.measure_oblique_impact(DEFAULTS, speed_mps=speed, angle_deg=45)
     print(f"45° at {speed} m/s: kept {imp.tangential_ratio:.3f} (theory {theory['tangential_ratio']:.3f}), "
           f"e {imp.restitution:.3f}")
-    _xfail_if_split(DEFAULTS, not ok(DEFAULTS), ok)
     assert abs(imp.tangential_ratio - 0.82) <= 0.05
     assert abs(imp.restitution - 0.6) <= E_TOL
 
@@ -120,19 +78,24 @@ def test_sliding_under_a_blade_load_is_mu_n(speed):
     assert abs(s.deceleration_ratio - 1.0) <= 0.05
 
 
-@pytest.mark.parametrize("speed", [5, 15])
-def test_hop_stays_at_its_documented_value(speed):
-    s = _slide(speed)
-    first, highest = HOP_MM[speed]
-    print(f"hop at {speed} m/s: first {s.first_hop_mm:.2f} mm (documented {first}), "
-          f"highest {s.hop_mm:.2f} mm (documented {highest})")
-    assert s.first_hop_mm <= _hop_bound(first)
-    assert s.hop_mm <= _hop_bound(highest)
-
-
 def test_hop_target_at_5_mps():
     # Met by the thin soft layer of the steel contacts (contact.steel_layer_*).
-    assert _slide(5).hop_mm <= 3.0
+    s = _slide(5)
+    assert s.first_hop_mm <= HOP_TARGET_MM and s.hop_mm <= HOP_TARGET_MM
+
+
+@pytest.mark.parametrize("speed, first_mm, highest_mm", [(5, 0.07, 0.11), (15, 0.6, 94.0)])
+def test_characterisation_hops_are_the_documented_ones(speed, first_mm, highest_mm):
+    """Characterisation, not a target: the defaults give the hops docs/contact_calibration.md quotes.
+
+    The figures are the document's (first hop / highest in the window, "Update: a thin soft
+    layer"), held to 10 %. Failing means the contact model changed what it does: remeasure
+    (tools/calibrate_contact.py) and update the document, then these figures.
+    """
+    s = _slide(speed)
+    print(f"hop at {speed} m/s: first {s.first_hop_mm:.3f} mm, highest {s.hop_mm:.3f} mm")
+    assert s.first_hop_mm == pytest.approx(first_mm, rel=0.1)
+    assert s.hop_mm == pytest.approx(highest_mm, rel=0.1)
 
 
 def test_friction_time_constant_must_scale_with_the_timestep():

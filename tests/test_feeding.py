@@ -51,12 +51,10 @@ def test_release_points_lie_on_the_far_side_and_do_not_overlap():
     assert np.all(plan.pos_m[:, 1] < -0.03)
     assert np.all(np.abs(plan.pos_m[:, 2]) < 0.06)
     radii = np.asarray(config.material.size_classes_mm)[plan.size_class] / 2000
-    speed = config.feed.inlet_speed_mps
     for i in range(1, plan.size):
         j = slice(max(0, i - 30), i)
         later = plan.pos_m[j] + plan.vel_mps[j] * (plan.time_s[i] - plan.time_s[j])[:, None]
         assert np.all(np.linalg.norm(later - plan.pos_m[i], axis=1) >= radii[j] + radii[i]), i
-    assert speed > 0
 
 
 def test_alternative_release_points_cover_the_same_patch_at_the_same_height():

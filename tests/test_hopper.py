@@ -136,7 +136,7 @@ def test_outlet_flow_settles_to_a_steady_value():
     mean = steady["flow_kgps_mean"]
     assert steady["flow_kgps_std"] < 0.2 * mean
     assert steady["flow_kgps_first_half"] == pytest.approx(steady["flow_kgps_second_half"], rel=0.15)
-    # Of the order of Beverloo's estimate (4.8 kg/s for this slot; measured 7.7 kg/s).
+    # Of the order of Beverloo's estimate (docs/full_machine.md, "Measured figures").
     assert 0.5 * m["expected_outlet_flow_kgps_beverloo"] < mean < 2.0 * m["expected_outlet_flow_kgps_beverloo"]
     # Every kilogram generated is in the hopper or went through the outlet.
     assert m["in_hopper_kg"] + m["through_outlet_kg"] + m["escaped_kg"] == pytest.approx(m["generated_kg"])
@@ -247,22 +247,18 @@ def test_landing_statistics_of_a_known_arc():
 def test_dual_fed_from_the_measurement_reproduces_the_full_run(tmp_path):
     """A dual run fed from a full run's measured arrival states gives the full run's exit speed and fan.
 
-    The inlet replays every measured state at its measured time (feed.landings_timing =
-    "measured"): the same feed, rise and fall of the flow included, as the hopper delivered. The
-    steady inlet (the steady window's states resampled at its rate) is held to the exit speed
-    only: its stream does not rise and fall like the full run's, and its outer edges came out
-    0-1.7 deg wider at the snapshot (3 seeds, docs/full_machine.md), up to 2.7 of the stated
-    standard errors.
+    Two inlets are fed from the measurement: ``measured`` replays every arrival state at its
+    measured time (the hopper's feed, rise and fall included), ``steady`` resamples the steady
+    window's states at its rate. Both must give the full run's mean exit speed; only the
+    replayed one is held to its fan edges, because the steady stream does not rise and fall
+    like the full run's (docs/full_machine.md, "Reproduction").
 
-    Tolerances are the runs' stated statistical spreads. Exit speed: the spread of a mean of n
-    parcels whose speeds span p5..p95 (≈ 3.3 standard deviations), 3 of them combined over both
-    runs, plus 0.5 m/s for what the mean's sampling error misses (parcels thrown by one blade
-    pass are not independent). Fan edges: each run states the bootstrap standard error of each
-    edge (summary.json, inner/outer_edge_se_deg: the edge's sampling error over the ~110-140
-    parcels in the band; 1.3-3.4 deg for the inner edges, 0.4-0.7 deg for the outer ones in these
-    runs); two estimates of the same stream differ by more than 3 combined standard errors with a
-    probability of ~0.3 %. (The earlier fixed 2 deg is about one standard error of an inner edge
-    resting on ~120 parcels.)
+    Tolerances are the runs' stated statistical spreads, so that two estimates of the same
+    stream fail with a probability of ~0.3 %. Exit speed: 3 combined standard errors of the
+    two means, each from the parcels' p5..p95 span (≈ 3.3 standard deviations) over the square
+    root of their count, plus 0.5 m/s because parcels thrown by one blade pass are not
+    independent. Fan edges: 3 combined bootstrap standard errors of the edge
+    (``inner_edge_se_deg`` / ``outer_edge_se_deg`` in summary.json).
     """
     from spreader_mj.sim.hopper import resampled_feed_settings
     from spreader_mj.study.jobs import run_job

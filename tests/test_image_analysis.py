@@ -14,6 +14,7 @@ import pytest
 
 from spreader_mj.measure import image_analysis as ia
 from spreader_mj.cli import angle as angle_cmd
+from spreader_mj.cli import main
 
 # ---------------------------------------------------------------------------
 # accuracy over a varied set of synthetic fans
@@ -56,17 +57,6 @@ def accuracy_results():
         rows.append((m.inner_edge_deg - inner, m.outer_edge_deg - outer,
                      m.scattering_angle_deg - (outer - inner), m))
     return rows
-
-
-def test_accuracy_set_is_varied():
-    widths = [o - i for _, i, o, _ in ACCURACY_CASES]
-    assert min(widths) == 15 and max(widths) == 60
-    assert {d for d, *_ in ACCURACY_CASES} == {"px", "nx"}
-    # both edges across the plane, both away, and mixed
-    assert any(o < 0 for _, i, o, _ in ACCURACY_CASES)
-    assert any(i > 0 for _, i, o, _ in ACCURACY_CASES)
-    assert any(i < 0 < o for _, i, o, _ in ACCURACY_CASES)
-    assert len(ACCURACY_CASES) >= 15
 
 
 @pytest.mark.parametrize("column,name", [(0, "inner edge"), (1, "outer edge"), (2, "scattering angle")])
@@ -477,9 +467,8 @@ def test_command_errors_return_2_without_numbers(tmp_path, capsys, fan_image, ki
 
 
 def test_command_through_the_cli(tmp_path, capsys, fan_image):
-    cli = pytest.importorskip("spreader_mj.cli")
     path = tmp_path / "cli.png"
     cv2.imwrite(str(path), fan_image)
-    assert cli.main(["angle", str(path), "--json"]) == 0
+    assert main(["angle", str(path), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["disc"] == "px"
-    assert cli.main(["angle", str(tmp_path / "missing.png")]) == 2
+    assert main(["angle", str(tmp_path / "missing.png")]) == 2

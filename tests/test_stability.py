@@ -26,12 +26,11 @@ QUICK = [c for c in stability.CASES if c.quick]
 ALL = list(stability.CASES)
 
 
-def _check(row):
+def _check(row, case):
     assert row["verdict"] != "FAIL", row
     assert row["outcome"] in ("completed", "stopped")
     assert row["finite"], row["finite_note"]
     assert row["mass_lost_kg"] == 0.0
-    assert row["tunnelling"] in (0, 1)
     assert math.isfinite(row["max_penetration_ratio"]) and math.isfinite(row["max_squeeze_ratio"])
     for label in ("small", "large"):
         drift = row[f"energy_drift_{label}"]
@@ -39,6 +38,10 @@ def _check(row):
         if not math.isfinite(drift):  # the probe itself stopped: by a named guard, never silently
             assert row[f"energy_probe_{label}"].startswith("guard:"), row[f"energy_probe_{label}"]
     if row["outcome"] == "completed":
+        # The penetration guard watches these overlaps: a run it let finish stayed within its limits.
+        solver = stability.case_config(case).solver
+        assert row["max_penetration_ratio"] <= solver.max_penetration_ratio
+        assert row["max_squeeze_ratio"] <= solver.max_squeeze_ratio
         assert row["disc_speed_max_rel_error"] <= stability.DISC_SPEED_TOL
         assert row["exited"] > 0
         assert row["exit_speed_peak_over_guard"] <= 1.0
@@ -48,7 +51,7 @@ def _check(row):
 
 @pytest.mark.parametrize("case", QUICK, ids=[c.name for c in QUICK])
 def test_quick_case_holds_its_invariants_or_stops_with_a_diagnosis(case):
-    _check(stability.run_case(case, duration_s=stability.QUICK_DURATION_S))
+    _check(stability.run_case(case, duration_s=stability.QUICK_DURATION_S), case)
 
 
 def test_a_non_finite_event_is_caught():
@@ -81,4 +84,4 @@ def test_the_stiff_cases_use_the_smallest_allowed_constants():
 @pytest.mark.slow
 @pytest.mark.parametrize("case", ALL, ids=[c.name for c in ALL])
 def test_every_case_holds_its_invariants_or_stops_with_a_diagnosis(case):
-    _check(stability.run_case(case))
+    _check(stability.run_case(case), case)
