@@ -76,7 +76,7 @@ def test_the_blade_offset_is_geometry_and_shows_in_the_absolute_velocity():
     aligned = A.run_particle(config, align="plane")
     real = A.run_particle(config, align="none")
     g = config.geometry
-    omega = config.operation.speed_rpm * math.pi / 30
+    omega = config.operation.omega_radps
     offset = A.particle_radius_m(config) + g.blade_thickness_m / 2
     z2 = frames.blade_axes(side=1, tilt_rad=math.radians(g.disc_tilt_deg),
                            phi_rad=math.radians(A.REFERENCE_START["phi0_deg"]) - omega * aligned.t_s)[2]

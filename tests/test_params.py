@@ -3,6 +3,7 @@
 import pytest
 
 from spreader_mj.cli import main
+from spreader_mj.config.rules import Bounds
 from spreader_mj.config.values import parse_values
 from spreader_mj.config.params import Config, ParameterError, load_config, to_toml
 
@@ -34,7 +35,7 @@ def test_lists_and_ranges(text, values):
 @pytest.mark.parametrize("text", ["", "a,b", "90:65:5", "65:90:0", "65:90", "200"])
 def test_bad_lists_and_ranges_name_the_parameter(text):
     with pytest.raises(ParameterError, match="tau"):
-        parse_values(text, name="tau", lo=0, hi=180)
+        parse_values(text, name="tau", bounds=Bounds(0, 180))
 
 
 def test_wrong_types_are_refused():

@@ -14,6 +14,7 @@ import pytest
 from spreader_mj.machine import frames
 from spreader_mj.cli import reference as cmd
 from spreader_mj.config.params import ParameterError, load_config
+from spreader_mj.config.rules import Bounds
 from spreader_mj.study.reference import (EXIT_REASONS, STATE_NAMES, BladeProblem, constraint_residual,
                                    jacobi_integral, solve_euler, solve_reference)
 
@@ -359,7 +360,7 @@ def test_command_table_and_defaults(capsys):
     (["--tau", "0:90:5"], ["--tau", "0", "(0, 180)"]),
     (["--tau", "abc"], ["--tau", "abc"]),
     (["--rpm", "0"], ["--rpm", "0", "(0, 5000]"]),
-    (["--r0-m", "0.3"], ["--r0-m", "0.3", "[0.04, 0.25)"]),
+    (["--r0-m", "0.3"], ["--r0-m", "0.3", "[blade_root_radius_m = 0.04, radius_m = 0.25)"]),
     (["--radius-m", "0.01", "--height0-m", "0.001"], ["--height0-m", "0.001"]),
 ])
 def test_command_bad_values_exit_2(capsys, argv, words):
@@ -373,9 +374,9 @@ def test_parse_values():
     assert cmd.parse_values("65,80", name="--tau") == [65.0, 80.0]
     assert cmd.parse_values("65:90:5", name="--tau") == [65.0, 70.0, 75.0, 80.0, 85.0, 90.0]
     assert cmd.parse_values("0.1:0.3:0.1", name="x") == [0.1, 0.2, 0.3]
-    assert cmd.parse_values("80", name="--tau", lo=0, hi=180) == [80.0]
+    assert cmd.parse_values("80", name="--tau", bounds=Bounds(0, 180)) == [80.0]
     for bad in ("abc", "90:65:5", "65:90:0", "1:2", ""):
         with pytest.raises(ParameterError, match="--tau"):
-            cmd.parse_values(bad, name="--tau", lo=0, hi=180)
+            cmd.parse_values(bad, name="--tau", bounds=Bounds(0, 180))
     with pytest.raises(ParameterError, match=r"--tau = 180 is out of range; allowed: \(0, 180\)"):
-        cmd.parse_values("180", name="--tau", lo=0, hi=180, lo_inclusive=False, hi_inclusive=False)
+        cmd.parse_values("180", name="--tau", bounds=Bounds(0, 180, lo_inclusive=False, hi_inclusive=False))

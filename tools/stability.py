@@ -166,7 +166,7 @@ def _finite_events(e: ev.Events) -> tuple[bool, str]:
 def exit_speed_figures(result) -> dict[str, float]:
     """Peak exit speed over ωR, and over the bound of the stepper's energy guard."""
     config = result.config
-    omega_r = config.operation.speed_rpm * math.pi / 30 * config.geometry.disc_radius_m
+    omega_r = config.operation.omega_radps * config.geometry.disc_radius_m
     g = config.material.gravity_mps2
     bound = (2.5 * omega_r + math.sqrt(2 * g * (config.geometry.disc_height_m + 2.0)) + 5.0
              + config.feed.inlet_speed_mps)
@@ -203,7 +203,7 @@ def energy_drift(config: Config) -> dict[str, float]:
             out[f"energy_probe_{label}"] = run.exit_reason
             continue
         g = cfg.geometry
-        omega = cfg.operation.speed_rpm * math.pi / 30
+        omega = cfg.operation.omega_radps
         spin = frames.spin_vector(side=1, tilt_rad=math.radians(g.disc_tilt_deg), omega_radps=omega)
         centre = frames.disc_centre(side=1, spacing_m=g.disc_spacing_m)
         k = int(np.searchsorted(traj[:, 0], run.t_s)) - 1  # last sample on the blade

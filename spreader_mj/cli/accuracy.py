@@ -17,7 +17,8 @@ import shutil
 import sys
 from pathlib import Path
 
-from spreader_mj.config.params import INTEGRATORS, ParameterError
+from spreader_mj.config.params import INTEGRATORS, ParameterError, Solver
+from spreader_mj.config.rules import Bounds, allowed, field_bounds, out_of_range
 from spreader_mj.cli.common import add_config_arguments, config_from_args
 from spreader_mj.config.values import parse_values
 
@@ -47,16 +48,19 @@ def run_accuracy(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
     say = (lambda text: print(text, file=sys.stderr, flush=True)) if args.verbose else None
-    timesteps = parse_values(args.timesteps, name="--timesteps", lo=1e-6, hi=4e-4) if args.timesteps else None
+    timesteps = (parse_values(args.timesteps, name="--timesteps", bounds=field_bounds(Solver, "timestep_s"))
+                 if args.timesteps else None)
     integrators = None
     if args.integrators:
         integrators = [x.strip() for x in args.integrators.split(",") if x.strip()]
         bad = [x for x in integrators if x not in INTEGRATORS]
         if bad or not integrators:
-            raise ParameterError(f"--integrators = {args.integrators!r}; allowed: {', '.join(INTEGRATORS)}")
+            raise ParameterError(f"--integrators = {args.integrators!r}; allowed: {allowed(Solver, 'integrator')} "
+                                 f"(comma-separated)")
     duration = accuracy.JET_DURATION_S if args.jet_duration is None else args.jet_duration
-    if not 0.05 <= duration <= 10.0:
-        raise ParameterError(f"--jet-duration = {duration:g} is out of range; allowed: [0.05, 10]")
+    jet_bounds = Bounds(0.05, 10.0)
+    if not jet_bounds.contains(duration):
+        raise out_of_range("--jet-duration", duration, jet_bounds.text())
     study = accuracy.run_study(config, quick=args.quick, jet=not args.no_jet, progress=say,
                                timesteps=timesteps, integrators=integrators, jet_duration_s=duration)
     out = Path(args.out)

@@ -6,6 +6,8 @@ import argparse
 from typing import Any
 
 from spreader_mj.config.params import Config, ParameterError, load_config
+from spreader_mj.config.rules import field_bounds
+from spreader_mj.config.values import parse_values
 
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
@@ -13,6 +15,13 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="TOML file of parameters (see `spreader-mj params`)")
     parser.add_argument("--set", metavar="SECTION.FIELD=VALUE", action="append", default=[],
                         help="override any parameter, e.g. --set feed.feed_phi_deg=100 (repeatable)")
+
+
+def parse_field_values(text: str, *, flag: str, key: str) -> list[float]:
+    """Values of ``flag``, which sets parameter ``key`` (``"geometry.tau_deg"``), checked against that
+    field's range; the message names both."""
+    section, _, name = key.partition(".")
+    return parse_values(text, name=f"{flag} ({key})", bounds=field_bounds(getattr(Config(), section), name))
 
 
 def overrides_from_sets(items: list[str]) -> dict[str, dict[str, Any]]:

@@ -7,8 +7,7 @@ from pathlib import Path
 
 from spreader_mj.machine.model import build_spec, model_filename, write_model
 from spreader_mj.config.params import SCENES
-from spreader_mj.cli.common import add_config_arguments, config_from_args
-from spreader_mj.config.values import parse_values
+from spreader_mj.cli.common import add_config_arguments, config_from_args, parse_field_values
 
 
 def register(subparsers) -> None:
@@ -26,7 +25,7 @@ def register(subparsers) -> None:
 
 
 def run_model(args: argparse.Namespace) -> int:
-    taus = parse_values(args.tau, name="tau")  # the range is checked once, by params.validate
+    taus = parse_field_values(args.tau, flag="--tau", key="geometry.tau_deg")
     configs = [config_from_args(args, geometry={"tau_deg": t}, operation={"speed_rpm": args.rpm},
                                 run={"scene": args.scene}) for t in taus]
     for config in configs:

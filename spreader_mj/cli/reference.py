@@ -12,15 +12,20 @@ import json
 import math
 import sys
 
-from spreader_mj.config.params import ParameterError, load_config
-from spreader_mj.study.reference import DETACH_RULES, BladeProblem, solve_euler, solve_reference
-from spreader_mj.config.values import describe_range as _allowed
+from spreader_mj.config.params import Contact, Geometry, Operation, ParameterError, load_config
+from spreader_mj.config.rules import Bounds, field_bounds
 from spreader_mj.config.values import parse_values
+from spreader_mj.study.reference import (DETACH_RULES, PHI0_BOUNDS, T_END_BOUNDS, BladeProblem, euler_dt_bounds,
+                                         check_start, particle_radius_bounds, solve_euler, solve_reference)
 
-def _one(text: str | None, *, name: str, **bounds) -> float | None:
+_START_FLAGS = {"r0_m": "--r0-m (default feed.feed_radius_m)", "height0_m": "--height0-m",
+                "phi0_deg": "--phi0-deg", "t_end_s": "--t-end"}
+
+
+def _one(text: str | None, *, name: str, bounds: Bounds = Bounds()) -> float | None:
     if text is None:
         return None
-    values = parse_values(text, name=name, **bounds)
+    values = parse_values(text, name=name, bounds=bounds)
     if len(values) != 1 or ("," in str(text)) or (":" in str(text)):
         raise ParameterError(f"{name} = {text!r}: expected a single number")
     return values[0]
@@ -64,36 +69,29 @@ def register(subparsers) -> None:
 
 def _solve_all(args: argparse.Namespace) -> list[dict]:
     overrides: dict[str, dict] = {}
-    rpm = _one(args.rpm, name="--rpm", lo=0.0, hi=5000.0, lo_inclusive=False)
-    friction = _one(args.friction, name="--friction", lo=0.0, hi=5.0)
+    rpm = _one(args.rpm, name="--rpm", bounds=field_bounds(Operation, "speed_rpm"))
+    friction = _one(args.friction, name="--friction", bounds=field_bounds(Contact, "steel_friction"))
     if rpm is not None:
         overrides.setdefault("operation", {})["speed_rpm"] = rpm
     if friction is not None:
         overrides.setdefault("contact", {})["steel_friction"] = friction
     base = load_config(args.config, overrides=overrides)  # validates every config field
     taus = ([base.geometry.tau_deg] if args.tau is None else
-            parse_values(args.tau, name="--tau", lo=0.0, hi=180.0, lo_inclusive=False, hi_inclusive=False))
+            parse_values(args.tau, name="--tau", bounds=field_bounds(Geometry, "tau_deg")))
     g = base.geometry
-    radius = _one(args.radius_m, name="--radius-m", lo=0.0, hi=g.blade_height_m, hi_inclusive=False)
-    r0 = _one(args.r0_m, name="--r0-m", lo=g.blade_root_radius_m, hi=g.disc_radius_m, hi_inclusive=False)
+    radius = _one(args.radius_m, name="--radius-m", bounds=particle_radius_bounds(g.blade_height_m))
+    r0 = _one(args.r0_m, name="--r0-m")
     r0 = base.feed.feed_radius_m if r0 is None else r0
-    if not (g.blade_root_radius_m <= r0 < g.disc_radius_m):
-        raise ParameterError(f"--r0-m (feed.feed_radius_m) = {r0:g} is out of range; allowed: "
-                             f"{_allowed(g.blade_root_radius_m, g.disc_radius_m, True, False)}")
-    height0 = _one(args.height0_m, name="--height0-m", lo=0.0, hi=g.blade_height_m, hi_inclusive=False)
-    phi0 = _one(args.phi0_deg, name="--phi0-deg", lo=-360.0, hi=360.0)
+    height0 = _one(args.height0_m, name="--height0-m")
+    phi0 = _one(args.phi0_deg, name="--phi0-deg", bounds=PHI0_BOUNDS)
     phi0 = base.feed.feed_phi_deg if phi0 is None else phi0
-    t_end = _one(args.t_end, name="--t-end", lo=0.0, hi=10.0, lo_inclusive=False)
-    euler_dt = _one(getattr(args, "euler_dt", None), name="--euler-dt", lo=1e-8, hi=t_end)
+    t_end = _one(args.t_end, name="--t-end", bounds=T_END_BOUNDS)
+    euler_dt = _one(getattr(args, "euler_dt", None), name="--euler-dt", bounds=euler_dt_bounds(t_end))
     rows = []
     for tau in taus:
         config = load_config(args.config, overrides={**overrides, "geometry": {"tau_deg": tau}})
         problem = BladeProblem.from_config(config, particle_radius_m=radius, detach=args.detach)
-        s_face = radius * math.tan(math.radians(tau) / 2.0)
-        if height0 < s_face - 1e-12:
-            raise ParameterError(f"--height0-m = {height0:g} is out of range for a particle of radius "
-                                 f"{radius:g} m at tau = {tau:g}; allowed: "
-                                 f"{_allowed(s_face, g.blade_height_m, True, False)} (on the face or above)")
+        check_start(problem, r0_m=r0, height0_m=height0, phi0_deg=phi0, t_end_s=t_end, labels=_START_FLAGS)
         result = solve_reference(problem, r0_m=r0, height0_m=height0, phi0_deg=phi0, t_end_s=t_end)
         row = {"tau_deg": float(tau), **result.to_dict()}
         if euler_dt is not None:

@@ -11,8 +11,7 @@ from pathlib import Path
 from spreader_mj.study.jobs import RunFailed, run_job
 from spreader_mj.config.params import SCENES, ParameterError
 from spreader_mj.study.rundir import is_complete
-from spreader_mj.cli.common import add_config_arguments, config_from_args
-from spreader_mj.config.values import parse_values
+from spreader_mj.cli.common import add_config_arguments, config_from_args, parse_field_values
 
 
 def register(subparsers) -> None:
@@ -68,8 +67,8 @@ class Progress:
 
 
 def run_run(args: argparse.Namespace) -> int:
-    taus = parse_values(args.tau, name="--tau") if args.tau is not None else [None]
-    rpms = parse_values(args.rpm, name="--rpm") if args.rpm is not None else [None]
+    taus = [None] if args.tau is None else parse_field_values(args.tau, flag="--tau", key="geometry.tau_deg")
+    rpms = [None] if args.rpm is None else parse_field_values(args.rpm, flag="--rpm", key="operation.speed_rpm")
     configs = [config_from_args(
         args, run={"scene": args.scene, "duration_s": args.duration, "seed": args.seed},
         geometry={"tau_deg": tau}, operation={"speed_rpm": rpm},

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 from spreader_mj.config.params import SCENES, ParameterError
+from spreader_mj.config.rules import Bounds, out_of_range
 from spreader_mj.study.sweep import PRESET_NOTES, PRESETS, RPM, TAU, Sweep, base_config, parse_vary, run_sweep
-from spreader_mj.cli.common import add_config_arguments, overrides_from_sets
-from spreader_mj.config.values import parse_values
+from spreader_mj.cli.common import add_config_arguments, overrides_from_sets, parse_field_values
 
 
 def register(subparsers) -> None:
@@ -51,9 +52,9 @@ def register(subparsers) -> None:
 def axes_from_args(args: argparse.Namespace) -> dict[str, list]:
     axes = {}
     if args.tau is not None:
-        axes[TAU] = parse_values(args.tau, name="--tau", lo=0.0, hi=180.0)
+        axes[TAU] = parse_field_values(args.tau, flag="--tau", key=TAU)
     if args.rpm is not None:
-        axes[RPM] = parse_values(args.rpm, name="--rpm", lo=0.0, hi=5000.0)
+        axes[RPM] = parse_field_values(args.rpm, flag="--rpm", key=RPM)
     for key, values in parse_vary(args.vary).items():
         if key in axes:
             raise ParameterError(f"--vary {key} repeats --{'tau' if key == TAU else 'rpm'}; give it once")
@@ -62,8 +63,9 @@ def axes_from_args(args: argparse.Namespace) -> dict[str, list]:
 
 
 def run_sweep_command(args: argparse.Namespace) -> int:
-    if args.jobs is not None and args.jobs < 1:
-        raise ParameterError(f"--jobs = {args.jobs} is out of range; allowed: >= 1")
+    jobs = Bounds(1, math.inf, hi_inclusive=False)
+    if args.jobs is not None and not jobs.contains(args.jobs):
+        raise out_of_range("--jobs", args.jobs, jobs.text())
     if args.scheduler and args.executor != "dask":
         raise ParameterError("--scheduler is for --executor dask")
     overrides = overrides_from_sets(args.set)

@@ -2,9 +2,12 @@
 
 Every value of ``../shared/SPEC.md`` is a field here with the SPEC's value as
 its default; every SPEC *assumption* is a named field too, so a study can vary
-it. Units are in the field names. Validation happens once, in
-:func:`validate`, called by :func:`load_config` and by the command line; the
-rest of the package trusts a :class:`Config` it is handed.
+it. Units are in the field names; each numeric or named field carries its
+allowed values (:func:`~spreader_mj.config.rules.bounded`,
+:func:`~spreader_mj.config.rules.one_of`), which every check reads.
+Validation happens once, in :func:`validate`, called by :func:`load_config`
+and by the command line; the rest of the package trusts a :class:`Config` it
+is handed. ``docs/parameters.md`` tells how the defaults were measured.
 """
 
 from __future__ import annotations
@@ -20,33 +23,46 @@ from typing import Any, Mapping
 import numpy as np
 
 from spreader_mj.config.landings import read_landings
+from spreader_mj.config.rules import (NONNEGATIVE, POSITIVE, UNIT, Bounds, ParameterError, bounded, check_fields,
+                                      one_of, out_of_range)
+
+SCENES = ("particle", "single", "dual", "full")
+INTEGRATORS = ("Euler", "implicitfast", "implicit", "RK4")
+SOLVERS = ("CG", "PGS", "Newton")
+CONES = ("elliptic", "pyramidal")
+LANDINGS_TIMINGS = ("steady", "measured")
 
 
-class ParameterError(ValueError):
-    """A parameter value outside its allowed range (the CLI exits with 2)."""
+def rpm_to_radps(speed_rpm: float) -> float:
+    """Angular speed in rad/s of ``speed_rpm`` revolutions per minute.
+
+    ``rpm * π / 30``; ``rpm * 2π / 60`` is the same float (doubling is exact in
+    binary floating point), so either form gives bit-identical runs.
+    """
+    return speed_rpm * math.pi / 30
 
 
 @dataclass(frozen=True)
 class Geometry:
     """The throwing unit (SPEC §3). Lengths in metres, angles in degrees."""
 
-    disc_radius_m: float = 0.25
-    disc_tilt_deg: float = 75.0
+    disc_radius_m: float = bounded(0.25, 0.01, 5.0)
+    disc_tilt_deg: float = bounded(75.0, 0.0, 90.0)
     """Tilt α of each disc from the horizontal."""
-    tau_deg: float = 80.0
+    tau_deg: float = bounded(80.0, 0.0, 180.0, lo_inclusive=False, hi_inclusive=False)
     """Blade–disc angle τ: 90° stands the blade perpendicular to the disc."""
-    disc_spacing_m: float = 0.32
+    disc_spacing_m: float = bounded(0.32, POSITIVE)
     """Distance Lp between the two disc centres along x."""
-    blades_per_disc: int = 4
-    blade_root_radius_m: float = 0.04
+    blades_per_disc: int = bounded(4, 1, 16)
+    blade_root_radius_m: float = bounded(0.04, NONNEGATIVE)
     """Assumption: the blades span from this radius to the rim."""
-    blade_height_m: float = 0.06
+    blade_height_m: float = bounded(0.06, POSITIVE)
     """Assumption: blade height h_b off the disc face, along the blade plane."""
-    blade_thickness_m: float = 0.004
+    blade_thickness_m: float = bounded(0.004, POSITIVE)
     """Assumption."""
-    disc_thickness_m: float = 0.005
+    disc_thickness_m: float = bounded(0.005, POSITIVE)
     """Assumption."""
-    disc_height_m: float = 1.0
+    disc_height_m: float = bounded(1.0, POSITIVE)
     """Assumption: height H of the disc centres above the ground (z = -H)."""
     housing: bool = False
     """Assumption: the ejection-chamber housing is off unless a scene needs it."""
@@ -56,27 +72,32 @@ class Geometry:
 class Operation:
     """How the machine is run."""
 
-    speed_rpm: float = 700.0
-    travel_speed_mps: float = 3.6
+    speed_rpm: float = bounded(700.0, 0.0, 5000.0, lo_inclusive=False)
+    travel_speed_mps: float = bounded(3.6, 0.0, 50.0)
     """Machine travel speed; +x is rear, so the machine moves toward -x."""
-    spin_kp: float = 200.0
+    spin_kp: float = bounded(200.0, POSITIVE)
     """Velocity-servo gain of each disc's spin actuator (N·m·s/rad)."""
+
+    @property
+    def omega_radps(self) -> float:
+        """Disc speed in rad/s (``speed_rpm`` converted by :func:`rpm_to_radps`)."""
+        return rpm_to_radps(self.speed_rpm)
 
 
 @dataclass(frozen=True)
 class Material:
     """Particles and their surroundings (SPEC §3 and the DEM table)."""
 
-    particle_density_kgpm3: float = 800.0
-    reference_particle_mass_kg: float = 4e-4
+    particle_density_kgpm3: float = bounded(800.0, POSITIVE)
+    reference_particle_mass_kg: float = bounded(4e-4, POSITIVE)
     """Mass of the single-particle model's particle."""
     size_classes_mm: tuple[float, ...] = (1.25, 3.75, 7.5, 12.5, 25.0)
     """Simulated sphere diameters of the sieve classes."""
     mass_fractions: tuple[float, ...] = (0.4160, 0.2615, 0.1515, 0.1440, 0.0270)
     """Mass fraction of each size class (normalised on use)."""
-    steel_density_kgpm3: float = 7900.0
-    gravity_mps2: float = 9.81
-    air_density_kgpm3: float = 1.2
+    steel_density_kgpm3: float = bounded(7900.0, POSITIVE)
+    gravity_mps2: float = bounded(9.81, 0.0, 100.0)
+    air_density_kgpm3: float = bounded(1.2, NONNEGATIVE)
 
 
 @dataclass(frozen=True)
@@ -87,37 +108,37 @@ class Contact:
     The solver settings are the calibrated defaults (``tools/calibrate_contact.py``).
     """
 
-    steel_friction: float = 0.11
-    steel_restitution: float = 0.6
-    particle_friction: float = 0.65
-    particle_restitution: float = 0.6
-    soil_friction: float = 0.66
-    soil_restitution: float = 0.4
+    steel_friction: float = bounded(0.11, 0.0, 5.0)
+    steel_restitution: float = bounded(0.6, UNIT)
+    particle_friction: float = bounded(0.65, 0.0, 5.0)
+    particle_restitution: float = bounded(0.6, UNIT)
+    soil_friction: float = bounded(0.66, 0.0, 5.0)
+    soil_restitution: float = bounded(0.4, UNIT)
     particle_collisions: bool = True
     """Particle–particle contacts; they shape the stream, so on by default."""
-    friction_timeconst_s: float = 1.75e-4
+    friction_timeconst_s: float = bounded(1.75e-4, POSITIVE)
     """Time constant of the friction constraint (``solreffriction``), 3.5 steps
     of the default timestep (calibrated at 1e-4 s, 3.5e-4 s): impacts then take the Coulomb tangential
     impulse (45° on steel keeps 0.824 of the tangential speed) at the price of
     hops of a lightly loaded sliding particle (first hop ~5 mm at 5 m/s). It
     does not scale with the step: keep it at ~3.5·``solver.timestep_s``
     (``docs/contact_calibration.md``)."""
-    recovery_timeconst_s: float = 0.0
+    recovery_timeconst_s: float = bounded(0.0, NONNEGATIVE)
     """Time over which a weak contact stiffness would push an overlap out; 0 (off) by default:
     with speculative contacts any stiffness splits a fast impact over two steps and its
     restitution falls anywhere in 0…0.6 (measured, docs/contact_calibration.md)."""
-    steel_layer_impedance: float = 0.1
+    steel_layer_impedance: float = bounded(0.1, 0.0001, 0.9999)
     """solimp d0 of particle–steel contacts: with a thin soft layer (impedance rising from
     this value to ``impedance`` over ``steel_layer_width_m``) a particle sliding on a blade
     stops hopping (0.05 mm at 5 m/s instead of 4.7 mm) while impacts keep their Coulomb
     impulse (45°: 0.825); slow (< 2 m/s) impacts on steel lose some restitution. Set it
     equal to ``impedance`` to remove the layer."""
-    steel_layer_width_m: float = 1e-5
-    solimp_width_m: float = 0.001
-    impedance: float = 0.995
+    steel_layer_width_m: float = bounded(1e-5, POSITIVE)
+    solimp_width_m: float = bounded(0.001, POSITIVE)
+    impedance: float = bounded(0.995, 0.0001, 0.9999)
     """solimp d0 = dwidth of the steel (beyond its soft layer) and soil contacts: close to 1
     makes the one-step damper nearly rigid."""
-    particle_impedance: float = 0.995
+    particle_impedance: float = bounded(0.995, 0.0001, 0.9999)
     """solimp d0 = dwidth of particle–particle contacts. Their constraint leaks (1 - d) of
     the load times the mass ratio (8000 between 25 and 1.25 mm spheres), so a small sphere
     pressed by a large one is squeezed in: 2.7 radii measured once at 900 rpm (a 1.25 mm
@@ -127,7 +148,7 @@ class Contact:
     cases reach 3.0–3.2 ωR (1.6–2.7 at 0.995), at 0.999 a default dual run threw a
     particle at 62 m/s (energy guard), and on the steel pairs 0.9999 threw them at
     85–140 m/s. Restitution is 0.600 at 2/10/25 m/s at 0.995 and at 0.998."""
-    cone: str = "elliptic"
+    cone: str = one_of("elliptic", CONES)
     """Friction cone: "elliptic" (honours the friction time constant) or "pyramidal"."""
     speculative: bool = True
     """MuJoCo 4 speculative contacts. On by default: without them 1.25 mm spheres
@@ -138,16 +159,16 @@ class Contact:
 class Solver:
     """MuJoCo integration settings."""
 
-    timestep_s: float = 5e-5
+    timestep_s: float = bounded(5e-5, 1e-6, 4e-4)
     """At 1e-4 s a 1.25 mm sphere met by a blade at ~11 m/s sank 1.6 radii into it (measured,
     speculative contacts on); at 5e-5 s the deepest overlap of a default run was 0.31 radii,
     for 1.5x the cost. See docs/accuracy.md for the error against run time."""
-    integrator: str = "implicitfast"
-    solver: str = "Newton"
+    integrator: str = one_of("implicitfast", INTEGRATORS)
+    solver: str = one_of("Newton", SOLVERS)
     """Newton: on a loaded unit (~50 spheres) it cost less than CG and PGS per simulated
     second (measured); avoid it at thousands of spheres with elliptic cones (notes)."""
-    iterations: int = 50
-    max_penetration_ratio: float = 3.0
+    iterations: int = bounded(50, 1, 10000)
+    max_penetration_ratio: float = bounded(3.0, 0.0, 10.0, lo_inclusive=False)
     """Guard: stop when a particle sinks deeper than this fraction of its radius into steel
     or the ground (true overlap from the geometry, looked at every 0.1 ms). A sphere met
     head-on by a blade sinks about v·dt·(1 - steel_layer_impedance) through the soft layer
@@ -155,14 +176,14 @@ class Solver:
     900 rpm and the default step (measured 1.84 in the study preset's sweep), 0.7–0.9 at
     700 rpm. At 3 radii the smallest sphere's centre is still 1.2 radii off a 4 mm blade's
     mid-plane; a centre that crosses it is the tunnelling guard's."""
-    max_squeeze_ratio: float = 2.0
+    max_squeeze_ratio: float = bounded(2.0, 0.0, 10.0, lo_inclusive=False)
     """Guard: stop when two particles overlap by more than this fraction of the smaller one's
     radius; at 2 the smaller sphere is wholly inside the larger. The one-step damper has no
     positional recovery and its constraint leaks (1 - ``contact.particle_impedance``) of the
     load times the mass ratio: at impedance 0.995 a 1.25 mm sphere was squeezed 2.7 radii
     into a 12.5 mm one at 900 rpm (one run of the study preset's 54); elsewhere the deepest
     measured were 0.2–1.3 radii (stability cases, default 2 s dual runs)."""
-    guard_interval_steps: int = 80
+    guard_interval_steps: int = bounded(80, 1, 10000)
     """Steps between bookkeeping rounds (feed, events, hand-off, drag, the guards of lasting
     states: non_finite, energy): 4 ms at the default step. The tunnelling and penetration
     guards look every 0.1 ms whatever this is. Measured against 40 steps (same seeds, 2 s
@@ -174,19 +195,19 @@ class Solver:
 class Feed:
     """How particles reach the throwing unit."""
 
-    feed_rate_kgps: float = 6.0
+    feed_rate_kgps: float = bounded(6.0, 0.0, 100.0, lo_inclusive=False)
     """Mass feed rate of both discs together."""
-    parcels_per_second: float = 1000.0
+    parcels_per_second: float = bounded(1000.0, 1.0, 1e6)
     """Simulated parcels per second per disc; each carries the mass it stands for."""
-    feed_phi_deg: float = 95.0
+    feed_phi_deg: float = bounded(95.0, 0.0, 360.0)
     """Assumption: angle φ_f on the face where the feed lands (0° top, 90° far side)."""
-    feed_radius_m: float = 0.08
+    feed_radius_m: float = bounded(0.08, NONNEGATIVE)
     """Assumption: radius r_f on the face where the feed lands."""
-    feed_spread_m: float = 0.03
+    feed_spread_m: float = bounded(0.03, NONNEGATIVE)
     """Half-width of the square inlet patch around the feed point."""
-    inlet_gap_m: float = 0.03
+    inlet_gap_m: float = bounded(0.03, NONNEGATIVE)
     """Gap between a released sphere and the face (along x′)."""
-    inlet_speed_mps: float = 2.5
+    inlet_speed_mps: float = bounded(2.5, NONNEGATIVE)
     """Speed of released parcels toward the face (≈ a fall of 0.3 m from the hopper)."""
     pulsed: bool = False
     """Release in step with the blades instead of continuously."""
@@ -197,12 +218,12 @@ class Feed:
     on one disc feeds the other mirrored. Empty: the patch (feed_phi_deg, feed_radius_m,
     feed_spread_m, inlet_gap_m, inlet_speed_mps). A relative path in a TOML file is relative to
     that file's directory."""
-    landings_timing: str = "steady"
+    landings_timing: str = one_of("steady", LANDINGS_TIMINGS)
     """With landings_file: "steady" releases at parcels_per_second (continuous or pulsed) states
     resampled (mass-weighted, with replacement) from the set's steady window; "measured" replays
     every state of the set at its measured time after the full run's spreading start (its flow's
     delay, rise and fall included; parcels_per_second must then give the set's parcel mass)."""
-    pool_size: int = 0
+    pool_size: int = bounded(0, 0, 1_000_000)
     """Particle bodies pre-allocated per disc; 0 sizes the pool from the feed."""
 
 
@@ -211,11 +232,11 @@ class Flight:
     """Flight through the air after the throwing unit."""
 
     drag: bool = True
-    drag_coefficient: float = 0.44
+    drag_coefficient: float = bounded(0.44, NONNEGATIVE)
     magnus: bool = False
     handoff: bool = True
     """Carry particles that can no longer touch the unit outside MuJoCo."""
-    handoff_clearance_m: float = 0.05
+    handoff_clearance_m: float = bounded(0.05, NONNEGATIVE)
     """Distance outside the unit's reach at which a particle is handed off."""
 
 
@@ -227,42 +248,42 @@ class Hopper:
     ``docs/full_machine.md``. The pile is simulated by :mod:`spreader_mj.sim.hopper`.
     """
 
-    width_m: float = 0.30
+    width_m: float = bounded(0.30, POSITIVE)
     """Inside length along x."""
-    depth_m: float = 0.25
+    depth_m: float = bounded(0.25, POSITIVE)
     """Inside length along y."""
-    height_m: float = 0.40
-    outlet_height_m: float = 0.35
+    height_m: float = bounded(0.40, POSITIVE)
+    outlet_height_m: float = bounded(0.35, POSITIVE)
     """Height of the hopper's floor (its top face) above the disc centres."""
-    outlet_width_m: float = 0.12
+    outlet_width_m: float = bounded(0.12, POSITIVE)
     """Width (along x) of each outlet slot in the floor; a slot runs the hopper's depth."""
-    outlet_offset_m: float = 0.09
+    outlet_offset_m: float = bounded(0.09, NONNEGATIVE)
     """Distance of each of two outlet slots' centre lines from the central plane x = 0,
     one slot over each disc's bladed face; 0 makes one central slot over the gap (most of
     whose material falls between the discs' lower edges)."""
-    wall_thickness_m: float = 0.005
-    baffle_open_time_s: float = 2.0
+    wall_thickness_m: float = bounded(0.005, POSITIVE)
+    baffle_open_time_s: float = bounded(2.0, NONNEGATIVE)
     """When the baffle starts to open: the spreading starts (study: 2 s)."""
-    baffle_opening_m: float = 0.10
+    baffle_opening_m: float = bounded(0.10, POSITIVE)
     """How far the baffle slides along +y: it uncovers the slots from their far (-y) end
     over this length (at most depth_m); it sets the outlet's flow."""
-    baffle_open_duration_s: float = 0.05
+    baffle_open_duration_s: float = bounded(0.05, NONNEGATIVE)
     """Time the baffle takes to slide open (at constant speed)."""
-    fill_time_s: float = 2.0
+    fill_time_s: float = bounded(2.0, NONNEGATIVE)
     """Parcels are generated in the hopper from t = 0 until this time at feed.feed_rate_kgps
     (study: 0-2 s at 6 kg/s); generation goes on after the baffle opens if this is later."""
-    parcel_diameter_m: float = 0.02
+    parcel_diameter_m: float = bounded(0.02, 0.001, 0.2)
     """Requested diameter of the coarse parcels the pile is made of; rounded so that one
     carries a whole number k >= 1 of the unit's parcels (k · parcel mass = its sphere's mass)."""
-    timestep_s: float = 5e-4
+    timestep_s: float = bounded(5e-4, 1e-5, 2e-3)
     """Step of the hopper's own MuJoCo model (the pile needs no blade-sized step)."""
-    contact_timeconst_s: float = 2e-3
+    contact_timeconst_s: float = bounded(2e-3, POSITIVE)
     """Time constant of the pile's soft contacts (solref, critically damped); >= 2 timestep_s."""
-    solver_tolerance: float = 1e-4
+    solver_tolerance: float = bounded(1e-4, 1e-12, 0.1)
     """Constraint solver tolerance of the hopper model (CG); 1e-8 costs ~2x for the same pile."""
-    sleep_tolerance_mps: float = 0.01
+    sleep_tolerance_mps: float = bounded(0.01, NONNEGATIVE)
     """Speed below which a settled island of the pile may sleep (MuJoCo sleeping)."""
-    conveyor_speed_mps: float = 0.0
+    conveyor_speed_mps: float = bounded(0.0, 0.0, 5.0)
     """v_cs of a moving floor: the floor plates drag the bottom layer toward the slots at this
     speed (belt friction, steel μ); 0: no conveyor, the outlet alone meters the flow."""
 
@@ -278,27 +299,27 @@ class Camera:
     (for example 4 m and 40 deg: the stream then passes the camera).
     """
 
-    distance_m: float = 50.0
+    distance_m: float = bounded(50.0, POSITIVE)
     """Distance along +y from the discs; 50 m stands beyond every parcel of a 1-2 s run."""
-    height_m: float = 1.25
+    height_m: float = bounded(1.25, -10.0, 10.0)
     """Height of the camera above the disc centres (orthographic: the view's centre)."""
-    fovy_deg: float = 40.0
+    fovy_deg: float = bounded(40.0, 1.0, 170.0)
     """Vertical field of view of a perspective camera."""
     orthographic: bool = True
-    view_height_m: float = 2.6
+    view_height_m: float = bounded(2.6, POSITIVE)
     """Height of an orthographic view in metres (fovy_deg is then unused)."""
-    lateral_m: float = 0.0
+    lateral_m: float = bounded(0.0, -100.0, 100.0)
     """World x of the camera (0: on the central plane between the discs)."""
-    min_dot_px: float = 3.0
+    min_dot_px: float = bounded(3.0, 0.0, 100.0)
     """Smallest drawn particle diameter in pixels (real particles are often sub-pixel); 3 px dots
     give the image's fan within 1 deg of the particles' (2 px: 1.4 deg, the pixels per dot vary more)."""
     equal_dots: bool = True
     """Draw every parcel min_dot_px across whatever its size: parcels carry equal mass, so the
     image's brightness follows mass density (true sizes would weight the few 25 mm parcels
     ~20x by area); False: true diameter, at least min_dot_px."""
-    width_px: int = 1280
-    height_px: int = 960
-    snapshot_after_s: float = 1.0
+    width_px: int = bounded(1280, 16, 8192)
+    height_px: int = bounded(960, 16, 8192)
+    snapshot_after_s: float = bounded(1.0, NONNEGATIVE)
     """Snapshot time after spreading starts."""
 
 
@@ -306,9 +327,9 @@ class Camera:
 class Run:
     """What one run simulates."""
 
-    scene: str = "single"
-    duration_s: float = 2.0
-    seed: int = 1
+    scene: str = one_of("single", SCENES)
+    duration_s: float = bounded(2.0, 0.0, 600.0, lo_inclusive=False)
+    seed: int = bounded(1, 0, 2**32 - 1)
 
 
 @dataclass(frozen=True)
@@ -331,117 +352,46 @@ class Config:
         return validate(from_dict(to_dict(self), overrides=sections))
 
 
-SCENES = ("particle", "single", "dual", "full")
-INTEGRATORS = ("Euler", "implicitfast", "implicit", "RK4")
-SOLVERS = ("CG", "PGS", "Newton")
-CONES = ("elliptic", "pyramidal")
-
-# (lower, upper, lower-inclusive, upper-inclusive) for every number; the
-# cross-field rules live in validate().
-_POS = (0.0, math.inf, False, False)
-_NONNEG = (0.0, math.inf, True, False)
-_UNIT = (0.0, 1.0, True, True)
-_RANGES: dict[str, dict[str, tuple]] = {
-    "geometry": {
-        "disc_radius_m": (0.01, 5.0, True, True),
-        "disc_tilt_deg": (0.0, 90.0, True, True),
-        "tau_deg": (0.0, 180.0, False, False),
-        "disc_spacing_m": _POS,
-        "blades_per_disc": (1, 16, True, True),
-        "blade_root_radius_m": _NONNEG,
-        "blade_height_m": _POS,
-        "blade_thickness_m": _POS,
-        "disc_thickness_m": _POS,
-        "disc_height_m": _POS,
-    },
-    "operation": {"speed_rpm": (0.0, 5000.0, False, True),
-                  "travel_speed_mps": (0.0, 50.0, True, True),
-                  "spin_kp": _POS},
-    "material": {"particle_density_kgpm3": _POS, "reference_particle_mass_kg": _POS,
-                 "steel_density_kgpm3": _POS, "gravity_mps2": (0.0, 100.0, True, True),
-                 "air_density_kgpm3": _NONNEG},
-    "contact": {"steel_friction": (0.0, 5.0, True, True), "steel_restitution": _UNIT,
-                "particle_friction": (0.0, 5.0, True, True), "particle_restitution": _UNIT,
-                "soil_friction": (0.0, 5.0, True, True), "soil_restitution": _UNIT,
-                "friction_timeconst_s": _POS, "solimp_width_m": _POS, "recovery_timeconst_s": _NONNEG,
-                "impedance": (0.0001, 0.9999, True, True), "particle_impedance": (0.0001, 0.9999, True, True),
-                "steel_layer_impedance": (0.0001, 0.9999, True, True), "steel_layer_width_m": _POS},
-    "solver": {"timestep_s": (1e-6, 4e-4, True, True), "iterations": (1, 10000, True, True),
-               "max_penetration_ratio": (0.0, 10.0, False, True), "max_squeeze_ratio": (0.0, 10.0, False, True),
-               "guard_interval_steps": (1, 10000, True, True)},
-    "feed": {"feed_rate_kgps": (0.0, 100.0, False, True),
-             "parcels_per_second": (1.0, 1e6, True, True),
-             "feed_phi_deg": (0.0, 360.0, True, True), "feed_radius_m": _NONNEG,
-             "feed_spread_m": _NONNEG, "inlet_gap_m": _NONNEG, "inlet_speed_mps": _NONNEG,
-             "pool_size": (0, 1_000_000, True, True)},
-    "flight": {"drag_coefficient": _NONNEG, "handoff_clearance_m": _NONNEG},
-    "hopper": {"width_m": _POS, "depth_m": _POS, "height_m": _POS,
-               "outlet_height_m": _POS, "outlet_width_m": _POS, "outlet_offset_m": _NONNEG,
-               "wall_thickness_m": _POS, "baffle_open_time_s": _NONNEG, "baffle_opening_m": _POS,
-               "baffle_open_duration_s": _NONNEG, "fill_time_s": _NONNEG,
-               "parcel_diameter_m": (0.001, 0.2, True, True), "timestep_s": (1e-5, 2e-3, True, True),
-               "contact_timeconst_s": _POS, "solver_tolerance": (1e-12, 0.1, True, True),
-               "sleep_tolerance_mps": _NONNEG, "conveyor_speed_mps": (0.0, 5.0, True, True)},
-    "camera": {"distance_m": _POS, "height_m": (-10.0, 10.0, True, True),
-               "fovy_deg": (1.0, 170.0, True, True), "view_height_m": _POS,
-               "lateral_m": (-100.0, 100.0, True, True), "min_dot_px": (0.0, 100.0, True, True),
-               "width_px": (16, 8192, True, True),
-               "height_px": (16, 8192, True, True), "snapshot_after_s": _NONNEG},
-    "run": {"duration_s": (0.0, 600.0, False, True), "seed": (0, 2**32 - 1, True, True)},
-}
-LANDINGS_TIMINGS = ("steady", "measured")
-_CHOICES = {("run", "scene"): SCENES, ("solver", "integrator"): INTEGRATORS,
-            ("solver", "solver"): SOLVERS, ("contact", "cone"): CONES,
-            ("feed", "landings_timing"): LANDINGS_TIMINGS}
-
-
-def _describe(lo, hi, lo_inc, hi_inc) -> str:
-    return f"{'[' if lo_inc else '('}{lo}, {hi}{']' if hi_inc else ')'}"
-
-
-def _fail(section: str, name: str, value: Any, allowed: str) -> None:
-    raise ParameterError(f"{section}.{name} = {value!r} is out of range; allowed: {allowed}")
+def _fail(section: str, name: str, value: Any, allowed_text: str) -> None:
+    raise out_of_range(f"{section}.{name}", value, allowed_text)
 
 
 def validate(config: Config) -> Config:
     """Check every value of ``config``; raise :class:`ParameterError` naming the first bad one.
 
-    Returns ``config`` unchanged so the call can be chained.
+    Each field's own range is its metadata (:mod:`spreader_mj.config.rules`);
+    the rules across fields follow. Returns ``config`` unchanged so the call
+    can be chained.
     """
-    for section, ranges in _RANGES.items():
-        part = getattr(config, section)
-        for name, (lo, hi, lo_inc, hi_inc) in ranges.items():
-            v = getattr(part, name)
-            ok = math.isfinite(v) and (v >= lo if lo_inc else v > lo) and (v <= hi if hi_inc else v < hi)
-            if not ok:
-                _fail(section, name, v, _describe(lo, hi, lo_inc, hi_inc))
-    for (section, name), choices in _CHOICES.items():
-        v = getattr(getattr(config, section), name)
-        if v not in choices:
-            _fail(section, name, v, "one of " + ", ".join(choices))
+    for f in dataclasses.fields(config):
+        check_fields(getattr(config, f.name), prefix=f"{f.name}.")
     g, m, s = config.geometry, config.material, config.solver
     if g.blade_root_radius_m >= g.disc_radius_m:
+        inside = NONNEGATIVE.replace(hi=g.disc_radius_m, hi_name="disc_radius_m")
         _fail("geometry", "blade_root_radius_m", g.blade_root_radius_m,
-              f"[0, disc_radius_m = {g.disc_radius_m}) (the blade must fit on the disc)")
-    if g.disc_spacing_m < 2 * g.disc_radius_m * math.cos(math.radians(g.disc_tilt_deg)) + g.disc_thickness_m:
+              f"{inside.text()} (the blade must fit on the disc)")
+    spacing = 2 * g.disc_radius_m * math.cos(math.radians(g.disc_tilt_deg)) + g.disc_thickness_m
+    if g.disc_spacing_m < spacing:
+        apart = Bounds(spacing, math.inf, hi_inclusive=False, lo_name="2·R·cos α + disc thickness")
         _fail("geometry", "disc_spacing_m", g.disc_spacing_m,
-              "large enough that the tilted discs do not intersect: >= 2·R·cos α + disc thickness")
+              f"{apart.text()} (the tilted discs must not intersect)")
     if len(m.size_classes_mm) != len(m.mass_fractions) or not m.size_classes_mm:
         _fail("material", "mass_fractions", m.mass_fractions,
               f"one fraction per size class ({len(m.size_classes_mm)} classes)")
-    if any(d <= 0 or not math.isfinite(d) for d in m.size_classes_mm):
-        _fail("material", "size_classes_mm", m.size_classes_mm, "positive diameters")
+    if not all(POSITIVE.contains(d) for d in m.size_classes_mm):
+        _fail("material", "size_classes_mm", m.size_classes_mm, f"diameters in {POSITIVE.text()}")
     if any(f < 0 for f in m.mass_fractions) or sum(m.mass_fractions) <= 0:
         _fail("material", "mass_fractions", m.mass_fractions, "non-negative, summing to > 0")
     # The one-step damper of the contact model (solref = (0, -(1+e)/dt)) needs
     # the contact to resolve within a step: the friction time constant must
     # span at least two steps or MuJoCo clamps it and friction goes wrong.
     if 0 < config.contact.recovery_timeconst_s < 5 * s.timestep_s:
+        slow = Bounds(5 * s.timestep_s, math.inf, hi_inclusive=False, lo_name="5 * solver.timestep_s")
         _fail("contact", "recovery_timeconst_s", config.contact.recovery_timeconst_s,
-              f"0 (off) or >= 5 * solver.timestep_s = {5 * s.timestep_s:g} s (it must be slow next to the damper)")
+              f"0 (off) or {slow.text()} (it must be slow next to the damper)")
     if config.contact.friction_timeconst_s < 2 * s.timestep_s:
-        _fail("contact", "friction_timeconst_s", config.contact.friction_timeconst_s,
-              f">= 2 * solver.timestep_s = {2 * s.timestep_s:g} s")
+        steps = Bounds(2 * s.timestep_s, math.inf, hi_inclusive=False, lo_name="2 * solver.timestep_s")
+        _fail("contact", "friction_timeconst_s", config.contact.friction_timeconst_s, steps.text())
     if config.feed.landings_file:
         _check_landings(config)
     return config

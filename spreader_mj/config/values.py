@@ -4,29 +4,23 @@ from __future__ import annotations
 
 import math
 
-from spreader_mj.config.params import ParameterError
+from spreader_mj.config.rules import Bounds, ParameterError, out_of_range
 
 _MAX_VALUES = 10_000
 
 
-def describe_range(lo: float, hi: float, lo_inclusive: bool = True, hi_inclusive: bool = True) -> str:
-    """``[lo, hi)``-style text of an allowed range."""
-    return f"{'[' if lo_inclusive else '('}{lo:g}, {hi:g}{']' if hi_inclusive else ')'}"
-
-
-def parse_values(text: str, *, name: str, lo: float = -math.inf, hi: float = math.inf,
-                 lo_inclusive: bool = True, hi_inclusive: bool = True) -> list[float]:
+def parse_values(text: str, *, name: str, bounds: Bounds = Bounds()) -> list[float]:
     """Parse ``"80"``, a list ``"65,80"`` or a range ``"65:90:5"`` (start:stop:step, stop inclusive).
 
-    Every value must lie in the range from ``lo`` to ``hi`` (closed unless an
-    ``*_inclusive`` flag says otherwise).
+    Every value must lie in ``bounds``; a flag that sets a parameter passes
+    that field's (``rules.field_bounds(Geometry, "tau_deg")`` for ``--tau``).
 
     Raises:
       ParameterError: naming ``name``, the offending text or value and the
         allowed range, for malformed text, a non-positive step, stop < start,
         more than 10000 values, or a value out of range.
     """
-    allowed = describe_range(lo, hi, lo_inclusive, hi_inclusive)
+    allowed = bounds.text()
     raw = str(text).strip()
     try:
         if ":" in raw:
@@ -49,7 +43,6 @@ def parse_values(text: str, *, name: str, lo: float = -math.inf, hi: float = mat
         raise ParameterError(f"{name} = {raw!r} is not a number, a list (a,b,c) or a range "
                              f"(start:stop:step); allowed values: {allowed}") from None
     for v in values:
-        ok = math.isfinite(v) and (v >= lo if lo_inclusive else v > lo) and (v <= hi if hi_inclusive else v < hi)
-        if not ok:
-            raise ParameterError(f"{name} = {v:g} is out of range; allowed: {allowed}")
+        if not bounds.contains(v):
+            raise out_of_range(name, v, allowed)
     return values

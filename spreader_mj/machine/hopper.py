@@ -15,7 +15,8 @@ import math
 import mujoco
 
 from spreader_mj.config.derived import parcel_mass_kg, sphere_mass_kg
-from spreader_mj.config.params import Config, ParameterError
+from spreader_mj.config.params import Config, Hopper, ParameterError
+from spreader_mj.config.rules import Bounds, field_bounds, out_of_range
 from spreader_mj.machine.parts import PARK_HEIGHT_M, PARK_SPACING_M, steel_box
 
 BULK_PACKING = 0.6
@@ -62,20 +63,26 @@ class HopperLayout:
         return self.generated * self.fine_per_parcel
 
 
+def _check_slots(h: Hopper) -> None:
+    """The outlet slots fit the floor without merging: offset 0 (one central slot) or in
+    [outlet_width_m/2, (width_m - outlet_width_m)/2]."""
+    apart = Bounds(h.outlet_width_m / 2, (h.width_m - h.outlet_width_m) / 2,
+                   lo_name="outlet_width_m/2", hi_name="(width_m - outlet_width_m)/2")
+    outer = h.outlet_offset_m + h.outlet_width_m / 2
+    if outer > h.width_m / 2 + 1e-12 or 0 < h.outlet_offset_m < h.outlet_width_m / 2:
+        raise out_of_range("hopper.outlet_offset_m", h.outlet_offset_m, f"0 or {apart.text()}")
+
+
 def check_hopper(config: Config) -> None:
     """Cross-field rules of the hopper parameters (raises :class:`ParameterError`)."""
     h = config.hopper
-    if h.baffle_opening_m > h.depth_m + 1e-12:
-        raise ParameterError(f"hopper.baffle_opening_m = {h.baffle_opening_m} is out of range; "
-                             f"allowed: (0, depth_m = {h.depth_m}]")
-    if h.contact_timeconst_s < 2 * h.timestep_s:
-        raise ParameterError(f"hopper.contact_timeconst_s = {h.contact_timeconst_s} is out of range; "
-                             f"allowed: >= 2 * hopper.timestep_s = {2 * h.timestep_s:g} s")
-    outer = h.outlet_offset_m + h.outlet_width_m / 2
-    if outer > h.width_m / 2 + 1e-12 or (h.outlet_offset_m > 0 and h.outlet_offset_m < h.outlet_width_m / 2):
-        raise ParameterError(f"hopper.outlet_offset_m = {h.outlet_offset_m} is out of range with "
-                             f"outlet_width_m = {h.outlet_width_m}; allowed: 0 or [width/2, "
-                             f"(hopper.width_m - outlet_width_m)/2 = {(h.width_m - h.outlet_width_m) / 2:g}]")
+    opening = field_bounds(Hopper, "baffle_opening_m").replace(hi=h.depth_m, hi_inclusive=True, hi_name="depth_m")
+    if not opening.replace(hi=h.depth_m + 1e-12).contains(h.baffle_opening_m):
+        raise out_of_range("hopper.baffle_opening_m", h.baffle_opening_m, opening.text())
+    settle = Bounds(2 * h.timestep_s, math.inf, hi_inclusive=False, lo_name="2 * hopper.timestep_s")
+    if not settle.contains(h.contact_timeconst_s):
+        raise out_of_range("hopper.contact_timeconst_s", h.contact_timeconst_s, settle.text())
+    _check_slots(h)
     d = hopper_layout(config).parcel_diameter_m
     if d >= min(h.outlet_width_m, h.baffle_opening_m, h.width_m, h.depth_m):
         raise ParameterError(f"hopper.parcel_diameter_m = {h.parcel_diameter_m} (rounded to {d:.4f} m) "
@@ -195,15 +202,12 @@ def add_hopper(spec: mujoco.MjSpec, config: Config) -> None:
     that slides along +y on ``baffle_slide`` to open them.
     """
     h = config.hopper
+    _check_slots(h)
     t = h.wall_thickness_m
     body = spec.worldbody.add_body(name="hopper", pos=[0, 0, h.outlet_height_m])
     wx, wy, hz = h.width_m / 2, h.depth_m / 2, h.height_m / 2
     outer = h.outlet_offset_m + h.outlet_width_m / 2   # slots span |x| in [offset - w/2, outer]
     inner = h.outlet_offset_m - h.outlet_width_m / 2
-    if outer > wx + 1e-12 or (h.outlet_offset_m > 0 and inner < 0):
-        raise ParameterError(f"hopper.outlet_offset_m = {h.outlet_offset_m} with outlet_width_m = "
-                             f"{h.outlet_width_m}: the slots must fit the floor (offset + width/2 <= "
-                             f"width_m/2 = {wx:g}) without merging (offset 0 or >= width/2)")
     steel_box(body, "hopper_wall_px", (wx + t, 0, hz), (t, wy + 2 * t, hz), config)
     steel_box(body, "hopper_wall_nx", (-wx - t, 0, hz), (t, wy + 2 * t, hz), config)
     steel_box(body, "hopper_wall_py", (0, wy + t, hz), (wx, t, hz), config)

@@ -90,7 +90,7 @@ def unit_residence_s(config: Config) -> float:
     and the default feed that is 0.10 s; at 300 rpm 0.20 s, at 1500 rpm 0.06 s.
     """
     g, f = config.geometry, config.feed
-    omega = config.operation.speed_rpm * math.pi / 30
+    omega = config.operation.omega_radps
     fall = f.inlet_gap_m / max(f.inlet_speed_mps, 0.5)
     wait = math.pi / (g.blades_per_disc * omega)
     slide = math.acosh(g.disc_radius_m / max(min(f.feed_radius_m, g.disc_radius_m), 0.1 * g.disc_radius_m)) / omega
@@ -280,7 +280,7 @@ def _reference_diameter(config: Config) -> float:
 
 def _add_keyframe(spec: mujoco.MjSpec, model: mujoco.MjModel, config: Config, sides) -> None:
     """Keyframe ``spinning``: discs at speed, motors commanding it, baffle closed."""
-    omega = config.operation.speed_rpm * 2 * math.pi / 60
+    omega = config.operation.omega_radps
     qpos = model.qpos0.copy()
     qvel = np.zeros(model.nv)
     ctrl = np.zeros(model.nu)

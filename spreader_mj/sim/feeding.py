@@ -102,7 +102,7 @@ def release_times(config: Config, *, duration_s: float, rng: np.random.Generator
     n = int(math.floor(duration_s * rate))
     t = (np.arange(n) + rng.random(n)) / rate
     if config.feed.pulsed:
-        period = 2 * math.pi / (config.geometry.blades_per_disc * config.operation.speed_rpm * math.pi / 30)
+        period = 2 * math.pi / (config.geometry.blades_per_disc * config.operation.omega_radps)
         t = np.floor(t / period) * period + (t % period) * 0.2
     return t
 

@@ -264,7 +264,7 @@ def run_particle(config: Config, *, point_mass: bool = True, align: str = "plane
     data.qpos[spin_q] = -math.radians(phi0_deg)
     mujoco.mj_forward(model, data)
 
-    omega = config.operation.speed_rpm * math.pi / 30
+    omega = config.operation.omega_radps
     rho = float(pool.diameter_m[0]) / 2
     rest = rho + g.blade_thickness_m / 2 - shift  # the centre's distance in front of the blade plane
     _, _, z0, u0, n0 = (a[0] for a in _blade_coordinates(config, np.array([math.radians(phi0_deg)])))

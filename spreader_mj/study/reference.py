@@ -167,7 +167,8 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from spreader_mj.machine import frames
-from spreader_mj.config.params import Config, ParameterError
+from spreader_mj.config.params import Config, Contact, Geometry, Material, Operation, ParameterError, rpm_to_radps
+from spreader_mj.config.rules import NONNEGATIVE, Bounds, bounded, check_fields, field_bounds, one_of, out_of_range
 
 EXIT_REASONS = ("normal_force", "top_edge", "tip", "root", "t_end")
 DETACH_RULES = ("exit", "fly")
@@ -184,50 +185,55 @@ EPS_NEAR = 1e-3
 _EPS_SELECT = 2e-8
 _TOL = 1e-12
 
+PHI0_BOUNDS = Bounds(-360.0, 360.0)
+"""Allowed face angle φ0 of the blade at t = 0, degrees."""
+T_END_BOUNDS = Bounds(0.0, 10.0, lo_inclusive=False)
+"""Allowed end time of an integration, seconds."""
+
+
+def euler_dt_bounds(t_end_s: float) -> Bounds:
+    """Allowed fixed step of :func:`solve_euler`, seconds: at least 1e-8 (2.5 million steps in the
+    study's 25 ms), at most the whole ``t_end_s``."""
+    return Bounds(1e-8, t_end_s, hi_name="t_end_s")
+
+
+def particle_radius_bounds(blade_height_m: float) -> Bounds:
+    """Allowed sphere radius, metres: 0 (a point mass) up to, not including, the blade's height."""
+    return NONNEGATIVE.replace(hi=blade_height_m, hi_name="blade_height_m")
+
 
 @dataclass(frozen=True)
 class BladeProblem:
     """The single-particle problem on the +x disc (SPEC §4.1). Units in the names."""
 
-    tau_deg: float = 80.0
-    speed_rpm: float = 700.0
-    friction: float = 0.11
+    tau_deg: float = bounded(80.0, field_bounds(Geometry, "tau_deg"))
+    speed_rpm: float = bounded(700.0, field_bounds(Operation, "speed_rpm").replace(lo_inclusive=True))
+    """0 rpm too, unlike a run: a still disc tests the rolling and slipping under gravity alone."""
+    friction: float = bounded(0.11, field_bounds(Contact, "steel_friction"))
     """Coulomb coefficient k_f of blade and face (kinetic; also static unless set)."""
-    radius_m: float = 0.25
+    radius_m: float = bounded(0.25, field_bounds(Geometry, "disc_radius_m"))
     """Disc radius R (the blade ends at the rim)."""
-    tilt_deg: float = 75.0
-    blade_root_radius_m: float = 0.04
-    blade_height_m: float = 0.06
-    gravity_mps2: float = 9.81
-    particle_radius_m: float = 0.0
-    """0 is the study's point mass; > 0 a uniform sphere that may roll or slip."""
-    static_friction: float | None = None
+    tilt_deg: float = bounded(75.0, field_bounds(Geometry, "disc_tilt_deg"))
+    blade_root_radius_m: float = bounded(0.04, field_bounds(Geometry, "blade_root_radius_m"))
+    """Below ``radius_m`` too (checked across the fields)."""
+    blade_height_m: float = bounded(0.06, field_bounds(Geometry, "blade_height_m"))
+    gravity_mps2: float = bounded(9.81, field_bounds(Material, "gravity_mps2"))
+    particle_radius_m: float = bounded(0.0, NONNEGATIVE)
+    """0 is the study's point mass; > 0 a uniform sphere that may roll or slip
+    (below ``blade_height_m``: :func:`particle_radius_bounds`)."""
+    static_friction: float | None = bounded(None, field_bounds(Contact, "steel_friction"))
     """Static coefficient for sticking/rolling; None uses ``friction``."""
-    detach: str = "exit"
+    detach: str = one_of("exit", DETACH_RULES)
     """When the blade would have to pull: "exit" (stop, ``normal_force``) or "fly"."""
 
     def __post_init__(self) -> None:
-        checks = [
-            ("tau_deg", self.tau_deg, 0.0 < self.tau_deg < 180.0, "(0, 180)"),
-            ("speed_rpm", self.speed_rpm, 0.0 <= self.speed_rpm <= 5000.0, "[0, 5000]"),
-            ("friction", self.friction, 0.0 <= self.friction <= 5.0, "[0, 5]"),
-            ("radius_m", self.radius_m, 0.01 <= self.radius_m <= 5.0, "[0.01, 5]"),
-            ("tilt_deg", self.tilt_deg, 0.0 <= self.tilt_deg <= 90.0, "[0, 90]"),
-            ("blade_root_radius_m", self.blade_root_radius_m,
-             0.0 <= self.blade_root_radius_m < self.radius_m, f"[0, radius_m = {self.radius_m})"),
-            ("blade_height_m", self.blade_height_m, self.blade_height_m > 0.0, "(0, inf)"),
-            ("gravity_mps2", self.gravity_mps2, 0.0 <= self.gravity_mps2 <= 100.0, "[0, 100]"),
-            ("particle_radius_m", self.particle_radius_m,
-             0.0 <= self.particle_radius_m < self.blade_height_m, f"[0, blade_height_m = {self.blade_height_m})"),
-        ]
-        if self.static_friction is not None:
-            checks.append(("static_friction", self.static_friction,
-                           0.0 <= self.static_friction <= 5.0, "[0, 5]"))
-        for name, value, ok, allowed in checks:
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and ok):
-                raise ParameterError(f"{name} = {value!r} is out of range; allowed: {allowed}")
-        if self.detach not in DETACH_RULES:
-            raise ParameterError(f"detach = {self.detach!r}; allowed: one of {', '.join(DETACH_RULES)}")
+        check_fields(self)
+        if self.blade_root_radius_m >= self.radius_m:
+            inside = NONNEGATIVE.replace(hi=self.radius_m, hi_name="radius_m")
+            raise out_of_range("blade_root_radius_m", self.blade_root_radius_m, inside.text())
+        sphere = particle_radius_bounds(self.blade_height_m)
+        if not sphere.contains(self.particle_radius_m):
+            raise out_of_range("particle_radius_m", self.particle_radius_m, sphere.text())
 
     @classmethod
     def from_config(cls, config: Config, **overrides: Any) -> "BladeProblem":
@@ -245,7 +251,17 @@ class BladeProblem:
 
     @property
     def omega_radps(self) -> float:
-        return 2.0 * math.pi * self.speed_rpm / 60.0
+        """Disc speed in rad/s."""
+        return rpm_to_radps(self.speed_rpm)
+
+    def start_bounds(self) -> dict[str, Bounds]:
+        """Allowed start on the blade: ``r0_m`` along the root line, ``height0_m`` up the blade plane
+        (a sphere's centre at least its radius off the face: on the face or above)."""
+        s_face = self.particle_radius_m * math.tan(math.radians(self.tau_deg) / 2.0)
+        return {"r0_m": Bounds(self.blade_root_radius_m, self.radius_m, hi_inclusive=False,
+                               lo_name="blade_root_radius_m", hi_name="radius_m"),
+                "height0_m": Bounds(s_face, self.blade_height_m, hi_inclusive=False,
+                                    lo_name="on the face", hi_name="blade_height_m")}
 
 
 @dataclass(frozen=True, eq=False)
@@ -648,24 +664,26 @@ class _System:
         return fallback, y
 
 
-def _check_start(problem: BladeProblem, sys: _System, r0_m: float, height0_m: float,
-                 phi0_deg: float, t_end_s: float) -> None:
-    checks = [
-        ("r0_m", r0_m, problem.blade_root_radius_m <= r0_m < problem.radius_m,
-         f"[blade_root_radius_m = {problem.blade_root_radius_m}, radius_m = {problem.radius_m})"),
-        ("height0_m", height0_m, sys.s_face - 1e-12 <= height0_m < problem.blade_height_m,
-         f"[{sys.s_face:g} (on the face, for this particle), blade_height_m = {problem.blade_height_m})"),
-        ("phi0_deg", phi0_deg, -360.0 <= phi0_deg <= 360.0, "[-360, 360]"),
-        ("t_end_s", t_end_s, 0.0 < t_end_s <= 10.0, "(0, 10]"),
-    ]
-    for name, value, ok, allowed in checks:
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and ok):
-            raise ParameterError(f"{name} = {value!r} is out of range; allowed: {allowed}")
+def check_start(problem: BladeProblem, *, r0_m: float, height0_m: float, phi0_deg: float, t_end_s: float,
+                labels: dict[str, str] | None = None) -> None:
+    """Raise :class:`ParameterError` for a start outside :meth:`BladeProblem.start_bounds`,
+    :data:`PHI0_BOUNDS` or :data:`T_END_BOUNDS`; ``labels`` renames the arguments in the
+    message (the command line's flags)."""
+    labels = labels or {}
+    start = problem.start_bounds()
+    checks = [("r0_m", r0_m, start["r0_m"], start["r0_m"]),
+              # a start a rounding error below the face is on it
+              ("height0_m", height0_m, start["height0_m"].replace(lo=start["height0_m"].lo - _TOL), start["height0_m"]),
+              ("phi0_deg", phi0_deg, PHI0_BOUNDS, PHI0_BOUNDS),
+              ("t_end_s", t_end_s, T_END_BOUNDS, T_END_BOUNDS)]
+    for name, value, bounds, shown in checks:
+        if not bounds.contains(value):
+            raise out_of_range(labels.get(name, name), value, shown.text())
 
 
 def _initial(problem, r0_m, height0_m, phi0_deg, t_end_s):
     sys = _System(problem, phi0_deg)
-    _check_start(problem, sys, r0_m, height0_m, phi0_deg, t_end_s)
+    check_start(problem, r0_m=r0_m, height0_m=height0_m, phi0_deg=phi0_deg, t_end_s=t_end_s)
     y0 = np.zeros(9)
     y0[0], y0[1] = r0_m, max(height0_m, sys.s_face)
     return sys, y0, bool(y0[1] <= sys.s_face + 1e-12)
@@ -780,8 +798,8 @@ def solve_euler(problem: BladeProblem, *, r0_m: float, height0_m: float, phi0_de
     negative; a slip that reverses within a step, or falls below 1e-8 m/s,
     is stopped by the contact impulse and the friction states are re-chosen.
     """
-    if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and 0.0 < dt_s <= t_end_s):
-        raise ParameterError(f"dt_s = {dt_s!r} is out of range; allowed: (0, t_end_s = {t_end_s}]")
+    if not euler_dt_bounds(t_end_s).contains(dt_s):
+        raise out_of_range("dt_s", dt_s, euler_dt_bounds(t_end_s).text())
     sys, y, face = _initial(problem, r0_m, height0_m, phi0_deg, t_end_s)
     nsteps = max(1, int(round(t_end_s / dt_s)))
     mode, y = sys.choose_mode(0.0, y, True, face)
