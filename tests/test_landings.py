@@ -231,3 +231,19 @@ def test_a_config_names_its_set_relative_to_itself_and_a_run_keeps_a_copy(tmp_pa
     again = load_config(out / "config.toml")
     assert again.feed.landings_file == str(out / "landings.npz")
     assert read_landings(again.feed.landings_file).size == 200
+
+
+def test_a_sweep_reads_a_config_file_the_way_every_command_does(tmp_path, monkeypatch):
+    """``sweep.base_config`` goes through ``load_config``: a relative landing set is beside the file."""
+    from spreader_mj.study.sweep import PRESETS, base_config
+
+    feed_dir = tmp_path / "feed"
+    feed_dir.mkdir()
+    write_landings(feed_dir / "set.npz", synthetic_set(n=200))
+    (feed_dir / "feed.toml").write_text('[feed]\nlandings_file = "set.npz"\n')
+    monkeypatch.chdir(tmp_path)  # the set is not in the working directory
+    config = base_config("study", feed_dir / "feed.toml", {"run": {"duration_s": 0.5}})
+    assert config.feed.landings_file == str(feed_dir / "set.npz")
+    assert config == load_config(feed_dir / "feed.toml", preset=PRESETS["study"],
+                                 overrides={"run": {"duration_s": 0.5}})
+    assert config.flight.drag is False and config.run.scene == "single"  # the preset, beneath the file

@@ -488,22 +488,38 @@ def to_dict(config: Config) -> dict[str, dict[str, Any]]:
     return out
 
 
-def load_config(path: str | Path | None = None, *,
+def _merge(into: dict[str, Any], more: Mapping[str, Any]) -> dict[str, Any]:
+    """Update ``into`` section by section (a non-table value is kept for :func:`from_dict` to refuse)."""
+    for section, values in more.items():
+        if isinstance(values, Mapping) and isinstance(into.get(section, {}), Mapping):
+            into[section] = {**into.get(section, {}), **values}
+        else:
+            into[section] = values
+    return into
+
+
+def load_config(path: str | Path | None = None, *, preset: Mapping[str, Mapping[str, Any]] | None = None,
                 overrides: Mapping[str, Mapping[str, Any]] | None = None) -> Config:
-    """Defaults, updated by the TOML file at ``path``, then by ``overrides``; validated."""
-    data: dict[str, Any] = {}
+    """Defaults, updated by ``preset``, then by the TOML file at ``path``, then by ``overrides``; validated.
+
+    ``preset`` is a set of ``{section: {field: value}}`` tables beneath the file
+    (a sweep preset). A relative ``feed.landings_file`` in the file is taken
+    relative to the file's directory.
+    """
+    data: dict[str, Any] = _merge({}, preset or {})
     if path is not None:
         p = Path(path)
         try:
-            data = tomllib.loads(p.read_text())
+            text = tomllib.loads(p.read_text())
         except FileNotFoundError:
             raise ParameterError(f"config file {p} does not exist") from None
         except tomllib.TOMLDecodeError as exc:
             raise ParameterError(f"config file {p} is not valid TOML: {exc}") from None
         # A file a config names lives beside it (a run directory's config.toml and its landing set).
-        feed = data.get("feed")
+        feed = text.get("feed")
         if isinstance(feed, dict) and isinstance(feed.get("landings_file"), str) and feed["landings_file"]:
             feed["landings_file"] = str(p.parent / feed["landings_file"])
+        _merge(data, text)
     return validate(from_dict(data, overrides=overrides))
 
 

@@ -42,7 +42,6 @@ import shutil
 import statistics
 import sys
 import time
-import tomllib
 import traceback
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
@@ -181,31 +180,12 @@ def parse_vary(items: Iterable[str]) -> dict[str, list[Any]]:
 
 # ------------------------------------------------------------------- config
 
-def _merge(into: dict, more: Mapping) -> dict:
-    for section, values in more.items():
-        if isinstance(values, Mapping):
-            into.setdefault(section, {}).update(values)
-        else:
-            into[section] = values
-    return into
-
-
 def base_config(preset: str, config_path: str | Path | None,
                 overrides: Mapping[str, Mapping[str, Any]]) -> Config:
     """Defaults ← ``preset`` ← the TOML file ← ``overrides`` (``--set``, then the flags); validated."""
     if preset not in PRESETS:
         raise ParameterError(f"--preset {preset!r}; allowed: {', '.join(PRESETS)}")
-    data = _merge({}, {s: dict(v) for s, v in PRESETS[preset].items()})
-    if config_path is not None:
-        p = Path(config_path)
-        try:
-            _merge(data, tomllib.loads(p.read_text()))
-        except FileNotFoundError:
-            raise ParameterError(f"config file {p} does not exist") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ParameterError(f"config file {p} is not valid TOML: {exc}") from None
-    _merge(data, overrides)
-    config = validate(from_dict(data))
+    config = load_config(config_path, preset=PRESETS[preset], overrides=overrides)
     if config.run.scene == "particle":
         raise ParameterError("run.scene = 'particle' cannot be swept here; allowed: single, dual, full")
     return config
