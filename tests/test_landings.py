@@ -247,3 +247,15 @@ def test_a_sweep_reads_a_config_file_the_way_every_command_does(tmp_path, monkey
     assert config == load_config(feed_dir / "feed.toml", preset=PRESETS["study"],
                                  overrides={"run": {"duration_s": 0.5}})
     assert config.flight.drag is False and config.run.scene == "single"  # the preset, beneath the file
+
+
+def test_to_toml_round_trips_a_landing_file_name_with_quotes_and_backslashes(tmp_path):
+    from spreader_mj.config.params import to_toml
+
+    path = tmp_path / 'it\'s a "set" \\ here.npz'
+    write_landings(path, synthetic_set(n=200))
+    config = _config(path, scene="single")
+    toml = tmp_path / "elsewhere" / "c.toml"
+    toml.parent.mkdir()
+    toml.write_text(to_toml(config))
+    assert load_config(toml) == config

@@ -1,9 +1,13 @@
 """Parameters: TOML round trip, overrides, value lists and ranges."""
 
+import dataclasses
+import math
+import tomllib
+
 import pytest
 
 from spreader_mj.cli import main
-from spreader_mj.config.rules import Bounds
+from spreader_mj.config.rules import RULE, Bounds
 from spreader_mj.config.values import parse_values
 from spreader_mj.config.params import Config, ParameterError, load_config, to_toml
 
@@ -43,3 +47,49 @@ def test_wrong_types_are_refused():
         load_config(None, overrides={"geometry": {"blades_per_disc": 2.5}})
     with pytest.raises(ParameterError, match="flight.drag"):
         load_config(None, overrides={"flight": {"drag": "maybe"}})
+
+
+_OFF_EDGE = {"recovery_timeconst_s": 1e-3}
+"""Defaults at the edge of a rule across fields: 0 (off), and the next float up is below 5 steps."""
+
+
+def _nearby(part, f):
+    """A valid value of field ``f`` next to its default: one float step, one integer, the other choice."""
+    if f.name in _OFF_EDGE:
+        return _OFF_EDGE[f.name]
+    value = getattr(part, f.name)
+    rule = f.metadata.get(RULE)
+    if isinstance(value, bool):
+        return not value
+    if isinstance(rule, tuple):
+        return next(c for c in rule if c != value)
+    if isinstance(value, tuple):
+        return tuple(math.nextafter(v, 0.0) for v in value)
+    toward = rule.lo if rule.lo < value else rule.hi
+    if isinstance(value, int):
+        return value + (1 if toward > value else -1)
+    if isinstance(value, float):
+        return math.nextafter(value, toward)
+    return None
+
+
+_EVERY_FIELD = [(s.name, f) for s in dataclasses.fields(Config)
+                for f in dataclasses.fields(getattr(Config(), s.name)) if f.name != "landings_file"]
+
+
+@pytest.mark.parametrize("section, f", _EVERY_FIELD, ids=[f"{s}.{f.name}" for s, f in _EVERY_FIELD])
+def test_to_toml_round_trips_each_field_bit_for_bit(tmp_path, section, f):
+    value = _nearby(getattr(Config(), section), f)
+    config = Config().replace(**{section: {f.name: value}})
+    assert getattr(getattr(config, section), f.name) == value != getattr(getattr(Config(), section), f.name)
+    path = tmp_path / "c.toml"
+    path.write_text(to_toml(config))
+    assert load_config(path) == config
+
+
+def test_feed_settings_toml_reads_back_strings_that_repr_garbles():
+    """``repr`` wrote 'C:\\runs' as a TOML literal string, which keeps both backslashes."""
+    from spreader_mj.sim.hopper import feed_settings_toml
+
+    settings = {"feed_phi_deg": 0.1 + 0.2, "landings_file": 'C:\\runs\\"a"\\it\'s.npz', "landings_timing": "steady"}
+    assert tomllib.loads(feed_settings_toml(settings, source='run "x"')) == {"feed": settings}

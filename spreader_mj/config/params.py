@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
+import tomli_w
 
 from spreader_mj.config.landings import read_landings
 from spreader_mj.config.rules import (NONNEGATIVE, POSITIVE, UNIT, Bounds, ParameterError, bounded, check_fields,
@@ -523,20 +524,11 @@ def load_config(path: str | Path | None = None, *, preset: Mapping[str, Mapping[
     return validate(from_dict(data, overrides=overrides))
 
 
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    return repr(v)
-
-
 def to_toml(config: Config) -> str:
-    """TOML text that :func:`load_config` reads back to an equal :class:`Config`."""
-    lines = ["# spreader-mj parameters: `spreader-mj run --config THIS_FILE` repeats the run"]
-    for section, values in to_dict(config).items():
-        lines.append(f"\n[{section}]")
-        lines.extend(f"{k} = {_toml_value(v)}" for k, v in values.items())
-    return "\n".join(lines) + "\n"
+    """TOML text that :func:`load_config` reads back to an equal :class:`Config`.
+
+    Written by ``tomli_w``, which quotes every string and writes floats that
+    read back bit for bit (``repr`` is not TOML for every value).
+    """
+    header = "# spreader-mj parameters: `spreader-mj run --config THIS_FILE` repeats the run\n\n"
+    return header + tomli_w.dumps(to_dict(config))

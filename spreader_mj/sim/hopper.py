@@ -86,6 +86,7 @@ import time
 
 import mujoco
 import numpy as np
+import tomli_w
 
 from spreader_mj.sim import events as ev
 from spreader_mj.machine import frames
@@ -995,8 +996,6 @@ def feed_summary(measured: dict) -> dict:
 
 def feed_settings_toml(settings: dict, *, source: str = "") -> str:
     """TOML text of a ``[feed]`` section."""
-    lines = ["# [feed] of the single/dual scenes, measured on the full machine" + (f" ({source})" if source else ""),
-             "# `spreader-mj run --scene dual --config THIS_FILE` feeds the cheap scene like it", "", "[feed]"]
-    for key, value in settings.items():
-        lines.append(f"{key} = {value!r}")
-    return "\n".join(lines) + "\n"
+    header = ("# [feed] of the single/dual scenes, measured on the full machine" + (f" ({source})" if source else "")
+              + "\n# `spreader-mj run --scene dual --config THIS_FILE` feeds the cheap scene like it\n\n")
+    return header + tomli_w.dumps({"feed": settings})
