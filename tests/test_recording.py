@@ -77,7 +77,7 @@ def run(tmp_path_factory):
 def test_file_is_complete_and_verified(run):
     result, path = run
     assert path.is_file() and path.stat().st_size > 10_000
-    assert not list(path.parent.glob("*.partial")), "the temporary file was left behind"
+    assert not list(path.parent.glob("*.tmp")), "the temporary file was left behind"
     proc = _verify(path)
     assert proc.returncode == 0, proc.stdout + proc.stderr
 

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from spreader_mj.machine.model import build_spec, model_filename
+from spreader_mj.config.files import write_atomic
 from spreader_mj.config.params import Config
 
 STUDY_TAUS_DEG = (65, 70, 75, 80, 85, 90)
@@ -38,9 +39,7 @@ def main() -> int:
             if not path.exists() or path.read_text() != xml:
                 stale.append(path.name)
         else:
-            tmp = path.with_name(path.name + ".tmp")
-            tmp.write_text(xml)
-            tmp.replace(path)
+            write_atomic(path, xml)
             print(f"wrote {path}")
     if stale:
         print("stale models (run python tools/generate_models.py): " + ", ".join(stale))

@@ -13,10 +13,10 @@ replaces the package's ``numerical_error.json`` (what run summaries read).
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
 from pathlib import Path
 
+from spreader_mj.config.files import write_atomic
 from spreader_mj.config.params import INTEGRATORS, ParameterError, Solver
 from spreader_mj.config.rules import Bounds, allowed, field_bounds, out_of_range
 from spreader_mj.cli.common import add_config_arguments, config_from_args
@@ -66,10 +66,10 @@ def run_accuracy(args: argparse.Namespace) -> int:
     out = Path(args.out)
     accuracy.write_outputs(study, out)
     text = accuracy.markdown_comparison(accuracy.reference_comparison(config), config) + "\n" + accuracy.markdown(study)
-    (out / "accuracy.md").write_text(text)
+    write_atomic(out / "accuracy.md", text)
     print(text)
     if args.install:
-        shutil.copyfile(out / "numerical_error.json", NUMERICAL_ERROR_FILE)
+        write_atomic(NUMERICAL_ERROR_FILE, (out / "numerical_error.json").read_bytes())
         print(f"installed {NUMERICAL_ERROR_FILE}")
     print(f"wrote {out}/particle.csv, sphere.csv, jet.csv, jet_runs.csv, accuracy.png, accuracy.md, "
           f"numerical_error.json, study.json")

@@ -9,6 +9,7 @@ from pathlib import Path
 from spreader_mj.machine.frames import SIDES
 from spreader_mj.sim.hopper import ARRIVALS_FILE, feed_settings, feed_settings_toml, resampled_feed_settings
 from spreader_mj.config.landings import LandingSet, read_landings, write_landings
+from spreader_mj.config.files import write_atomic
 from spreader_mj.config.params import ParameterError, load_config
 
 
@@ -61,7 +62,7 @@ def run_feed(args: argparse.Namespace) -> int:
         if args.inlet == "landings":
             write_landings(out.parent / settings["landings_file"],
                            source if args.disc == "both" else source.subset(source.disc == SIDES[args.disc]))
-        out.write_text(text)
+        write_atomic(out, text)
     if args.json:
         print(json.dumps({"feed": settings, "landing": measured["landing"][args.disc],
                           "arrivals": measured.get("arrivals"), "steady": measured["steady"]}, indent=2))

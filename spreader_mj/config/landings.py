@@ -44,6 +44,8 @@ from pathlib import Path
 
 import numpy as np
 
+from spreader_mj.config.files import atomic_path
+
 FORMAT_VERSION = 1
 RUN_COPY = "landings.npz"
 """Name of the copy of the landing set a run resampled in its run directory (its config.toml names it)."""
@@ -82,8 +84,9 @@ class LandingSet:
 
 
 def write_landings(path: str | Path, landings: LandingSet) -> None:
-    """Write ``landings`` to ``path`` (npz, compressed)."""
-    with open(path, "wb") as fh:  # a file handle: savez would append ".npz" to a name without it
+    """Write ``landings`` to ``path`` (npz, compressed), atomically."""
+    # A file handle: savez would append ".npz" to a temporary name without it.
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         np.savez_compressed(fh, version=np.int64(FORMAT_VERSION),
                             **{f.name: getattr(landings, f.name) for f in dataclasses.fields(landings)})
 

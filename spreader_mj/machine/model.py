@@ -36,6 +36,7 @@ import mujoco
 import numpy as np
 
 from spreader_mj.machine import frames
+from spreader_mj.config.files import write_atomic
 from spreader_mj.config.params import Config, ParameterError
 from spreader_mj.machine.hopper import add_hopper, unit_pool_demand
 from spreader_mj.machine.parts import (BIT_PARTICLE, BIT_STATIC, BLADE_RGBA, GROUND_RGBA, PARK_HEIGHT_M, PARK_SPACING_M,
@@ -354,10 +355,5 @@ def model_filename(scene: str, tau_deg: float) -> str:
 
 
 def write_model(spec: mujoco.MjSpec, path: str | Path) -> Path:
-    """Write the spec's MJCF atomically (temporary file, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(spec.to_xml())
-    tmp.replace(path)
-    return path
+    """Write the spec's MJCF atomically (:func:`~spreader_mj.config.files.write_atomic`)."""
+    return write_atomic(path, spec.to_xml())

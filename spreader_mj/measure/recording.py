@@ -44,13 +44,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import uuid
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
+from spreader_mj.config.files import atomic_path
 from spreader_mj.sim.events import LANDED
 from spreader_mj.machine.model import scene_sides, side_name
 from spreader_mj.machine.parts import CLASS_RGBA
@@ -668,56 +668,46 @@ def write_recording(result, path, *, image=None, fan_image=None, tagged: int = 5
     """
     import rerun as rr
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     run_id = uuid.uuid4()
-    tmp = path.with_name(f".{path.name}.{run_id.hex[:12]}.partial")
     rec = rr.RecordingStream("spreader-mj", recording_id=str(run_id))
-    complete = False
-    try:
-        c = result.config
-        rec.set_log_time_enabled(False)  # one clock: the simulated time
-        rec.set_log_tick_enabled(False)
-        rec.save(tmp, default_blueprint=default_blueprint(result, has_image=image is not None))
-        rec.send_recording_name(f"{c.run.scene} τ={c.geometry.tau_deg:g}° {c.operation.speed_rpm:g} rpm "
-                                f"seed {c.run.seed}" + (" (stopped)" if result.stopped else ""))
-        times = frame_times_s(result)
-        e = result.events
-        cls = size_class_of(result)
-        n_classes = len(c.material.size_classes_mm)
-        colors = _class_colors(n_classes)
-
-        rec.log("/world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        land = e.land_pos_m[np.isfinite(e.land_time_s)]
-        reach = float(np.max(np.abs(land[:, :2]))) if len(land) else 0.0
-        half = max(10.0, 1.15 * reach)
-        _log_geometry(rec, rr, result.model, plane_half_m=(half, half))
-        _log_bodies(rec, rr, result, times)
-
-        # No AnnotationContext for the classes: building one imports pyarrow.compute
-        # (~0.1 s, a fifth of the recording's cost); colours are explicit, the
-        # legend is in the first /status entry.
-        if len(times):
-            _log_particles(rec, rr, result, times, cls, colors)
-            _log_tracks(rec, rr, result, times, choose_tagged(result, tagged), colors, cls)
-            _log_landings(rec, rr, result, times, cls, colors)
-            _log_scalars(rec, rr, result, times)
-        if image is not None:
-            _log_image(rec, rr, image, fan_image, float(result.snapshot_time_s))
-        _log_status(rec, rr, result, times)
+    with atomic_path(path) as tmp:
         try:
-            from spreader_mj.config.params import to_toml
-            rec.log("/config", rr.TextDocument(to_toml(c), media_type="text/plain"), static=True)
-        except Exception:  # pragma: no cover - the config is informative only
-            pass
-        rec.flush()
-        complete = True
-    finally:
-        rec.disconnect()
-        if not complete:
+            c = result.config
+            rec.set_log_time_enabled(False)  # one clock: the simulated time
+            rec.set_log_tick_enabled(False)
+            rec.save(tmp, default_blueprint=default_blueprint(result, has_image=image is not None))
+            rec.send_recording_name(f"{c.run.scene} τ={c.geometry.tau_deg:g}° {c.operation.speed_rpm:g} rpm "
+                                    f"seed {c.run.seed}" + (" (stopped)" if result.stopped else ""))
+            times = frame_times_s(result)
+            e = result.events
+            cls = size_class_of(result)
+            n_classes = len(c.material.size_classes_mm)
+            colors = _class_colors(n_classes)
+
+            rec.log("/world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+            land = e.land_pos_m[np.isfinite(e.land_time_s)]
+            reach = float(np.max(np.abs(land[:, :2]))) if len(land) else 0.0
+            half = max(10.0, 1.15 * reach)
+            _log_geometry(rec, rr, result.model, plane_half_m=(half, half))
+            _log_bodies(rec, rr, result, times)
+
+            # No AnnotationContext for the classes: building one imports pyarrow.compute
+            # (~0.1 s, a fifth of the recording's cost); colours are explicit, the
+            # legend is in the first /status entry.
+            if len(times):
+                _log_particles(rec, rr, result, times, cls, colors)
+                _log_tracks(rec, rr, result, times, choose_tagged(result, tagged), colors, cls)
+                _log_landings(rec, rr, result, times, cls, colors)
+                _log_scalars(rec, rr, result, times)
+            if image is not None:
+                _log_image(rec, rr, image, fan_image, float(result.snapshot_time_s))
+            _log_status(rec, rr, result, times)
             try:
-                os.unlink(tmp)
-            except FileNotFoundError:
+                from spreader_mj.config.params import to_toml
+                rec.log("/config", rr.TextDocument(to_toml(c), media_type="text/plain"), static=True)
+            except Exception:  # pragma: no cover - the config is informative only
                 pass
-    os.replace(tmp, path)
-    return path
+            rec.flush()
+        finally:
+            rec.disconnect()  # closes the file before it is renamed (or removed, on an error)
+    return Path(path)

@@ -21,13 +21,13 @@ LOST          4    gone without landing (left the domain, guard tripped)
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
 import numpy as np
+
+from spreader_mj.config.files import atomic_path
 
 PENDING = 0
 ON_UNIT = 1
@@ -176,25 +176,14 @@ def field_names() -> tuple[str, ...]:
 def save_events(path: str | Path, events: Events) -> Path:
     """Write ``events`` to ``path`` as an uncompressed NPZ, atomically.
 
-    The table goes to a temporary file in the same directory, which then
-    replaces ``path`` (``os.replace``), so a reader never sees half a file.
-    The file holds one array per field plus ``format_version``. Returns the path.
+    (:func:`~spreader_mj.config.files.atomic_path`: a reader never sees half
+    a file). The file holds one array per field plus ``format_version``.
+    Returns the path.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, format_version=np.int64(FORMAT_VERSION), **events.as_dict())
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    # A file handle: savez would append ".npz" to a temporary name without it.
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, format_version=np.int64(FORMAT_VERSION), **events.as_dict())
     return path
 
 

@@ -95,6 +95,7 @@ from spreader_mj.sim.flight import FlightModel, step as flight_step
 from spreader_mj.config.landings import LandingSet
 from spreader_mj.machine.hopper import build_hopper_model, expected_outlet_flow_kgps
 from spreader_mj.sim.stepping import GuardError
+from spreader_mj.config.files import json_clean
 from spreader_mj.config.params import Config, ParameterError
 
 GENERATION_SPEED_MPS = 1.0
@@ -726,7 +727,7 @@ class HopperRun:
             if t >= self._next_record - 1e-12:
                 self._record(t)
                 self._next_record += RECORD_INTERVAL_S
-        return _clean(self.hopper_measurement(t_end))
+        return json_clean(self.hopper_measurement(t_end))
 
     def hopper_measurement(self, t_end: float) -> dict:
         """The hopper's part of the measurement: outlet flow, steady window, settling, cost."""
@@ -858,7 +859,7 @@ class HopperRun:
             out["feed_settings"] = feed_settings(out, cfg)
         except ValueError:
             out["feed_settings"] = None
-        return _clean(out)
+        return json_clean(out)
 
 
 DEFINITIONS = {
@@ -880,22 +881,6 @@ DEFINITIONS = {
     "settle": ("left_while_closed counts hopper parcels that crossed the conversion plane or escaped before the "
                "baffle opened; kinetic energy is translational + rotational of all hopper parcels."),
 }
-
-
-def _clean(value):
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _clean(value.tolist())
-    if isinstance(value, (np.floating, float)):
-        return None if not math.isfinite(float(value)) else float(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.bool_):
-        return bool(value)
-    return value
 
 
 # -- the feed of the cheap scenes -------------------------------------------------
@@ -998,4 +983,4 @@ def feed_settings_toml(settings: dict, *, source: str = "") -> str:
     """TOML text of a ``[feed]`` section."""
     header = ("# [feed] of the single/dual scenes, measured on the full machine" + (f" ({source})" if source else "")
               + "\n# `spreader-mj run --scene dual --config THIS_FILE` feeds the cheap scene like it\n\n")
-    return header + tomli_w.dumps({"feed": settings})
+    return header + tomli_w.dumps({"feed": json_clean(settings)})

@@ -73,6 +73,7 @@ from spreader_mj.sim import events as ev
 from spreader_mj.machine import frames
 from spreader_mj.sim.feeding import FeedPlan
 from spreader_mj.machine.model import build_spec
+from spreader_mj.config.files import write_json
 from spreader_mj.config.params import Config, to_dict
 from spreader_mj.study.reference import BladeProblem, BladeResult, solve_reference
 from spreader_mj.sim.stepping import GuardError, Stepper
@@ -877,7 +878,6 @@ def plot(study: Study, path) -> None:
 
 def write_outputs(study: Study, out_dir) -> dict[str, Any]:
     """CSV files, the PNG plot, ``numerical_error.json`` and ``study.json`` under ``out_dir``."""
-    import json
     from pathlib import Path
 
     out = Path(out_dir)
@@ -889,13 +889,13 @@ def write_outputs(study: Study, out_dir) -> dict[str, Any]:
                             **v["setting"].as_dict()} for k, v in study.jet.items()])
     plot(study, out / "accuracy.png")
     table = numerical_error_table(study)
-    (out / "numerical_error.json").write_text(json.dumps(table, indent=1, sort_keys=False) + "\n")
+    write_json(out / "numerical_error.json", table, indent=1)
     meta = {"quick": study.quick, "cpu_s": study.cpu_s, "refined": study.refined_key,
             "seed_noise_1sigma": study.noise, "refined_seeds": study.n_refined,
             "chosen_default": study.chosen["key"] if study.chosen else None,
             "chosen_default_soft_friction": study.chosen_soft["key"] if study.chosen_soft else None,
             "config": to_dict(study.config)}
-    (out / "study.json").write_text(json.dumps(meta, indent=1) + "\n")
+    write_json(out / "study.json", meta, indent=1)
     return table
 
 

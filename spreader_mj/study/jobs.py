@@ -34,7 +34,8 @@ from typing import Callable
 from spreader_mj.sim.events import save_events
 from spreader_mj.config.landings import RUN_COPY, landing_record, write_landings
 from spreader_mj.config.params import Config, to_toml
-from spreader_mj.study.rundir import staged_directory, write_json
+from spreader_mj.config.files import write_json
+from spreader_mj.study.rundir import staged_directory
 from spreader_mj.sim.simulation import simulate
 from spreader_mj.study.summary import build_summary
 

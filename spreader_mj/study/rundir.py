@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import shutil
 import tempfile
@@ -40,10 +39,3 @@ def staged_directory(final: str | Path):
     os.replace(tmp, final)
     shutil.rmtree(final.with_name(final.name + FAILED_SUFFIX), ignore_errors=True)
 
-
-def write_json(path: str | Path, data) -> None:
-    """Write JSON atomically."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
-    os.replace(tmp, path)

@@ -12,6 +12,7 @@ import numpy as np
 from spreader_mj.measure import metrics
 from spreader_mj.sim.events import PENDING
 from spreader_mj.machine.model import scene_sides
+from spreader_mj.config.files import json_clean
 from spreader_mj.config.params import to_dict
 from spreader_mj.sim.simulation import SimulationResult
 
@@ -107,18 +108,6 @@ def numerical_error(config) -> dict | None:
     return entry
 
 
-def _clean(value):
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    if isinstance(value, (np.floating, float)):
-        return None if not math.isfinite(float(value)) else float(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
-
-
 def build_summary(result: SimulationResult, *, wall_time_s: float) -> dict:
     """Every figure of a run with its definition; NaN becomes null."""
     e = result.events
@@ -160,4 +149,4 @@ def build_summary(result: SimulationResult, *, wall_time_s: float) -> dict:
             exit_speed_population=("Exit speeds are over thrown parcels: those that left the rim's sphere "
                                    "after touching the unit at a bookkeeping round.")),
     }
-    return _clean(summary)
+    return json_clean(summary)

@@ -48,7 +48,8 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from spreader_mj.config.values import parse_values
 from spreader_mj.config.params import Config, ParameterError, from_dict, load_config, to_dict, validate
-from spreader_mj.study.rundir import COMPLETE_MARKER, is_complete, write_json
+from spreader_mj.config.files import TEMP_SUFFIX, atomic_path, write_atomic, write_json
+from spreader_mj.study.rundir import COMPLETE_MARKER, is_complete
 
 TAU = "geometry.tau_deg"
 RPM = "operation.speed_rpm"
@@ -449,12 +450,6 @@ def _cell(value: Any) -> str:
     return str(value)
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _csv_text(header: list[str], rows: list[Mapping[str, Any]]) -> str:
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
@@ -563,8 +558,8 @@ class Results:
     def write(self) -> None:
         """Replace summary.csv, curves.csv and failures.json atomically."""
         out = self.sweep.out
-        _write_atomic(out / SUMMARY_CSV, _csv_text(*self.summary_rows()))
-        _write_atomic(out / CURVES_CSV, _csv_text(*self.curve_rows()))
+        write_atomic(out / SUMMARY_CSV, _csv_text(*self.summary_rows()))
+        write_atomic(out / CURVES_CSV, _csv_text(*self.curve_rows()))
         write_json(out / FAILURES_JSON, self.failures())
 
 
@@ -690,10 +685,9 @@ def write_plots(results: Results) -> list[Path]:
             fig.text(0.01, 0.01, caption, fontsize=7, ha="left", va="bottom")
         fig.tight_layout(rect=(0, 0.03, 1, 1))
         path = directory / PLOT_FILES[tag]
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        fig.savefig(tmp, format="png", dpi=110)
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format="png", dpi=110)
         plt.close(fig)
-        os.replace(tmp, path)
         written.append(path)
     return written
 
@@ -750,7 +744,7 @@ def run_sweep(sweep: Sweep, *, executor: str = "local", jobs: int | None = None,
                 results.load_complete(spec)
             else:
                 todo.append(spec)
-        for leftover in [*sweep.out.glob("*.tmp"), *sweep.out.glob(f"{PLOTS_DIR}/.*.tmp")]:
+        for leftover in [*sweep.out.glob(f"*{TEMP_SUFFIX}"), *sweep.out.glob(f"{PLOTS_DIR}/.*{TEMP_SUFFIX}")]:
             if leftover.is_file():  # half-written CSV/JSON/PNG of a killed sweep
                 leftover.unlink()
         for spec in todo:  # stale staging of killed runs; run_job replaces .failed itself
