@@ -111,6 +111,23 @@ def test_setting_key_is_the_summary_key():
     assert A.Setting.of(soft).key() == key + ",friction_timeconst_steps=100"
 
 
+@pytest.mark.parametrize("solver, contact", [
+    ({}, {}),
+    ({"timestep_s": 2.5e-5, "integrator": "RK4", "solver": "CG"}, {"friction_timeconst_s": 8.75e-5}),
+    ({"timestep_s": 1e-4}, {"cone": "pyramidal", "speculative": False, "friction_timeconst_s": 1e-2}),
+    ({"timestep_s": 3e-5}, {"friction_timeconst_s": 3e-5 * 7.25}),
+])
+def test_a_summary_looks_up_the_key_the_study_writes(monkeypatch, solver, contact):
+    """The writer (``Setting.key``) and the reader (``summary.numerical_error``) share one key function."""
+    from spreader_mj.study import summary
+
+    config = Config().replace(solver=solver, contact=contact)
+    key = A.Setting.of(config).key()
+    monkeypatch.setattr(summary, "numerical_error_table", lambda: {
+        "contact": summary.contact_fingerprint(config), "settings": {key: {"found": key}}})
+    assert numerical_error(config) == {"found": key}
+
+
 def test_the_package_table_serves_run_summaries():
     table = json.loads(NUMERICAL_ERROR_FILE.read_text())
     assert table["source"] and table["settings"]

@@ -77,13 +77,10 @@ from spreader_mj.config.files import write_json
 from spreader_mj.config.params import Config, to_dict
 from spreader_mj.study.reference import BladeProblem, BladeResult, solve_reference
 from spreader_mj.sim.stepping import GuardError, Stepper
-from spreader_mj.study.summary import contact_fingerprint
+from spreader_mj.study.summary import FRICTION_TIMECONST_STEPS, contact_fingerprint, numerical_error_key
 
 REFERENCE_START = {"r0_m": 0.08, "height0_m": 0.02, "phi0_deg": 95.0}
 """SPEC §5's start: 0.08 m out, 0.02 m up the blade, at the default feed angle."""
-
-FRICTION_TIMECONST_STEPS = 3.5
-"""``contact.friction_timeconst_s`` follows the step at this ratio (docs/contact_calibration.md)."""
 
 SPEED_TOL = 0.01
 """Target of the study: relative exit-speed error."""
@@ -118,11 +115,9 @@ class Setting:
 
     def key(self) -> str:
         """``summary.numerical_error``'s key for these settings (friction at the calibrated rule)."""
-        key = (f"dt={self.timestep_s:g},integrator={self.integrator},cone={self.cone},"
-               f"solver={self.solver},speculative={self.speculative}")
-        if not math.isclose(self.friction_steps, FRICTION_TIMECONST_STEPS, rel_tol=1e-6):
-            key += f",friction_timeconst_steps={round(self.friction_steps, 6):g}"
-        return key
+        return numerical_error_key(timestep_s=self.timestep_s, integrator=self.integrator, cone=self.cone,
+                                   solver=self.solver, speculative=self.speculative,
+                                   friction_steps=self.friction_steps)
 
     def apply(self, config: Config) -> Config:
         """``config`` with these settings; ``contact.friction_timeconst_s = friction_steps · dt``.

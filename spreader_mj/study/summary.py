@@ -89,16 +89,33 @@ def contact_fingerprint(config) -> dict:
     return {k: v for k, v in to_dict(config)["contact"].items() if k not in varied}
 
 
+FRICTION_TIMECONST_STEPS = 3.5
+"""``contact.friction_timeconst_s`` follows the step at this ratio (docs/contact_calibration.md)."""
+
+
+def numerical_error_key(*, timestep_s: float, integrator: str, cone: str, solver: str, speculative: bool,
+                        friction_steps: float) -> str:
+    """Key of ``numerical_error.json``'s entry for these solver settings.
+
+    ``dt=…,integrator=…,cone=…,solver=…,speculative=…``, with
+    ``,friction_timeconst_steps=…`` appended when the friction time constant
+    is not :data:`FRICTION_TIMECONST_STEPS` steps (an entry holds for its
+    ratio only). Written by ``spreader-mj accuracy``, read by every summary.
+    """
+    key = f"dt={timestep_s:g},integrator={integrator},cone={cone},solver={solver},speculative={speculative}"
+    if not math.isclose(friction_steps, FRICTION_TIMECONST_STEPS, rel_tol=1e-6):
+        key += f",friction_timeconst_steps={round(friction_steps, 6):g}"
+    return key
+
+
 def numerical_error(config) -> dict | None:
     """Measured numerical error of each metric at this run's solver settings, if studied."""
     table = numerical_error_table()
     if table is None:
         return None
     s, c = config.solver, config.contact
-    key = f"dt={s.timestep_s:g},integrator={s.integrator},cone={c.cone},solver={s.solver},speculative={c.speculative}"
-    steps = c.friction_timeconst_s / s.timestep_s  # the study's entries hold for this ratio only
-    if not math.isclose(steps, 3.5, rel_tol=1e-6):
-        key += f",friction_timeconst_steps={round(steps, 6):g}"
+    key = numerical_error_key(timestep_s=s.timestep_s, integrator=s.integrator, cone=c.cone, solver=s.solver,
+                              speculative=c.speculative, friction_steps=c.friction_timeconst_s / s.timestep_s)
     if table.get("contact") != contact_fingerprint(config):
         return {"note": "the contact model differs from the one the accuracy study measured "
                         "(rerun `spreader-mj accuracy --install`)", "study": table.get("source")}
