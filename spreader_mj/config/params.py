@@ -48,6 +48,7 @@ class Geometry:
     """The throwing unit (SPEC §3). Lengths in metres, angles in degrees."""
 
     disc_radius_m: float = bounded(0.25, 0.01, 5.0)
+    """Radius R of each disc; the blades end at its rim."""
     disc_tilt_deg: float = bounded(75.0, 0.0, 90.0)
     """Tilt α of each disc from the horizontal."""
     tau_deg: float = bounded(80.0, 0.0, 180.0, lo_inclusive=False, hi_inclusive=False)
@@ -55,14 +56,15 @@ class Geometry:
     disc_spacing_m: float = bounded(0.32, POSITIVE)
     """Distance Lp between the two disc centres along x."""
     blades_per_disc: int = bounded(4, 1, 16)
+    """Blades on each disc, evenly spaced."""
     blade_root_radius_m: float = bounded(0.04, NONNEGATIVE)
     """Assumption: the blades span from this radius to the rim."""
     blade_height_m: float = bounded(0.06, POSITIVE)
     """Assumption: blade height h_b off the disc face, along the blade plane."""
     blade_thickness_m: float = bounded(0.004, POSITIVE)
-    """Assumption."""
+    """Assumption: thickness of each blade plate."""
     disc_thickness_m: float = bounded(0.005, POSITIVE)
-    """Assumption."""
+    """Assumption: thickness of each disc plate."""
     disc_height_m: float = bounded(1.0, POSITIVE)
     """Assumption: height H of the disc centres above the ground (z = -H)."""
     housing: bool = False
@@ -74,6 +76,7 @@ class Operation:
     """How the machine is run."""
 
     speed_rpm: float = bounded(700.0, 0.0, 5000.0, lo_inclusive=False)
+    """Disc speed in revolutions per minute (:attr:`omega_radps` in rad/s)."""
     travel_speed_mps: float = bounded(3.6, 0.0, 50.0)
     """Machine travel speed; +x is rear, so the machine moves toward -x."""
     spin_kp: float = bounded(200.0, POSITIVE)
@@ -90,6 +93,7 @@ class Material:
     """Particles and their surroundings (SPEC §3 and the DEM table)."""
 
     particle_density_kgpm3: float = bounded(800.0, POSITIVE)
+    """Density of the fertilizer granules."""
     reference_particle_mass_kg: float = bounded(4e-4, POSITIVE)
     """Mass of the single-particle model's particle."""
     size_classes_mm: tuple[float, ...] = (1.25, 3.75, 7.5, 12.5, 25.0)
@@ -97,8 +101,10 @@ class Material:
     mass_fractions: tuple[float, ...] = (0.4160, 0.2615, 0.1515, 0.1440, 0.0270)
     """Mass fraction of each size class (normalised on use)."""
     steel_density_kgpm3: float = bounded(7900.0, POSITIVE)
+    """Density of discs, blades and hopper (their inertia under the spin servo)."""
     gravity_mps2: float = bounded(9.81, 0.0, 100.0)
     air_density_kgpm3: float = bounded(1.2, NONNEGATIVE)
+    """Density of the air the particles fly through (drag and Magnus forces)."""
 
 
 @dataclass(frozen=True)
@@ -106,7 +112,8 @@ class Contact:
     """Contact model per pair (friction μ, normal restitution e).
 
     MuJoCo has no JKR cohesion; the study's surface energies are not modelled.
-    The solver settings are the calibrated defaults (``tools/calibrate_contact.py``).
+    The solver settings are the calibrated defaults (``tools/calibrate_contact.py``,
+    ``docs/contact_calibration.md``); what they rest on is ``docs/parameters.md#contact``.
     """
 
     steel_friction: float = bounded(0.11, 0.0, 5.0)
@@ -118,78 +125,67 @@ class Contact:
     particle_collisions: bool = True
     """Particle–particle contacts; they shape the stream, so on by default."""
     friction_timeconst_s: float = bounded(1.75e-4, POSITIVE)
-    """Time constant of the friction constraint (``solreffriction``), 3.5 steps
-    of the default timestep (calibrated at 1e-4 s, 3.5e-4 s): impacts then take the Coulomb tangential
-    impulse (45° on steel keeps 0.824 of the tangential speed) at the price of
-    hops of a lightly loaded sliding particle (first hop ~5 mm at 5 m/s). It
-    does not scale with the step: keep it at ~3.5·``solver.timestep_s``
-    (``docs/contact_calibration.md``)."""
+    """Time constant of the friction constraint (``solreffriction``): 3.5 default steps, so that
+    impacts take the Coulomb tangential impulse. It does not scale with the step: keep it at
+    ~3.5·``solver.timestep_s``, at least 2 steps (``docs/parameters.md#contact``)."""
     recovery_timeconst_s: float = bounded(0.0, NONNEGATIVE)
-    """Time over which a weak contact stiffness would push an overlap out; 0 (off) by default:
-    with speculative contacts any stiffness splits a fast impact over two steps and its
-    restitution falls anywhere in 0…0.6 (measured, docs/contact_calibration.md)."""
+    """Time over which a weak contact stiffness would push an overlap out; 0 (off) by default, as
+    any stiffness spoils the restitution of fast impacts (``docs/parameters.md#contact``).
+    Else at least 5 ``solver.timestep_s``."""
     steel_layer_impedance: float = bounded(0.1, 0.0001, 0.9999)
-    """solimp d0 of particle–steel contacts: with a thin soft layer (impedance rising from
-    this value to ``impedance`` over ``steel_layer_width_m``) a particle sliding on a blade
-    stops hopping (0.05 mm at 5 m/s instead of 4.7 mm) while impacts keep their Coulomb
-    impulse (45°: 0.825); slow (< 2 m/s) impacts on steel lose some restitution. Set it
-    equal to ``impedance`` to remove the layer."""
+    """solimp d0 of particle–steel contacts: a thin soft layer (impedance rising from this
+    value to ``impedance`` over ``steel_layer_width_m``) stops a particle sliding on a blade
+    from hopping (``docs/parameters.md#contact``). Set it equal to ``impedance`` to remove
+    the layer."""
     steel_layer_width_m: float = bounded(1e-5, POSITIVE)
+    """Depth of the soft layer of steel contacts (solimp width of the steel pairs)."""
     solimp_width_m: float = bounded(0.001, POSITIVE)
+    """solimp width of every contact but the particle–steel pairs (whose is ``steel_layer_width_m``)."""
     impedance: float = bounded(0.995, 0.0001, 0.9999)
     """solimp d0 = dwidth of the steel (beyond its soft layer) and soil contacts: close to 1
     makes the one-step damper nearly rigid."""
     particle_impedance: float = bounded(0.995, 0.0001, 0.9999)
-    """solimp d0 = dwidth of particle–particle contacts. Their constraint leaks (1 - d) of
-    the load times the mass ratio (8000 between 25 and 1.25 mm spheres), so a small sphere
-    pressed by a large one is squeezed in: 2.7 radii measured once at 900 rpm (a 1.25 mm
-    sphere into a 12.5 mm one; the squeeze guard stops such a run). Nearer 1 the leak
-    shrinks (1.5 radii at 0.998 in that run) but the stiffer constraint makes energy in
-    crowds of mixed sizes: at 0.998 the fastest exits of the mass-ratio-8000 stability
-    cases reach 3.0–3.2 ωR (1.6–2.7 at 0.995), at 0.999 a default dual run threw a
-    particle at 62 m/s (energy guard), and on the steel pairs 0.9999 threw them at
-    85–140 m/s. Restitution is 0.600 at 2/10/25 m/s at 0.995 and at 0.998."""
+    """solimp d0 = dwidth of particle–particle contacts. Their constraint leaks (1 - d) of the
+    load times the mass ratio, so a small sphere pressed by a large one is squeezed in; nearer
+    1 the leak shrinks but the stiffer constraint makes energy in crowds of mixed sizes
+    (``docs/parameters.md#contact``)."""
     cone: str = one_of("elliptic", CONES)
     """Friction cone: "elliptic" (honours the friction time constant) or "pyramidal"."""
     speculative: bool = True
-    """MuJoCo 4 speculative contacts. On by default: without them 1.25 mm spheres
-    meeting at ~20 m/s overlap by more than their radius within one 1e-4 s step."""
+    """MuJoCo 4 speculative contacts, on by default: without them the smallest spheres overlap
+    by more than their radius in one step at stream speeds (``docs/parameters.md#contact``)."""
 
 
 @dataclass(frozen=True)
 class Solver:
-    """MuJoCo integration settings."""
+    """MuJoCo integration settings and the guards that stop a run gone wrong.
+
+    Their error against run time is ``docs/accuracy.md``; what the defaults
+    rest on is ``docs/parameters.md#solver``.
+    """
 
     timestep_s: float = bounded(5e-5, 1e-6, 4e-4)
-    """At 1e-4 s a 1.25 mm sphere met by a blade at ~11 m/s sank 1.6 radii into it (measured,
-    speculative contacts on); at 5e-5 s the deepest overlap of a default run was 0.31 radii,
-    for 1.5x the cost. See docs/accuracy.md for the error against run time."""
+    """MuJoCo step of the unit's model: small enough that the smallest sphere met by a blade
+    does not sink deep into it (``docs/parameters.md#solver``)."""
     integrator: str = one_of("implicitfast", INTEGRATORS)
+    """MuJoCo integrator."""
     solver: str = one_of("Newton", SOLVERS)
-    """Newton: on a loaded unit (~50 spheres) it cost less than CG and PGS per simulated
-    second (measured); avoid it at thousands of spheres with elliptic cones (notes)."""
+    """MuJoCo constraint solver; Newton is the cheapest on a loaded unit
+    (``docs/parameters.md#solver``)."""
     iterations: int = bounded(50, 1, 10000)
+    """Most constraint-solver iterations per step."""
     max_penetration_ratio: float = bounded(3.0, 0.0, 10.0, lo_inclusive=False)
     """Guard: stop when a particle sinks deeper than this fraction of its radius into steel
-    or the ground (true overlap from the geometry, looked at every 0.1 ms). A sphere met
-    head-on by a blade sinks about v·dt·(1 - steel_layer_impedance) through the soft layer
-    in its first step before the damper holds it: 1.7–2.2 radii for 1.25 mm spheres at
-    900 rpm and the default step (measured 1.84 in the study preset's sweep), 0.7–0.9 at
-    700 rpm. At 3 radii the smallest sphere's centre is still 1.2 radii off a 4 mm blade's
-    mid-plane; a centre that crosses it is the tunnelling guard's."""
+    or the ground (true overlap from the geometry, looked at every 0.1 ms); a centre that
+    crosses a blade's mid-plane is the tunnelling guard's (``docs/parameters.md#solver``)."""
     max_squeeze_ratio: float = bounded(2.0, 0.0, 10.0, lo_inclusive=False)
     """Guard: stop when two particles overlap by more than this fraction of the smaller one's
-    radius; at 2 the smaller sphere is wholly inside the larger. The one-step damper has no
-    positional recovery and its constraint leaks (1 - ``contact.particle_impedance``) of the
-    load times the mass ratio: at impedance 0.995 a 1.25 mm sphere was squeezed 2.7 radii
-    into a 12.5 mm one at 900 rpm (one run of the study preset's 54); elsewhere the deepest
-    measured were 0.2–1.3 radii (stability cases, default 2 s dual runs)."""
+    radius; at 2 the smaller sphere is wholly inside the larger (``contact.particle_impedance``
+    sets how far they are squeezed, ``docs/parameters.md#solver``)."""
     guard_interval_steps: int = bounded(80, 1, 10000)
     """Steps between bookkeeping rounds (feed, events, hand-off, drag, the guards of lasting
     states: non_finite, energy): 4 ms at the default step. The tunnelling and penetration
-    guards look every 0.1 ms whatever this is. Measured against 40 steps (same seeds, 2 s
-    single runs): mean exit speed within 0.14 m/s (1.4 standard errors), fan edges within
-    the seed-to-seed spread, 6 % less wall time."""
+    guards look every 0.1 ms whatever this is (``docs/parameters.md#solver``)."""
 
 
 @dataclass(frozen=True)
@@ -233,8 +229,11 @@ class Flight:
     """Flight through the air after the throwing unit."""
 
     drag: bool = True
+    """Air drag on flying particles (the study's own runs had none: sweep preset ``study``)."""
     drag_coefficient: float = bounded(0.44, NONNEGATIVE)
+    """Drag coefficient C_d of a sphere."""
     magnus: bool = False
+    """Magnus lift of spinning particles."""
     handoff: bool = True
     """Carry particles that can no longer touch the unit outside MuJoCo."""
     handoff_clearance_m: float = bounded(0.05, NONNEGATIVE)
@@ -281,7 +280,8 @@ class Hopper:
     contact_timeconst_s: float = bounded(2e-3, POSITIVE)
     """Time constant of the pile's soft contacts (solref, critically damped); >= 2 timestep_s."""
     solver_tolerance: float = bounded(1e-4, 1e-12, 0.1)
-    """Constraint solver tolerance of the hopper model (CG); 1e-8 costs ~2x for the same pile."""
+    """Constraint solver tolerance of the hopper model (CG); tighter costs more for the same
+    pile (``docs/parameters.md#hopper``)."""
     sleep_tolerance_mps: float = bounded(0.01, NONNEGATIVE)
     """Speed below which a settled island of the pile may sleep (MuJoCo sleeping)."""
     conveyor_speed_mps: float = bounded(0.0, 0.0, 5.0)
@@ -312,14 +312,16 @@ class Camera:
     lateral_m: float = bounded(0.0, -100.0, 100.0)
     """World x of the camera (0: on the central plane between the discs)."""
     min_dot_px: float = bounded(3.0, 0.0, 100.0)
-    """Smallest drawn particle diameter in pixels (real particles are often sub-pixel); 3 px dots
-    give the image's fan within 1 deg of the particles' (2 px: 1.4 deg, the pixels per dot vary more)."""
+    """Smallest drawn particle diameter in pixels (real particles are often sub-pixel); too small
+    a dot shifts the image's fan edges (``docs/parameters.md#camera``)."""
     equal_dots: bool = True
     """Draw every parcel min_dot_px across whatever its size: parcels carry equal mass, so the
     image's brightness follows mass density (true sizes would weight the few 25 mm parcels
     ~20x by area); False: true diameter, at least min_dot_px."""
     width_px: int = bounded(1280, 16, 8192)
+    """Image width."""
     height_px: int = bounded(960, 16, 8192)
+    """Image height."""
     snapshot_after_s: float = bounded(1.0, NONNEGATIVE)
     """Snapshot time after spreading starts."""
 
@@ -329,8 +331,12 @@ class Run:
     """What one run simulates."""
 
     scene: str = one_of("single", SCENES)
+    """What is simulated (``machine/model.py``): one particle on a blade, one disc, both discs,
+    or the full machine with its hopper."""
     duration_s: float = bounded(2.0, 0.0, 600.0, lo_inclusive=False)
+    """Simulated time."""
     seed: int = bounded(1, 0, 2**32 - 1)
+    """Seed of the run's random draws (repeat r of a sweep uses seed + r)."""
 
 
 @dataclass(frozen=True)
