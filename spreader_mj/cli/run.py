@@ -75,7 +75,7 @@ def run_run(args: argparse.Namespace) -> int:
         flight={"drag": False} if args.no_drag else {}) for tau in taus for rpm in rpms]
     if configs[0].run.scene == "particle":
         raise ParameterError("run.scene = 'particle' is for `spreader-mj reference`/accuracy; "
-                             "allowed here: single, dual, full")
+                             f"allowed here: {', '.join(SCENES[1:])}")
     base = Path(args.out)
     outs = ([base] if len(configs) == 1 else
             [base / f"tau{c.geometry.tau_deg:g}_rpm{c.operation.speed_rpm:g}" for c in configs])

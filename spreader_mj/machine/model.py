@@ -37,7 +37,8 @@ import numpy as np
 
 from spreader_mj.machine import frames
 from spreader_mj.config.files import write_atomic
-from spreader_mj.config.params import Config, ParameterError
+from spreader_mj.config.params import SCENES, Config, Run
+from spreader_mj.config.rules import allowed, out_of_range
 from spreader_mj.machine.hopper import add_hopper, unit_pool_demand
 from spreader_mj.machine.parts import (BIT_PARTICLE, BIT_STATIC, BLADE_RGBA, GROUND_RGBA, PARK_HEIGHT_M, PARK_SPACING_M,
                                        STEEL_RGBA, CLASS_RGBA, one_step_damper, particle_geom_settings,
@@ -321,8 +322,8 @@ def build_spec(config: Config, *, scene: str | None = None, point_mass: bool = F
       (spec, pool): the spec (not compiled) and the particle pool layout.
     """
     scene = scene or config.run.scene
-    if scene not in ("particle", "single", "dual", "full"):
-        raise ParameterError(f"scene = {scene!r}; allowed: particle, single, dual, full")
+    if scene not in SCENES:
+        raise out_of_range("scene", scene, allowed(Run, "scene"))
     spec = mujoco.MjSpec()
     spec.modelname = f"spreader_{scene}_tau{config.geometry.tau_deg:g}"
     set_options(spec, config)

@@ -47,7 +47,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from spreader_mj.config.values import parse_values
-from spreader_mj.config.params import Config, ParameterError, from_dict, load_config, to_dict, validate
+from spreader_mj.config.params import SCENES, Config, ParameterError, Run, from_dict, load_config, to_dict, validate
+from spreader_mj.config.rules import Bounds, field_bounds, out_of_range
 from spreader_mj.config.files import TEMP_SUFFIX, atomic_path, write_atomic, write_json
 from spreader_mj.study.rundir import COMPLETE_MARKER, is_complete
 
@@ -136,10 +137,13 @@ def expand_grid(axes: Mapping[str, Sequence[Any]], *, repeats: int, base_seed: i
     deterministic, and common to all points so that curves compare like with like.
     Duplicate values of an axis are dropped (first kept).
     """
-    if repeats < 1:
-        raise ParameterError(f"--repeats = {repeats} is out of range; allowed: >= 1")
-    if base_seed + repeats - 1 > 2**32 - 1:
-        raise ParameterError(f"run.seed = {base_seed} leaves no room for {repeats} repeats (seeds <= 2**32 - 1)")
+    counts = Bounds(1, math.inf, hi_inclusive=False)
+    if not counts.contains(repeats):
+        raise out_of_range("--repeats", repeats, counts.text())
+    seeds = field_bounds(Run, "seed")
+    if not seeds.contains(base_seed + repeats - 1):
+        raise ParameterError(f"run.seed = {base_seed} leaves no room for {repeats} repeats "
+                             f"(seeds in {seeds.text()})")
     keys = list(axes)
     values = [list(dict.fromkeys(axes[k])) for k in keys]
     for k, v in zip(keys, values):
@@ -188,7 +192,7 @@ def base_config(preset: str, config_path: str | Path | None,
         raise ParameterError(f"--preset {preset!r}; allowed: {', '.join(PRESETS)}")
     config = load_config(config_path, preset=PRESETS[preset], overrides=overrides)
     if config.run.scene == "particle":
-        raise ParameterError("run.scene = 'particle' cannot be swept here; allowed: single, dual, full")
+        raise ParameterError(f"run.scene = 'particle' cannot be swept here; allowed: {', '.join(SCENES[1:])}")
     return config
 
 
