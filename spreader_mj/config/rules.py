@@ -115,7 +115,7 @@ def allowed(owner: Any, name: str) -> str:
     if isinstance(rule, Bounds):
         return rule.text()
     if rule is None:
-        return "any value"
+        raise KeyError(f"field {name!r} has no rule")
     return "one of " + ", ".join(rule)
 
 
