@@ -42,7 +42,9 @@ import mujoco
 import numpy as np
 
 from spreader_mj.machine import frames
-from spreader_mj.config.params import Config, ParameterError
+from spreader_mj.config.files import write_atomic
+from spreader_mj.config.params import SCENES, Config, Run
+from spreader_mj.config.rules import allowed, out_of_range
 from spreader_mj.machine.hopper import add_hopper, unit_pool_demand
 from spreader_mj.machine.parts import (BIT_PARTICLE, BIT_STATIC, BLADE_RGBA, GROUND_RGBA, PARK_HEIGHT_M, PARK_SPACING_M,
                                        STEEL_RGBA, CLASS_RGBA, one_step_damper, particle_geom_settings,
@@ -101,7 +103,7 @@ def unit_residence_s(config: Config) -> float:
     and the default feed that is 0.10 s; at 300 rpm 0.20 s, at 1500 rpm 0.06 s.
     """
     g, f = config.geometry, config.feed
-    omega = config.operation.speed_rpm * math.pi / 30
+    omega = config.operation.omega_radps
     fall = f.inlet_gap_m / max(f.inlet_speed_mps, 0.5)
     wait = math.pi / (g.blades_per_disc * omega)
     slide = math.acosh(g.disc_radius_m / max(min(f.feed_radius_m, g.disc_radius_m), 0.1 * g.disc_radius_m)) / omega
@@ -291,7 +293,7 @@ def _reference_diameter(config: Config) -> float:
 
 def _add_keyframe(spec: mujoco.MjSpec, model: mujoco.MjModel, config: Config, sides) -> None:
     """Keyframe ``spinning``: discs at speed, motors commanding it, baffle closed."""
-    omega = config.operation.speed_rpm * 2 * math.pi / 60
+    omega = config.operation.omega_radps
     qpos = model.qpos0.copy()
     qvel = np.zeros(model.nv)
     ctrl = np.zeros(model.nu)
@@ -335,8 +337,8 @@ def build_spec(config: Config, *, scene: str | None = None, point_mass: bool = F
       (empty without the pool).
     """
     scene = scene or config.run.scene
-    if scene not in ("particle", "single", "dual", "full"):
-        raise ParameterError(f"scene = {scene!r}; allowed: particle, single, dual, full")
+    if scene not in SCENES:
+        raise out_of_range("scene", scene, allowed(Run, "scene"))
     spec = mujoco.MjSpec()
     spec.modelname = model_name(scene, config.geometry.tau_deg, pool=pool)
     set_options(spec, config)
@@ -375,10 +377,5 @@ def model_filename(scene: str, tau_deg: float, *, pool: bool = True) -> str:
 
 
 def write_model(spec: mujoco.MjSpec, path: str | Path) -> Path:
-    """Write the spec's MJCF atomically (temporary file, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(spec.to_xml())
-    tmp.replace(path)
-    return path
+    """Write the spec's MJCF atomically (:func:`~spreader_mj.config.files.write_atomic`)."""
+    return write_atomic(path, spec.to_xml())
