@@ -29,4 +29,7 @@ def class_probabilities(config: Config) -> np.ndarray:
 
 
 def sphere_mass_kg(diameter_m, density_kgpm3: float):
-    return density_kgpm3 * math.pi / 6.0 * np.asarray(diameter_m, float) ** 3
+    # d*d*d, not d**3: numpy's power has CPU-specific SIMD paths that differ in
+    # the last bit between machines, and the golden run compares bits.
+    d = np.asarray(diameter_m, float)
+    return density_kgpm3 * math.pi / 6.0 * (d * d * d)
