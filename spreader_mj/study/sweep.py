@@ -42,14 +42,15 @@ import shutil
 import statistics
 import sys
 import time
-import tomllib
 import traceback
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from spreader_mj.config.values import parse_values
-from spreader_mj.config.params import Config, ParameterError, from_dict, load_config, to_dict, validate
-from spreader_mj.study.rundir import COMPLETE_MARKER, is_complete, write_json
+from spreader_mj.config.params import SCENES, Config, ParameterError, Run, from_dict, load_config, to_dict, validate
+from spreader_mj.config.rules import Bounds, field_bounds, out_of_range
+from spreader_mj.config.files import TEMP_SUFFIX, atomic_path, write_atomic, write_json
+from spreader_mj.study.rundir import COMPLETE_MARKER, is_complete
 
 TAU = "geometry.tau_deg"
 RPM = "operation.speed_rpm"
@@ -136,10 +137,13 @@ def expand_grid(axes: Mapping[str, Sequence[Any]], *, repeats: int, base_seed: i
     deterministic, and common to all points so that curves compare like with like.
     Duplicate values of an axis are dropped (first kept).
     """
-    if repeats < 1:
-        raise ParameterError(f"--repeats = {repeats} is out of range; allowed: >= 1")
-    if base_seed + repeats - 1 > 2**32 - 1:
-        raise ParameterError(f"run.seed = {base_seed} leaves no room for {repeats} repeats (seeds <= 2**32 - 1)")
+    counts = Bounds(1, math.inf, hi_inclusive=False)
+    if not counts.contains(repeats):
+        raise out_of_range("--repeats", repeats, counts.text())
+    seeds = field_bounds(Run, "seed")
+    if not seeds.contains(base_seed + repeats - 1):
+        raise ParameterError(f"run.seed = {base_seed} leaves no room for {repeats} repeats "
+                             f"(seeds in {seeds.text()})")
     keys = list(axes)
     values = [list(dict.fromkeys(axes[k])) for k in keys]
     for k, v in zip(keys, values):
@@ -181,33 +185,14 @@ def parse_vary(items: Iterable[str]) -> dict[str, list[Any]]:
 
 # ------------------------------------------------------------------- config
 
-def _merge(into: dict, more: Mapping) -> dict:
-    for section, values in more.items():
-        if isinstance(values, Mapping):
-            into.setdefault(section, {}).update(values)
-        else:
-            into[section] = values
-    return into
-
-
 def base_config(preset: str, config_path: str | Path | None,
                 overrides: Mapping[str, Mapping[str, Any]]) -> Config:
     """Defaults ← ``preset`` ← the TOML file ← ``overrides`` (``--set``, then the flags); validated."""
     if preset not in PRESETS:
         raise ParameterError(f"--preset {preset!r}; allowed: {', '.join(PRESETS)}")
-    data = _merge({}, {s: dict(v) for s, v in PRESETS[preset].items()})
-    if config_path is not None:
-        p = Path(config_path)
-        try:
-            _merge(data, tomllib.loads(p.read_text()))
-        except FileNotFoundError:
-            raise ParameterError(f"config file {p} does not exist") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ParameterError(f"config file {p} is not valid TOML: {exc}") from None
-    _merge(data, overrides)
-    config = validate(from_dict(data))
+    config = load_config(config_path, preset=PRESETS[preset], overrides=overrides)
     if config.run.scene == "particle":
-        raise ParameterError("run.scene = 'particle' cannot be swept here; allowed: single, dual, full")
+        raise ParameterError(f"run.scene = 'particle' cannot be swept here; allowed: {', '.join(SCENES[1:])}")
     return config
 
 
@@ -469,12 +454,6 @@ def _cell(value: Any) -> str:
     return str(value)
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _csv_text(header: list[str], rows: list[Mapping[str, Any]]) -> str:
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
@@ -592,8 +571,8 @@ class Results:
     def write(self) -> None:
         """Replace summary.csv, curves.csv and failures.json atomically."""
         out = self.sweep.out
-        _write_atomic(out / SUMMARY_CSV, _csv_text(*self.summary_rows()))
-        _write_atomic(out / CURVES_CSV, _csv_text(*self.curve_rows()))
+        write_atomic(out / SUMMARY_CSV, _csv_text(*self.summary_rows()))
+        write_atomic(out / CURVES_CSV, _csv_text(*self.curve_rows()))
         write_json(out / FAILURES_JSON, self.failures())
 
 
@@ -764,10 +743,9 @@ def write_plots(results: Results) -> list[Path]:
             fig.text(0.01, 0.01, caption, fontsize=7, ha="left", va="bottom")
         fig.tight_layout(rect=(0, 0.03, 1, 1))
         path = directory / PLOT_FILES[tag]
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        fig.savefig(tmp, format="png", dpi=110)
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format="png", dpi=110)
         plt.close(fig)
-        os.replace(tmp, path)
         written.append(path)
     return written
 
@@ -824,7 +802,7 @@ def run_sweep(sweep: Sweep, *, executor: str = "local", jobs: int | None = None,
                 results.load_complete(spec)
             else:
                 todo.append(spec)
-        for leftover in [*sweep.out.glob("*.tmp"), *sweep.out.glob(f"{PLOTS_DIR}/.*.tmp")]:
+        for leftover in [*sweep.out.glob(f"*{TEMP_SUFFIX}"), *sweep.out.glob(f"{PLOTS_DIR}/.*{TEMP_SUFFIX}")]:
             if leftover.is_file():  # half-written CSV/JSON/PNG of a killed sweep
                 leftover.unlink()
         for spec in todo:  # stale staging of killed runs; run_job replaces .failed itself
