@@ -15,7 +15,8 @@ from spreader_mj.measure import rendering as R
 from spreader_mj.measure import image_analysis as ia
 from spreader_mj.config.params import Config
 from spreader_mj.sim.simulation import simulate
-from spreader_mj.study.summary import fan_particles, fan_snapshot
+from spreader_mj.study.summary import fan_particles
+from spreader_mj.cli.run import _print_image_fan
 
 # A wider orthographic view than the default (6 m tall): the synthetic 3 m fans whole.
 ORTHO_CAMERA = {"orthographic": True, "distance_m": 20.0, "height_m": 2.0, "view_height_m": 6.0}
@@ -279,7 +280,7 @@ def test_render_run_without_a_snapshot_still_renders_the_composite(result, tmp_p
     assert image is None and set(fan) == {"error"} and "steady window" in fan["error"]
 
 
-def test_render_run_of_a_dual_scene(result, tmp_path):
+def test_render_run_of_a_dual_scene(result, tmp_path, capsys):
     # Two mirror-image streams from the one-disc run. The image is split at the central plane, and
     # so are the particles compared with it.
     n = len(result.events)
@@ -303,7 +304,23 @@ def test_render_run_of_a_dual_scene(result, tmp_path):
     assert fan["overlap_separation_deg"] == pytest.approx(fan["px"]["inner_edge_deg"] + fan["nx"]["inner_edge_deg"])
     caption = R.fan_caption(fan, pp, [1, -1])
     assert f"nx {fan['nx']['inner_edge_deg']:+.1f}/{fan['nx']['outer_edge_deg']:+.1f} | " in caption
-    json.dumps(fan, allow_nan=False)
+    # The combined fan needs no split: the image's agrees with the particles' (both discs' sightings).
+    window = metrics.steady_window_s(config)
+    rows = metrics.in_window(events.feed_time_s, window)
+    parcel, pos = metrics.exposure_samples(exposure, rows)
+    apex = metrics.common_apex({s: metrics.outlet_point(events.exit_pos_m[rows], events.disc[rows], side=s)
+                                for s in (1, -1)})
+    particles = metrics.combined_fan(parcel, pos, events.feed_time_s, apex=apex, resamples=2)
+    for key in ("overall_scattering_angle_deg", "px_outer_edge_deg", "nx_outer_edge_deg"):
+        assert fan["combined_fan"][key] == pytest.approx(particles[key], abs=1.0)
+    assert f"combined {fan['combined_fan']['overall_scattering_angle_deg']:.1f}" in caption
+    # The console's lines quote the same numbers (issue 20: they once said n/a where summary.json had values).
+    _print_image_fan(json.loads(json.dumps(fan, allow_nan=False)))
+    out = capsys.readouterr().out
+    for d in ("px", "nx"):
+        assert (f"fan (image, {d}): inner {fan[d]['inner_edge_deg']:.2f}°, outer {fan[d]['outer_edge_deg']:.2f}°"
+                in out), out
+    assert f"overall (combined fan) {fan['combined_fan']['overall_scattering_angle_deg']:.2f}°" in out
 
 
 # ---------------------------------------------------------------- image vs particles

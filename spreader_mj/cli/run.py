@@ -144,4 +144,9 @@ def _print_image_fan(fi: dict) -> None:
             print(f"  {label}: n/a ({part['error']})")
             continue
         print(f"  {label}: inner {_fmt(part.get('inner_edge_deg'), '°')}, outer {_fmt(part.get('outer_edge_deg'), '°')}, "
-              f"scattering {_fmt(part.get('scattering_angle_deg'), '°')}")
+              f"scattering {_fmt(part.get('scattering_angle_deg'), '°')}"
+              + ("  (image split at x = 0)" if name else ""))
+    c = fi.get("combined_fan")
+    if c:
+        print(f"  fan (image, both discs): overall (combined fan) "
+              + (f"n/a ({c['error']})" if "error" in c else _fmt(c["overall_scattering_angle_deg"], "°")))

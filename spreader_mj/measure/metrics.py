@@ -556,6 +556,36 @@ def long_exposure_fan(parcel, pos_m, feed_time_s, *, side, apex, band_m=FAN_BAND
             "edge_fraction": float(edge_fraction)}
 
 
+def common_apex(apexes: dict) -> np.ndarray:
+    """The combined fan's apex (``DEFINITIONS["combined_fan"]``): midway between the two discs'
+    apexes (3,) in ``apexes`` {side: apex}, on the central plane; for one disc, its apex moved onto
+    the plane."""
+    a = np.mean([np.asarray(v, float) for v in apexes.values()], axis=0)
+    a[0] = 0.0
+    return a
+
+
+def combined_fan_edges(theta_deg, weights, *, bandwidth_deg: float = FAN_BANDWIDTH_DEG,
+                       edge_fraction: float = FAN_EDGE_FRACTION, split_deg: float | None = None) -> tuple:
+    """(overall, px outer, nx outer) deg of the combined fan (``DEFINITIONS["combined_fan"]``) of
+    points at angles ``theta_deg`` (K,) toward +x about the common apex, weighted by ``weights`` (K,)
+    (sightings, or an image's pixel brightness): the outermost half-peak crossings of the density of
+    the points on each side of ``split_deg`` (default their weighted median angle). NaN for all
+    three when one side holds no weight."""
+    th = np.asarray(theta_deg, float).reshape(-1)
+    w = np.asarray(weights, float).reshape(-1)
+    split = weighted_percentile(th, w, 50.0) if split_deg is None else split_deg
+    upper = th >= split
+    bins = _grid_bins(th)
+    h_lower = np.bincount(bins[~upper], weights=w[~upper], minlength=_N_BINS)
+    h_upper = np.bincount(bins[upper], weights=w[upper], minlength=_N_BINS)
+    if not (h_lower.any() and h_upper.any()):
+        return (np.nan,) * 3
+    lo = _outermost_crossing(_smooth(h_lower, bandwidth_deg), edge_fraction, -1)
+    hi = _outermost_crossing(_smooth(h_upper, bandwidth_deg), edge_fraction, +1)
+    return hi - lo, hi, -lo
+
+
 def combined_fan(parcel, pos_m, feed_time_s, *, apex, band_m=FAN_BAND_M, bandwidth_deg: float = FAN_BANDWIDTH_DEG,
                  edge_fraction: float = FAN_EDGE_FRACTION, resamples: int = FAN_SE_RESAMPLES, seed: int = 0,
                  min_particles: int = MIN_FAN_PARTICLES) -> dict:
@@ -579,24 +609,12 @@ def combined_fan(parcel, pos_m, feed_time_s, *, apex, band_m=FAN_BAND_M, bandwid
     n = int(len(np.unique(parcel[rows][inside])))
     if n < max(1, min_particles):
         raise ValueError(f"only {n} parcels seen in the band about the common apex (need {min_particles})")
-    bins = _grid_bins(theta)
-    upper = theta >= weighted_percentile(theta, wb, 50.0)
-
-    def measure(h_lower, h_upper):
-        lo = _outermost_crossing(_smooth(h_lower, bandwidth_deg), edge_fraction, -1)
-        hi = _outermost_crossing(_smooth(h_upper, bandwidth_deg), edge_fraction, +1)
-        return hi - lo, hi, -lo
-
-    def hists(w):
-        return (np.bincount(bins[~upper], weights=w[~upper], minlength=_N_BINS),
-                np.bincount(bins[upper], weights=w[upper], minlength=_N_BINS))
-
-    overall, px, nx = measure(*hists(wb))
+    split = weighted_percentile(theta, wb, 50.0)
+    kw = dict(bandwidth_deg=bandwidth_deg, edge_fraction=edge_fraction, split_deg=split)
+    overall, px, nx = combined_fan_edges(theta, wb, **kw)
     used, inverse = np.unique(parcel[rows], return_inverse=True)
-    again = []
-    for k in block_multiplicities(np.asarray(feed_time_s, float)[used], resamples=resamples, seed=seed):
-        h = hists(wb * k[inverse])
-        again.append(measure(*h) if h[0].any() and h[1].any() else (np.nan,) * 3)
+    again = [combined_fan_edges(theta, wb * k[inverse], **kw)
+             for k in block_multiplicities(np.asarray(feed_time_s, float)[used], resamples=resamples, seed=seed)]
     se = _spread(again)
     return {"overall_scattering_angle_deg": overall, "overall_scattering_angle_se_deg": float(se[0]),
             "px_outer_edge_deg": px, "px_outer_edge_se_deg": float(se[1]),

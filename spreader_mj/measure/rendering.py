@@ -67,7 +67,7 @@ from spreader_mj.config.params import Config
 
 __all__ = ["RenderingUnavailable", "select_backend", "choose_backend", "camera_matrix", "project_points",
            "visible", "render_snapshot", "render_points", "render_composite", "render_photo", "render_run", "fan_caption", "particle_projected_angles",
-           "image_band_angles", "foreground_pixels", "central_column", "NEAR_M", "FAR_M"]
+           "image_band_angles", "image_combined_fan", "foreground_pixels", "central_column", "NEAR_M", "FAR_M"]
 
 NEAR_M = 0.05
 """Near clipping distance of the render camera (points closer are not drawn)."""
@@ -837,7 +837,33 @@ def _image_fan(bgr, config, sides, apexes, split_u, pp) -> dict:
     if "error" not in out["px"] and "error" not in out["nx"]:
         out.update(metrics.dual_fan_angles(out["px"], out["nx"]))
         out["parcels"] = out["px"]["parcels"] + out["nx"]["parcels"]
+        try:
+            out["combined_fan"] = image_combined_fan(bgr, config, metrics.common_apex(apexes), pixels=pixels)
+        except ValueError as exc:
+            out["combined_fan"] = {"error": str(exc)}
     return out
+
+
+def image_combined_fan(image_bgr, config: Config, apex_world, *, band_m=metrics.FAN_BAND_M, pixels=None) -> dict:
+    """The combined fan of both discs measured on a whole image (``metrics.combined_fan_edges``):
+    every stream pixel weighted by brightness about the common apex ``apex_world`` (3,), with no
+    split between the discs, so streams that cross are measured as the particles' combined fan is
+    (the per-disc image fans, split at x = 0, cannot see an inner edge that crosses the plane).
+    Returns ``overall_scattering_angle_deg``, ``px_outer_edge_deg``, ``nx_outer_edge_deg``."""
+    apex_uv = project_points(config, np.asarray(apex_world, float).reshape(1, 3))[0]
+    scale = _apex_scale(config, apex_world)
+    uv, brightness = foreground_pixels(image_bgr) if pixels is None else pixels
+    dx, dz = -(uv[:, 0] - apex_uv[0]) / scale, -(uv[:, 1] - apex_uv[1]) / scale  # image right = world -x
+    keep = dz > 0
+    w = metrics.band_weights(np.hypot(dx[keep], dz[keep]), band_m) * brightness[keep]
+    if np.count_nonzero(w) < metrics.MIN_FAN_PARTICLES:
+        raise ValueError("too few pixels in the band about the common apex")
+    theta = np.degrees(np.arctan2(dx[keep][w > 0], dz[keep][w > 0]))
+    overall, px, nx = metrics.combined_fan_edges(theta, w[w > 0])
+    if not np.isfinite(overall):
+        raise ValueError("the image holds a stream on one side of the common apex only")
+    return {"overall_scattering_angle_deg": overall, "px_outer_edge_deg": px, "nx_outer_edge_deg": nx,
+            "apex_m": [float(v) for v in apex_world]}
 
 
 def _edge_fit(bgr, sides, apex_uv):
@@ -883,8 +909,12 @@ def fan_caption(fan_image: dict, particles: dict, sides) -> str:
 
     pairs = ([(_DISC[sides[0]], fan_image, particles)] if len(sides) == 1 else
              [(d, fan_image[d], particles[d]) for d in ("px", "nx")])
-    return "inner/outer deg, image (cyan) | particles (dashed): " + "; ".join(
+    text = "inner/outer deg, image (cyan) | particles (dashed): " + "; ".join(
         f"{d} {part(f)} | {part(p)}" for d, f, p in pairs)
+    c = fan_image.get("combined_fan") if len(sides) == 2 else None
+    if c and "error" not in c:
+        text += f"; combined {c['overall_scattering_angle_deg']:.1f}"
+    return text
 
 
 def render_run(result, out_dir) -> tuple[dict, np.ndarray | None]:

@@ -105,14 +105,6 @@ def exposure_sightings(result: SimulationResult, window_s) -> tuple:
     return metrics.exposure_samples(result.exposure, rows)
 
 
-def common_apex(apexes: dict) -> np.ndarray:
-    """The combined fan's apex (``metrics.DEFINITIONS["combined_fan"]``): midway between the two
-    discs' apexes, on the central plane; for one disc, its apex mirrored onto the plane."""
-    a = np.mean([np.asarray(v, float) for v in apexes.values()], axis=0)
-    a[0] = 0.0
-    return a
-
-
 def fan_particles(result: SimulationResult, window_s) -> dict:
     """The long-exposure fan (``metrics.long_exposure_fan``) of the parcels fed in ``window_s``.
 
@@ -148,7 +140,7 @@ def fan_particles(result: SimulationResult, window_s) -> dict:
     out.update(px)
     combined = None
     if len(apexes) == len(sides):
-        apex = common_apex(apexes)
+        apex = metrics.common_apex(apexes)
         if len(sides) == 1:  # the study's mirror image: the stream and its reflection in x = 0
             mine = e.disc[parcel] == 1
             parcel, pos = np.concatenate([parcel[mine]] * 2), np.concatenate([pos[mine], pos[mine] * (-1, 1, 1)])
