@@ -564,7 +564,7 @@ def _hopper_boxes(config: Config) -> list[tuple[np.ndarray, np.ndarray]]:
             (np.array([-hx - t / 2, 0.0, zc]), np.array([t / 2, hy, hz]))]
 
 
-PHOTO_TURN_DEG = (15.0, -8.0)
+PHOTO_TURN_DEG = (6.0, -10.0)
 """The photo's view turned from the study's (azimuth, elevation, degrees): a little to the side
 and from above, so the discs, blades and hopper show as solids, not edge-on."""
 PHOTO_BELOW_M = 0.6
