@@ -81,10 +81,11 @@ def _keep_in_mujoco(config, t0, pos, vel, angvel, diam, *, snapshot):
     model, _, pool = build_model(kept)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, 0)
-    stepper = Stepper(model, data, pool, kept, plan_feed(kept, duration_s=0.0, seed=1), frame_times=[snapshot])
-    stepper.events = ev.Events.allocate(len(t0))
-    stepper.events.disc[:] = 1
-    stepper.events.diameter_m[:] = diam
+    events = ev.Events.allocate(len(t0))
+    events.disc[:] = 1
+    events.diameter_m[:] = diam
+    stepper = Stepper(model, data, pool, kept, plan_feed(kept, duration_s=0.0, seed=1), events=events,
+                      frame_times=[snapshot])
     classes = np.searchsorted(np.asarray(config.material.size_classes_mm) / 1000, diam - 1e-9)
     for when in np.unique(t0):
         stepper.run_until(float(when))

@@ -13,24 +13,32 @@ from spreader_mj.machine.model import build_model
 from spreader_mj.config.params import Config
 from spreader_mj.sim.simulation import simulate
 from spreader_mj.sim.feeding import plan_feed
-from spreader_mj.sim.stepping import GuardError, Stepper
+from spreader_mj.sim.guards import GuardError
+from spreader_mj.sim.stepping import Stepper
 
 
-def _one_particle(config):
-    """A particle-scene stepper with its one parcel placed by hand."""
+def _hand_fed(config, parcels=1):
+    """A stepper with an empty plan and ``parcels`` event rows for parcels placed by hand."""
     model, _, pool = build_model(config)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, 0)
-    stepper = Stepper(model, data, pool, config, FeedPlan.empty())
-    stepper.events = ev.Events.allocate(1)
-    stepper.events.disc[:] = 1
-    stepper.events.diameter_m[:] = pool.diameter_m[0]
-    return stepper, model, data
+    events = ev.Events.allocate(parcels)
+    events.disc[:] = 1
+    events.diameter_m[:] = pool.diameter_m[0]
+    return Stepper(model, data, pool, config, FeedPlan.empty(), events=events), model, data
+
+
+def _planned(config, plan):
+    """A stepper of ``config``'s scene releasing ``plan``."""
+    model, _, pool = build_model(config)
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, 0)
+    return Stepper(model, data, pool, config, plan, events=plan.event_table(config)), model, data
 
 
 def _shoot_at_blade(config, speed):
     """Fire the particle straight at blade 0's working face, from 2 cm in front of it."""
-    stepper, model, data = _one_particle(config)
+    stepper, model, data = _hand_fed(config)
     mujoco.mj_forward(model, data)
     g = model.geom("disc_px_blade0").id
     rot = data.geom_xmat[g].reshape(3, 3)
@@ -64,26 +72,23 @@ def test_the_chord_test_tells_a_crossing_through_a_plate_from_one_beside_it(plat
     # Two looks of one centre, on either side of a plate's mid-plane at (x, y) times the
     # plate's half extents in its own axes, the disc turned 1 rad.
     config = Config().replace(run={"scene": "single", "duration_s": 0.05})
-    model, _, pool = build_model(config)
-    data = mujoco.MjData(model)
-    mujoco.mj_resetDataKeyframe(model, data, 0)
-    stepper = Stepper(model, data, pool, config, FeedPlan.empty())
+    stepper, model, data = _hand_fed(config)
     data.qpos[stepper.spin_qpos] = 1.0
     mujoco.mj_kinematics(model, data)
     g = model.geom(plate).id
     half = model.geom_size[g, :2] if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX else model.geom_size[g, [0, 0]]
     local = np.array([[x * half[0], y * half[1], 0.001], [x * half[0], y * half[1], -0.001]])
     ends = data.geom_xpos[g] + local @ data.geom_xmat[g].reshape(3, 3).T
-    stepper._watch = np.array([0])
-    stepper._look_rows = stepper._look_q[:, :4]
-    stepper._look_rows[:2] = np.column_stack([np.full(2, 1.0), ends])
-    stepper._looks = 2
+    looks = np.column_stack([np.full(2, 1.0), ends])  # (2 looks, disc angle + one centre)
+    check = lambda: stepper.tunnelling.check_looks(looks, np.array([0]), clock=(0.0, 1, 1),
+                                                   slot_parcel=np.array([7]), m=model)
     if through:
         with pytest.raises(GuardError) as info:
-            stepper._tunnel_guard()
-        assert info.value.guard == "tunnelling" and plate in str(info.value)
+            check()
+        assert info.value.guard == "tunnelling" and plate in str(info.value) and "particle 7" in str(info.value)
+        assert info.value.time_s == pytest.approx(stepper.dt)  # the crossing's step
     else:
-        stepper._tunnel_guard()
+        check()
 
 
 def test_same_shot_with_speculative_contacts_bounces():
@@ -95,16 +100,17 @@ def test_same_shot_with_speculative_contacts_bounces():
     model, data = stepper.m, stepper.d
     normal = data.geom_xmat[model.geom("disc_px_blade0").id].reshape(3, 3)[:, 2]
     stepper.run_until(0.002)
-    rebound = float(stepper._velocities(np.array([0]))[0] @ normal)
+    rebound = float(stepper.velocities(np.array([0]))[0] @ normal)
     assert rebound == pytest.approx(0.6 * 60.0, rel=0.1)
 
 
 def test_energy_guard_fires_on_a_particle_faster_than_the_machine_can_make_it():
     config = Config().replace(run={"scene": "particle"})
-    stepper, model, data = _one_particle(config)
+    stepper, model, data = _hand_fed(config)
     stepper.place(0, [0.16, 0.0, 0.6], [0.0, 0.0, 1.0])
     stepper.adopt(0, 0, 0.0)
-    data.qvel[stepper.vadr[0] + 2] = 200.0  # energy from nowhere
+    dof = model.jnt_dofadr[model.body_jntadr[model.body("particle_0").id]]
+    data.qvel[dof + 2] = 200.0  # energy from nowhere
     with pytest.raises(GuardError) as info:
         stepper.run_until(0.005)
     assert info.value.guard == "energy" and "m/s" in str(info.value)
@@ -112,7 +118,7 @@ def test_energy_guard_fires_on_a_particle_faster_than_the_machine_can_make_it():
 
 def test_non_finite_guard_fires():
     config = Config().replace(run={"scene": "particle"})
-    stepper, model, data = _one_particle(config)
+    stepper, model, data = _hand_fed(config)
     stepper.place(0, [0.16, 0.0, 0.6], [np.nan, 0.0, 0.0])
     stepper.adopt(0, 0, 0.0)
     with pytest.raises(GuardError) as info:
@@ -138,26 +144,27 @@ def test_pool_guard_fires_when_the_pool_is_too_small():
 
 
 def test_feed_guard_fires_when_the_inlet_stays_blocked():
-    # Every release point of the first parcel put inside blade 0, whose frame is held
-    # (no steps): the parcel waits, and once it has waited longer than the guard allows
-    # the release stops the run naming the feed parameters to move.
-    config = Config().replace(run={"scene": "single", "duration_s": 0.05})
-    model, _, pool = build_model(config)
+    # Every release point of the first parcel put at the centre of disc 0's plate (a
+    # cylinder about the spin axis: it stays there as the disc turns): the parcel, and
+    # every one after it, waits; once it has waited longer than the guard allows, the
+    # release stops the run naming the feed parameters to move.
+    config = Config().replace(run={"scene": "single", "duration_s": 0.5})
+    plan = plan_feed(config, duration_s=0.5, seed=3)
+    model = build_model(config)[0]
     data = mujoco.MjData(model)
-    mujoco.mj_resetDataKeyframe(model, data, 0)
     mujoco.mj_kinematics(model, data)
-    plan = plan_feed(config, duration_s=0.05, seed=3)
-    blade = data.geom_xpos[model.geom("disc_px_blade0").id]
-    plan.pos_m[0] = blade
-    plan.alt_pos_m[0] = blade
-    stepper = Stepper(model, data, pool, config, plan)
-    t0 = float(plan.time_s[0])
-    stepper._release(t0)  # blocked: it waits
-    assert stepper.next_release == 0 and stepper.max_release_delay_s == 0.0
-    late = t0 + stepper.max_release_delay_allowed_s + 1e-3
+    plate = data.geom_xpos[model.geom("disc_px_plate").id]
+    plan.pos_m[0] = plate
+    plan.alt_pos_m[0] = plate
+    stepper, model, data = _planned(config, plan)
+    t0, limit, round_s = float(plan.time_s[0]), stepper.max_release_delay_allowed_s, stepper.interval * stepper.dt
+    stepper.run_until(t0 + limit / 2)  # blocked: it waits
+    assert np.all(stepper.events.state == ev.PENDING)
+    assert limit / 2 - round_s <= stepper.max_release_delay_s <= limit / 2
     with pytest.raises(GuardError) as info:
-        stepper._release(late)
+        stepper.run_until(t0 + limit + 3 * round_s)
     assert info.value.guard == "feed" and "parcel 0" in str(info.value) and "feed.inlet_gap_m" in str(info.value)
+    assert t0 + limit < info.value.time_s <= t0 + limit + round_s + 1e-9  # the first round past the limit
 
 
 def test_pool_reuse_loses_nothing():
@@ -183,19 +190,16 @@ def test_mujoco_contact_dist_never_exceeds_the_true_signed_distance():
     # above the true signed distance. Check it on every step of a crowded dual
     # run (particle-particle, blades, plates, ground) with small spheres in it.
     config = Config().replace(run={"scene": "dual", "duration_s": 0.25})
-    model, _, pool = build_model(config)
-    data = mujoco.MjData(model)
-    mujoco.mj_resetDataKeyframe(model, data, 0)
-    stepper = Stepper(model, data, pool, config, plan_feed(config, duration_s=0.25, seed=3))
+    stepper, model, data = _planned(config, plan_feed(config, duration_s=0.25, seed=3))
     worst, checked, deepest = [-np.inf], [0], {True: 0.0, False: 0.0}
 
-    def check(t):
+    def check(s, t):
         n = data.ncon
         geom = data.contact.geom[:n]
-        s0, s1 = stepper.geom_to_slot[geom[:, 0]], stepper.geom_to_slot[geom[:, 1]]
+        s0, s1 = s.bodies.geom_to_slot[geom[:, 0]], s.bodies.geom_to_slot[geom[:, 1]]
         particle = np.maximum(s0, s1) >= 0
         if particle.any():
-            depth, ratio, _, _ = stepper._penetration(geom[particle])
+            depth, ratio, _, _ = s.penetration.overlaps(geom[particle])
             worst[0] = max(worst[0], float(np.max(data.contact.dist[:n][particle] + depth)))
             squeeze = ((s0 >= 0) & (s1 >= 0))[particle]
             for kind in (True, False):
@@ -203,7 +207,7 @@ def test_mujoco_contact_dist_never_exceeds_the_true_signed_distance():
                     deepest[kind] = max(deepest[kind], float(ratio[squeeze == kind].max()))
             checked[0] += int(particle.sum())
 
-    stepper.step_hooks.append(check)
+    stepper.add_step_hook(check)
     stepper.run_until(0.25)
     assert checked[0] > 1000 and min(deepest.values()) > 0.05  # real, overlapping contacts of both kinds
     assert worst[0] <= 1e-9  # dist <= -(true overlap) on every one
@@ -234,7 +238,7 @@ def test_exit_state_is_the_state_at_the_rim_not_at_the_round_that_saw_it():
     # those of the step-by-step trajectory at the exit time, not at the round
     # (taking the round's velocity was off by 0.12 m/s here).
     config = Config().replace(run={"scene": "particle"}, material={"reference_particle_mass_kg": 8e-7})
-    stepper, model, data = _one_particle(config)
+    stepper, model, data = _hand_fed(config)
     phi0 = math.radians(135)
     data.qpos[model.jnt_qposadr[model.joint("disc_px_spin").id]] = -phi0
     mujoco.mj_forward(model, data)
@@ -245,8 +249,8 @@ def test_exit_state_is_the_state_at_the_rim_not_at_the_round_that_saw_it():
     stepper.place(0, p, np.cross(frames.spin_vector(side=1, tilt_rad=math.radians(75), omega_radps=omega), p - centre))
     stepper.adopt(0, 0, 0.0)
     track = []
-    stepper.step_hooks.append(lambda t: track.append((t, *stepper._positions(np.array([0]))[0],
-                                                      *stepper._velocities(np.array([0]))[0])))
+    stepper.add_step_hook(lambda s, t: track.append((t, *s.positions(np.array([0]))[0],
+                                                     *s.velocities(np.array([0]))[0])))
     stepper.run_until(0.06)
     e = stepper.events
     t_exit = float(e.exit_time_s[0])
@@ -266,7 +270,7 @@ def test_blade_frame_velocity_of_a_frictionless_radial_slide():
     # at the rim its velocity relative to the blade is radial, ω·sqrt(R² - r0²).
     config = Config().replace(run={"scene": "particle"}, geometry={"tau_deg": 90.0},
                               contact={"steel_friction": 0.0}, material={"gravity_mps2": 0.0})
-    stepper, model, data = _one_particle(config)
+    stepper, model, data = _hand_fed(config)
     omega = 700 * math.pi / 30
     tilt = math.radians(75)
     phi0 = math.radians(135)
@@ -287,19 +291,23 @@ def test_blade_frame_velocity_of_a_frictionless_radial_slide():
 
 def test_parked_bodies_pairs_point_away_from_the_steel_and_come_back_on_release():
     config = Config().replace(run={"scene": "single"})
-    model, _, pool = build_model(config)
-    built = np.stack([model.pair_geom1, model.pair_geom2], axis=1).copy()
-    data = mujoco.MjData(model)
-    mujoco.mj_resetDataKeyframe(model, data, 0)
-    stepper = Stepper(model, data, pool, config, FeedPlan.empty())
-    steel = set(stepper.steel.tolist())
+    compiled = build_model(config)[0]  # the same scene, its pairs as built
+    built = np.stack([compiled.pair_geom1, compiled.pair_geom2], axis=1)
+    stepper, model, data = _hand_fed(config)
+    blades = config.geometry.blades_per_disc
+    steel = {model.geom(f"disc_px_{name}").id for name in ["plate"] + [f"blade{k}" for k in range(blades)]}
     now = np.stack([model.pair_geom1, model.pair_geom2], axis=1)
     assert not (set(now.ravel().tolist()) & steel)  # every pair of the parked pool points away
-    rows = stepper._slot_pairs[3]
-    assert len(rows) == 1 + config.geometry.blades_per_disc  # plate and blades of its disc
-    stepper.place(3, [0.16, -0.1, 0.05], [0.0, 0.0, 0.0])
+    rows = stepper.bodies.pair_rows(3)
+    assert len(rows) == 1 + blades  # plate and blades of its disc
+    assert set(built[rows].ravel().tolist()) - {model.geom("particle_3").id} == steel
+    # Placed 0.6 m off the disc centre and flying away: live pairs, then handed off and parked at the round's end
+    centre = frames.disc_centre(side=1, spacing_m=config.geometry.disc_spacing_m)
+    stepper.place(3, centre + [0.0, 0.6, 0.0], [0.0, 5.0, 0.0])
+    stepper.adopt(3, 0, 0.0)
     np.testing.assert_array_equal(np.stack([model.pair_geom1, model.pair_geom2], axis=1)[rows], built[rows])
-    stepper._park(np.array([3]))
+    stepper.run_until(stepper.interval * stepper.dt)
+    assert stepper.events.state[0] == ev.AIRBORNE and len(stepper.active_slots()) == 0
     assert not (set(np.stack([model.pair_geom1, model.pair_geom2], axis=1)[rows].ravel().tolist()) & steel)
     # parked bodies' pairs never make a contact: 200 steps of the empty scene have none
     mujoco.mj_step(model, data, nstep=200)
@@ -311,18 +319,17 @@ def test_plate_frames_turned_with_the_disc_angle_match_mujoco(scene):
     # The tunnelling guard's looks keep only centres and disc angles; the plates'
     # frames are worked out from the angles. They must be MuJoCo's own.
     config = Config().replace(run={"scene": scene, "duration_s": 0.05}, geometry={"tau_deg": 70.0})
-    model, _, pool = build_model(config)
-    data = mujoco.MjData(model)
-    mujoco.mj_resetDataKeyframe(model, data, 0)
-    stepper = Stepper(model, data, pool, config, plan_feed(config, duration_s=0.05, seed=3))
+    stepper, model, data = _planned(config, plan_feed(config, duration_s=0.05, seed=3))
     stepper.run_until(0.037)  # the discs have turned ~2.7 rad
     mujoco.mj_kinematics(model, data)
-    points = np.random.default_rng(0).uniform(-0.6, 0.6, (50, 3)) + data.geom_xpos[stepper.steel[0]]
-    disc = stepper._in_disc(points[None], data.qpos[stepper.spin_qpos][None])[0]
-    for j, g in enumerate(stepper.steel):
-        ours = disc[:, stepper._steel_side[j]] @ stepper._plates_m3[j] + stepper._plates_b[j]
+    plates = stepper.plates
+    assert len(plates.steel) == len(stepper.sides) * (1 + config.geometry.blades_per_disc)
+    points = np.random.default_rng(0).uniform(-0.6, 0.6, (50, 3)) + data.geom_xpos[plates.steel[0]]
+    disc = plates.in_disc(points[None], data.qpos[stepper.spin_qpos][None])[0]
+    ours = plates.in_plates(disc)
+    for j, g in enumerate(plates.steel):
         theirs = (points - data.geom_xpos[g]) @ data.geom_xmat[g].reshape(3, 3)
-        np.testing.assert_allclose(ours, theirs, atol=1e-12)
-    height = disc.reshape(len(points), -1) @ stepper._plates_mz - stepper._plates_bz
-    np.testing.assert_allclose(height, np.stack([(points - data.geom_xpos[g]) @ data.geom_xmat[g].reshape(3, 3)[:, 2]
-                                                 for g in stepper.steel], axis=1), atol=1e-12)
+        np.testing.assert_allclose(ours[:, j], theirs, atol=1e-12)
+    np.testing.assert_allclose(plates.heights(disc),
+                               np.stack([(points - data.geom_xpos[g]) @ data.geom_xmat[g].reshape(3, 3)[:, 2]
+                                         for g in plates.steel], axis=1), atol=1e-12)

@@ -24,12 +24,8 @@ stepped with every particle-steel pair live (the model as compiled).
 Run it on an idle machine and read the ratios: timings on shared machines vary
 by 10-20 % from run to run.
 
-What the overhead is made of: a round's 80 steps of ``mj_step`` push numpy's
-code out of the CPU's caches, and the first call of each kind after them costs
-15-110 us instead of 1-4 (measured on this project's machine: an add 17 us,
-fancy indexing 23, einsum 85, matmul 109; after 2 steps all are warm again). A
-round makes some 200 small array calls for its ~40 particles, so its cost
-follows the number and the kinds of its calls far more than the particles.
+What the overhead is made of, and the figures measured so far:
+docs/performance_notes.md.
 """
 
 from __future__ import annotations
@@ -51,7 +47,8 @@ def _loaded(config, warmup_s):
     model, _, pool = build_model(config)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, 0)
-    stepper = Stepper(model, data, pool, config, plan_feed(config, duration_s=config.run.duration_s, seed=1))
+    plan = plan_feed(config, duration_s=config.run.duration_s, seed=1)
+    stepper = Stepper(model, data, pool, config, plan, events=plan.event_table(config))
     stepper.run_until(warmup_s)
     return stepper
 
@@ -86,15 +83,15 @@ def main() -> None:
     # The same rounds again, copied where each round's steps begin.
     twin = _loaded(config, args.warmup)
     copies = []
-    round_look = twin._refresh_watch
+    round_look = twin.tunnelling.begin_round  # a round's last call before its steps
 
-    def copy_then_look(t):
+    def copy_then_look(qpos, watch):
         m = twin.m  # of the model the core changes only where parked bodies' pairs point, and gravcomp
         copies.append((m.pair_geom1.copy(), m.pair_geom2.copy(), m.body_gravcomp.copy(), copy.copy(twin.d))
                       if len(copies) % args.every == 0 else None)
-        round_look(t)
+        round_look(qpos, watch)
 
-    twin._refresh_watch = copy_then_look
+    twin.tunnelling.begin_round = copy_then_look
     twin.run_until(t_end)
     if twin.steps != stepper.steps:
         raise RuntimeError("the twin run did not repeat the measured one")
@@ -113,7 +110,7 @@ def main() -> None:
         pair1, pair2, gravcomp, d = snapshot
         bare_m.body_gravcomp[:] = gravcomp
         for geom1, geom2, out in ((pair1, pair2, bare),
-                                  (stepper._pair_built[:, 0], stepper._pair_built[:, 1], live)):
+                                  (stepper.bodies.built_pairs[:, 0], stepper.bodies.built_pairs[:, 1], live)):
             bare_m.pair_geom1[:], bare_m.pair_geom2[:] = geom1, geom2
             mujoco.mj_copyData(bare_d, bare_m, d)
             w0 = time.perf_counter()

@@ -1,24 +1,32 @@
-"""What is fed, when and where: parcels, their release schedule, and the pool's free slots.
+"""What is fed, when and where: parcels, their release schedule, and the feeder protocol.
 
 A *parcel* is one simulated sphere standing for ``count`` real particles of its
 size class. Parcels all carry the same mass, ``parcel_mass_kg``, and their size
 class is drawn with the class's mass fraction as its probability, so the mass
 fractions of the SPEC's table hold in the fed stream by construction (and the
 number of real particles each parcel stands for follows from its size).
+
+A *feeder* (:class:`Feeder`) is whatever feeds a run's unit: the inlets' plan
+(:class:`FeedPlan`, from :func:`plan_feed`) or the full machine's hopper
+(:class:`~spreader_mj.sim.hopper.HopperRun`). It gives the event table, the
+parcels the stepper releases itself, hooks itself into the stepper, and says
+what it adds to a run directory (:class:`FeedOutputs`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Protocol
 
 import numpy as np
 
 from spreader_mj.machine import frames
 from spreader_mj.config.landings import LandingSet, read_landings
-from spreader_mj.machine.model import Pool, scene_sides
-from spreader_mj.config.derived import class_probabilities
+from spreader_mj.machine.model import scene_sides
+from spreader_mj.config.derived import class_probabilities, parcel_mass_kg, sphere_mass_kg
 from spreader_mj.config.params import Config, ParameterError
+from spreader_mj.sim import events as ev
 
 
 def fed_discs(config: Config) -> tuple[int, ...]:
@@ -58,6 +66,60 @@ class FeedPlan:
         """A plan that feeds nothing (scenes fed some other way)."""
         return cls(np.zeros(0), np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)),
                    np.zeros((0, 0, 3)))
+
+    # -- the Feeder protocol: the stepper releases the plan itself ------------
+
+    def releases(self) -> "FeedPlan":
+        return self
+
+    def event_table(self, config: Config) -> ev.Events:
+        """One row per planned parcel: its disc, diameter, mass and particle count, nothing happened yet."""
+        events = ev.Events.allocate(self.size)
+        events.disc[:] = self.disc
+        events.diameter_m[:] = np.asarray(config.material.size_classes_mm)[self.size_class] / 1000
+        events.mass_kg[:] = parcel_mass_kg(config)
+        events.count[:] = events.mass_kg / sphere_mass_kg(events.diameter_m, config.material.particle_density_kgpm3)
+        return events
+
+    def start(self, stepper) -> None:
+        """Nothing to hook in: the stepper releases the plan."""
+
+    def outputs(self) -> "FeedOutputs":
+        return FeedOutputs()
+
+
+@dataclasses.dataclass(frozen=True)
+class FeedOutputs:
+    """What a feeder adds to a run directory (:mod:`spreader_mj.study.jobs`).
+
+    Attributes:
+      json_files: file name -> JSON-ready document.
+      landing_files: file name -> :class:`~spreader_mj.config.landings.LandingSet`.
+      summary: entries added to summary.json.
+    """
+
+    json_files: dict = dataclasses.field(default_factory=dict)
+    landing_files: dict = dataclasses.field(default_factory=dict)
+    summary: dict = dataclasses.field(default_factory=dict)
+
+
+class Feeder(Protocol):
+    """What feeds one run's unit. :func:`spreader_mj.sim.simulation.simulate` asks it, in this order,
+    for the event table and the releases, builds the :class:`~spreader_mj.sim.stepping.Stepper`
+    and calls :meth:`start`; the run's writer asks for :meth:`outputs` after the run."""
+
+    def releases(self) -> FeedPlan:
+        """Parcels the stepper releases itself at their planned times (may be empty)."""
+
+    def event_table(self, config: Config) -> ev.Events:
+        """The run's event table: one row per parcel the feeder may feed, rows 0 … F-1 those of
+        :meth:`releases`, with diameters, masses and counts set."""
+
+    def start(self, stepper) -> None:
+        """Called once before stepping with the run's stepper (to add round hooks)."""
+
+    def outputs(self) -> FeedOutputs:
+        """What the feeder measured, for the run directory."""
 
 
 def _place_without_overlap(t, candidate, *, horizon_s: float, failure: str, attempts: int = 200):
@@ -259,38 +321,3 @@ def _resampler(landings: LandingSet):
     """``draw(u)``: indices of the set's states for uniforms ``u`` in [0, 1), mass-weighted (inverse CDF)."""
     cdf = np.cumsum(landings.mass_kg) / landings.mass_kg.sum()
     return lambda u: np.minimum(np.searchsorted(cdf, u, side="right"), landings.size - 1)
-
-
-class PoolSlots:
-    """Free-slot bookkeeping of a :class:`~spreader_mj.machine.model.Pool`, per (disc, size class).
-
-    ``take`` hands out a free slot of the requested kind (slots of disc 0 serve
-    either disc); ``give`` returns slots. Running out raises
-    :class:`PoolExhausted` rather than silently dropping or delaying feed.
-    """
-
-    def __init__(self, pool: Pool):
-        self._key = list(zip(pool.disc.tolist(), pool.size_class.tolist()))
-        self._free: dict[tuple[int, int], list[int]] = {}
-        for slot in range(pool.size - 1, -1, -1):
-            self._free.setdefault(self._key[slot], []).append(slot)
-
-    def take(self, disc: int, size_class: int) -> int:
-        free = self._free.get((disc, size_class)) or self._free.get((0, size_class))
-        if not free:
-            raise PoolExhausted(
-                f"particle pool exhausted for disc {disc:+d}, size class {size_class}; "
-                f"raise feed.pool_size or lower feed.parcels_per_second")
-        return free.pop()
-
-    def give(self, slots) -> None:
-        for slot in np.asarray(slots).ravel().tolist():
-            self._free[self._key[slot]].append(slot)
-
-    @property
-    def free_count(self) -> int:
-        return sum(len(v) for v in self._free.values())
-
-
-class PoolExhausted(RuntimeError):
-    """More parcels alive at once than the pool holds."""

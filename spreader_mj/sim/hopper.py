@@ -93,7 +93,9 @@ from spreader_mj.config.derived import class_probabilities, sphere_mass_kg
 from spreader_mj.sim.flight import FlightModel, step as flight_step
 from spreader_mj.config.landings import LandingSet
 from spreader_mj.machine.hopper import build_hopper_model, expected_outlet_flow_kgps
-from spreader_mj.sim.stepping import GuardError
+from spreader_mj.sim.feeding import FeedOutputs, FeedPlan
+from spreader_mj.sim.guards import GuardError
+from spreader_mj.sim.pool import PoolExhausted
 from spreader_mj.config.params import Config, ParameterError
 
 GENERATION_SPEED_MPS = 1.0
@@ -204,8 +206,10 @@ def landing_stats(rec: dict, rows: np.ndarray) -> dict | None:
 class HopperRun:
     """Fill, baffle and outlet of the full machine, driven alongside the full scene's Stepper.
 
-    Use ``simulate(config, stepper_hook=run.attach)``; after it returns,
-    :meth:`measurement` holds what was measured. One instance serves one run.
+    The full scene's feeder (:class:`~spreader_mj.sim.feeding.Feeder`): use
+    ``simulate(config, feeder=run)``; after it returns, :meth:`measurement` holds
+    what was measured and :meth:`outputs` the files it adds to the run directory.
+    One instance serves one run.
     """
 
     def __init__(self, config: Config):
@@ -280,19 +284,33 @@ class HopperRun:
 
     # -- wiring ----------------------------------------------------------------
 
-    def attach(self, stepper) -> None:
-        """``stepper_hook`` of :func:`spreader_mj.sim.simulation.simulate`: take over the feed."""
-        if stepper.plan.size:
-            raise ParameterError("the full scene is fed by its hopper; its feed plan must be empty")
-        self.stepper = stepper
+    def releases(self) -> FeedPlan:
+        """Nothing for the stepper to release: the hopper places its parcels itself."""
+        return FeedPlan.empty()
+
+    def event_table(self, config: Config) -> ev.Events:
+        """One row per unit parcel the whole fill stands for (``config`` is the hopper's own)."""
         lay, E = self.layout, ev.Events.allocate(self.layout.rows)
         E.diameter_m[:] = self.row_diameter
         E.mass_kg[:] = lay.unit_parcel_mass_kg
         E.count[:] = E.mass_kg / sphere_mass_kg(E.diameter_m, self.config.material.particle_density_kgpm3)
-        stepper.events = E
+        return E
+
+    def start(self, stepper) -> None:
+        """Take over the feed of the full scene's ``stepper``: drive fill, baffle and outlet every round."""
+        if stepper.plan.size:
+            raise ParameterError("the full scene is fed by its hopper; its feed plan must be empty")
+        self.stepper = stepper
         self.main_baffle_act = stepper.m.actuator("baffle_motor").id
         self.phase_marks["start"] = self._marks()
-        stepper.round_hooks.append(self._round)
+        stepper.add_round_hook(self._round)
+
+    def outputs(self) -> FeedOutputs:
+        """``feed_measured.json`` (:meth:`measurement`), ``feed_landings.npz`` (:meth:`arrivals`)
+        and summary.json's ``feed_measured`` entry (:func:`feed_summary`)."""
+        measured = self.measurement()
+        return FeedOutputs(json_files={"feed_measured.json": measured}, landing_files={ARRIVALS_FILE: self.arrivals()},
+                           summary={"feed_measured": feed_summary(measured)})
 
     def _marks(self) -> dict:
         s = self.stepper
@@ -302,8 +320,8 @@ class HopperRun:
 
     # -- one round ----------------------------------------------------------------
 
-    def _round(self, t: float) -> None:
-        s = self.stepper
+    def _round(self, s, t: float) -> None:
+        """Round hook of the full scene's stepper ``s`` at time ``t``."""
         if not self._skipped:
             self._skipped = True
             t = self._fill_alone(t)
@@ -318,8 +336,8 @@ class HopperRun:
         s.d.ctrl[self.main_baffle_act] = baffle_schedule(self.config, t)[0]
         slots = s.active_slots()
         self.prev_rows = s.slot_parcel[slots].copy()
-        self.prev_pos = s._positions(slots).copy()
-        self.prev_vel = s._velocities(slots).copy()
+        self.prev_pos = s.positions(slots).copy()
+        self.prev_vel = s.velocities(slots).copy()
         if t >= self._next_record - 1e-12:
             self._record(t)
             self._next_record += RECORD_INTERVAL_S
@@ -573,7 +591,7 @@ class HopperRun:
             E.state[rows] = ev.LANDED
         if near.any():
             active = s.active_slots()
-            others = s._positions(active)
+            others = s.positions(active)
             others_r = s.radius[active]
             for a in np.flatnonzero(near):
                 row = int(self.fall_row[a])
@@ -587,7 +605,7 @@ class HopperRun:
                 self.max_insert_nudge_m = max(self.max_insert_nudge_m, float(np.linalg.norm(p - p0)))
                 try:
                     slot = s.slots.take(0, int(self.row_class[row]))
-                except Exception as exc:  # PoolExhausted
+                except PoolExhausted as exc:
                     raise GuardError("pool", t, f"{exc}; the hopper's outlet passes more than the pool "
                                      f"was sized for: raise feed.pool_size") from None
                 s.place(slot, p, self.fall_vel[a])
@@ -807,7 +825,7 @@ class HopperRun:
                           mass_kg=np.full(n, self.layout.unit_parcel_mass_kg), time_s=time_s - t0,
                           window_s=window)
 
-    def measurement(self, result=None) -> dict:
+    def measurement(self) -> dict:
         """Everything measured, as plain JSON-ready values (``feed_measured.json``)."""
         cfg, lay = self.config, self.layout
         s = self.stepper

@@ -16,14 +16,24 @@ import mujoco
 import numpy as np
 
 from spreader_mj.sim import events as ev
-from spreader_mj.sim.feeding import plan_feed
+from spreader_mj.sim.bookkeeping import Frame
+from spreader_mj.sim.feeding import Feeder, plan_feed
 from spreader_mj.sim.flight import FlightModel, fly_to_ground
+from spreader_mj.sim.guards import GuardError
+from spreader_mj.sim.hopper import HopperRun
 from spreader_mj.machine.model import Pool, build_model
 from spreader_mj.config.params import Config
-from spreader_mj.sim.stepping import Frame, GuardError, Stepper
+from spreader_mj.sim.stepping import Stepper
 
 FLIGHT_DT_S = 2e-3
 """Flight step: RK4 at 2 ms lands within 1e-8 m of DOP853 for 25 m/s launches."""
+
+
+def feeder_for(config: Config) -> Feeder:
+    """The scene's feeder: the hopper in scene ``full``, else the inlets' plan over ``run.duration_s``."""
+    if config.run.scene == "full":
+        return HopperRun(config)
+    return plan_feed(config, duration_s=config.run.duration_s, seed=config.run.seed)
 
 
 def spreading_start_s(config: Config) -> float:
@@ -75,7 +85,7 @@ class SimulationResult:
 
 
 def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: bool = False,
-             progress: Callable[[float], None] | None = None, stepper_hook=None) -> SimulationResult:
+             progress: Callable[[float], None] | None = None, feeder: Feeder | None = None) -> SimulationResult:
     """Run one simulation.
 
     Args:
@@ -83,25 +93,25 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
       frame_rate_hz: record frames of every parcel at this rate (0: none).
       keep_snapshot_qpos: keep MuJoCo's state at the snapshot for a render.
       progress: called with the simulated time as the run advances.
-      stepper_hook: called with the :class:`Stepper` before stepping (the hopper
-        scene uses it to drive its fill and baffle).
+      feeder: what feeds the unit (default :func:`feeder_for`); pass one to read its
+        :meth:`~spreader_mj.sim.feeding.Feeder.outputs` after the run.
     """
     t0 = time.perf_counter()
+    feeder = feeder_for(config) if feeder is None else feeder
     model, spec, pool = build_model(config)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, model.key("spinning").id)
     duration = config.run.duration_s
-    plan = plan_feed(config, duration_s=duration, seed=config.run.seed)
+    plan = feeder.releases()
     t_snap = snapshot_time_s(config)
     frame_times = (list(np.arange(0.0, duration + 1e-9, 1.0 / frame_rate_hz)) if frame_rate_hz > 0 else [])
     has_snapshot = t_snap <= duration + 1e-9
     if has_snapshot:
         frame_times.append(t_snap)
     frame_times = sorted({round(float(t), 9) for t in frame_times})
-    stepper = Stepper(model, data, pool, config, plan, frame_times=frame_times,
+    stepper = Stepper(model, data, pool, config, plan, events=feeder.event_table(config), frame_times=frame_times,
                       keep_qpos_at=[t_snap] if keep_snapshot_qpos and has_snapshot else [])
-    if stepper_hook is not None:
-        stepper_hook(stepper)
+    feeder.start(stepper)
     t_build = time.perf_counter()
     stopped = None
     try:

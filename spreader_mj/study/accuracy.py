@@ -75,7 +75,8 @@ from spreader_mj.sim.feeding import FeedPlan
 from spreader_mj.machine.model import build_spec
 from spreader_mj.config.params import Config, to_dict
 from spreader_mj.study.reference import BladeProblem, BladeResult, solve_reference
-from spreader_mj.sim.stepping import GuardError, Stepper
+from spreader_mj.sim.guards import GuardError
+from spreader_mj.sim.stepping import Stepper
 from spreader_mj.study.summary import contact_fingerprint
 
 REFERENCE_START = {"r0_m": 0.08, "height0_m": 0.02, "phi0_deg": 95.0}
@@ -256,10 +257,10 @@ def run_particle(config: Config, *, point_mass: bool = True, align: str = "plane
     model, pool, shift = build_particle_scene(config, point_mass=point_mass, align=align)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, model.key("spinning").id)
-    stepper = Stepper(model, data, pool, config, FeedPlan.empty())
-    stepper.events = ev.Events.allocate(1)
-    stepper.events.disc[:] = 1
-    stepper.events.diameter_m[:] = pool.diameter_m[0]
+    events = ev.Events.allocate(1)
+    events.disc[:] = 1
+    events.diameter_m[:] = pool.diameter_m[0]
+    stepper = Stepper(model, data, pool, config, FeedPlan.empty(), events=events)
     spin_q = model.jnt_qposadr[model.joint("disc_px_spin").id]
     data.qpos[spin_q] = -math.radians(phi0_deg)
     mujoco.mj_forward(model, data)
@@ -279,7 +280,7 @@ def run_particle(config: Config, *, point_mass: bool = True, align: str = "plane
     rows: list[tuple] = []
     slot = np.array([0])
 
-    def record(t: float) -> None:  # runs after every mj_step
+    def record(s: Stepper, t: float) -> None:  # runs after every mj_step
         n = data.ncon
         touch = False
         if n:
@@ -288,11 +289,11 @@ def run_particle(config: Config, *, point_mass: bool = True, align: str = "plane
             adr = data.contact.efc_address[:n]
             force = np.where(adr >= 0, data.efc_force[np.maximum(adr, 0)], 0.0)
             touch = bool(np.any(np.isin(other, list(blades)) & (force > 0)))
-        p = stepper._positions(slot)[0] if stepper.slot_parcel[0] >= 0 else np.full(3, np.nan)
-        v = stepper._velocities(slot)[0] if stepper.slot_parcel[0] >= 0 else np.full(3, np.nan)
+        p = s.positions(slot)[0] if s.slot_parcel[0] >= 0 else np.full(3, np.nan)
+        v = s.velocities(slot)[0] if s.slot_parcel[0] >= 0 else np.full(3, np.nan)
         rows.append((t, *p, *v, float(touch), float(data.qpos[spin_q])))
 
-    stepper.step_hooks.append(record)
+    stepper.add_step_hook(record)
     message, stopped = "", None
     chunk = 2e-3
     c0, w0 = time.thread_time(), stepper.wall_mujoco_s

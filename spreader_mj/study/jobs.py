@@ -14,10 +14,12 @@ Layout of ``runs/NAME/`` (it appears only when complete):
 ``recording.rrd`` with ``--rerun``: the Rerun recording
 ================  ==========================================================
 
-Scene ``full`` adds ``feed_measured.json``: the hopper's outlet flow and where
-the feed lands on the discs (:mod:`spreader_mj.sim.hopper`), and ``feed_landings.npz``:
-the states in which the feed arrived at the unit (a landing set,
-:mod:`spreader_mj.config.landings`, which ``feed.landings_file`` resamples).
+The run's feeder adds the files and summary entries it names
+(:meth:`~spreader_mj.sim.feeding.Feeder.outputs`): scene ``full``'s hopper adds
+``feed_measured.json``, its outlet flow and where the feed lands on the discs
+(:mod:`spreader_mj.sim.hopper`), and ``feed_landings.npz``, the states in which
+the feed arrived at the unit (a landing set, :mod:`spreader_mj.config.landings`,
+which ``feed.landings_file`` resamples).
 
 A run stopped by a guard or interrupted leaves ``runs/NAME.failed/`` with
 ``error.json`` (and the recording, if asked for) and never ``runs/NAME``.
@@ -35,7 +37,7 @@ from spreader_mj.sim.events import save_events
 from spreader_mj.config.landings import RUN_COPY, landing_record, write_landings
 from spreader_mj.config.params import Config, to_toml
 from spreader_mj.study.rundir import staged_directory, write_json
-from spreader_mj.sim.simulation import simulate
+from spreader_mj.sim.simulation import feeder_for, simulate
 from spreader_mj.study.summary import build_summary
 
 RECORDING_RATE_HZ = 50.0
@@ -62,17 +64,14 @@ def run_job(config: Config, out: str | Path, *, render: bool = False, rerun: boo
     out = Path(out)
     t0 = time.perf_counter()
     with staged_directory(out) as tmp:
-        hopper = None
-        if config.run.scene == "full":  # the hopper fills, opens and feeds (spreader_mj.sim.hopper)
-            from spreader_mj.sim.hopper import ARRIVALS_FILE, HopperRun
-            hopper = HopperRun(config)
+        feeder = feeder_for(config)
         result = simulate(config, frame_rate_hz=recording_rate_hz if rerun else 0.0,
-                          keep_snapshot_qpos=render, progress=progress,
-                          stepper_hook=hopper.attach if hopper is not None else None)
-        if hopper is not None:
-            measured = hopper.measurement(result)
-            write_json(tmp / "feed_measured.json", measured)
-            write_landings(tmp / ARRIVALS_FILE, hopper.arrivals())
+                          keep_snapshot_qpos=render, progress=progress, feeder=feeder)
+        fed = feeder.outputs()
+        for name, document in fed.json_files.items():
+            write_json(tmp / name, document)
+        for name, landing_set in fed.landing_files.items():
+            write_landings(tmp / name, landing_set)
         landings = None
         if config.feed.landings_file:  # the run directory keeps the landing set its inlets resampled
             landings = landing_record(config.feed.landings_file)
@@ -96,9 +95,7 @@ def run_job(config: Config, out: str | Path, *, render: bool = False, rerun: boo
         summary = build_summary(result, wall_time_s=time.perf_counter() - t0)
         if render:
             summary["fan_image"] = fan_image
-        if hopper is not None:
-            from spreader_mj.sim.hopper import feed_summary
-            summary["feed_measured"] = feed_summary(measured)
+        summary.update(fed.summary)
         if landings is not None:
             summary["feed_landings"] = landings
         write_json(tmp / "summary.json", summary)
