@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from spreader_mj.machine import frames
+from spreader_mj.sim import events as ev
 from spreader_mj.config.derived import class_probabilities, parcel_mass_kg
 from spreader_mj.sim.feeding import RELEASE_ALTERNATIVES, plan_feed, release_times
 from spreader_mj.config.params import Config
@@ -80,3 +81,21 @@ def test_alternative_release_points_cover_the_same_patch_at_the_same_height():
 
 def test_nothing_is_fed_at_inlets_in_the_full_scene():
     assert plan_feed(Config().replace(run={"scene": "full"}), duration_s=1.0, seed=1).size == 0
+
+
+def test_a_plans_event_table_has_a_row_per_parcel_with_its_size_mass_and_count():
+    # The inlets' feeder gives the stepper its event table: each planned parcel's disc and
+    # size class diameter, the common parcel mass, and the real particles that mass makes.
+    config = Config().replace(run={"scene": "dual"})
+    plan = plan_feed(config, duration_s=0.2, seed=2)
+    e = plan.event_table(config)
+    assert len(e) == plan.size > 100 and set(e.disc.tolist()) == {1, -1}
+    np.testing.assert_array_equal(e.disc, plan.disc)
+    sizes_m = np.array(config.material.size_classes_mm) / 1000
+    np.testing.assert_array_equal(e.diameter_m, sizes_m[plan.size_class])
+    assert np.all(e.mass_kg == parcel_mass_kg(config))
+    rho = config.material.particle_density_kgpm3
+    np.testing.assert_allclose(e.count * rho * math.pi / 6 * e.diameter_m ** 3, e.mass_kg, rtol=1e-12)
+    assert np.all(e.state == ev.PENDING) and np.all(np.isnan(e.feed_time_s))
+    fed = plan.outputs()  # the stepper releases the plan itself; the inlets add no files
+    assert plan.releases() is plan and not (fed.json_files or fed.landing_files or fed.summary)

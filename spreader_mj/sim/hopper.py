@@ -206,10 +206,11 @@ def landing_stats(rec: dict, rows: np.ndarray) -> dict | None:
 class HopperRun:
     """Fill, baffle and outlet of the full machine, driven alongside the full scene's Stepper.
 
-    The full scene's feeder (:class:`~spreader_mj.sim.feeding.Feeder`): use
-    ``simulate(config, feeder=run)``; after it returns, :meth:`measurement` holds
-    what was measured and :meth:`outputs` the files it adds to the run directory.
-    One instance serves one run.
+    The full scene's feeder (:class:`~spreader_mj.sim.feeding.Feeder`;
+    :func:`~spreader_mj.sim.simulation.simulate` makes one and keeps it as the
+    result's ``feeder``): after the run, :meth:`measurement` holds what was
+    measured and :meth:`outputs` the files it adds to the run directory. One
+    instance serves one run; :meth:`run_alone` runs the hopper without the unit.
     """
 
     def __init__(self, config: Config):

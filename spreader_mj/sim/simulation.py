@@ -64,6 +64,8 @@ class SimulationResult:
       stats: disc speed error, deepest penetration, steps, hand-offs.
       handoff: (parcel, time_s, pos_m, vel_mps, angvel_radps) of every hand-off
         to the flight model, in the order they happened.
+      feeder: what fed the unit (:class:`~spreader_mj.sim.feeding.Feeder`); its
+        ``outputs()`` are the files and summary entries it adds to a run directory.
       stopped: None for a complete run; else {"reason": "guard"|"interrupted",
         "guard", "time_s", "message"} — the result then holds what happened
         up to that time.
@@ -82,22 +84,21 @@ class SimulationResult:
     stats: dict
     handoff: tuple = ()
     stopped: dict | None = None
+    feeder: Feeder | None = None
 
 
 def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: bool = False,
-             progress: Callable[[float], None] | None = None, feeder: Feeder | None = None) -> SimulationResult:
-    """Run one simulation.
+             progress: Callable[[float], None] | None = None) -> SimulationResult:
+    """Run one simulation, fed by :func:`feeder_for`.
 
     Args:
       config: validated parameters (``run.scene``, ``run.duration_s``, ``run.seed``).
       frame_rate_hz: record frames of every parcel at this rate (0: none).
       keep_snapshot_qpos: keep MuJoCo's state at the snapshot for a render.
       progress: called with the simulated time as the run advances.
-      feeder: what feeds the unit (default :func:`feeder_for`); pass one to read its
-        :meth:`~spreader_mj.sim.feeding.Feeder.outputs` after the run.
     """
     t0 = time.perf_counter()
-    feeder = feeder_for(config) if feeder is None else feeder
+    feeder = feeder_for(config)
     model, spec, pool = build_model(config)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, model.key("spinning").id)
@@ -176,4 +177,4 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
     return SimulationResult(config=config, events=events, snapshot_time_s=t_snap, snapshot_pos_m=snapshot_pos,
                             frames=frames, snapshot_qpos=snapshot_qpos, model=model, spec=spec, pool=pool,
                             timings_s=timings, stats=stats, handoff=(parcel, t_hand, pos, vel, angvel),
-                            stopped=stopped)
+                            stopped=stopped, feeder=feeder)

@@ -37,7 +37,7 @@ from spreader_mj.sim.events import save_events
 from spreader_mj.config.landings import RUN_COPY, landing_record, write_landings
 from spreader_mj.config.params import Config, to_toml
 from spreader_mj.study.rundir import staged_directory, write_json
-from spreader_mj.sim.simulation import feeder_for, simulate
+from spreader_mj.sim.simulation import simulate
 from spreader_mj.study.summary import build_summary
 
 RECORDING_RATE_HZ = 50.0
@@ -64,10 +64,9 @@ def run_job(config: Config, out: str | Path, *, render: bool = False, rerun: boo
     out = Path(out)
     t0 = time.perf_counter()
     with staged_directory(out) as tmp:
-        feeder = feeder_for(config)
         result = simulate(config, frame_rate_hz=recording_rate_hz if rerun else 0.0,
-                          keep_snapshot_qpos=render, progress=progress, feeder=feeder)
-        fed = feeder.outputs()
+                          keep_snapshot_qpos=render, progress=progress)
+        fed = result.feeder.outputs()
         for name, document in fed.json_files.items():
             write_json(tmp / name, document)
         for name, landing_set in fed.landing_files.items():
