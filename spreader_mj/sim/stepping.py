@@ -118,7 +118,7 @@ class Stepper:
         self.interval = config.solver.guard_interval_steps
         self.tunnel_every = max(1, int(math.floor(TUNNEL_CHECK_S / self.dt + 1e-9)))
         self.sides = scene_sides(config.run.scene)
-        self.omega = config.operation.speed_rpm * math.pi / 30
+        self.omega = config.operation.omega_radps
         self.R = g.disc_radius_m
         self.bodies = PoolBodies(model, data, pool)
         self.slots, self.radius = self.bodies.slots, self.bodies.radius
