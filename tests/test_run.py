@@ -90,9 +90,8 @@ def _keep_in_mujoco(config, t0, pos, vel, angvel, diam, *, snapshot):
     for when in np.unique(t0):
         stepper.run_until(float(when))
         for k in np.flatnonzero(t0 == when):
-            slot = stepper.slots.take(1, int(classes[k]))
-            stepper.place(slot, pos[k], vel[k], angvel[k])
-            stepper.adopt(slot, int(k), float(when))
+            stepper.adopt(int(k), pos=pos[k], vel=vel[k], angvel=angvel[k], size_class=int(classes[k]),
+                          feed_time_s=float(when))
     while np.any(stepper.events.state != ev.LANDED) and data.time < t0.max() + 4.0:
         stepper.run_until(data.time + 0.1)
     frame = stepper.frames[0]

@@ -45,8 +45,7 @@ def _shoot_at_blade(config, speed):
     normal = rot[:, 2]
     centre = data.geom_xpos[g]
     start = centre + normal * 0.02
-    stepper.place(0, start, -normal * speed)
-    stepper.adopt(0, 0, 0.0)
+    stepper.adopt(0, pos=start, vel=-normal * speed, size_class=0, feed_time_s=0.0)
     return stepper
 
 
@@ -107,9 +106,8 @@ def test_same_shot_with_speculative_contacts_bounces():
 def test_energy_guard_fires_on_a_particle_faster_than_the_machine_can_make_it():
     config = Config().replace(run={"scene": "particle"})
     stepper, model, data = _hand_fed(config)
-    stepper.place(0, [0.16, 0.0, 0.6], [0.0, 0.0, 1.0])
-    stepper.adopt(0, 0, 0.0)
-    dof = model.jnt_dofadr[model.body_jntadr[model.body("particle_0").id]]
+    slot = stepper.adopt(0, pos=[0.16, 0.0, 0.6], vel=[0.0, 0.0, 1.0], size_class=0, feed_time_s=0.0)
+    dof = model.jnt_dofadr[model.body_jntadr[model.body(f"particle_{slot}").id]]
     data.qvel[dof + 2] = 200.0  # energy from nowhere
     with pytest.raises(GuardError) as info:
         stepper.run_until(0.005)
@@ -119,8 +117,7 @@ def test_energy_guard_fires_on_a_particle_faster_than_the_machine_can_make_it():
 def test_non_finite_guard_fires():
     config = Config().replace(run={"scene": "particle"})
     stepper, model, data = _hand_fed(config)
-    stepper.place(0, [0.16, 0.0, 0.6], [np.nan, 0.0, 0.0])
-    stepper.adopt(0, 0, 0.0)
+    stepper.adopt(0, pos=[0.16, 0.0, 0.6], vel=[np.nan, 0.0, 0.0], size_class=0, feed_time_s=0.0)
     with pytest.raises(GuardError) as info:
         stepper.run_until(0.005)
     assert info.value.guard == "non_finite"
@@ -246,8 +243,8 @@ def test_exit_state_is_the_state_at_the_rim_not_at_the_round_that_saw_it():
     centre = frames.disc_centre(side=1, spacing_m=0.32)
     omega = 700 * math.pi / 30
     p = centre + ax[2] * 0.08 + ax[0] * 0.03 + ax[1] * (stepper.radius[0] + 0.002 + 1e-4)
-    stepper.place(0, p, np.cross(frames.spin_vector(side=1, tilt_rad=math.radians(75), omega_radps=omega), p - centre))
-    stepper.adopt(0, 0, 0.0)
+    vel = np.cross(frames.spin_vector(side=1, tilt_rad=math.radians(75), omega_radps=omega), p - centre)
+    stepper.adopt(0, pos=p, vel=vel, size_class=0, feed_time_s=0.0)
     track = []
     stepper.add_step_hook(lambda s, t: track.append((t, *s.positions(np.array([0]))[0],
                                                      *s.velocities(np.array([0]))[0])))
@@ -280,8 +277,8 @@ def test_blade_frame_velocity_of_a_frictionless_radial_slide():
     centre = frames.disc_centre(side=1, spacing_m=0.32)
     r = stepper.radius[0]
     p = centre + ax[2] * 0.08 + ax[0] * 0.03 + ax[1] * (r + 0.002 + 1e-4)
-    stepper.place(0, p, np.cross(frames.spin_vector(side=1, tilt_rad=tilt, omega_radps=omega), p - centre))
-    stepper.adopt(0, 0, 0.0)
+    vel = np.cross(frames.spin_vector(side=1, tilt_rad=tilt, omega_radps=omega), p - centre)
+    stepper.adopt(0, pos=p, vel=vel, size_class=0, feed_time_s=0.0)
     stepper.run_until(0.05)
     v = stepper.events.exit_vel_blade_mps[0]
     radial = omega * math.sqrt(0.25 ** 2 - 0.08 ** 2)
@@ -298,13 +295,13 @@ def test_parked_bodies_pairs_point_away_from_the_steel_and_come_back_on_release(
     steel = {model.geom(f"disc_px_{name}").id for name in ["plate"] + [f"blade{k}" for k in range(blades)]}
     now = np.stack([model.pair_geom1, model.pair_geom2], axis=1)
     assert not (set(now.ravel().tolist()) & steel)  # every pair of the parked pool points away
-    rows = stepper.bodies.pair_rows(3)
-    assert len(rows) == 1 + blades  # plate and blades of its disc
-    assert set(built[rows].ravel().tolist()) - {model.geom("particle_3").id} == steel
     # Placed 0.6 m off the disc centre and flying away: live pairs, then handed off and parked at the round's end
     centre = frames.disc_centre(side=1, spacing_m=config.geometry.disc_spacing_m)
-    stepper.place(3, centre + [0.0, 0.6, 0.0], [0.0, 5.0, 0.0])
-    stepper.adopt(3, 0, 0.0)
+    slot = stepper.adopt(0, pos=centre + [0.0, 0.6, 0.0], vel=[0.0, 5.0, 0.0], size_class=3, feed_time_s=0.0)
+    assert config.material.size_classes_mm[3] / 1000 == stepper.radius[slot] * 2  # a body of the class asked for
+    rows = stepper.bodies.pair_rows(slot)
+    assert len(rows) == 1 + blades  # plate and blades of its disc
+    assert set(built[rows].ravel().tolist()) - {model.geom(f"particle_{slot}").id} == steel
     np.testing.assert_array_equal(np.stack([model.pair_geom1, model.pair_geom2], axis=1)[rows], built[rows])
     stepper.run_until(stepper.interval * stepper.dt)
     assert stepper.events.state[0] == ev.AIRBORNE and len(stepper.active_slots()) == 0

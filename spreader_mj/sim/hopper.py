@@ -96,7 +96,6 @@ from spreader_mj.config.landings import LandingSet
 from spreader_mj.machine.hopper import build_hopper_model, expected_outlet_flow_kgps
 from spreader_mj.sim.feeding import FeedOutputs, FeedPlan
 from spreader_mj.sim.guards import GuardError
-from spreader_mj.sim.pool import PoolExhausted
 from spreader_mj.config.files import json_clean
 from spreader_mj.config.params import Config, ParameterError
 
@@ -287,6 +286,11 @@ class HopperRun:
 
     # -- wiring ----------------------------------------------------------------
 
+    @property
+    def spreading_start_s(self) -> float:
+        """Material reaches the discs once the baffle opens."""
+        return self.config.hopper.baffle_open_time_s
+
     def releases(self) -> FeedPlan:
         """Nothing for the stepper to release: the hopper places its parcels itself."""
         return FeedPlan.empty()
@@ -304,6 +308,10 @@ class HopperRun:
         if stepper.plan.size:
             raise ParameterError("the full scene is fed by its hopper; its feed plan must be empty")
         self.stepper = stepper
+        h = self.config.hopper
+        # the hopper's shell, with 3 cm above its walls
+        half_diag = math.sqrt((h.width_m / 2) ** 2 + (h.depth_m / 2) ** 2 + (h.height_m / 2 + 0.03) ** 2)
+        stepper.keep_near(np.array([0.0, 0.0, h.outlet_height_m + h.height_m / 2]), half_diag)
         self.main_baffle_act = stepper.m.actuator("baffle_motor").id
         self.phase_marks["start"] = self._marks()
         stepper.add_round_hook(self._round)
@@ -377,12 +385,8 @@ class HopperRun:
                 self._record(t_h)
                 next_record += RECORD_INTERVAL_S
         self._next_record = next_record
-        d = s.d
-        for side, q, dof in zip(s.sides, s.spin_qpos, s.spin_dof):
-            d.qpos[q] = math.remainder(d.qpos[q] + d.qvel[dof] * (t_new - d.time), 2 * math.pi)
-        self.skipped_s = t_new - d.time
-        d.time = t_new
-        mujoco.mj_forward(s.m, d)
+        self.skipped_s = t_new - s.d.time
+        s.skip_to(t_new)
         return t_new
 
     def _advance_hopper(self, t: float) -> None:
@@ -606,17 +610,11 @@ class HopperRun:
                         continue
                     self.insert_overlaps += 1  # about to reach the unit: in it goes, overlapping
                 self.max_insert_nudge_m = max(self.max_insert_nudge_m, float(np.linalg.norm(p - p0)))
-                try:
-                    slot = s.slots.take(0, int(self.row_class[row]))
-                except PoolExhausted as exc:
-                    raise GuardError("pool", t, f"{exc}; the hopper's outlet passes more than the pool "
-                                     f"was sized for: raise feed.pool_size") from None
-                s.place(slot, p, self.fall_vel[a])
+                # fed when it left the hopper
+                s.adopt(row, pos=p, vel=self.fall_vel[a], size_class=int(self.row_class[row]),
+                        feed_time_s=E.feed_time_s[row])
                 for key, value in zip(self.arrival, (row, t, p.tolist(), self.fall_vel[a].tolist())):
                     self.arrival[key].append(value)
-                feed_time = E.feed_time_s[row]
-                s.adopt(slot, row, t)
-                E.feed_time_s[row] = feed_time  # when it left the hopper
                 others = np.vstack([others, p])
                 others_r = np.append(others_r, r[a])
         keep = ~(near | down)

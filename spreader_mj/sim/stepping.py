@@ -92,14 +92,20 @@ class Stepper:
       frame_times: times at which to record a :class:`~spreader_mj.sim.bookkeeping.Frame`.
       keep_qpos_at: times whose frames also keep the full ``qpos`` (renders).
 
+    The interface: :meth:`run_until` and :meth:`finish`; :meth:`positions`,
+    :meth:`velocities` and :meth:`active_slots` of the slots in the scene;
+    :meth:`adopt` for parcels fed from outside the plan; :meth:`add_round_hook`
+    and :meth:`add_step_hook`, whose hooks get the stepper and the time;
+    :meth:`keep_near` and :meth:`skip_to` for a feeder with its own geometry
+    and clock (the hopper).
+
     Public state, read between rounds (change it only through the methods):
 
     - ``m``, ``d``, ``pool``, ``config``, ``plan``, ``events``: as given;
     - ``dt`` the step (s), ``interval`` the steps of a round, ``sides`` the scene's
       discs (+1/-1), ``spin_qpos``, ``spin_dof`` (D,) their joints' qpos and dof addresses;
-    - ``slot_parcel`` (P,) the parcel of each slot (-1: parked), ``slots`` the free
-      slots (:class:`~spreader_mj.sim.pool.PoolSlots`), ``radius`` (P,) (m),
-      ``bodies`` (:class:`~spreader_mj.sim.pool.PoolBodies`);
+    - ``slot_parcel`` (P,) the parcel of each slot (-1: parked), ``radius`` (P,) (m),
+      ``bodies`` (:class:`~spreader_mj.sim.pool.PoolBodies`), ``reach``;
     - the guards' parts: ``plates`` (:class:`~spreader_mj.sim.guards.PlateFrames`),
       ``penetration``, ``tunnelling``; the discs as the bookkeeping sees them, ``unit``;
     - ``handoff``, ``frames``, and the run's figures ``disc_speed_error``,
@@ -121,7 +127,7 @@ class Stepper:
         self.omega = config.operation.omega_radps
         self.R = g.disc_radius_m
         self.bodies = PoolBodies(model, data, pool)
-        self.slots, self.radius = self.bodies.slots, self.bodies.radius
+        self._slots, self.radius = self.bodies.slots, self.bodies.radius
         self._r_max = float(self.radius.max()) if pool.size else 0.0
         self.slot_parcel = np.full(pool.size, -1, int)
         self._active = None
@@ -166,11 +172,9 @@ class Stepper:
         self.round_air = np.zeros((pool.size, 3))
         self.round_time = np.zeros(pool.size)
         self.reach = [(c, self.R + config.flight.handoff_clearance_m) for c in centres]
-        if config.run.scene == "full":
-            h = config.hopper
-            centre = np.array([0.0, 0.0, h.outlet_height_m + h.height_m / 2])
-            half_diag = math.sqrt((h.width_m / 2) ** 2 + (h.depth_m / 2) ** 2 + (h.height_m / 2 + 0.03) ** 2)
-            self.reach.append((centre, half_diag + config.flight.handoff_clearance_m))
+        """(centre (3,) m, distance m) within which nothing is handed off: the discs', and :meth:`keep_near`'s."""
+        # Parcels fed without a disc (the hopper's: events.disc 0) belong to the disc they are nearest.
+        self._nearest_disc = len(self.sides) > 1 and not events.disc[:len(events)].any()
 
         self._v_machine = (2.5 * self.omega * self.R
                            + math.sqrt(2 * config.material.gravity_mps2 * (g.disc_height_m + 2.0)) + 5.0)
@@ -248,19 +252,46 @@ class Stepper:
         core steps one step at a time and the tunnelling guard looks every step."""
         self._step_hooks.append(hook)
 
-    def place(self, slot: int, pos, vel, angvel=(0.0, 0.0, 0.0)) -> None:
-        """Put pool body ``slot`` in the scene with the given state (world frame: m, m/s, rad/s);
-        :meth:`adopt` then names its parcel."""
+    def adopt(self, parcel: int, *, pos, vel, angvel=(0.0, 0.0, 0.0), size_class: int, feed_time_s: float) -> int:
+        """Put ``parcel`` (a row of ``events`` the plan does not release: the hopper's, a test's)
+        into the scene now, in the state ``pos`` (3,) m, ``vel`` (3,) m/s, ``angvel`` (3,) rad/s
+        (world frame), and book its events from here on as for a released one.
+
+        It takes a free pool body of ``size_class`` for its disc (``events.disc``; 0: either)
+        and returns that slot; its ``feed_time_s`` (s) is recorded as given (the hopper's
+        parcels were fed when they left the hopper). Raises :class:`~spreader_mj.sim.guards.GuardError`
+        ``pool`` when no body is free.
+        """
+        t = self.d.time
+        try:
+            slot = self._slots.take(int(self.events.disc[parcel]), size_class)
+        except PoolExhausted as exc:
+            raise guards.pool_guard(t, exc) from None
         # A particle brings its own energy: the bound covers it plus the machine's.
         self.v_max = max(self.v_max, self._v_machine + float(np.linalg.norm(vel)))
         self._place(np.array([slot]), np.reshape(pos, (1, 3)), np.reshape(vel, (1, 3)), np.reshape(angvel, (1, 3)))
-
-    def adopt(self, slot: int, parcel: int, t: float) -> None:
-        """Track a body placed by someone else (:meth:`place`; e.g. the hopper's) as ``parcel``, fed at ``t``."""
         self.slot_parcel[slot] = parcel
         self._active = None
-        self.events.feed_time_s[parcel] = t
+        self.events.feed_time_s[parcel] = feed_time_s
         self.events.state[parcel] = ev.ON_UNIT
+        return slot
+
+    def keep_near(self, centre_m, radius_m: float) -> None:
+        """Something a particle could still hit lies within ``radius_m`` (m) of ``centre_m`` (3,)
+        (the full scene's hopper: :meth:`~spreader_mj.sim.hopper.HopperRun.start`): no hand-off
+        nearer than ``flight.handoff_clearance_m`` beyond it."""
+        self.reach.append((np.asarray(centre_m, float), radius_m + self.config.flight.handoff_clearance_m))
+
+    def skip_to(self, t: float) -> None:
+        """Move the clock on to ``t`` (s) without stepping while no parcel is in the scene: the
+        discs turn on at their rates, nothing else moves (the full scene while its hopper fills)."""
+        if len(self.active_slots()):
+            raise ValueError(f"skip_to({t:g}): {len(self.active_slots())} parcels are in the scene")
+        d = self.d
+        for q, dof in zip(self.spin_qpos, self.spin_dof):
+            d.qpos[q] = math.remainder(d.qpos[q] + d.qvel[dof] * (t - d.time), 2 * math.pi)
+        d.time = t
+        mujoco.mj_forward(self.m, d)
 
     def run_until(self, t_end: float, *, progress=None) -> None:
         """Step until ``data.time >= t_end``; ``progress(t)`` is called every round.
@@ -414,7 +445,7 @@ class Stepper:
             return
         self.max_release_delay_s = max(self.max_release_delay_s, t - self._plan_times[i0])
         try:
-            slots = np.array([self.slots.take(d, c) for d, c in self._plan_kinds[i0:i1]])
+            slots = np.array([self._slots.take(d, c) for d, c in self._plan_kinds[i0:i1]])
         except PoolExhausted as exc:
             raise guards.pool_guard(t, exc) from None
         self._place(slots, pos, vel, None)
@@ -454,7 +485,7 @@ class Stepper:
         # back to the rim. In the full scene a parcel belongs to the disc it is nearest.
         if len(self.sides) == 1:
             which = None
-        elif self.config.run.scene == "full":
+        elif self._nearest_disc:
             which = np.argmin(np.linalg.norm(pos[:, None] - self.unit.centres[None], axis=2), axis=1)
         else:
             which = self.unit.disc_index(E.disc[parcels])

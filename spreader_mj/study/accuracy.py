@@ -268,26 +268,27 @@ def run_particle(config: Config, *, point_mass: bool = True, align: str = "plane
     centre = frames.disc_centre(side=1, spacing_m=g.disc_spacing_m)
     spin = frames.spin_vector(side=1, tilt_rad=tilt, omega_radps=omega)
     p0 = r0_m * z0 + height0_m * u0 + rest * n0
-    stepper.place(0, centre + p0, np.cross(spin, p0), spin if not point_mass else (0.0, 0.0, 0.0))
-    stepper.adopt(0, 0, 0.0)
+    slot = np.array([stepper.adopt(0, pos=centre + p0, vel=np.cross(spin, p0),
+                                   angvel=spin if not point_mass else (0.0, 0.0, 0.0), size_class=0, feed_time_s=0.0)])
 
     blades = {model.geom(f"disc_px_blade{k}").id for k in range(g.blades_per_disc)}
-    pgeom = model.geom("particle_0").id
+    pgeom = model.geom(f"particle_{slot[0]}").id
     rows: list[tuple] = []
-    slot = np.array([0])
 
     def record(s: Stepper, t: float) -> None:  # runs after every mj_step
-        n = data.ncon
+        d = s.d
+        n = d.ncon
         touch = False
         if n:
-            gg = data.contact.geom[:n]
+            gg = d.contact.geom[:n]
             other = np.where(gg[:, 0] == pgeom, gg[:, 1], np.where(gg[:, 1] == pgeom, gg[:, 0], -1))
-            adr = data.contact.efc_address[:n]
-            force = np.where(adr >= 0, data.efc_force[np.maximum(adr, 0)], 0.0)
+            adr = d.contact.efc_address[:n]
+            force = np.where(adr >= 0, d.efc_force[np.maximum(adr, 0)], 0.0)
             touch = bool(np.any(np.isin(other, list(blades)) & (force > 0)))
-        p = s.positions(slot)[0] if s.slot_parcel[0] >= 0 else np.full(3, np.nan)
-        v = s.velocities(slot)[0] if s.slot_parcel[0] >= 0 else np.full(3, np.nan)
-        rows.append((t, *p, *v, float(touch), float(data.qpos[spin_q])))
+        inside = s.slot_parcel[slot[0]] >= 0
+        p = s.positions(slot)[0] if inside else np.full(3, np.nan)
+        v = s.velocities(slot)[0] if inside else np.full(3, np.nan)
+        rows.append((t, *p, *v, float(touch), float(d.qpos[spin_q])))
 
     stepper.add_step_hook(record)
     message, stopped = "", None
