@@ -69,6 +69,9 @@ class FeedPlan:
 
     # -- the Feeder protocol: the stepper releases the plan itself ------------
 
+    spreading_start_s = 0.0
+    """The inlets feed the discs from the start."""
+
     def releases(self) -> "FeedPlan":
         return self
 
@@ -104,9 +107,13 @@ class FeedOutputs:
 
 
 class Feeder(Protocol):
-    """What feeds one run's unit. :func:`spreader_mj.sim.simulation.simulate` asks it, in this order,
-    for the event table and the releases, builds the :class:`~spreader_mj.sim.stepping.Stepper`
-    and calls :meth:`start`; the run's writer asks for :meth:`outputs` after the run."""
+    """What feeds one run's unit (:func:`spreader_mj.sim.feeders.feeder_for` picks one per scene).
+    :func:`spreader_mj.sim.simulation.simulate` asks it for the event table and the releases,
+    builds the :class:`~spreader_mj.sim.stepping.Stepper` and calls :meth:`start`; the run's
+    writer asks for :meth:`outputs` after the run."""
+
+    spreading_start_s: float
+    """When material starts reaching the discs (s): the study's photograph is timed from it."""
 
     def releases(self) -> FeedPlan:
         """Parcels the stepper releases itself at their planned times (may be empty)."""

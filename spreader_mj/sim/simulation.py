@@ -17,10 +17,10 @@ import numpy as np
 
 from spreader_mj.sim import events as ev
 from spreader_mj.sim.bookkeeping import Frame
-from spreader_mj.sim.feeding import Feeder, plan_feed
+from spreader_mj.sim.feeders import feeder_for
+from spreader_mj.sim.feeding import Feeder
 from spreader_mj.sim.flight import FlightModel, fly_to_ground
 from spreader_mj.sim.guards import GuardError
-from spreader_mj.sim.hopper import HopperRun
 from spreader_mj.machine.model import Pool, build_model
 from spreader_mj.config.params import Config
 from spreader_mj.sim.stepping import Stepper
@@ -29,21 +29,9 @@ FLIGHT_DT_S = 2e-3
 """Flight step: RK4 at 2 ms lands within 1e-8 m of DOP853 for 25 m/s launches."""
 
 
-def feeder_for(config: Config) -> Feeder:
-    """The scene's feeder: the hopper in scene ``full``, else the inlets' plan over ``run.duration_s``."""
-    if config.run.scene == "full":
-        return HopperRun(config)
-    return plan_feed(config, duration_s=config.run.duration_s, seed=config.run.seed)
-
-
-def spreading_start_s(config: Config) -> float:
-    """When material starts reaching the discs: at once, or when the hopper's baffle opens."""
-    return config.hopper.baffle_open_time_s if config.run.scene == "full" else 0.0
-
-
-def snapshot_time_s(config: Config) -> float:
-    """The study's photograph: ``camera.snapshot_after_s`` after spreading starts."""
-    return spreading_start_s(config) + config.camera.snapshot_after_s
+def snapshot_time_s(config: Config, feeder: Feeder) -> float:
+    """The study's photograph: ``camera.snapshot_after_s`` after ``feeder`` starts spreading."""
+    return feeder.spreading_start_s + config.camera.snapshot_after_s
 
 
 @dataclasses.dataclass
@@ -104,7 +92,7 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
     mujoco.mj_resetDataKeyframe(model, data, model.key("spinning").id)
     duration = config.run.duration_s
     plan = feeder.releases()
-    t_snap = snapshot_time_s(config)
+    t_snap = snapshot_time_s(config, feeder)
     frame_times = (list(np.arange(0.0, duration + 1e-9, 1.0 / frame_rate_hz)) if frame_rate_hz > 0 else [])
     has_snapshot = t_snap <= duration + 1e-9
     if has_snapshot:
