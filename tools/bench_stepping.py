@@ -1,6 +1,7 @@
-"""Cost of the stepping core against a bare ``mj_step`` loop of the same model and state.
+"""Cost of the stepping core against a bare ``mj_step`` loop of the same model and state, or against another checkout.
 
     python tools/bench_stepping.py [--scene single] [--warmup 0.3] [--measure 0.3] [--repeat 3] [--every 3]
+    python tools/bench_stepping.py --ab BASE [--scene single] [--measure 0.3] [--pairs 6]
 
 Feeds the default single disc at 700 rpm for ``--warmup`` seconds so the unit
 is loaded, then runs the core (feed, guards, bookkeeping, hand-off) for
@@ -24,6 +25,19 @@ stepped with every particle-steel pair live (the model as compiled).
 Run it on an idle machine and read the ratios: timings on shared machines vary
 by 10-20 % from run to run.
 
+``--ab BASE`` compares the stepping core of this tree (B) with that of the
+checkout BASE (A; e.g. ``git worktree add --detach /tmp/ab_base d9aa85b``, the
+core before its split into pool, guards and bookkeeping). Each trial is a fresh
+process that runs ``simulate`` on one tree for ``--measure`` simulated seconds
+and reports the stepping phase's wall time and its ``mj_step`` share; trials
+alternate A B, B A, ... so drift in the machine's load falls on both sides
+alike. Per pair it prints B/A of the stepping wall time and of the core's own
+time (stepping less ``mj_step``), then their medians with the least and the
+greatest pair: the spread says how far apart two equal trees would read, and
+the difference of the two sides' overhead over their own ``mj_step`` time,
+which cancels most of a shared machine's load. Both
+sides must report the same number of steps and hand-offs (the same work).
+
 What the overhead is made of, and the figures measured so far:
 docs/performance_notes.md.
 """
@@ -32,7 +46,12 @@ from __future__ import annotations
 
 import argparse
 import copy
+import json
+import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -53,6 +72,54 @@ def _loaded(config, warmup_s):
     return stepper
 
 
+_TRIAL = """
+import json
+from spreader_mj.config.params import Config
+from spreader_mj.sim.simulation import simulate
+r = simulate(Config().replace(run={{"scene": {scene!r}, "duration_s": {duration!r}}}, geometry={{"tau_deg": {tau!r}}}))
+print(json.dumps({{"package": __import__("spreader_mj").__file__, "stepping_s": r.timings_s["stepping_s"],
+                  "mujoco_s": r.timings_s["mujoco_s"], "steps": r.stats["mujoco_steps"],
+                  "handoffs": r.stats["handoffs"]}}))
+"""
+
+
+def _trial(tree: Path, code: str) -> dict:
+    """One run of ``code`` in a fresh process importing the package of checkout ``tree``."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    out = subprocess.run([sys.executable, "-c", code], cwd=tree, env=env, capture_output=True, text=True, check=True)
+    trial = json.loads(out.stdout.strip().splitlines()[-1])
+    if not Path(trial["package"]).resolve().is_relative_to(tree.resolve()):
+        raise RuntimeError(f"the trial in {tree} imported {trial['package']}")
+    return trial
+
+
+def ab(base: Path, *, scene: str, duration_s: float, tau_deg: float, pairs: int) -> None:
+    """Interleaved A/B of the stepping core: checkout ``base`` (A) against this tree (B)."""
+    here = Path(__file__).resolve().parents[1]
+    code = _TRIAL.format(scene=scene, duration=duration_s, tau=tau_deg)
+    total, own, extra = [], [], []
+    print(f"A = {base}, B = {here}: scene {scene}, tau {tau_deg:g}, {duration_s:g} s simulated per trial")
+    for k in range(pairs):
+        order = ("A", "B") if k % 2 == 0 else ("B", "A")
+        trial = {side: _trial(base if side == "A" else here, code) for side in order}
+        a, b = trial["A"], trial["B"]
+        if (a["steps"], a["handoffs"]) != (b["steps"], b["handoffs"]):
+            raise RuntimeError(f"A and B did different work: {a} against {b}")
+        total.append(b["stepping_s"] / a["stepping_s"])
+        own.append((b["stepping_s"] - b["mujoco_s"]) / (a["stepping_s"] - a["mujoco_s"]))
+        over = [100 * (x["stepping_s"] - x["mujoco_s"]) / x["mujoco_s"] for x in (a, b)]
+        extra.append(over[1] - over[0])
+        print(f"  pair {k + 1} ({order[0]} first): stepping A {a['stepping_s']:.2f} s, B {b['stepping_s']:.2f} s "
+              f"(mj_step {a['mujoco_s']:.2f}, {b['mujoco_s']:.2f}); B/A {total[-1]:.3f}, core's own {own[-1]:.3f}; "
+              f"overhead over mj_step A {over[0]:+.1f} %, B {over[1]:+.1f} %")
+    for label, r in (("stepping wall", total), ("core's own (less mj_step)", own)):
+        print(f"B/A {label:26s}: median {np.median(r):.3f}  (least {min(r):.3f}, greatest {max(r):.3f}, "
+              f"{pairs} pairs, {a['steps']} steps each)")
+    # The overhead over each trial's own mj_step time cancels most of the machine's load.
+    print(f"B - A overhead over mj_step  : median {np.median(extra):+.1f} points  (least {min(extra):+.1f}, "
+          f"greatest {max(extra):+.1f})")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scene", default="single", choices=["single", "dual"])
@@ -61,9 +128,17 @@ def main() -> None:
     p.add_argument("--repeat", type=int, default=3, help="measured runs (each from the start)")
     p.add_argument("--every", type=int, default=3, help="copy every this many rounds for the bare loop")
     p.add_argument("--tau", type=float, default=80.0)
+    p.add_argument("--ab", type=Path, default=None, metavar="BASE",
+                   help="interleaved A/B against the checkout BASE instead (runs of --measure seconds)")
+    p.add_argument("--pairs", type=int, default=6, help="A/B pairs of trials")
     args = p.parse_args()
-    if min(args.warmup, args.measure) <= 0 or args.every < 1 or args.repeat < 1:
-        p.error("--warmup and --measure must be > 0 s, --every and --repeat >= 1")
+    if min(args.warmup, args.measure) <= 0 or args.every < 1 or args.repeat < 1 or args.pairs < 1:
+        p.error("--warmup and --measure must be > 0 s, --every, --repeat and --pairs >= 1")
+    if args.ab is not None:
+        if not (args.ab / "spreader_mj" / "sim" / "simulation.py").is_file():
+            p.error(f"--ab {args.ab}: not a checkout of this project (no spreader_mj/sim/simulation.py)")
+        ab(args.ab, scene=args.scene, duration_s=args.measure, tau_deg=args.tau, pairs=args.pairs)
+        return
     config = Config().replace(geometry={"tau_deg": args.tau},
                               run={"scene": args.scene, "duration_s": args.warmup + args.measure})
     t_end = args.warmup + args.measure
