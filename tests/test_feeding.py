@@ -8,7 +8,9 @@ import pytest
 from spreader_mj.machine import frames
 from spreader_mj.sim import events as ev
 from spreader_mj.config.derived import class_probabilities, parcel_mass_kg
-from spreader_mj.sim.feeding import RELEASE_ALTERNATIVES, plan_feed, release_times
+from spreader_mj.sim.feeders import feeder_for
+from spreader_mj.sim.feeding import RELEASE_ALTERNATIVES, FeedPlan, plan_feed, release_times
+from spreader_mj.sim.hopper import HopperRun
 from spreader_mj.config.params import Config
 
 
@@ -97,3 +99,13 @@ def test_a_plans_event_table_has_a_row_per_parcel_with_its_size_mass_and_count()
     assert np.all(e.state == ev.PENDING) and np.all(np.isnan(e.feed_time_s))
     fed = plan.outputs()  # the stepper releases the plan itself; the inlets add no files
     assert plan.releases() is plan and not (fed.json_files or fed.landing_files or fed.summary)
+
+
+def test_each_scene_gets_its_feeder_and_spreading_starts_when_that_feeder_reaches_the_discs():
+    single = feeder_for(Config().replace(run={"scene": "single", "duration_s": 0.3}))
+    assert isinstance(single, FeedPlan) and single.size > 0 and single.spreading_start_s == 0.0
+    config = Config().replace(run={"scene": "full", "duration_s": 0.3},
+                              hopper={"fill_time_s": 0.1, "baffle_open_time_s": 0.15})
+    full = feeder_for(config)
+    assert isinstance(full, HopperRun) and full.releases().size == 0 and full.spreading_start_s == 0.15
+    assert len(full.event_table(config)) == full.layout.rows > 0

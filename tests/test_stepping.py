@@ -330,3 +330,18 @@ def test_plate_frames_turned_with_the_disc_angle_match_mujoco(scene):
     np.testing.assert_allclose(plates.heights(disc),
                                np.stack([(points - data.geom_xpos[g]) @ data.geom_xmat[g].reshape(3, 3)[:, 2]
                                          for g in plates.steel], axis=1), atol=1e-12)
+
+
+def test_skip_to_turns_the_discs_on_at_their_rate_and_refuses_while_parcels_are_in_the_scene():
+    # The full scene's clock jumps over the hopper's fill: the empty discs turn by ω·Δt.
+    config = Config().replace(run={"scene": "single"})
+    stepper, model, data = _hand_fed(config)
+    q, dof = stepper.spin_qpos[0], stepper.spin_dof[0]
+    angle, rate = float(data.qpos[q]), float(data.qvel[dof])
+    assert abs(rate) == pytest.approx(config.operation.omega_radps)  # keyframe 'spinning'
+    stepper.skip_to(0.1)
+    assert data.time == 0.1
+    assert data.qpos[q] == pytest.approx(math.remainder(angle + rate * 0.1, 2 * math.pi), abs=1e-12)
+    stepper.adopt(0, pos=[0.16, 0.0, 0.6], vel=[0.0, 0.0, 1.0], size_class=0, feed_time_s=0.1)
+    with pytest.raises(ValueError, match="in the scene"):
+        stepper.skip_to(0.2)

@@ -36,9 +36,8 @@ across its fall, a hopper-parcel radius apart; nudged apart where two would
 overlap) and with its velocity. These
 fall ballistically (gravity and the flight model's drag, no contacts: the
 falling stream is dilute) until they come within :data:`INSERT_MARGIN_M` of a
-disc's bladed volume, and only then enter MuJoCo (``Stepper.place`` +
-``Stepper.adopt``), so the unit's model carries only the parcels near the
-discs. Parcels that never come near a disc land on the ground ballistically.
+disc's bladed volume, and only then enter MuJoCo (``Stepper.adopt``), so
+the unit's model carries only the parcels near the discs. Parcels that never come near a disc land on the ground ballistically.
 
 The baffle of both models follows the same schedule (closed until
 ``baffle_open_time_s``, then sliding ``baffle_opening_m`` along +y in
