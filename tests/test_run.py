@@ -81,17 +81,17 @@ def _keep_in_mujoco(config, t0, pos, vel, angvel, diam, *, snapshot):
     model, _, pool = build_model(kept)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, 0)
-    stepper = Stepper(model, data, pool, kept, plan_feed(kept, duration_s=0.0, seed=1), frame_times=[snapshot])
-    stepper.events = ev.Events.allocate(len(t0))
-    stepper.events.disc[:] = 1
-    stepper.events.diameter_m[:] = diam
+    events = ev.Events.allocate(len(t0))
+    events.disc[:] = 1
+    events.diameter_m[:] = diam
+    stepper = Stepper(model, data, pool, kept, plan_feed(kept, duration_s=0.0, seed=1), events=events,
+                      frame_times=[snapshot])
     classes = np.searchsorted(np.asarray(config.material.size_classes_mm) / 1000, diam - 1e-9)
     for when in np.unique(t0):
         stepper.run_until(float(when))
         for k in np.flatnonzero(t0 == when):
-            slot = stepper.slots.take(1, int(classes[k]))
-            stepper.place(slot, pos[k], vel[k], angvel[k])
-            stepper.adopt(slot, int(k), float(when))
+            stepper.adopt(int(k), pos=pos[k], vel=vel[k], angvel=angvel[k], size_class=int(classes[k]),
+                          feed_time_s=float(when))
     while np.any(stepper.events.state != ev.LANDED) and data.time < t0.max() + 4.0:
         stepper.run_until(data.time + 0.1)
     frame = stepper.frames[0]
