@@ -18,9 +18,9 @@ Two models, one clock
   parcel–steel (walls, floor, baffle, as priority geoms); no steel pairs, no
   discs, no ground. Contacts are soft and critically damped
   (``hopper.contact_timeconst_s``) and the CG solver stops at
-  ``hopper.solver_tolerance``: the one-step damper of the unit's contacts made
-  the pile's constraint problem so stiff that CG ran out of iterations at
-  ~5x the cost (measured). Settled islands sleep (MuJoCo sleeping,
+  ``hopper.solver_tolerance``: the one-step damper of the unit's contacts
+  makes the pile's constraint problem too stiff for CG (docs/full_machine.md,
+  "Measurements behind the hopper's settings"). Settled islands sleep (MuJoCo sleeping,
   ``hopper.sleep_tolerance_mps``).
 * The **full scene** (:func:`spreader_mj.machine.model.build_model`) holds the discs,
   the hopper's shell, the ground and a pool of the unit's parcels (SPEC size
@@ -49,8 +49,7 @@ opens, with belt friction μ_steel·N (regularised below :data:`BELT_SLIP_MPS`),
 using the previous step's contact forces; the pile above follows by its own
 friction, so the conveyor, not the opening, meters a steady flow. With 0 there
 is no conveyor: the outlet drains what lies above it by gravity and the flow
-falls as the pile's slope recedes from the opening (measured: ~8.5 kg/s for
-0.25 s, then down to ~2 kg/s within a second for a 6 kg pile).
+falls as the pile's slope recedes from the opening (docs/full_machine.md).
 
 Measured feed
 -------------
