@@ -303,6 +303,32 @@ class Camera:
 
 
 @dataclass(frozen=True)
+class Pattern:
+    """The spread pattern on the field (:mod:`spreader_mj.measure.pattern`, ``docs/pattern.md``).
+
+    Defaults: the test-hall layout of ISO 5690-1 / EN 13739-2, a continuous row of 0.5 m × 0.5 m
+    collecting trays across the track, and the usual CV limits of 15 % and 25 %.
+    """
+
+    tray_width_m: float = 0.5
+    """Width of a collecting tray across the track."""
+    tray_spacing_m: float = 0.5
+    """Centre-to-centre distance of neighbouring trays; equal to tray_width_m: a continuous row."""
+    tray_length_m: float = 0.5
+    """Length of a tray along the travel direction (scales the tray masses only)."""
+    bin_m: float = 0.25
+    """Strip width of the transverse distribution written to transverse.csv."""
+    map_cell_m: float = 0.5
+    """Cell size of the deposit map."""
+    width_min_m: float = 4.0
+    width_max_m: float = 30.0
+    width_step_m: float = 0.5
+    """Working widths W examined: width_min_m to width_max_m (inclusive) in these steps."""
+    cv_limits_pct: tuple[float, ...] = (15.0, 25.0)
+    """CV limits: the working width is the largest W whose CV is at most each."""
+
+
+@dataclass(frozen=True)
 class Run:
     """What one run simulates."""
 
@@ -324,6 +350,7 @@ class Config:
     flight: Flight = field(default_factory=Flight)
     hopper: Hopper = field(default_factory=Hopper)
     camera: Camera = field(default_factory=Camera)
+    pattern: Pattern = field(default_factory=Pattern)
     run: Run = field(default_factory=Run)
 
     def replace(self, **sections: Mapping[str, Any]) -> "Config":
@@ -387,6 +414,10 @@ _RANGES: dict[str, dict[str, tuple]] = {
                "lateral_m": (-100.0, 100.0, True, True), "min_dot_px": (0.0, 100.0, True, True),
                "width_px": (16, 8192, True, True),
                "height_px": (16, 8192, True, True), "snapshot_after_s": _NONNEG},
+    "pattern": {"tray_width_m": (0.01, 10.0, True, True), "tray_spacing_m": (0.01, 10.0, True, True),
+                "tray_length_m": _POS, "bin_m": (0.001, 10.0, True, True), "map_cell_m": (0.01, 100.0, True, True),
+                "width_min_m": (0.02, 1000.0, True, True), "width_max_m": (0.02, 1000.0, True, True),
+                "width_step_m": (0.001, 1000.0, True, True)},
     "run": {"duration_s": (0.0, 600.0, False, True), "seed": (0, 2**32 - 1, True, True)},
 }
 LANDINGS_TIMINGS = ("steady", "measured")
@@ -442,9 +473,23 @@ def validate(config: Config) -> Config:
     if config.contact.friction_timeconst_s < 2 * s.timestep_s:
         _fail("contact", "friction_timeconst_s", config.contact.friction_timeconst_s,
               f">= 2 * solver.timestep_s = {2 * s.timestep_s:g} s")
+    _check_pattern(config.pattern)
     if config.feed.landings_file:
         _check_landings(config)
     return config
+
+
+def _check_pattern(p: Pattern) -> None:
+    if p.tray_width_m > p.tray_spacing_m:
+        _fail("pattern", "tray_width_m", p.tray_width_m, f"<= pattern.tray_spacing_m = {p.tray_spacing_m:g} "
+              f"(trays side by side at most)")
+    if p.width_min_m < 2 * p.tray_spacing_m:
+        _fail("pattern", "width_min_m", p.width_min_m, f">= 2 * pattern.tray_spacing_m = {2 * p.tray_spacing_m:g} "
+              f"(a bout's width must hold two trays)")
+    if p.width_max_m < p.width_min_m:
+        _fail("pattern", "width_max_m", p.width_max_m, f">= pattern.width_min_m = {p.width_min_m:g}")
+    if not p.cv_limits_pct or any(not (0 < v <= 100) for v in p.cv_limits_pct):
+        _fail("pattern", "cv_limits_pct", p.cv_limits_pct, "one or more limits in (0, 100] %")
 
 
 def _check_landings(config: Config) -> None:

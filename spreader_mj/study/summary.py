@@ -10,10 +10,11 @@ from pathlib import Path
 import numpy as np
 
 from spreader_mj.measure import metrics
+from spreader_mj.measure import pattern
 from spreader_mj.sim.events import PENDING
 from spreader_mj.machine.model import scene_sides
-from spreader_mj.config.params import to_dict
-from spreader_mj.sim.simulation import SimulationResult
+from spreader_mj.config.params import ParameterError, to_dict
+from spreader_mj.sim.simulation import SimulationResult, spreading_start_s
 
 NUMERICAL_ERROR_FILE = Path(__file__).resolve().parent / "numerical_error.json"
 """Where ``spreader-mj accuracy --install`` writes the table (package data of ``spreader_mj.study``)."""
@@ -107,6 +108,33 @@ def numerical_error(config) -> dict | None:
     return entry
 
 
+STAND_IN_MARGIN_S = 0.2
+"""Margin of :func:`steady_window_from_config` after spreading starts and before the run ends."""
+
+
+def steady_window_from_config(config) -> tuple[float, float]:
+    """Stand-in for summary.json's ``steady_window_s`` (not made on this branch): feed times
+    from ``STAND_IN_MARGIN_S`` after spreading starts to ``STAND_IN_MARGIN_S`` before the run ends."""
+    return spreading_start_s(config) + STAND_IN_MARGIN_S, config.run.duration_s - STAND_IN_MARGIN_S
+
+
+def spread_pattern(result: SimulationResult) -> dict:
+    """summary.json's ``spread_pattern``: the headline of :func:`spreader_mj.measure.pattern.spread_pattern`.
+
+    A run without a pattern (too short for the window, nothing landed) gets a ``note`` saying why.
+    """
+    window = steady_window_from_config(result.config)
+    try:
+        sp = pattern.spread_pattern(result.events, window_s=window, config=result.config)
+    except ParameterError as exc:
+        return {"note": f"no spread pattern: {exc}"}
+    head = sp.headline()
+    if sp.not_landed_kg > 0:
+        head["note"] = (f"{sp.not_landed_kg:.3f} kg of the {sp.fed_kg:.3f} kg fed in the window had not landed "
+                        f"when the run ended; the pattern is of the landed parcels")
+    return head
+
+
 def _clean(value):
     if isinstance(value, dict):
         return {k: _clean(v) for k, v in value.items()}
@@ -153,7 +181,8 @@ def build_summary(result: SimulationResult, *, wall_time_s: float) -> dict:
         "solver_checks": result.stats,
         "stopped": result.stopped,
         "numerical_error": numerical_error(result.config),
-        "definitions": dict(metrics.DEFINITIONS, particles_simulated=(
+        "spread_pattern": spread_pattern(result),
+        "definitions": dict(metrics.DEFINITIONS, **pattern.DEFINITIONS, particles_simulated=(
             "Number of parcels released; every figure rests on the parcels named in its own 'parcels' "
             "or 'particles' field. Each parcel stands for parcel_mass_kg of real material."),
             mass_balance_fed_kg="Mass of the parcels released up to the end of the run.",
