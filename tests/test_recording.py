@@ -245,6 +245,30 @@ def test_landings_accumulate(run):
     assert _verify(out).returncode == 0
 
 
+def test_deposit_builds_up_on_the_ground_carried_rearward_at_the_travel_speed(run):
+    result, path = run
+    e = result.events.copy()
+    ids = np.flatnonzero(np.isfinite(e.exit_time_s) & ~np.isfinite(e.land_time_s))[:2]
+    e.land_time_s[ids] = [0.05, 0.15]
+    e.land_pos_m[ids] = [[0, 5, -1], [1, 6, -1]]
+    e.state[ids] = ev.LANDED
+    out = path.with_name("deposit.rrd")
+    write_recording(dataclasses.replace(result, events=e), out, tagged=0)
+    rows = _rows(out, "/world/deposit", ["Points3D:positions", "parcel"])
+    v = result.config.operation.travel_speed_mps
+    landed = np.flatnonzero(np.isfinite(e.land_time_s))
+    for t, parcels, pos in zip(rows["sim_time"], rows["parcel"], rows["Points3D:positions"]):
+        t_s = t / 1e9
+        assert sorted(parcels) == sorted(landed[e.land_time_s[landed] <= t_s + 1e-9].tolist()), t
+        # where it lies on the field, which has moved v (t - t_land) toward +x since it landed
+        expect = e.land_pos_m[parcels] + np.outer(v * (t_s - e.land_time_s[parcels]), [1.0, 0.0, 0.0])
+        np.testing.assert_allclose(np.array(pos).reshape(-1, 3), expect, atol=1e-5)
+    last = dict(zip(rows["parcel"][-1], np.array(rows["Points3D:positions"][-1]).reshape(-1, 3)))
+    t_end = rows["sim_time"][-1] / 1e9
+    assert last[ids[0]][0] == pytest.approx(v * (t_end - 0.05), abs=1e-5)  # 3.6 m/s × 0.25 s = 0.9 m rearward
+    assert _verify(out).returncode == 0
+
+
 def test_image_with_edge_lines(run, tmp_path):
     result, _ = run
     image = np.full((120, 160, 3), 30, np.uint8)

@@ -22,6 +22,10 @@ Entity tree (world frame of SPEC §2: x rear, y throw side, z up; metres; the
 - ``/world/tracks/<parcel>``: ``LineStrips3D``, a tagged parcel's path so far
   (frame positions, exit point, landing point).
 - ``/world/landings``: ``Points3D``, every landing so far (cumulative per frame).
+- ``/world/deposit``: ``Points3D``, the deposit building up on the ground: every
+  landing so far where it lies on the field, carried toward +x (rear) at
+  ``operation.travel_speed_mps`` since it landed, as the machine drives on
+  toward -x (:mod:`spreader_mj.measure.pattern`).
 - ``/scalars/particles/{on_unit,airborne}``: parcels on the unit / in the air.
 - ``/scalars/mass_kg/{fed,on_unit,airborne,landed,unaccounted}``: mass balance so far.
 - ``/scalars/exit_speed_mean_mps``: mean exit speed of the parcels that left so far.
@@ -58,6 +62,8 @@ from spreader_mj.machine.parts import CLASS_RGBA
 TIMELINE = "sim_time"
 PARTICLES = "/world/particles"
 LANDINGS = "/world/landings"
+DEPOSIT = "/world/deposit"
+DEPOSIT_RGB = (150, 105, 60)
 TRACKS = "/world/tracks"
 STATUS = "/status"
 IMAGE = "/image"
@@ -374,6 +380,14 @@ def _log_landings(rec, rr, result, times, cls, colors) -> None:
                                                    class_ids=cls[idx].astype(np.uint16)).partition(counts),
                               *rr.AnyValues.columns(parcel=idx.astype(np.int64)).partition(counts)])
     rec.log(LANDINGS, rr.Points3D.from_fields(radii=LANDING_RADIUS_UI), static=True)
+    # The same landings on the field, which moves past the machine at the travel speed.
+    t_frame = np.repeat(np.asarray(times, float), counts)
+    field = pos.astype(float)
+    field[:, 0] += result.config.operation.travel_speed_mps * (t_frame - e.land_time_s[idx])
+    rec.send_columns(DEPOSIT, indexes=[rr.TimeColumn(TIMELINE, duration=times)],
+                     columns=[*rr.Points3D.columns(positions=field.astype(np.float32)).partition(counts),
+                              *rr.AnyValues.columns(parcel=idx.astype(np.int64)).partition(counts)])
+    rec.log(DEPOSIT, rr.Points3D.from_fields(radii=LANDING_RADIUS_UI, colors=DEPOSIT_RGB), static=True)
 
 
 # ----------------------------------------------------------------------------- scalars
@@ -690,7 +704,8 @@ def write_recording(result, path, *, image=None, fan_image=None, tagged: int = 5
         rec.log("/world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         land = e.land_pos_m[np.isfinite(e.land_time_s)]
         reach = float(np.max(np.abs(land[:, :2]))) if len(land) else 0.0
-        half = max(10.0, 1.15 * reach)
+        # the ground also holds the deposit carried rearward by the travel
+        half = max(10.0, 1.15 * (reach + c.operation.travel_speed_mps * c.run.duration_s))
         _log_geometry(rec, rr, result.model, plane_half_m=(half, half))
         _log_bodies(rec, rr, result, times)
 

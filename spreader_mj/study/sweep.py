@@ -49,6 +49,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from spreader_mj.config.values import parse_values
 from spreader_mj.config.params import Config, ParameterError, from_dict, load_config, to_dict, validate
+from spreader_mj.measure.pattern import DRIVINGS, driving_key, limit_key
 from spreader_mj.study.rundir import COMPLETE_MARKER, is_complete, write_json
 
 TAU = "geometry.tau_deg"
@@ -621,7 +622,8 @@ def _lookup_error(errors: Mapping[str, float], metric: str) -> float | None:
 # -------------------------------------------------------------------- plots
 
 PLOT_FILES = {"single": "single_disc_angles.png", "dual": "two_disc_angles.png",
-              "throw": "throw_distance.png", "speed": "exit_speed.png"}
+              "throw": "throw_distance.png", "speed": "exit_speed.png",
+              "width": "working_width.png", "cv": "spread_cv.png"}
 ERRORBAR_NOTE = "error bars: √(std over repeats² + numerical error²)"
 
 
@@ -647,6 +649,20 @@ def _series(header: list[str], rows: list[dict], sweep: Sweep, metric: str):
         n = "" if not ns else f"n = {min(ns)}" if min(ns) == max(ns) else f"n = {min(ns)}–{max(ns)}"
         out.append((", ".join(parts), xs, ys, es, n))
     return out
+
+
+def _pattern_figures(limits_pct) -> list[tuple]:
+    """Working width at each CV limit, and CV there, for both drivings (summary.json ``spread_pattern``)."""
+    styles = dict(zip(DRIVINGS, (("-", "-."), ("--", ":"))))  # a line style per driving and limit
+    keys = [(f"spread_pattern.{driving_key(d)}.{limit_key(limit)}", d, limit, styles[d][i % 2])
+            for d in DRIVINGS for i, limit in enumerate(limits_pct)]
+    caption = "the largest working width W examined whose CV of the overlapped tray readings is at most the limit"
+    return [
+        ("width", "Working width at each CV limit", "working width (m)",
+         [(f"{k}.working_width_m", f"{d}, CV ≤ {limit:g} %", style) for k, d, limit, style in keys], caption),
+        ("cv", "CV of the overlapped bouts at that working width", "CV (%)",
+         [(f"{k}.cv_pct", f"{d}, W at CV ≤ {limit:g} %", style) for k, d, limit, style in keys], caption),
+    ]
 
 
 def write_plots(results: Results) -> list[Path]:
@@ -681,6 +697,7 @@ def write_plots(results: Results) -> list[Path]:
         ("speed", "Exit speed from the throwing unit", "speed (m/s)",
          [("exit_speed_mps.mean", "mean", "-")],
          "mean over parcels of the world-frame speed on leaving the unit"),
+        *_pattern_figures(sweep.base.pattern.cv_limits_pct),
     ]
     written = []
     for tag, title, ylabel, metrics, caption in figures:
