@@ -124,7 +124,7 @@ def test_tiny_sweep_writes_every_file(reference):
     assert meta["axes"] == {TAU: [70.0, 90.0], RPM: [700.0]}
     assert meta["config"]["flight"]["drag"] is False and meta["counts"] == {"ok": 4, "failed": 0, "pending": 0}
     assert json.loads((out / "failures.json").read_text()) == []
-    for png in ("single_disc_angles", "two_disc_angles", "throw_distance", "exit_speed"):
+    for png in ("single_disc_angles", "two_disc_angles", "throw_distance", "exit_speed", "working_width", "spread_cv"):
         assert (out / "plots" / f"{png}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

@@ -360,7 +360,7 @@ def spread_pattern(events: Events, *, window_s: tuple[float, float], config: Con
     extent = float(y.max() - y.min())
     if widths[0] >= extent:
         raise ParameterError(f"working widths {widths[0]:g}-{widths[-1]:g} m lie outside the pattern: its "
-                             f"landings span {extent:.2f} m across the track, so neighbouring bouts would "
+                             f"{int(landed.sum())} landings span {extent:.2f} m across the track, so neighbouring bouts would "
                              f"not overlap; allowed: widths starting below {extent:.2f} m")
     track = v * (t1 - t0)
     edges, transverse = transverse_distribution(y_m=y, mass_kg=mass, track_length_m=track, bin_m=p.bin_m)
