@@ -122,3 +122,12 @@ def _print_summary(s: dict, out: Path) -> None:
               f"scattering {_fmt(fi.get('scattering_angle_deg'), '°')}")
     print(f"  mass (kg): fed {m['fed']:.3f} = landed {m['landed']:.3f} + airborne {m['airborne']:.3f} "
           f"+ on unit {m['on_unit']:.3f} + lost {m['lost']:.3f}")
+    sp = s.get("spread_pattern") or {}
+    if "racetrack" in sp:
+        widths = "; ".join(
+            f"{driving}: " + ", ".join(f"{_fmt(at['working_width_m'], ' m')} at {key.removeprefix('cv_').removesuffix('pct').replace('_', '.')} %"
+                                       for key, at in sp[driving].items() if isinstance(at, dict))
+            for driving in ("to_and_fro", "racetrack"))
+        print(f"  spread pattern ({sp['parcels']} parcels): working width at CV limit: {widths}")
+    elif sp.get("note"):
+        print(f"  {sp['note']}")
