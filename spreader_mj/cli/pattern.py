@@ -14,6 +14,8 @@ import json
 from pathlib import Path
 
 from spreader_mj.cli.common import overrides_from_sets
+from spreader_mj.config.params import Pattern
+from spreader_mj.config.rules import field_bounds
 from spreader_mj.config.values import parse_values
 from spreader_mj.measure.pattern import DRIVINGS, driving_key, limit_key, spread_pattern
 from spreader_mj.study.pattern_files import PATTERN_JSON, PATTERN_PNG, TRANSVERSE_CSV, read_run, write_pattern_files
@@ -46,7 +48,7 @@ def run_pattern(args: argparse.Namespace) -> int:
     overrides = overrides_from_sets(args.set)
     if args.tray_m is not None:
         overrides.setdefault("pattern", {}).update(tray_width_m=args.tray_m, tray_spacing_m=args.tray_m)
-    widths = parse_values(args.widths, name="--widths", lo=0.0, lo_inclusive=False) if args.widths else None
+    widths = parse_values(args.widths, name="--widths", bounds=field_bounds(Pattern, "width_min_m")) if args.widths else None
     if widths is not None:  # the range checks of the config apply to these widths too
         overrides.setdefault("pattern", {}).update(width_min_m=min(widths), width_max_m=max(widths))
     events, config, window = read_run(args.run_dir, overrides=overrides)

@@ -11,16 +11,17 @@ three files are each written under a temporary name and renamed into place,
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import io
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 
+from spreader_mj.config.files import atomic_path
 from spreader_mj.config.params import Config, ParameterError, load_config
 from spreader_mj.measure.pattern import DEFINITIONS, KG_PER_M2_TO_KG_PER_HA as HA, SpreadPattern, driving_key
 from spreader_mj.sim.events import Events, load_events
@@ -116,23 +117,17 @@ def write_pattern_files(run_dir: str | Path, sp: SpreadPattern, *, title: str = 
     """Write the three files into ``run_dir``; returns pattern.json's record.
 
     Everything is made in memory first; each file then goes to a temporary
-    name beside its final one and is renamed, ``pattern.json`` last.
+    name beside its final one (:func:`~spreader_mj.config.files.atomic_path`),
+    and only when all three are written are they renamed, ``pattern.json``
+    last (the first context entered is the last to leave).
     """
     from spreader_mj.measure.pattern_plot import pattern_png
 
     run = Path(run_dir)
     record = pattern_record(sp)
-    contents = [(PATTERN_PNG, pattern_png(sp, title=title)), (TRANSVERSE_CSV, transverse_csv(sp).encode()),
-                (PATTERN_JSON, (json.dumps(record, indent=2, allow_nan=False) + "\n").encode())]
-    temps = []
-    try:
+    contents = [(PATTERN_JSON, (json.dumps(record, indent=2, allow_nan=False) + "\n").encode()),
+                (TRANSVERSE_CSV, transverse_csv(sp).encode()), (PATTERN_PNG, pattern_png(sp, title=title))]
+    with contextlib.ExitStack() as stack:
         for name, data in contents:
-            tmp = run / f".{name}.{os.getpid()}.tmp"
-            tmp.write_bytes(data)
-            temps.append((tmp, run / name))
-        for tmp, final in temps:
-            os.replace(tmp, final)
-    finally:
-        for tmp, _ in temps:
-            tmp.unlink(missing_ok=True)
+            stack.enter_context(atomic_path(run / name)).write_bytes(data)
     return record

@@ -13,6 +13,7 @@ from spreader_mj.measure import metrics
 from spreader_mj.measure import pattern
 from spreader_mj.sim.events import PENDING
 from spreader_mj.machine.model import scene_sides
+from spreader_mj.config.files import json_clean
 from spreader_mj.config.params import ParameterError, to_dict
 from spreader_mj.sim.simulation import SimulationResult, spreading_start_s
 
@@ -89,16 +90,33 @@ def contact_fingerprint(config) -> dict:
     return {k: v for k, v in to_dict(config)["contact"].items() if k not in varied}
 
 
+FRICTION_TIMECONST_STEPS = 3.5
+"""``contact.friction_timeconst_s`` follows the step at this ratio (docs/contact_calibration.md)."""
+
+
+def numerical_error_key(*, timestep_s: float, integrator: str, cone: str, solver: str, speculative: bool,
+                        friction_steps: float) -> str:
+    """Key of ``numerical_error.json``'s entry for these solver settings.
+
+    ``dt=…,integrator=…,cone=…,solver=…,speculative=…``, with
+    ``,friction_timeconst_steps=…`` appended when the friction time constant
+    is not :data:`FRICTION_TIMECONST_STEPS` steps (an entry holds for its
+    ratio only). Written by ``spreader-mj accuracy``, read by every summary.
+    """
+    key = f"dt={timestep_s:g},integrator={integrator},cone={cone},solver={solver},speculative={speculative}"
+    if not math.isclose(friction_steps, FRICTION_TIMECONST_STEPS, rel_tol=1e-6):
+        key += f",friction_timeconst_steps={round(friction_steps, 6):g}"
+    return key
+
+
 def numerical_error(config) -> dict | None:
     """Measured numerical error of each metric at this run's solver settings, if studied."""
     table = numerical_error_table()
     if table is None:
         return None
     s, c = config.solver, config.contact
-    key = f"dt={s.timestep_s:g},integrator={s.integrator},cone={c.cone},solver={s.solver},speculative={c.speculative}"
-    steps = c.friction_timeconst_s / s.timestep_s  # the study's entries hold for this ratio only
-    if not math.isclose(steps, 3.5, rel_tol=1e-6):
-        key += f",friction_timeconst_steps={round(steps, 6):g}"
+    key = numerical_error_key(timestep_s=s.timestep_s, integrator=s.integrator, cone=c.cone, solver=s.solver,
+                              speculative=c.speculative, friction_steps=c.friction_timeconst_s / s.timestep_s)
     if table.get("contact") != contact_fingerprint(config):
         return {"note": "the contact model differs from the one the accuracy study measured "
                         "(rerun `spreader-mj accuracy --install`)", "study": table.get("source")}
@@ -133,18 +151,6 @@ def spread_pattern(result: SimulationResult) -> dict:
         head["note"] = (f"{sp.not_landed_kg:.3f} kg of the {sp.fed_kg:.3f} kg fed in the window had not landed "
                         f"when the run ended; the pattern is of the landed parcels")
     return head
-
-
-def _clean(value):
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    if isinstance(value, (np.floating, float)):
-        return None if not math.isfinite(float(value)) else float(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
 
 
 def build_summary(result: SimulationResult, *, wall_time_s: float) -> dict:
@@ -189,4 +195,4 @@ def build_summary(result: SimulationResult, *, wall_time_s: float) -> dict:
             exit_speed_population=("Exit speeds are over thrown parcels: those that left the rim's sphere "
                                    "after touching the unit at a bookkeeping round.")),
     }
-    return _clean(summary)
+    return json_clean(summary)
