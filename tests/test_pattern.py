@@ -18,7 +18,7 @@ from spreader_mj.measure.pattern import (KG_PER_M2_TO_KG_PER_HA, RACETRACK, TO_A
                                          limit_key, spread_pattern)
 from spreader_mj.sim import events as ev
 from spreader_mj.study.jobs import run_job
-from spreader_mj.study.pattern_files import PATTERN_JSON, PATTERN_PNG, TRANSVERSE_CSV
+from spreader_mj.study.pattern_files import PATTERN_JSON, PATTERN_PNG, TRANSVERSE_CSV, run_window
 from spreader_mj.study.sweep import summary_metrics
 
 V = 3.6
@@ -264,6 +264,14 @@ def test_pattern_command_writes_its_three_files(tmp_path, capsys):
     assert set(record["cv_pct"]) == {"racetrack"} and record["trays"]["width_m"] == 1.0
 
 
+def test_the_window_is_the_runs_steady_window_else_the_one_its_spread_pattern_used():
+    steady, stand_in = {"start": 0.3, "end": 1.5, "definition": "d"}, {"start": 0.2, "end": 1.8}
+    assert run_window({"steady_window_s": steady, "spread_pattern": {"steady_window_s": stand_in}}) == (0.3, 1.5)
+    assert run_window({"spread_pattern": {"steady_window_s": stand_in, "note": "n"}}) == (0.2, 1.8)
+    assert run_window({"spread_pattern": {"note": "older"}}) is None
+    assert run_window({}) is None
+
+
 @pytest.mark.parametrize("case", ["no window", "no landings", "widths outside", "zero speed", "not a run"])
 def test_pattern_command_refuses_bad_input_and_writes_nothing(tmp_path, capsys, case):
     e = _events(10.0 * _quantiles(1000))
@@ -356,15 +364,11 @@ def test_pattern_command_on_a_real_run_agrees_with_its_summary_and_events(dual_r
     out, summary = dual_run
     run = tmp_path / "run"
     shutil.copytree(out, run)
-    stored = json.loads((run / "summary.json").read_text())
-    # The landing branch writes steady_window_s into summary.json; until then it is the
-    # window spread_pattern used.
-    stored.setdefault("steady_window_s", dict(summary["spread_pattern"]["steady_window_s"], definition="test"))
-    (run / "summary.json").write_text(json.dumps(stored))
+    # the run directory as run_job wrote it: the command finds the window spread_pattern used
     assert main(["pattern", str(run), "--json"]) == 0
     record = json.loads(capsys.readouterr().out)
     assert record["headline"] == {k: v for k, v in summary["spread_pattern"].items() if k != "note"}
-    _, y, m = _window_landings(ev.load_events(run / "events.npz"), stored["steady_window_s"])
+    _, y, m = _window_landings(ev.load_events(run / "events.npz"), summary["spread_pattern"]["steady_window_s"])
     for driving in (TO_AND_FRO, RACETRACK):  # the whole CV(W) curve, not only the headline
         np.testing.assert_allclose(record["cv_pct"][driving.replace("-", "_")],
                                    [_explicit_cv(y, m, w, driving) for w in WIDTHS], rtol=1e-9)

@@ -128,5 +128,5 @@ def _print_summary(s: dict, out: Path) -> None:
                                        for key, at in sp[driving].items() if isinstance(at, dict))
             for driving in ("to_and_fro", "racetrack"))
         print(f"  spread pattern ({sp['parcels']} parcels): working width at CV limit: {widths}")
-    elif sp.get("note"):
-        print(f"  {sp['note']}")
+    if sp.get("note"):
+        print(f"  spread pattern: {sp['note']}")

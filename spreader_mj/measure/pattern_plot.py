@@ -1,8 +1,9 @@
 """``pattern.png``: the figure of a :class:`~spreader_mj.measure.pattern.SpreadPattern`.
 
-Four panels: the deposit map on the field, the transverse distribution with
-its trays, CV against working width with the limits marked, and the
-overlapped tray readings at the working width of the first limit.
+Four panels: the deposit map on the field seen from above (travel up the
+page), the transverse distribution with its trays on the same y axis beneath
+it, CV against working width with the limits marked, and the overlapped tray
+readings at the working width of the first limit.
 """
 
 from __future__ import annotations
@@ -33,30 +34,46 @@ def pattern_png(sp: SpreadPattern, *, title: str = "") -> bytes:
     import matplotlib.pyplot as plt
 
     p = sp.pattern
-    fig = plt.figure(figsize=(13.0, 9.0))
-    grid = fig.add_gridspec(2, 2, width_ratios=[1.15, 1.0], hspace=0.32, wspace=0.22)
-
-    ax = fig.add_subplot(grid[0, 0])
     xe, ye = sp.map_x_edges_m, sp.map_y_edges_m
-    shown = np.ma.masked_equal(sp.map_kgpm2.T * HA, 0.0)
-    mesh = ax.pcolormesh(xe, ye, shown, cmap="viridis", shading="flat")
-    fig.colorbar(mesh, ax=ax, label="deposit (kg/ha)")
-    ax.axhline(0.0, color="k", lw=0.8, ls="--")
-    ax.annotate("", xy=(xe[0], 0.0), xytext=(xe[0] + 0.25 * (xe[-1] - xe[0]), 0.0),
-                arrowprops=dict(arrowstyle="->", color="k"))
-    ax.set_aspect("equal")
-    ax.set_xlabel("field x (m); the machine travels toward -x")
-    ax.set_ylabel("y across the track (m)")
-    ax.set_title(f"Deposit map: feed {sp.window_s[0]:g}-{sp.window_s[1]:g} s, {sp.parcels} parcels, "
-                 f"{sp.map_kgpm2.shape[0]}×{sp.map_kgpm2.shape[1]} cells of {p.map_cell_m:g} m", fontsize=9)
-
-    ax = fig.add_subplot(grid[0, 1])
     t = sp.trays
+    lo = min(float(ye[0]), float(t.from_m[0]), 0.0) - 0.5
+    hi = max(float(ye[-1]), float(t.to_m[-1])) + 0.5
+    # The map is drawn as seen from above with the travel up the page, so y (the throw
+    # side, the machine's right) runs to the right and shares its axis with the
+    # transverse distribution beneath; its height follows the field's true proportions.
+    width_in = 13.0 * (0.9 - 0.125)  # the axes' width at matplotlib's default margins
+    map_in = min(max(width_in * (xe[-1] - xe[0]) / (hi - lo), 1.2), 6.0)
+    rows_in = (map_in, 2.4, 3.2)
+    gap_in, top_in, bottom_in = 1.0, 0.8, 0.6
+    height_in = sum(rows_in) + 2 * gap_in + top_in + bottom_in
+    fig = plt.figure(figsize=(13.0, height_in))
+    grid = fig.add_gridspec(3, 2, height_ratios=rows_in, hspace=gap_in / np.mean(rows_in), wspace=0.22,
+                            top=1 - top_in / height_in, bottom=bottom_in / height_in)
+
+    ax = fig.add_subplot(grid[0, :])
+    shown = np.ma.masked_equal(sp.map_kgpm2 * HA, 0.0)
+    mesh = ax.pcolormesh(ye, xe, shown, cmap="viridis", shading="flat")
+    # beside the axes, not taking their width, so that the map's y lines up with the distribution's
+    fig.colorbar(mesh, cax=ax.inset_axes([1.005, 0.0, 0.012, 1.0]), label="deposit (kg/ha)")
+    ax.axvline(0.0, color="k", lw=0.8, ls="--")
+    span = xe[-1] - xe[0]
+    ax.annotate("travel", xy=(0.0, xe[0] + 0.1 * span), xytext=(0.0, xe[0] + 0.6 * span), ha="center",
+                fontsize=8, arrowprops=dict(arrowstyle="->", color="k"), bbox=dict(fc="w", ec="none", pad=1))
+    ax.set_xlim(lo, hi)
+    ax.set_ylim(xe[-1], xe[0])  # -x (the travel direction) up
+    ax.set_aspect("equal")
+    ax.set_ylabel("field x (m)")
+    ax.set_title(f"Deposit map, seen from above: parcels fed {sp.window_s[0]:g}-{sp.window_s[1]:g} s "
+                 f"({sp.parcels}, both discs) on {sp.track_length_m:.1f} m of track, {p.map_cell_m:g} m cells; "
+                 f"the machine drives up the page along y = 0, throwing to its right", fontsize=9)
+
+    ax = fig.add_subplot(grid[1, :])
     ax.bar(t.centre_m, t.deposit_kgpm2 * HA, width=t.to_m - t.from_m, color="0.8", edgecolor="0.5", lw=0.5,
            label=f"trays {p.tray_width_m:g} m wide every {p.tray_spacing_m:g} m")
     ax.stairs(sp.transverse_kgpm2 * HA, sp.bin_edges_m, color="tab:green", lw=1.0,
               label=f"strips of {p.bin_m:g} m")
     ax.axvline(0.0, color="k", lw=0.8, ls="--")
+    ax.set_xlim(lo, hi)
     ax.set_xlabel("y across the track (m; 0: the machine's centre plane)")
     ax.set_ylabel("deposit of one pass (kg/ha)")
     ax.set_title(f"Transverse distribution at {sp.travel_speed_mps:g} m/s: {sp.mass_rate_kgps:.2f} kg/s "
@@ -64,7 +81,7 @@ def pattern_png(sp: SpreadPattern, *, title: str = "") -> bytes:
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
 
-    ax = fig.add_subplot(grid[1, 0])
+    ax = fig.add_subplot(grid[2, 0])
     for driving, cv in sp.cv_pct.items():
         c = _COLOURS[driving]
         ax.plot(sp.widths_m, cv, color=c, marker=".", label=driving)
@@ -86,7 +103,7 @@ def pattern_png(sp: SpreadPattern, *, title: str = "") -> bytes:
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
 
-    ax = fig.add_subplot(grid[1, 1])
+    ax = fig.add_subplot(grid[2, 1])
     for driving in sp.cv_pct:
         w, label = _overlap_width(sp, driving)
         n = max(int(round(w / p.tray_spacing_m)), 1)
@@ -95,11 +112,13 @@ def pattern_png(sp: SpreadPattern, *, title: str = "") -> bytes:
         tray = p.tray_width_m * (w / n) / p.tray_spacing_m
         ax.stairs(reading / (sp.track_length_m * tray) * HA, np.linspace(0.0, w, n + 1), baseline=None, color=_COLOURS[driving],
                   label=f"{driving}, {label}")
-        ax.axhline(sp.application_rate_kgpha(w), color=_COLOURS[driving], lw=0.8, ls="--")
+        ax.axhline(sp.application_rate_kgpha(w), color=_COLOURS[driving], lw=0.8, ls="--",
+                   label=f"{driving}: mean application rate")
     ax.set_xlabel("y across one bout (m; 0: a tramline)")
-    ax.set_ylabel("overlapped deposit per tray (kg/ha; dashed: mean)")
-    ax.set_title("Overlapped bouts: racetrack, tramlines W apart; to-and-fro, each tramline out and back, "
-                 "2W apart", fontsize=9)
+    ax.set_ylim(bottom=0.0)  # from zero, so that the unevenness reads at its true size
+    ax.set_ylabel("deposit per tray (kg/ha)")
+    ax.set_title("Overlapped bouts over one bout's width: racetrack, tramlines W apart;\n"
+                 "to-and-fro, each tramline driven out and back, tramlines 2W apart", fontsize=9)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
 

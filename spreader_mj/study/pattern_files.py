@@ -1,10 +1,9 @@
 """The spread pattern of a run directory: read it, and write ``pattern.json``, ``transverse.csv``, ``pattern.png``.
 
 A run directory holds a pattern when its ``summary.json`` names the steady
-window (``steady_window_s`` {start, end, definition}, feed times in seconds)
-and its ``events.npz`` has landings; a directory from an older version, which
-landed only the parcels that reached the ground before the run ended, has no
-window and is refused. Every check happens before anything is written; the
+window (``steady_window_s`` {start, end}, feed times in seconds, or the one
+its ``spread_pattern`` used) and its ``events.npz`` has landings; a directory
+from an older version has no window and is refused. Every check happens before anything is written; the
 three files are each written under a temporary name and renamed into place,
 ``pattern.json`` last.
 """
@@ -42,9 +41,8 @@ def read_run(run_dir: str | Path, *, overrides: dict | None = None) -> tuple[Eve
     run = Path(run_dir)
     if not (run / COMPLETE_MARKER).is_file() or not (run / "events.npz").is_file():
         raise ParameterError(f"RUN_DIR {run} is not a complete run directory (no {COMPLETE_MARKER} or events.npz)")
-    summary = json.loads((run / COMPLETE_MARKER).read_text())
-    window = summary.get("steady_window_s")
-    if not isinstance(window, dict) or not all(isinstance(window.get(k), (int, float)) for k in ("start", "end")):
+    window = run_window(json.loads((run / COMPLETE_MARKER).read_text()))
+    if window is None:
         raise ParameterError(f"RUN_DIR {run}: summary.json has no steady_window_s: the run is {OLDER_VERSION}")
     try:
         events = load_events(run / "events.npz")
@@ -53,7 +51,19 @@ def read_run(run_dir: str | Path, *, overrides: dict | None = None) -> tuple[Eve
     if not np.isfinite(events.land_time_s).any():
         raise ParameterError(f"RUN_DIR {run}: events.npz has no landings: the run is {OLDER_VERSION}")
     config = load_config(run / "config.toml", overrides=overrides)
-    return events, config, (float(window["start"]), float(window["end"]))
+    return events, config, window
+
+
+def run_window(summary: dict) -> tuple[float, float] | None:
+    """The steady window (start, end) of feed times, s, of a run's summary.json, or None (an older version).
+
+    summary.json's ``steady_window_s`` where the run wrote one (the window of
+    every stream metric), else the window its ``spread_pattern`` used.
+    """
+    for window in (summary.get("steady_window_s"), (summary.get("spread_pattern") or {}).get("steady_window_s")):
+        if isinstance(window, dict) and all(isinstance(window.get(k), (int, float)) for k in ("start", "end")):
+            return float(window["start"]), float(window["end"])
+    return None
 
 
 def pattern_record(sp: SpreadPattern) -> dict:

@@ -145,7 +145,7 @@ def spread_pattern(result: SimulationResult) -> dict:
     try:
         sp = pattern.spread_pattern(result.events, window_s=window, config=result.config)
     except ParameterError as exc:
-        return {"note": f"no spread pattern: {exc}"}
+        return {"steady_window_s": {"start": window[0], "end": window[1]}, "note": f"no spread pattern: {exc}"}
     head = sp.headline()
     if sp.not_landed_kg > 0:
         head["note"] = (f"{sp.not_landed_kg:.3f} kg of the {sp.fed_kg:.3f} kg fed in the window had not landed "
