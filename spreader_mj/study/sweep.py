@@ -631,16 +631,20 @@ def _series(header: list[str], rows: list[dict], sweep: Sweep, metric: str):
 
 
 def _pattern_figures(limits_pct) -> list[tuple]:
-    """Working width at each CV limit, and CV there, for both drivings (summary.json ``spread_pattern``)."""
-    styles = dict(zip(DRIVINGS, (("-", "-."), ("--", ":"))))  # a line style per driving and limit
+    """Working width at each CV limit, and CV there, for both drivings (summary.json ``spread_pattern``),
+    with the width of the least CV and that CV, which exist even where no width meets a limit."""
+    styles = dict(zip(DRIVINGS, (("-", "-.", ":"), ("--", ":", "-."))))  # a line style per driving and limit
     keys = [(f"spread_pattern.{driving_key(d)}.{limit_key(limit)}", d, limit, styles[d][i % 2])
             for d in DRIVINGS for i, limit in enumerate(limits_pct)]
-    caption = "the largest working width W examined whose CV of the overlapped tray readings is at most the limit"
+    least = [(f"spread_pattern.{driving_key(d)}", d, styles[d][2]) for d in DRIVINGS]
+    caption = "W at a limit: the largest W examined whose overlapped tray CV meets it; least CV: the W of the smallest"
     return [
         ("width", "Working width at each CV limit", "working width (m)",
-         [(f"{k}.working_width_m", f"{d}, CV ≤ {limit:g} %", style) for k, d, limit, style in keys], caption),
+         [(f"{k}.working_width_m", f"{d}, CV ≤ {limit:g} %", style) for k, d, limit, style in keys]
+         + [(f"{k}.cv_min_width_m", f"{d}, least CV", style) for k, d, style in least], caption),
         ("cv", "CV of the overlapped bouts at that working width", "CV (%)",
-         [(f"{k}.cv_pct", f"{d}, W at CV ≤ {limit:g} %", style) for k, d, limit, style in keys], caption),
+         [(f"{k}.cv_pct", f"{d}, W at CV ≤ {limit:g} %", style) for k, d, limit, style in keys]
+         + [(f"{k}.cv_min_pct", f"{d}, least CV", style) for k, d, style in least], caption),
     ]
 
 
