@@ -327,6 +327,32 @@ class Camera:
 
 
 @dataclass(frozen=True)
+class Pattern:
+    """The spread pattern on the field (:mod:`spreader_mj.measure.pattern`, ``docs/pattern.md``).
+
+    Defaults: the test-hall layout of ISO 5690-1 / EN 13739-2, a continuous row of 0.5 m × 0.5 m
+    collecting trays across the track, and the usual CV limits of 15 % and 25 %.
+    """
+
+    tray_width_m: float = bounded(0.5, 0.01, 10.0)
+    """Width of a collecting tray across the track."""
+    tray_spacing_m: float = bounded(0.5, 0.01, 10.0)
+    """Centre-to-centre distance of neighbouring trays; equal to tray_width_m: a continuous row."""
+    tray_length_m: float = bounded(0.5, POSITIVE)
+    """Length of a tray along the travel direction (scales the tray masses only)."""
+    bin_m: float = bounded(0.25, 0.001, 10.0)
+    """Strip width of the transverse distribution written to transverse.csv."""
+    map_cell_m: float = bounded(0.5, 0.01, 100.0)
+    """Cell size of the deposit map."""
+    width_min_m: float = bounded(4.0, 0.02, 1000.0)
+    width_max_m: float = bounded(30.0, 0.02, 1000.0)
+    width_step_m: float = bounded(0.5, 0.001, 1000.0)
+    """Working widths W examined: width_min_m to width_max_m (inclusive) in these steps."""
+    cv_limits_pct: tuple[float, ...] = (15.0, 25.0)
+    """CV limits: the working width is the largest W whose CV is at most each."""
+
+
+@dataclass(frozen=True)
 class Run:
     """What one run simulates."""
 
@@ -352,6 +378,7 @@ class Config:
     flight: Flight = field(default_factory=Flight)
     hopper: Hopper = field(default_factory=Hopper)
     camera: Camera = field(default_factory=Camera)
+    pattern: Pattern = field(default_factory=Pattern)
     run: Run = field(default_factory=Run)
 
     def replace(self, **sections: Mapping[str, Any]) -> "Config":
@@ -399,9 +426,25 @@ def validate(config: Config) -> Config:
     if config.contact.friction_timeconst_s < 2 * s.timestep_s:
         steps = Bounds(2 * s.timestep_s, math.inf, hi_inclusive=False, lo_name="2 * solver.timestep_s")
         _fail("contact", "friction_timeconst_s", config.contact.friction_timeconst_s, steps.text())
+    _check_pattern(config.pattern)
     if config.feed.landings_file:
         _check_landings(config)
     return config
+
+
+def _check_pattern(p: Pattern) -> None:
+    if p.tray_width_m > p.tray_spacing_m:
+        within = Bounds(0.0, p.tray_spacing_m, lo_inclusive=False, hi_name="pattern.tray_spacing_m")
+        _fail("pattern", "tray_width_m", p.tray_width_m, f"{within.text()} (trays side by side at most)")
+    if p.width_min_m < 2 * p.tray_spacing_m:
+        two = Bounds(2 * p.tray_spacing_m, 1000.0, lo_name="2 * pattern.tray_spacing_m")
+        _fail("pattern", "width_min_m", p.width_min_m, f"{two.text()} (a bout's width must hold two trays)")
+    if p.width_max_m < p.width_min_m:
+        _fail("pattern", "width_max_m", p.width_max_m,
+              Bounds(p.width_min_m, 1000.0, lo_name="pattern.width_min_m").text())
+    limit = Bounds(0.0, 100.0, lo_inclusive=False)
+    if not p.cv_limits_pct or not all(limit.contains(v) for v in p.cv_limits_pct):
+        _fail("pattern", "cv_limits_pct", p.cv_limits_pct, f"one or more limits in {limit.text()} %")
 
 
 def _check_landings(config: Config) -> None:
