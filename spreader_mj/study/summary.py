@@ -15,7 +15,7 @@ from spreader_mj.sim.events import PENDING
 from spreader_mj.machine.model import scene_sides
 from spreader_mj.config.files import json_clean
 from spreader_mj.config.params import ParameterError, to_dict
-from spreader_mj.sim.simulation import SimulationResult, spreading_start_s
+from spreader_mj.sim.simulation import SimulationResult
 
 NUMERICAL_ERROR_FILE = Path(__file__).resolve().parent / "numerical_error.json"
 """Where ``spreader-mj accuracy --install`` writes the table (package data of ``spreader_mj.study``)."""
@@ -130,10 +130,11 @@ STAND_IN_MARGIN_S = 0.2
 """Margin of :func:`steady_window_from_config` after spreading starts and before the run ends."""
 
 
-def steady_window_from_config(config) -> tuple[float, float]:
+def steady_window_from_config(result: SimulationResult) -> tuple[float, float]:
     """Stand-in for summary.json's ``steady_window_s`` (not made on this branch): feed times
     from ``STAND_IN_MARGIN_S`` after spreading starts to ``STAND_IN_MARGIN_S`` before the run ends."""
-    return spreading_start_s(config) + STAND_IN_MARGIN_S, config.run.duration_s - STAND_IN_MARGIN_S
+    return (result.feeder.spreading_start_s + STAND_IN_MARGIN_S,
+            result.config.run.duration_s - STAND_IN_MARGIN_S)
 
 
 def spread_pattern(result: SimulationResult) -> dict:
@@ -141,7 +142,7 @@ def spread_pattern(result: SimulationResult) -> dict:
 
     A run without a pattern (too short for the window, nothing landed) gets a ``note`` saying why.
     """
-    window = steady_window_from_config(result.config)
+    window = steady_window_from_config(result)
     try:
         sp = pattern.spread_pattern(result.events, window_s=window, config=result.config)
     except ParameterError as exc:
