@@ -132,6 +132,15 @@ def _print_summary(s: dict, out: Path) -> None:
         _print_image_fan(s["fan_image"])
     print(f"  mass (kg): fed {m['fed']:.3f} = landed by the end {m['landed_by_end']:.3f} + in the air at the end "
           f"(flown on) {m['airborne_at_end_flown_on']:.3f} + on unit {m['on_unit']:.3f} + lost {m['lost']:.3f}")
+    sp = s.get("spread_pattern") or {}
+    if "racetrack" in sp:
+        widths = "; ".join(
+            f"{driving}: " + ", ".join(f"{_fmt(at['working_width_m'], ' m')} at {key.removeprefix('cv_').removesuffix('pct').replace('_', '.')} %"
+                                       for key, at in sp[driving].items() if isinstance(at, dict))
+            for driving in ("to_and_fro", "racetrack"))
+        print(f"  spread pattern ({sp['parcels']} parcels): working width at CV limit: {widths}")
+    if sp.get("note"):
+        print(f"  spread pattern: {sp['note']}")
 
 
 def _print_image_fan(fi: dict) -> None:

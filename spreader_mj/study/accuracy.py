@@ -76,7 +76,8 @@ from spreader_mj.machine.model import build_spec
 from spreader_mj.config.files import write_json
 from spreader_mj.config.params import Config, to_dict
 from spreader_mj.study.reference import BladeProblem, BladeResult, solve_reference
-from spreader_mj.sim.stepping import GuardError, Stepper
+from spreader_mj.sim.guards import GuardError
+from spreader_mj.sim.stepping import Stepper
 from spreader_mj.study.summary import FRICTION_TIMECONST_STEPS, contact_fingerprint, numerical_error_key
 
 REFERENCE_START = {"r0_m": 0.08, "height0_m": 0.02, "phi0_deg": 95.0}
@@ -252,10 +253,10 @@ def run_particle(config: Config, *, point_mass: bool = True, align: str = "plane
     model, pool, shift = build_particle_scene(config, point_mass=point_mass, align=align)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, model.key("spinning").id)
-    stepper = Stepper(model, data, pool, config, FeedPlan.empty())
-    stepper.events = ev.Events.allocate(1)
-    stepper.events.disc[:] = 1
-    stepper.events.diameter_m[:] = pool.diameter_m[0]
+    events = ev.Events.allocate(1)
+    events.disc[:] = 1
+    events.diameter_m[:] = pool.diameter_m[0]
+    stepper = Stepper(model, data, pool, config, FeedPlan.empty(), events=events)
     spin_q = model.jnt_qposadr[model.joint("disc_px_spin").id]
     data.qpos[spin_q] = -math.radians(phi0_deg)
     mujoco.mj_forward(model, data)
@@ -267,28 +268,29 @@ def run_particle(config: Config, *, point_mass: bool = True, align: str = "plane
     centre = frames.disc_centre(side=1, spacing_m=g.disc_spacing_m)
     spin = frames.spin_vector(side=1, tilt_rad=tilt, omega_radps=omega)
     p0 = r0_m * z0 + height0_m * u0 + rest * n0
-    stepper.place(0, centre + p0, np.cross(spin, p0), spin if not point_mass else (0.0, 0.0, 0.0))
-    stepper.adopt(0, 0, 0.0)
+    slot = np.array([stepper.adopt(0, pos=centre + p0, vel=np.cross(spin, p0),
+                                   angvel=spin if not point_mass else (0.0, 0.0, 0.0), size_class=0, feed_time_s=0.0)])
 
     blades = {model.geom(f"disc_px_blade{k}").id for k in range(g.blades_per_disc)}
-    pgeom = model.geom("particle_0").id
+    pgeom = model.geom(f"particle_{slot[0]}").id
     rows: list[tuple] = []
-    slot = np.array([0])
 
-    def record(t: float) -> None:  # runs after every mj_step
-        n = data.ncon
+    def record(s: Stepper, t: float) -> None:  # runs after every mj_step
+        d = s.d
+        n = d.ncon
         touch = False
         if n:
-            gg = data.contact.geom[:n]
+            gg = d.contact.geom[:n]
             other = np.where(gg[:, 0] == pgeom, gg[:, 1], np.where(gg[:, 1] == pgeom, gg[:, 0], -1))
-            adr = data.contact.efc_address[:n]
-            force = np.where(adr >= 0, data.efc_force[np.maximum(adr, 0)], 0.0)
+            adr = d.contact.efc_address[:n]
+            force = np.where(adr >= 0, d.efc_force[np.maximum(adr, 0)], 0.0)
             touch = bool(np.any(np.isin(other, list(blades)) & (force > 0)))
-        p = stepper._positions(slot)[0] if stepper.slot_parcel[0] >= 0 else np.full(3, np.nan)
-        v = stepper._velocities(slot)[0] if stepper.slot_parcel[0] >= 0 else np.full(3, np.nan)
-        rows.append((t, *p, *v, float(touch), float(data.qpos[spin_q])))
+        inside = s.slot_parcel[slot[0]] >= 0
+        p = s.positions(slot)[0] if inside else np.full(3, np.nan)
+        v = s.velocities(slot)[0] if inside else np.full(3, np.nan)
+        rows.append((t, *p, *v, float(touch), float(d.qpos[spin_q])))
 
-    stepper.step_hooks.append(record)
+    stepper.add_step_hook(record)
     message, stopped = "", None
     chunk = 2e-3
     c0, w0 = time.thread_time(), stepper.wall_mujoco_s

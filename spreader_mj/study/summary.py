@@ -10,10 +10,11 @@ from pathlib import Path
 import numpy as np
 
 from spreader_mj.measure import metrics
+from spreader_mj.measure import pattern
 from spreader_mj.sim.events import ON_UNIT, PENDING
 from spreader_mj.machine.model import scene_sides
 from spreader_mj.config.files import json_clean
-from spreader_mj.config.params import to_dict
+from spreader_mj.config.params import ParameterError, to_dict
 from spreader_mj.sim.simulation import SimulationResult
 
 NUMERICAL_ERROR_FILE = Path(__file__).resolve().parent / "numerical_error.json"
@@ -209,6 +210,23 @@ def on_unit_at_end(result: SimulationResult) -> dict:
             "in_steady_window": int((on_unit & metrics.in_window(e.feed_time_s, window)).sum())}
 
 
+def spread_pattern(result: SimulationResult) -> dict:
+    """summary.json's ``spread_pattern``: the headline of :func:`spreader_mj.measure.pattern.spread_pattern`.
+
+    A run without a pattern (too short for the window, nothing landed) gets a ``note`` saying why.
+    """
+    window = metrics.steady_window_s(result.config)
+    try:
+        sp = pattern.spread_pattern(result.events, window_s=window, config=result.config)
+    except ParameterError as exc:
+        return {"steady_window_s": {"start": window[0], "end": window[1]}, "note": f"no spread pattern: {exc}"}
+    head = sp.headline()
+    if sp.not_landed_kg > 0:
+        head["note"] = (f"{sp.not_landed_kg:.3f} kg of the {sp.fed_kg:.3f} kg fed in the window had not landed "
+                        f"when the run ended; the pattern is of the landed parcels")
+    return head
+
+
 def build_summary(result: SimulationResult, *, wall_time_s: float) -> dict:
     """Every figure of a run with its definition; NaN becomes null.
 
@@ -255,7 +273,8 @@ def build_summary(result: SimulationResult, *, wall_time_s: float) -> dict:
         "solver_checks": result.stats,
         "stopped": result.stopped,
         "numerical_error": numerical_error(result.config),
-        "definitions": dict(metrics.DEFINITIONS, particles_simulated=(
+        "spread_pattern": spread_pattern(result),
+        "definitions": dict(metrics.DEFINITIONS, **pattern.DEFINITIONS, particles_simulated=(
             "Number of parcels released; every figure rests on the parcels named in its own 'parcels' "
             "or 'particles' field. Each parcel stands for parcel_mass_kg of real material."),
             mass_balance_fed_kg="Mass of the parcels released up to the end of the run.",
