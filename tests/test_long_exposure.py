@@ -6,7 +6,7 @@ import pytest
 
 from spreader_mj.config.params import Config
 from spreader_mj.measure import metrics
-from spreader_mj.sim.stepping import Frame
+from spreader_mj.sim.bookkeeping import Frame
 
 WINDOW_S = (0.2, 1.75)
 RATE_HZ = 100.0
