@@ -248,7 +248,10 @@ def test_landings_accumulate(run):
 def test_deposit_builds_up_on_the_ground_carried_rearward_at_the_travel_speed(run):
     result, path = run
     e = result.events.copy()
-    ids = np.flatnonzero(np.isfinite(e.exit_time_s) & ~np.isfinite(e.land_time_s))[:2]
+    # Two thrown parcels that had not landed by the run's end (every thrown parcel is flown to the
+    # ground, so they land after it) are made to land during the run.
+    with np.errstate(invalid="ignore"):
+        ids = np.flatnonzero(np.isfinite(e.exit_time_s) & ~(e.land_time_s <= result.end_time_s))[:2]
     e.land_time_s[ids] = [0.05, 0.15]
     e.land_pos_m[ids] = [[0, 5, -1], [1, 6, -1]]
     e.state[ids] = ev.LANDED
