@@ -24,6 +24,7 @@ import numpy as np
 import tomli_w
 
 from spreader_mj.config.landings import read_landings
+from spreader_mj.config.shipped import resolve_config_path, shipped_names
 from spreader_mj.config.rules import (NONNEGATIVE, POSITIVE, UNIT, Bounds, ParameterError, bounded, check_fields,
                                       one_of, out_of_range)
 
@@ -32,6 +33,11 @@ INTEGRATORS = ("Euler", "implicitfast", "implicit", "RK4")
 SOLVERS = ("CG", "PGS", "Newton")
 CONES = ("elliptic", "pyramidal")
 LANDINGS_TIMINGS = ("steady", "measured")
+ROLLING = Bounds(0.0, 1.0)
+"""Allowed DEM rolling-friction coefficients μ_r: 1 already holds a sphere on a 45° incline."""
+MAX_SOIL_ROLLING_CLASSES = 30
+"""Size classes that soil rolling friction can serve: each has its own ground plane, touched through
+its own collision bit (2…31; bits 0 and 1 are taken)."""
 
 
 def rpm_to_radps(speed_rpm: float) -> float:
@@ -109,19 +115,34 @@ class Material:
 
 @dataclass(frozen=True)
 class Contact:
-    """Contact model per pair (friction μ, normal restitution e).
+    """Contact model per pair (friction μ, normal restitution e, rolling friction μ_r).
 
     MuJoCo has no JKR cohesion; the study's surface energies are not modelled.
+    Rolling friction is off (0) by default; ``configs/study_dem.toml`` holds the
+    study's whole DEM table.
     The solver settings are the calibrated defaults (``tools/calibrate_contact.py``,
     ``docs/contact_calibration.md``); what they rest on is ``docs/parameters.md#contact``.
     """
 
     steel_friction: float = bounded(0.11, 0.0, 5.0)
+    """Coulomb friction μ of particle–steel contacts: the single-particle model's k_f (the DEM table's
+    static friction with steel is 0.70, ``configs/study_dem.toml``)."""
     steel_restitution: float = bounded(0.6, UNIT)
+    steel_rolling_friction: float = bounded(0.0, ROLLING)
+    """DEM rolling friction μ_r of particle–steel contacts: a torque of at most μ_r·R·N against the
+    sphere's rotation (R its radius, N the normal force). 0: not modelled, condim 3; above 0 the
+    contacts get MuJoCo's condim 6 with rolling and torsional coefficients μ_r·R per size class
+    (``docs/contact_calibration.md#rolling-friction``)."""
     particle_friction: float = bounded(0.65, 0.0, 5.0)
     particle_restitution: float = bounded(0.6, UNIT)
+    particle_rolling_friction: float = bounded(0.0, ROLLING)
+    """DEM rolling friction μ_r of particle–particle contacts, as ``steel_rolling_friction``; MuJoCo
+    takes the larger sphere's μ_r·R for a pair of unequal spheres."""
     soil_friction: float = bounded(0.66, 0.0, 5.0)
     soil_restitution: float = bounded(0.4, UNIT)
+    soil_rolling_friction: float = bounded(0.0, ROLLING)
+    """DEM rolling friction μ_r of particle–soil contacts, as ``steel_rolling_friction`` (one ground
+    plane per size class carries its μ_r·R)."""
     particle_collisions: bool = True
     """Particle–particle contacts; they shape the stream, so on by default."""
     friction_timeconst_s: float = bounded(1.75e-4, POSITIVE)
@@ -389,6 +410,9 @@ def validate(config: Config) -> Config:
         _fail("material", "size_classes_mm", m.size_classes_mm, f"diameters in {POSITIVE.text()}")
     if any(f < 0 for f in m.mass_fractions) or sum(m.mass_fractions) <= 0:
         _fail("material", "mass_fractions", m.mass_fractions, "non-negative, summing to > 0")
+    if config.contact.soil_rolling_friction > 0 and len(m.size_classes_mm) > MAX_SOIL_ROLLING_CLASSES:
+        _fail("material", "size_classes_mm", m.size_classes_mm,
+              f"at most {MAX_SOIL_ROLLING_CLASSES} classes with contact.soil_rolling_friction > 0")
     # The one-step damper of the contact model (solref = (0, -(1+e)/dt)) needs
     # the contact to resolve within a step: the friction time constant must
     # span at least two steps or MuJoCo clamps it and friction goes wrong.
@@ -495,7 +519,7 @@ def to_dict(config: Config) -> dict[str, dict[str, Any]]:
     return out
 
 
-def _merge(into: dict[str, Any], more: Mapping[str, Any]) -> dict[str, Any]:
+def merge_tables(into: dict[str, Any], more: Mapping[str, Any]) -> dict[str, Any]:
     """Update ``into`` section by section (a non-table value is kept for :func:`from_dict` to refuse)."""
     for section, values in more.items():
         if isinstance(values, Mapping) and isinstance(into.get(section, {}), Mapping):
@@ -510,23 +534,25 @@ def load_config(path: str | Path | None = None, *, preset: Mapping[str, Mapping[
     """Defaults, updated by ``preset``, then by the TOML file at ``path``, then by ``overrides``; validated.
 
     ``preset`` is a set of ``{section: {field: value}}`` tables beneath the file
-    (a sweep preset). A relative ``feed.landings_file`` in the file is taken
+    (a sweep preset). A ``path`` that names no file but a shipped one
+    (``configs/study_dem.toml``) reads that (:mod:`spreader_mj.config.shipped`). A relative ``feed.landings_file`` in the file is taken
     relative to the file's directory.
     """
-    data: dict[str, Any] = _merge({}, preset or {})
+    data: dict[str, Any] = merge_tables({}, preset or {})
     if path is not None:
-        p = Path(path)
+        p = resolve_config_path(path)
         try:
             text = tomllib.loads(p.read_text())
         except FileNotFoundError:
-            raise ParameterError(f"config file {p} does not exist") from None
+            raise ParameterError(f"config file {p} does not exist (shipped: "
+                                 f"{', '.join('configs/' + n for n in shipped_names())})") from None
         except tomllib.TOMLDecodeError as exc:
             raise ParameterError(f"config file {p} is not valid TOML: {exc}") from None
         # A file a config names lives beside it (a run directory's config.toml and its landing set).
         feed = text.get("feed")
         if isinstance(feed, dict) and isinstance(feed.get("landings_file"), str) and feed["landings_file"]:
             feed["landings_file"] = str(p.parent / feed["landings_file"])
-        _merge(data, text)
+        merge_tables(data, text)
     return validate(from_dict(data, overrides=overrides))
 
 

@@ -30,6 +30,13 @@ was computed with. Particle–steel contacts are explicit ``<pair>`` elements
 because only pairs carry ``solreffriction``; particle–particle and
 particle–soil contacts are ordinary geom collisions selected by
 contype/conaffinity, with ``priority`` giving the ground its own soil values.
+
+Rolling friction (``contact.*_rolling_friction`` μ_r > 0) turns a contact kind
+into MuJoCo's condim 6 with coefficients μ_r·R (:func:`parts.rolling_settings`):
+on each particle–steel pair with its sphere's radius, on each particle geom
+(two particles get the larger one's), and on one ground plane per size class.
+The hopper shell and the housing (priority steel geoms, one value for every
+size) stay condim 3: no rolling friction on them.
 """
 
 from __future__ import annotations
@@ -47,8 +54,8 @@ from spreader_mj.config.params import SCENES, Config, Run
 from spreader_mj.config.rules import allowed, out_of_range
 from spreader_mj.machine.hopper import add_hopper, unit_pool_demand
 from spreader_mj.machine.parts import (BIT_PARTICLE, BIT_STATIC, BLADE_RGBA, GROUND_RGBA, PARK_HEIGHT_M, PARK_SPACING_M,
-                                       STEEL_RGBA, CLASS_RGBA, one_step_damper, particle_geom_settings,
-                                       steel_box, steel_pair_settings, steel_solimp)
+                                       STEEL_RGBA, CLASS_RGBA, ground_bit, one_step_damper, particle_geom_settings,
+                                       rolling_settings, steel_box, steel_pair_settings, steel_solimp)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -217,13 +224,25 @@ def _add_disc(spec: mujoco.MjSpec, config: Config, side: int) -> list[str]:
 
 
 def add_ground(spec: mujoco.MjSpec, config: Config) -> None:
+    """The soil: plane ``ground`` at z = -H, with priority so that its own contact values govern.
+
+    With ``contact.soil_rolling_friction`` > 0 each size class k gets its own
+    coincident plane (``ground`` for class 0, ``ground_<k>`` for the others,
+    drawn transparent) carrying that class's μ_r·R, touched only through the
+    class's bit (:func:`~spreader_mj.machine.parts.ground_bit`).
+    """
     c = config.contact
-    ground = spec.worldbody.add_geom(
-        name="ground", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 1],
-        pos=[0, 0, -config.geometry.disc_height_m], rgba=GROUND_RGBA,
-        friction=[c.soil_friction, 0.005, 0.0001],
-        solref=one_step_damper(c.soil_restitution, config.solver.timestep_s, c.recovery_timeconst_s), solimp=steel_solimp(config))
-    ground.contype, ground.conaffinity, ground.priority = BIT_STATIC, 0, 1
+    rolling = c.soil_rolling_friction > 0
+    radii = [d / 2000 for d in config.material.size_classes_mm] if rolling else [0.0]
+    for k, radius in enumerate(radii):
+        condim, spin, roll = rolling_settings(c.soil_rolling_friction, radius)
+        ground = spec.worldbody.add_geom(
+            name="ground" if k == 0 else f"ground_{k}", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 1],
+            pos=[0, 0, -config.geometry.disc_height_m], rgba=GROUND_RGBA if k == 0 else (0, 0, 0, 0),
+            condim=condim, friction=[c.soil_friction, spin, roll],
+            solref=one_step_damper(c.soil_restitution, config.solver.timestep_s, c.recovery_timeconst_s),
+            solimp=steel_solimp(config))
+        ground.contype, ground.conaffinity, ground.priority = ground_bit(config, k), 0, 1
 
 
 def _add_housing(spec: mujoco.MjSpec, config: Config) -> None:
@@ -261,7 +280,6 @@ def _add_pool(spec: mujoco.MjSpec, config: Config, scene: str, steel: dict[int, 
     park = np.column_stack([np.arange(n) * PARK_SPACING_M - n * PARK_SPACING_M / 2,
                             np.full(n, 5.0), np.full(n, PARK_HEIGHT_M)])
     pp = c.particle_collisions and scene != "particle"
-    pair = steel_pair_settings(config)
     for i in range(n):
         body = spec.worldbody.add_body(name=f"particle_{i}", pos=park[i].tolist(),
                                        gravcomp=1.0, sleep=mujoco.mjtSleepPolicy.mjSLEEP_INIT)
@@ -274,9 +292,10 @@ def _add_pool(spec: mujoco.MjSpec, config: Config, scene: str, steel: dict[int, 
         geom = body.add_geom(
             name=f"particle_{i}", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[diameters[i] / 2, 0, 0],
             density=m.particle_density_kgpm3, rgba=CLASS_RGBA[classes[i] % len(CLASS_RGBA)],
-            **particle_geom_settings(config))
+            **particle_geom_settings(config, radius_m=diameters[i] / 2))
         geom.contype = BIT_PARTICLE if pp else 0
-        geom.conaffinity = (BIT_PARTICLE if pp else 0) | BIT_STATIC
+        geom.conaffinity = (BIT_PARTICLE if pp else 0) | BIT_STATIC | ground_bit(config, classes[i])
+        pair = steel_pair_settings(config, radius_m=diameters[i] / 2)
         # Every disc's steel, not only its own inlet's: a particle struck across the gap (by the
         # other stream, or fed high, as a measured landing set is) would pass through it.
         for target in (g for side in sides for g in steel[side]):

@@ -53,17 +53,55 @@ def steel_solimp(config: Config) -> list[float]:
     return [c.impedance, c.impedance, c.solimp_width_m, 0.5, 2.0]
 
 
-def steel_pair_settings(config: Config) -> dict:
-    """Keyword arguments of ``MjSpec.add_pair`` for a particle–steel contact."""
+def rolling_settings(rolling_friction: float, radius_m: float) -> tuple[int, float, float]:
+    """(condim, torsional, rolling coefficient in metres) of a contact with DEM rolling friction μ_r.
+
+    The DEM's μ_r is dimensionless (torque ≤ μ_r·R·N); MuJoCo's coefficients
+    are lengths (torque ≤ coefficient·N), so a sphere of radius ``radius_m``
+    gets μ_r·R. The torsional coefficient gets the same: EDEM's rolling
+    torque opposes the sphere's whole angular velocity, its spin about the
+    normal included, and MuJoCo has rolling friction only together with
+    torsional friction (condim 6). With μ_r = 0 the contact stays condim 3,
+    where MuJoCo ignores both; they keep the values the model always had, so
+    such a model compiles bit for bit as before.
+    """
+    if rolling_friction > 0:
+        k = rolling_friction * radius_m
+        return 6, k, k
+    return 3, 0.005, 0.0001
+
+
+def steel_pair_settings(config: Config, *, radius_m: float) -> dict:
+    """Keyword arguments of ``MjSpec.add_pair`` for a particle–steel contact of a sphere of ``radius_m``."""
     c = config.contact
-    return dict(condim=3, friction=[c.steel_friction, c.steel_friction, 0.005, 0.0001, 0.0001],
+    condim, spin, roll = rolling_settings(c.steel_rolling_friction, radius_m)
+    return dict(condim=condim, friction=[c.steel_friction, c.steel_friction, spin, roll, roll],
                 solref=one_step_damper(c.steel_restitution, config.solver.timestep_s, c.recovery_timeconst_s),
                 solimp=[c.steel_layer_impedance, c.impedance, c.steel_layer_width_m, 0.5, 2.0],
                 solreffriction=[c.friction_timeconst_s, 1.0])
 
 
-def particle_geom_settings(config: Config) -> dict:
-    """Contact keyword arguments of a particle's sphere geom (particle–particle values).
+def ground_bit(config: Config, size_class: int) -> int:
+    """The conaffinity bit through which a particle of ``size_class`` touches the ground.
+
+    Without soil rolling friction there is one ground plane, touched through
+    :data:`BIT_STATIC` like the hopper. With it the ground is one plane per
+    size class (:func:`~spreader_mj.machine.model.add_ground`), each touched
+    only through its class's own bit, because the ground's higher priority
+    makes its friction govern the contact and the rolling coefficient μ_r·R
+    differs per radius.
+    """
+    if config.contact.soil_rolling_friction > 0:  # params.MAX_SOIL_ROLLING_CLASSES: bits 2…31
+        return 1 << (2 + size_class)
+    return BIT_STATIC
+
+
+def particle_geom_settings(config: Config, *, radius_m: float) -> dict:
+    """Contact keyword arguments of a particle's sphere geom of ``radius_m`` (particle–particle values).
+
+    Between two particles MuJoCo takes the element-wise largest friction of
+    the two geoms: two spheres get the larger one's μ_r·R, which is the DEM
+    torque for equal spheres and overstates it on the smaller of unequal ones.
 
     Air drag is not MuJoCo's fluid model: its ellipsoid model adds a force
     ∝ ω × v on a spinning sphere even with Magnus lift off (measured: a
@@ -72,7 +110,8 @@ def particle_geom_settings(config: Config) -> dict:
     model's drag to particles inside MuJoCo instead.
     """
     c = config.contact
-    return dict(friction=[c.particle_friction, 0.005, 0.0001],
+    condim, spin, roll = rolling_settings(c.particle_rolling_friction, radius_m)
+    return dict(condim=condim, friction=[c.particle_friction, spin, roll],
                 solref=one_step_damper(c.particle_restitution, config.solver.timestep_s, c.recovery_timeconst_s),
                 solimp=[c.particle_impedance, c.particle_impedance, c.solimp_width_m, 0.5, 2.0])
 

@@ -69,22 +69,43 @@ def _add_sphere(spec: mujoco.MjSpec, config: Config, name: str, diameter_m: floa
     body.add_freejoint(name=name)
     geom = body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[diameter_m / 2, 0, 0],
                          density=config.material.particle_density_kgpm3,
-                         **parts.particle_geom_settings(config))
+                         **parts.particle_geom_settings(config, radius_m=diameter_m / 2))
     pp = parts.BIT_PARTICLE if config.contact.particle_collisions else 0
     geom.contype = pp
-    geom.conaffinity = pp | parts.BIT_STATIC
+    geom.conaffinity = pp | parts.BIT_STATIC | parts.ground_bit(config, 0)
 
 
-def _add_plate(spec: mujoco.MjSpec, config: Config, sphere_names, pair_overrides) -> None:
-    """A steel plate, top face at z = 0, touching particles only through pairs (like a blade)."""
+def _add_plate(spec: mujoco.MjSpec, config: Config, sphere_names, pair_overrides, *, diameter_m: float) -> None:
+    """A steel plate, top face at z = 0, touching particles (of ``diameter_m``) only through pairs (like a blade)."""
     plate = spec.worldbody.add_geom(
         name="plate", type=mujoco.mjtGeom.mjGEOM_BOX,
         size=[PLATE_HALF_LENGTH_M, 0.5, PLATE_THICKNESS_M / 2], pos=[0, 0, -PLATE_THICKNESS_M / 2])
     plate.contype = plate.conaffinity = 0
-    kwargs = dict(parts.steel_pair_settings(config))
+    kwargs = dict(parts.steel_pair_settings(config, radius_m=diameter_m / 2))
     kwargs.update(pair_overrides or {})
     for name in sphere_names:
         spec.add_pair(geomname1="plate", geomname2=name, **kwargs)
+
+
+def _add_particle_slab(spec: mujoco.MjSpec, config: Config, diameter_m: float) -> None:
+    """A fixed slab of particle material (a particle's geom settings for ``diameter_m``), top face at z = 0.
+
+    A sphere on it meets the values MuJoCo combines for two particles of that
+    size: an ordinary geom collision of equal priority.
+    """
+    slab = spec.worldbody.add_geom(
+        name="slab", type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[PLATE_HALF_LENGTH_M, 0.5, PLATE_THICKNESS_M / 2], pos=[0, 0, -PLATE_THICKNESS_M / 2],
+        **parts.particle_geom_settings(config, radius_m=diameter_m / 2))
+    slab.contype = slab.conaffinity = parts.BIT_PARTICLE
+
+
+def pair_coefficients(config: Config, pair: str) -> tuple[float, float, float]:
+    """(friction μ, restitution e, rolling friction μ_r) of contact ``pair`` (steel, particle or soil)."""
+    c = config.contact
+    return {"steel": (c.steel_friction, c.steel_restitution, c.steel_rolling_friction),
+            "particle": (c.particle_friction, c.particle_restitution, c.particle_rolling_friction),
+            "soil": (c.soil_friction, c.soil_restitution, c.soil_rolling_friction)}[pair]
 
 
 def _soil_level(config: Config) -> float:
@@ -108,13 +129,19 @@ def _surface_scene(config: Config, pair: str, diameter_m: float, start_gap_m: fl
     if pair == "steel":
         level = 0.0
         _add_sphere(spec, config, "p0", diameter_m, (0, 0, level + r + start_gap_m))
-        _add_plate(spec, config, ["p0"], pair_overrides)
+        _add_plate(spec, config, ["p0"], pair_overrides, diameter_m=diameter_m)
     elif pair == "soil":
         level = _soil_level(config)
+        # The probe sphere is the one size class, so the ground's class-0 plane is its own.
+        config = config.replace(material={"size_classes_mm": (diameter_m * 1000,), "mass_fractions": (1.0,)})
         add_ground(spec, config)
         _add_sphere(spec, config, "p0", diameter_m, (0, 0, level + r + start_gap_m))
+    elif pair == "particle":
+        level = 0.0
+        _add_sphere(spec, config, "p0", diameter_m, (0, 0, level + r + start_gap_m))
+        _add_particle_slab(spec, config, diameter_m)
     else:
-        raise ValueError(f"pair = {pair!r}; allowed here: steel, soil")
+        raise ValueError(f"pair = {pair!r}; allowed here: {', '.join(PAIRS)}")
     m, d = _compile(spec)
     return m, d, level
 
@@ -212,10 +239,7 @@ def oblique_theory(config: Config, *, angle_deg: float = 45.0, pair: str = "stee
     point (centre + ω × r, with I = 2/5 m r²) keeps ``1 − 3.5·μ(1+e)·v_n/v_t``; if
     that would reverse the slip the sphere leaves rolling, the centre keeping 5/7.
     """
-    c = config.contact
-    mu, e = {"steel": (c.steel_friction, c.steel_restitution),
-             "soil": (c.soil_friction, c.soil_restitution),
-             "particle": (c.particle_friction, c.particle_restitution)}[pair]
+    mu, e, _ = pair_coefficients(config, pair)
     a = math.radians(angle_deg)
     k = mu * (1 + e) * math.cos(a) / math.sin(a)
     if 3.5 * k < 1.0:
@@ -301,7 +325,7 @@ def slide_window_s(config: Config, speed_mps: float, *, pair: str = "steel",
     ``a`` is the pressing acceleration (gravity unless ``load_mps2``). Capped so
     that the sphere stays on the probe plate.
     """
-    mu = config.contact.steel_friction if pair == "steel" else config.contact.soil_friction
+    mu = pair_coefficients(config, pair)[0]
     load = config.material.gravity_mps2 if load_mps2 is None else load_mps2
     t_roll = speed_mps / (3.5 * mu * load)
     return min(0.5 * t_roll, 1.5 * PLATE_HALF_LENGTH_M / max(speed_mps, 1e-9))
@@ -347,10 +371,147 @@ def measure_slide(config: Config, *, speed_mps: float, diameter_m: float = 0.003
                 first = top
     t = (np.arange(n) + 1) * dt
     slope = np.polyfit(t, vx, 1)[0]
-    mu = config.contact.steel_friction if pair == "steel" else config.contact.soil_friction
+    mu = pair_coefficients(config, pair)[0]
     return Slide(deceleration_ratio=float(-slope / (mu * load)),
                  hop_mm=float((top - z0) * 1000), contact_fraction=touching / n, window_s=n * dt,
                  first_hop_mm=float(((top if first is None else first) - z0) * 1000))
+
+
+# --------------------------------------------------------------------------- rolling
+
+@dataclasses.dataclass(frozen=True)
+class RollingTheory:
+    """A solid sphere with rolling friction μ_r (torque ≤ μ_r·R·N) on a flat surface of friction μ.
+
+    ``deceleration_dem_mps2``: rolling without slip on a level surface, the
+    DEM's independent rolling limit: a = (5/7)·μ_r·g. ``onset_dem_deg``: the
+    incline at which a sphere at rest starts to move, tan θ = min(μ_r, μ).
+
+    ``deceleration_mps2``, ``onset_deg``: the same for MuJoCo's contact model,
+    whose friction cone bounds the tangential force F, the torsional and the
+    rolling torques M *together*. At rest on an incline F = m·g·sin θ and
+    M = F·R; rolling on the level F = (5/7)·M/R. With the elliptic cone
+    (F/μN)² + (M/(μ_r·R·N))² ≤ 1, so
+
+    * tan θ = 1 / sqrt(1/μ² + 1/μ_r²),
+    * a = (5/7)·μ_r·g / sqrt(1 + (5μ_r / 7μ)²);
+
+    with the pyramidal cone |F|/μN + |M|/(μ_r·R·N) ≤ 1, so
+    tan θ = 1 / (1/μ + 1/μ_r) and a = (5/7)·μ_r·g / (1 + 5μ_r / 7μ).
+    Both assume the sphere rolls without slip (5μ_r < 7μ). Neither depends
+    on R: MuJoCo's coefficient is μ_r·R.
+    """
+
+    deceleration_dem_mps2: float
+    deceleration_mps2: float
+    onset_dem_deg: float
+    onset_deg: float
+
+
+def rolling_theory(config: Config, *, pair: str = "steel") -> RollingTheory:
+    """:class:`RollingTheory` of ``pair`` with ``config``'s μ, μ_r, cone and gravity."""
+    mu, _, mu_r = pair_coefficients(config, pair)
+    g = config.material.gravity_mps2
+    k = 5 * mu_r / (7 * mu)
+    if config.contact.cone == "elliptic":
+        share, onset = 1 / math.hypot(1, k), 1 / math.hypot(1 / mu, 1 / mu_r)
+    else:
+        share, onset = 1 / (1 + k), 1 / (1 / mu + 1 / mu_r)
+    return RollingTheory(deceleration_dem_mps2=5 / 7 * mu_r * g, deceleration_mps2=5 / 7 * mu_r * g * share,
+                         onset_dem_deg=math.degrees(math.atan(min(mu_r, mu))),
+                         onset_deg=math.degrees(math.atan(onset)))
+
+
+@dataclasses.dataclass(frozen=True)
+class Rolling:
+    """A sphere rolling on a level surface under gravity.
+
+    ``deceleration_mps2``: least-squares slope of the centre's velocity over
+    the window (half the time to stop by the theory), negated.
+    ``max_slip_mps``: the largest speed of the contact point (centre + ω × r)
+    seen, against the rolling speed: it must stay near 0 for the sphere to
+    roll rather than slide.
+    """
+
+    deceleration_mps2: float
+    max_slip_mps: float
+    window_s: float
+
+
+def _rolling_scene(config: Config, pair: str, diameter_m: float):
+    # Starting 1 µm into the surface keeps the contact active from the first step.
+    return _surface_scene(config.replace(contact={"particle_collisions": True}) if pair == "particle" else config,
+                          pair, diameter_m, -1e-6)
+
+
+def measure_rolling(config: Config, *, pair: str = "steel", diameter_m: float = 0.00375,
+                    speed_mps: float = 1.0) -> Rolling:
+    """A sphere on the level surface of ``pair`` is set rolling at ``speed_mps`` (ω = v/R, no slip).
+
+    Returns a :class:`Rolling`; compare ``deceleration_mps2`` with
+    :func:`rolling_theory`. The window is half the time the theory gives to
+    stop (it needs μ_r > 0).
+    """
+    theory = rolling_theory(config, pair=pair)
+    m, d, _ = _rolling_scene(config, pair, diameter_m)
+    r = diameter_m / 2
+    d.qvel[0], d.qvel[4] = speed_mps, speed_mps / r
+    dt = config.solver.timestep_s
+    n = max(2, int(round(0.5 * speed_mps / theory.deceleration_mps2 / dt)))
+    vx, slip = np.empty(n), 0.0
+    for i in range(n):
+        mujoco.mj_step(m, d)
+        vx[i] = d.qvel[0]
+        # contact point at -r·z: its x velocity is v_x - r·ω_y (ω of a free joint in body axes, turned to world)
+        omega = d.xmat[1].reshape(3, 3) @ d.qvel[3:6]
+        slip = max(slip, abs(d.qvel[0] - r * omega[1]))
+    t = (np.arange(n) + 1) * dt
+    return Rolling(deceleration_mps2=float(-np.polyfit(t, vx, 1)[0]), max_slip_mps=slip, window_s=n * dt)
+
+
+def incline_acceleration(config: Config, *, angle_deg: float, pair: str = "steel", diameter_m: float = 0.00375,
+                         settle_s: float = 0.05, window_s: float = 0.2) -> float:
+    """Acceleration down an incline of ``angle_deg`` of a sphere released at rest on it.
+
+    The surface stays level and gravity is tilted instead (the same physics,
+    the probes' flat plates). MuJoCo's friction constraints are damped, not
+    stiff, so a sphere held by friction still creeps at a steady speed; the
+    least-squares slope of its speed over ``window_s`` after ``settle_s``
+    tells a creeping sphere (≈ 0) from one that rolls.
+    """
+    m, d, _ = _rolling_scene(config, pair, diameter_m)
+    a = math.radians(angle_deg)
+    g = config.material.gravity_mps2
+    m.opt.gravity[:] = (g * math.sin(a), 0.0, -g * math.cos(a))
+    dt = config.solver.timestep_s
+    for _ in range(int(round(settle_s / dt))):
+        mujoco.mj_step(m, d)
+    n = max(2, int(round(window_s / dt)))
+    vx = np.empty(n)
+    for i in range(n):
+        mujoco.mj_step(m, d)
+        vx[i] = d.qvel[0]
+    return float(np.polyfit((np.arange(n) + 1) * dt, vx, 1)[0])
+
+
+ONSET_ACCELERATION_MPS2 = 0.001
+"""A sphere whose speed grows faster than this on the incline has started to roll (creep stays < 1e-4)."""
+
+
+def measure_roll_onset_deg(config: Config, *, pair: str = "steel", diameter_m: float = 0.00375,
+                           tol_deg: float = 0.01) -> float:
+    """The incline angle at which a sphere at rest starts to roll, by bisection to ``tol_deg``.
+
+    Compare :func:`rolling_theory` ``onset_deg``. The bracket is 0° to
+    twice the DEM onset; a sphere rolls at an angle where its
+    :func:`incline_acceleration` exceeds :data:`ONSET_ACCELERATION_MPS2`.
+    """
+    lo, hi = 0.0, 2 * rolling_theory(config, pair=pair).onset_dem_deg
+    while hi - lo > tol_deg:
+        mid = (lo + hi) / 2
+        rolls = incline_acceleration(config, angle_deg=mid, pair=pair, diameter_m=diameter_m) > ONSET_ACCELERATION_MPS2
+        lo, hi = (lo, mid) if rolls else (mid, hi)
+    return (lo + hi) / 2
 
 
 # --------------------------------------------------------------------------- cost
@@ -387,7 +548,7 @@ def measure_step_cost(config: Config, *, n_spheres: int = 200, diameter_m: float
         y = (i // side) * pitch - side * pitch / 2
         names.append(f"p{i}")
         _add_sphere(spec, config, names[-1], diameter_m, (x, y, diameter_m / 2 - 1e-6))
-    _add_plate(spec, config, names, pair_overrides)
+    _add_plate(spec, config, names, pair_overrides, diameter_m=diameter_m)
     m, d = _compile(spec)
     for i in range(n_spheres):
         d.qvel[6 * i: 6 * i + 2] = (rng.uniform(3, 7), rng.uniform(-0.5, 0.5))

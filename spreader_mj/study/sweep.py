@@ -47,9 +47,11 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from spreader_mj.config.values import parse_values
-from spreader_mj.config.params import SCENES, Config, ParameterError, Run, from_dict, load_config, to_dict, validate
+from spreader_mj.config.params import (SCENES, Config, ParameterError, Run, from_dict, load_config, merge_tables, to_dict,
+                                       validate)
 from spreader_mj.config.rules import Bounds, field_bounds, out_of_range
 from spreader_mj.config.files import TEMP_SUFFIX, atomic_path, write_atomic, write_json
+from spreader_mj.config.shipped import STUDY_DEM, shipped_tables
 from spreader_mj.study.rundir import COMPLETE_MARKER, is_complete
 
 TAU = "geometry.tau_deg"
@@ -59,20 +61,27 @@ AXIS_LABELS = {TAU: "tau", RPM: "rpm"}
 AXIS_COLUMNS = {TAU: "tau_deg", RPM: "speed_rpm"}
 """CSV column of each axis; other axes use their dotted ``section.field`` name."""
 
+_DEFAULT_PRESET = {"run": {"scene": "dual"}, "flight": {"drag": True}}
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    "default": {"run": {"scene": "dual"}, "flight": {"drag": True}},
+    "default": _DEFAULT_PRESET,
     "study": {"run": {"scene": "single"}, "flight": {"drag": False}, "camera": {"snapshot_after_s": 1.0}},
+    "study-dem": merge_tables(merge_tables({}, _DEFAULT_PRESET), shipped_tables(STUDY_DEM)),
 }
 """Sweep presets, applied under the config file, ``--set`` and the flags.
 
 ``default``: the most faithful physics, air drag on and both discs simulated
 together. ``study``: the study's conditions, no drag, one disc mirrored in
 x = 0 for the two-disc angles, the snapshot 1 s after spreading starts.
+``study-dem``: ``default`` with the study's DEM contact table, the shipped
+``configs/study_dem.toml`` (for the study's conditions with it: ``--preset
+study --config configs/study_dem.toml``).
 """
 
 PRESET_NOTES = {
     "default": "drag on; both discs simulated together (two-disc angles direct)",
     "study": "no drag; one disc, mirrored in x = 0 for the two-disc angles; snapshot 1 s after spreading starts",
+    "study-dem": "as default, with the study's DEM contact table (configs/study_dem.toml: steel friction 0.70, "
+                 "rolling friction 0.11 / 0.10 / 0.18 with steel / particles / soil)",
 }
 
 SUMMARY_CSV, CURVES_CSV, SWEEP_JSON, FAILURES_JSON = "summary.csv", "curves.csv", "sweep.json", "failures.json"

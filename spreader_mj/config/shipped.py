@@ -1,0 +1,39 @@
+"""Parameter files that ship with the package (``spreader_mj/configs/``).
+
+A checkout links ``configs/`` to that folder, so ``--config
+configs/study_dem.toml`` names a real file there; an installed wheel has no
+such folder, so a ``--config`` that names no file but a shipped one's name
+(``study_dem.toml``, alone or under ``configs/``) reads the shipped file.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+SHIPPED_DIR = Path(__file__).resolve().parents[1] / "configs"
+"""Where the shipped parameter files are, in a checkout and in an installed package alike."""
+
+STUDY_DEM = "study_dem.toml"
+"""The study's DEM contact table (sweep preset ``study-dem``)."""
+
+
+def shipped_names() -> list[str]:
+    """File names of the shipped parameter files."""
+    return sorted(p.name for p in SHIPPED_DIR.glob("*.toml"))
+
+
+def resolve_config_path(path: str | Path) -> Path:
+    """``path`` itself if it exists; else the shipped file it names (``configs/NAME.toml`` or
+    ``NAME.toml``); else ``path`` unchanged, for the caller's "does not exist" message."""
+    p = Path(path)
+    if p.exists() or p.parent not in (Path("."), Path("configs")):
+        return p
+    shipped = SHIPPED_DIR / p.name
+    return shipped if shipped.is_file() else p
+
+
+def shipped_tables(name: str) -> dict[str, Any]:
+    """The ``{section: {field: value}}`` tables of shipped file ``name`` (not validated)."""
+    return tomllib.loads((SHIPPED_DIR / name).read_text())
