@@ -8,20 +8,31 @@ import sys
 import zipfile
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 TABLE = "spreader_mj/study/numerical_error.json"
+DEM_TABLE = "spreader_mj/configs/study_dem.toml"
 
 
-def test_wheel_holds_the_numerical_error_table_and_its_summaries_use_it(tmp_path):
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory):
+    """(names in the wheel, the folder it is unpacked in), built once for the module."""
+    tmp = tmp_path_factory.mktemp("wheel")
     # No build isolation: build with this environment's setuptools (the test extra), no download.
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                    "-w", str(tmp_path / "dist"), str(ROOT)], check=True, capture_output=True, text=True)
-    (wheel,) = (tmp_path / "dist").glob("spreader_mj-*.whl")
-    with zipfile.ZipFile(wheel) as zf:
-        assert TABLE in zf.namelist()
-        assert json.loads(zf.read(TABLE))["settings"]
-        site = tmp_path / "site"
+                    "-w", str(tmp / "dist"), str(ROOT)], check=True, capture_output=True, text=True)
+    (path,) = (tmp / "dist").glob("spreader_mj-*.whl")
+    site = tmp / "site"
+    with zipfile.ZipFile(path) as zf:
         zf.extractall(site)
+        return zf.namelist(), site
+
+
+def test_wheel_holds_the_numerical_error_table_and_its_summaries_use_it(wheel, tmp_path):
+    names, site = wheel
+    assert TABLE in names
+    assert json.loads((site / TABLE).read_text())["settings"]
     # Run from the unpacked wheel only: its directory comes first on the path,
     # and the working directory is not the checkout.
     out = tmp_path / "run"
@@ -33,3 +44,16 @@ def test_wheel_holds_the_numerical_error_table_and_its_summaries_use_it(tmp_path
     summary = json.loads((out / "summary.json").read_text())
     assert summary["numerical_error"] is not None
     assert "single_particle" in summary["numerical_error"]
+
+
+def test_wheel_ships_the_study_dem_table_for_run_config_and_the_preset(wheel, tmp_path):
+    names, site = wheel
+    assert DEM_TABLE in names
+    # From a directory without configs/: the names resolve to the wheel's file.
+    code = ("import sys, spreader_mj; assert spreader_mj.__file__.startswith(sys.argv[1]), spreader_mj.__file__;"
+            "from spreader_mj.config.params import load_config; from spreader_mj.study.sweep import base_config;"
+            "c = load_config('configs/study_dem.toml'); assert c.contact.steel_rolling_friction == 0.11, c;"
+            "assert base_config('study-dem', None, {}).contact == c.contact")
+    env = {"PYTHONPATH": str(site), "PATH": "/usr/bin:/bin"}
+    subprocess.run([sys.executable, "-c", code, str(site)], check=True, cwd=tmp_path, env=env,
+                   capture_output=True, text=True)
