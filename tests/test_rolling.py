@@ -6,7 +6,7 @@ sphere does under MuJoCo's friction cone (sliding and rolling bounded
 together) and under the DEM's independent rolling limit; the two differ by
 a few per cent for the study's table, which is why the tolerances are
 against MuJoCo's prediction. Tolerances: deceleration 2 %, onset angle 0.05°
-(the bisection resolves 0.01°; measured 0.4 % / 0.02° at worst).
+(the bisection resolves 0.01°; measured 0.5 % / 0.02° at worst in these cases).
 """
 
 from __future__ import annotations

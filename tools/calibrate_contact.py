@@ -15,6 +15,9 @@ Every probe is built from the model's own contact settings
 ``timestep``     the time constant scaled with the step, and held fixed
 ``speculative``  restitution with speculative contacts and the recovery stiffness
 ``cost``         wall time per step of a layer of spheres on the plate
+``rolling``      rolling friction: a sphere rolling on the level, the incline at which one
+                 starts to roll, against MuJoCo's cone and the DEM (the study's table where
+                 the configuration has no rolling friction)
 
 Tables are Markdown (``docs/contact_calibration.md`` holds a full run). A cell
 marked ``✗`` misses its target.
@@ -29,6 +32,7 @@ import time
 
 from spreader_mj.study import calibration as cal
 from spreader_mj.config.params import Config, load_config
+from spreader_mj.config.shipped import STUDY_DEM
 
 RESTITUTION_TOL = 0.05
 TANGENTIAL_TARGET = 0.82
@@ -38,7 +42,10 @@ HOP_TARGET_MM = 3.0
 BLADE_LOAD_MPS2 = 1000.0
 """Pressing acceleration of a particle on a blade: 2ωv_r is ~1000–2300 m/s² at 700 rpm."""
 
-SECTIONS = ("restitution", "oblique", "slide", "timeconst", "knobs", "layer", "timestep", "speculative", "cost")
+SECTIONS = ("restitution", "oblique", "slide", "timeconst", "knobs", "layer", "timestep", "speculative", "cost",
+            "rolling")
+ROLLING_DECELERATION_TOL = 0.02
+ROLLING_ONSET_TOL_DEG = 0.05
 
 
 def table(headers, rows) -> str:
@@ -314,6 +321,41 @@ def section_cost(config: Config, quick: bool) -> str:
     return (f"Cost per step, one thread: a layer of 3.75 mm spheres sliding on the plate, pressed at "
             f"{BLADE_LOAD_MPS2:g} m/s² (thread CPU time, best of interleaved rounds)\n\n"
             + table(["setting"] + [f"N = {n}" for n in sizes], rows))
+
+
+def section_rolling(config: Config, quick: bool) -> str:
+    c = config.contact
+    if not (c.steel_rolling_friction or c.particle_rolling_friction or c.soil_rolling_friction):
+        config = load_config(f"configs/{STUDY_DEM}")
+        source = f"the study's DEM table (configs/{STUDY_DEM})"
+    else:
+        source = "the configuration given"
+    trials = [(pair, config, pair) for pair in cal.PAIRS]
+    # The cone's coupling where sliding friction is as small as the rolling one: steel at the default 0.11.
+    coupled = config.replace(contact={"steel_friction": 0.11, "steel_rolling_friction": 0.11})
+    trials += [("steel, μ = μ_r = 0.11", coupled, "steel"),
+               ("steel, μ = μ_r = 0.11, pyramidal", coupled.replace(contact={"cone": "pyramidal"}), "steel")]
+    diameters = (3.75e-3,) if quick else (1.25e-3, 3.75e-3, 25e-3)
+    rows = []
+    for label, cfg, pair in trials:
+        mu, _, mu_r = cal.pair_coefficients(cfg, pair)
+        th = cal.rolling_theory(cfg, pair=pair)
+        for dm in diameters:
+            roll = cal.measure_rolling(cfg, pair=pair, diameter_m=dm)
+            ratio = roll.deceleration_mps2 / th.deceleration_mps2
+            onset = cal.measure_roll_onset_deg(cfg, pair=pair, diameter_m=dm)
+            rows.append([label, f"{mu:g}", f"{mu_r:g}", f"{dm * 1000:g}", f"{th.deceleration_dem_mps2:.4f}",
+                         f"{th.deceleration_mps2:.4f}", f"{roll.deceleration_mps2:.4f}",
+                         f"{ratio:.4f}" + mark(abs(ratio - 1) <= ROLLING_DECELERATION_TOL),
+                         f"{roll.max_slip_mps:.3f}", f"{th.onset_dem_deg:.3f}", f"{th.onset_deg:.3f}",
+                         f"{onset:.3f}" + mark(abs(onset - th.onset_deg) <= ROLLING_ONSET_TOL_DEG)])
+    return (f"Rolling friction with {source}: a sphere set rolling at 1 m/s on the level surface (deceleration "
+            f"over half its time to stop, slip = fastest contact point) and the incline at which a sphere at rest "
+            f"starts to roll (bisection to 0.01°); DEM = independent rolling limit, MuJoCo = its friction cone "
+            f"(calibration.rolling_theory); targets ±{ROLLING_DECELERATION_TOL:.0%} and ±{ROLLING_ONSET_TOL_DEG}° "
+            f"of MuJoCo's\n\n"
+            + table(["pair", "μ", "μ_r", "d (mm)", "a DEM (m/s²)", "a MuJoCo", "a measured", "measured / MuJoCo",
+                     "slip (m/s)", "onset DEM (°)", "onset MuJoCo", "onset measured"], rows))
 
 
 def main(argv=None) -> int:

@@ -36,7 +36,8 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, help="sweep directory, e.g. sweeps/NAME")
     p.add_argument("--preset", choices=tuple(PRESETS), default="default",
                    help="study: no drag, one disc mirrored, snapshot 1 s after spreading starts; "
-                        "default: drag on, two discs simulated together")
+                        "default: drag on, two discs simulated together; study-dem: default with the "
+                        "study's DEM contact table (configs/study_dem.toml)")
     p.add_argument("--jobs", type=int, default=None, help="local worker processes (default: os.cpu_count())")
     p.add_argument("--executor", choices=("local", "dask"), default="local",
                    help="local process pool (default) or a Dask distributed cluster")
