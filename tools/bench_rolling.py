@@ -9,8 +9,10 @@ only the contacts' dimension differs; ``--whole-table`` makes B the whole DEM
 table instead (steel friction 0.70 too, which also changes what the particles
 do). Each round simulates A then B (``spreader_mj.sim.simulation.simulate``,
 what a run does before its metrics and files), so slow spells of a shared
-machine fall on both; the figures are the medians over rounds, and the ratio
-B / A of the whole simulation and of ``mj_step`` alone.
+machine fall on both. Timed in CPU time of the calling thread (MuJoCo steps in
+it; waiting for a shared core does not count, sharing its caches does) and in
+wall time; the figures are the medians over rounds of each, and of the
+rounds' paired ratios B / A, with their range.
 """
 
 from __future__ import annotations
@@ -37,21 +39,21 @@ def main() -> None:
     a = Config().replace(run={"scene": args.scene, "duration_s": args.duration})
     table = load_config(f"configs/{STUDY_DEM}", overrides={"run": {"scene": args.scene, "duration_s": args.duration}})
     b = table if args.whole_table else a.replace(contact={k: getattr(table.contact, k) for k in ROLLING})
-    times = {"A": [], "B": []}
+    runs = {"A": [], "B": []}
     for r in range(args.rounds):
         for label, config in (("A", a), ("B", b)):
-            w0 = time.perf_counter()
+            w0, c0 = time.perf_counter(), time.thread_time()
             result = simulate(config)
-            wall = time.perf_counter() - w0
-            times[label].append((wall, result.timings_s["mujoco_s"], len(result.events.diameter_m)))
-            print(f"round {r}: {label} {wall:7.1f} s wall, mj_step {result.timings_s['mujoco_s']:6.1f} s, "
-                  f"{times[label][-1][2]} parcels", flush=True)
-    med = {k: (statistics.median(w for w, _, _ in v), statistics.median(m for _, m, _ in v)) for k, v in times.items()}
+            runs[label].append((time.thread_time() - c0, time.perf_counter() - w0))
+            print(f"round {r}: {label} {runs[label][-1][0]:7.1f} s CPU, {runs[label][-1][1]:7.1f} s wall, "
+                  f"{len(result.events.diameter_m)} parcels", flush=True)
     print(f"\n{args.scene} run, {args.duration:g} s simulated, {args.rounds} rounds, {os.cpu_count()} cores; "
           f"B = {'the whole DEM table' if args.whole_table else 'defaults + the DEM rolling friction'}")
-    print(f"A condim 3: {med['A'][0]:7.1f} s wall, mj_step {med['A'][1]:6.1f} s (medians)")
-    print(f"B condim 6: {med['B'][0]:7.1f} s wall, mj_step {med['B'][1]:6.1f} s")
-    print(f"ratio B / A: {med['B'][0] / med['A'][0]:.3f} wall, {med['B'][1] / med['A'][1]:.3f} mj_step")
+    for k, name in ((0, "CPU"), (1, "wall")):
+        a_s, b_s = [x[k] for x in runs["A"]], [x[k] for x in runs["B"]]
+        ratios = [y / x for x, y in zip(a_s, b_s)]
+        print(f"{name:4s}: A condim 3 {statistics.median(a_s):6.1f} s, B condim 6 {statistics.median(b_s):6.1f} s "
+              f"(medians); ratio B / A {statistics.median(ratios):.3f} (rounds {min(ratios):.3f}-{max(ratios):.3f})")
 
 
 if __name__ == "__main__":
