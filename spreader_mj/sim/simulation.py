@@ -16,24 +16,22 @@ import mujoco
 import numpy as np
 
 from spreader_mj.sim import events as ev
-from spreader_mj.sim.feeding import plan_feed
+from spreader_mj.sim.bookkeeping import Frame
+from spreader_mj.sim.feeders import feeder_for
+from spreader_mj.sim.feeding import Feeder
 from spreader_mj.sim.flight import FlightModel, fly_to_ground
+from spreader_mj.sim.guards import GuardError
 from spreader_mj.machine.model import Pool, build_model
 from spreader_mj.config.params import Config
-from spreader_mj.sim.stepping import Frame, GuardError, Stepper
+from spreader_mj.sim.stepping import Stepper
 
 FLIGHT_DT_S = 2e-3
 """Flight step: RK4 at 2 ms lands within 1e-8 m of DOP853 for 25 m/s launches."""
 
 
-def spreading_start_s(config: Config) -> float:
-    """When material starts reaching the discs: at once, or when the hopper's baffle opens."""
-    return config.hopper.baffle_open_time_s if config.run.scene == "full" else 0.0
-
-
-def snapshot_time_s(config: Config) -> float:
-    """The study's photograph: ``camera.snapshot_after_s`` after spreading starts."""
-    return spreading_start_s(config) + config.camera.snapshot_after_s
+def snapshot_time_s(config: Config, feeder: Feeder) -> float:
+    """The study's photograph: ``camera.snapshot_after_s`` after ``feeder`` starts spreading."""
+    return feeder.spreading_start_s + config.camera.snapshot_after_s
 
 
 @dataclasses.dataclass
@@ -54,6 +52,8 @@ class SimulationResult:
       stats: disc speed error, deepest penetration, steps, hand-offs.
       handoff: (parcel, time_s, pos_m, vel_mps, angvel_radps) of every hand-off
         to the flight model, in the order they happened.
+      feeder: what fed the unit (:class:`~spreader_mj.sim.feeding.Feeder`); its
+        ``outputs()`` are the files and summary entries it adds to a run directory.
       stopped: None for a complete run; else {"reason": "guard"|"interrupted",
         "guard", "time_s", "message"} — the result then holds what happened
         up to that time.
@@ -72,36 +72,35 @@ class SimulationResult:
     stats: dict
     handoff: tuple = ()
     stopped: dict | None = None
+    feeder: Feeder | None = None
 
 
 def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: bool = False,
-             progress: Callable[[float], None] | None = None, stepper_hook=None) -> SimulationResult:
-    """Run one simulation.
+             progress: Callable[[float], None] | None = None) -> SimulationResult:
+    """Run one simulation, fed by :func:`feeder_for`.
 
     Args:
       config: validated parameters (``run.scene``, ``run.duration_s``, ``run.seed``).
       frame_rate_hz: record frames of every parcel at this rate (0: none).
       keep_snapshot_qpos: keep MuJoCo's state at the snapshot for a render.
       progress: called with the simulated time as the run advances.
-      stepper_hook: called with the :class:`Stepper` before stepping (the hopper
-        scene uses it to drive its fill and baffle).
     """
     t0 = time.perf_counter()
+    feeder = feeder_for(config)
     model, spec, pool = build_model(config)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, model.key("spinning").id)
     duration = config.run.duration_s
-    plan = plan_feed(config, duration_s=duration, seed=config.run.seed)
-    t_snap = snapshot_time_s(config)
+    plan = feeder.releases()
+    t_snap = snapshot_time_s(config, feeder)
     frame_times = (list(np.arange(0.0, duration + 1e-9, 1.0 / frame_rate_hz)) if frame_rate_hz > 0 else [])
     has_snapshot = t_snap <= duration + 1e-9
     if has_snapshot:
         frame_times.append(t_snap)
     frame_times = sorted({round(float(t), 9) for t in frame_times})
-    stepper = Stepper(model, data, pool, config, plan, frame_times=frame_times,
+    stepper = Stepper(model, data, pool, config, plan, events=feeder.event_table(config), frame_times=frame_times,
                       keep_qpos_at=[t_snap] if keep_snapshot_qpos and has_snapshot else [])
-    if stepper_hook is not None:
-        stepper_hook(stepper)
+    feeder.start(stepper)
     t_build = time.perf_counter()
     stopped = None
     try:
@@ -166,4 +165,4 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
     return SimulationResult(config=config, events=events, snapshot_time_s=t_snap, snapshot_pos_m=snapshot_pos,
                             frames=frames, snapshot_qpos=snapshot_qpos, model=model, spec=spec, pool=pool,
                             timings_s=timings, stats=stats, handoff=(parcel, t_hand, pos, vel, angvel),
-                            stopped=stopped)
+                            stopped=stopped, feeder=feeder)

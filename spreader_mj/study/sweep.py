@@ -52,6 +52,7 @@ from spreader_mj.config.params import (SCENES, Config, ParameterError, Run, from
 from spreader_mj.config.rules import Bounds, field_bounds, out_of_range
 from spreader_mj.config.files import TEMP_SUFFIX, atomic_path, write_atomic, write_json
 from spreader_mj.config.shipped import STUDY_DEM, shipped_tables
+from spreader_mj.measure.pattern import DRIVINGS, driving_key, limit_key
 from spreader_mj.study.rundir import COMPLETE_MARKER, is_complete
 
 TAU = "geometry.tau_deg"
@@ -609,7 +610,8 @@ def _lookup_error(errors: Mapping[str, float], metric: str) -> float | None:
 # -------------------------------------------------------------------- plots
 
 PLOT_FILES = {"single": "single_disc_angles.png", "dual": "two_disc_angles.png",
-              "throw": "throw_distance.png", "speed": "exit_speed.png"}
+              "throw": "throw_distance.png", "speed": "exit_speed.png",
+              "width": "working_width.png", "cv": "spread_cv.png"}
 ERRORBAR_NOTE = "error bars: √(std over repeats² + numerical error²)"
 
 
@@ -635,6 +637,24 @@ def _series(header: list[str], rows: list[dict], sweep: Sweep, metric: str):
         n = "" if not ns else f"n = {min(ns)}" if min(ns) == max(ns) else f"n = {min(ns)}–{max(ns)}"
         out.append((", ".join(parts), xs, ys, es, n))
     return out
+
+
+def _pattern_figures(limits_pct) -> list[tuple]:
+    """Working width at each CV limit, and CV there, for both drivings (summary.json ``spread_pattern``),
+    with the width of the least CV and that CV, which exist even where no width meets a limit."""
+    styles = dict(zip(DRIVINGS, (("-", "-.", ":"), ("--", ":", "-."))))  # a line style per driving and limit
+    keys = [(f"spread_pattern.{driving_key(d)}.{limit_key(limit)}", d, limit, styles[d][i % 2])
+            for d in DRIVINGS for i, limit in enumerate(limits_pct)]
+    least = [(f"spread_pattern.{driving_key(d)}", d, styles[d][2]) for d in DRIVINGS]
+    caption = "W at a limit: the largest W examined whose overlapped tray CV meets it; least CV: the W of the smallest"
+    return [
+        ("width", "Working width at each CV limit", "working width (m)",
+         [(f"{k}.working_width_m", f"{d}, CV ≤ {limit:g} %", style) for k, d, limit, style in keys]
+         + [(f"{k}.cv_min_width_m", f"{d}, least CV", style) for k, d, style in least], caption),
+        ("cv", "CV of the overlapped bouts at that working width", "CV (%)",
+         [(f"{k}.cv_pct", f"{d}, W at CV ≤ {limit:g} %", style) for k, d, limit, style in keys]
+         + [(f"{k}.cv_min_pct", f"{d}, least CV", style) for k, d, style in least], caption),
+    ]
 
 
 def write_plots(results: Results) -> list[Path]:
@@ -669,6 +689,7 @@ def write_plots(results: Results) -> list[Path]:
         ("speed", "Exit speed from the throwing unit", "speed (m/s)",
          [("exit_speed_mps.mean", "mean", "-")],
          "mean over parcels of the world-frame speed on leaving the unit"),
+        *_pattern_figures(sweep.base.pattern.cv_limits_pct),
     ]
     written = []
     for tag, title, ylabel, metrics, caption in figures:
