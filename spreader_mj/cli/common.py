@@ -12,7 +12,8 @@ from spreader_mj.config.values import parse_values
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     """``--config FILE`` and repeated ``--set section.field=value`` overrides."""
-    parser.add_argument("--config", metavar="FILE", help="TOML file of parameters (see `spreader-mj params`)")
+    parser.add_argument("--config", metavar="FILE", help="TOML file of parameters (see `spreader-mj params`), or a shipped one: "
+                             "configs/study_dem.toml (the study's DEM contact table)")
     parser.add_argument("--set", metavar="SECTION.FIELD=VALUE", action="append", default=[],
                         help="override any parameter, e.g. --set feed.feed_phi_deg=100 (repeatable)")
 

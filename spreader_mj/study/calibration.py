@@ -411,6 +411,9 @@ class RollingTheory:
 def rolling_theory(config: Config, *, pair: str = "steel") -> RollingTheory:
     """:class:`RollingTheory` of ``pair`` with ``config``'s μ, μ_r, cone and gravity."""
     mu, _, mu_r = pair_coefficients(config, pair)
+    if mu_r <= 0 or mu <= 0:
+        raise ValueError(f"contact.{pair}_rolling_friction = {mu_r:g}, contact.{pair}_friction = {mu:g}: "
+                         f"the rolling sphere needs both > 0")
     g = config.material.gravity_mps2
     k = 5 * mu_r / (7 * mu)
     if config.contact.cone == "elliptic":
