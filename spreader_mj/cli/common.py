@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import os
+import tempfile
+from pathlib import Path
 from typing import Any
 
 from spreader_mj.config.params import Config, ParameterError, load_config
@@ -32,3 +35,26 @@ def config_from_args(args: argparse.Namespace, **sections: dict[str, Any]) -> Co
     for section, values in sections.items():
         overrides.setdefault(section, {}).update({k: v for k, v in values.items() if v is not None})
     return load_config(getattr(args, "config", None), overrides=overrides)
+
+
+def check_output_location(path: str | Path, *, name: str = "--out") -> None:
+    """Refuse, before anything is simulated, an output directory that cannot be made.
+
+    ``path`` may be a directory (it is replaced later only where the command
+    allows it) or not exist yet; a file there, a file or nothing writable among
+    its parents is a ``ParameterError``. The check creates one empty directory
+    in the nearest existing parent and removes it, so it leaves nothing behind.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ParameterError(f"{name} {path} is a file, not a directory; choose another {name}")
+    parent = path.parent.absolute()
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ParameterError(f"{name} {path}: {parent} is a file, so no directory can be made under it")
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".spreader-mj-probe.", dir=parent))
+    except OSError as exc:
+        raise ParameterError(f"{name} {path}: cannot create a directory in {parent} "
+                             f"({exc.strerror or type(exc).__name__})") from None

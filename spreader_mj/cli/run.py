@@ -11,7 +11,7 @@ from pathlib import Path
 from spreader_mj.study.jobs import RunFailed, run_job
 from spreader_mj.config.params import SCENES, ParameterError
 from spreader_mj.study.rundir import is_complete
-from spreader_mj.cli.common import add_config_arguments, config_from_args
+from spreader_mj.cli.common import add_config_arguments, check_output_location, config_from_args
 from spreader_mj.config.values import parse_values
 
 
@@ -81,6 +81,7 @@ def run_run(args: argparse.Namespace) -> int:
     outs = ([base] if len(configs) == 1 else
             [base / f"tau{c.geometry.tau_deg:g}_rpm{c.operation.speed_rpm:g}" for c in configs])
     for out in outs:
+        check_output_location(out)
         if out.exists() and not args.force:
             state = "a complete run" if is_complete(out) else "something"
             raise ParameterError(f"--out {out} already holds {state}; pass --force to replace it")

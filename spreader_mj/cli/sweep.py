@@ -7,7 +7,7 @@ import sys
 
 from spreader_mj.config.params import SCENES, ParameterError
 from spreader_mj.study.sweep import PRESET_NOTES, PRESETS, RPM, TAU, Sweep, base_config, parse_vary, run_sweep
-from spreader_mj.cli.common import add_config_arguments, overrides_from_sets
+from spreader_mj.cli.common import add_config_arguments, check_output_location, overrides_from_sets
 from spreader_mj.config.values import parse_values
 
 
@@ -66,6 +66,7 @@ def run_sweep_command(args: argparse.Namespace) -> int:
         raise ParameterError(f"--jobs = {args.jobs} is out of range; allowed: >= 1")
     if args.scheduler and args.executor != "dask":
         raise ParameterError("--scheduler is for --executor dask")
+    check_output_location(args.out)
     overrides = overrides_from_sets(args.set)
     for section, values in {"run": {"scene": args.scene, "duration_s": args.duration, "seed": args.seed}}.items():
         overrides.setdefault(section, {}).update({k: v for k, v in values.items() if v is not None})
