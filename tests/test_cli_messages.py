@@ -40,3 +40,100 @@ def test_out_under_a_file_is_refused(tmp_path, capsys):
     assert main(["run", "--out", str(tmp_path / "afile" / "run"), *TINY_RUN]) == 2
     assert "is a file, so no directory can be made under it" in capsys.readouterr().err
     assert _tree(tmp_path) == ["afile"]
+
+
+# ------------------------------------------------------------------ item 2
+
+ROOT = Path(__file__).resolve().parent.parent
+SWEEP = ["sweep", "--tau", "70,80,90", "--rpm", "700", "--duration", "1.0", "--preset", "study",
+         "--set", "feed.parcels_per_second=200", "--jobs", "1", "--no-plots"]
+SWEEP_RUNS = ["tau70_rpm700_r0", "tau80_rpm700_r0", "tau90_rpm700_r0"]
+
+
+def _traces(runs: Path) -> set[str]:
+    """Runs with anything on disk: complete, staged or failed."""
+    if not runs.is_dir():
+        return set()
+    return {n for n in SWEEP_RUNS for p in runs.iterdir()
+            if p.name in (n, n + ".failed") or (p.name.startswith(f".{n}.") and p.name.endswith(".tmp"))}
+
+
+def _rows(path: Path) -> dict[str, dict]:
+    import csv
+    with open(path, newline="") as f:
+        return {r["run"]: r for r in csv.DictReader(f)}
+
+
+def test_ctrl_c_on_a_sweep_starts_nothing_new_writes_the_csvs_and_exits_130(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from spreader_mj.study.rundir import is_complete
+
+    out = tmp_path / "sweep"
+    runs = out / "runs"
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen([sys.executable, "-m", "spreader_mj", *SWEEP, "--out", str(out)], cwd=tmp_path,
+                            env=env, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        deadline = time.monotonic() + 120
+        # Ctrl-C while the second run is in flight: the first is complete, the second is staged.
+        while not (is_complete(runs / SWEEP_RUNS[0]) and _traces(runs) - {SWEEP_RUNS[0]}):
+            assert proc.poll() is None, "the sweep ended before it could be interrupted"
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        started = _traces(runs)
+        t_int = time.monotonic()
+        os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does
+        _, err = proc.communicate(timeout=60)
+        waited = time.monotonic() - t_int
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert "sweep interrupted: no new run started" in err and "spreader-mj sweep: interrupted" in err
+    assert waited < 10, f"took {waited:.1f} s to stop"
+    assert _traces(runs) <= started, "a run started after Ctrl-C"
+    assert not any(p.name.endswith(".tmp") for p in runs.iterdir())  # no staging left behind
+    rows = _rows(out / "summary.csv")
+    assert sorted(rows) == SWEEP_RUNS
+    for name, row in rows.items():  # every row says what is on disk
+        if is_complete(runs / name):
+            assert row["status"] == "ok" and row["exit_speed_mps.mean"], row
+        elif (runs / f"{name}.failed").is_dir():
+            error = json.loads((runs / f"{name}.failed" / "error.json").read_text())
+            assert error["reason"] == "interrupted"
+            assert row["status"] == "interrupted" and row["reason"] == "interrupted", row
+        else:
+            assert name not in started and row["status"] == "pending", row
+    assert rows[SWEEP_RUNS[0]]["status"] == "ok" and rows[SWEEP_RUNS[-1]]["status"] == "pending"
+    sweep_json = json.loads((out / "sweep.json").read_text())
+    assert sweep_json["finished"] and sum(sweep_json["counts"].values()) == len(SWEEP_RUNS)
+    assert json.loads((out / "failures.json").read_text()) == []  # an interrupt is no failure
+
+    assert main([*SWEEP, "--out", str(out)]) == 0  # the same command finishes the grid
+    assert sorted(p.name for p in runs.iterdir()) == SWEEP_RUNS
+    assert all(r["status"] == "ok" for r in _rows(out / "summary.csv").values())
+
+
+def test_run_interrupted_exits_130_not_the_guard_code(tmp_path, capsys, monkeypatch):
+    import spreader_mj.cli.run as run_cli
+
+    class Interrupt:
+        def __init__(self, *a, **k):
+            pass
+
+        def __call__(self, t):
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(run_cli, "Progress", Interrupt)
+    out = tmp_path / "r"
+    assert main(["run", "--out", str(out), *TINY_RUN]) == 130
+    assert "spreader-mj run: interrupted: interrupted at t = " in capsys.readouterr().err
+    assert not out.exists()
+    assert json.loads((tmp_path / "r.failed" / "error.json").read_text())["reason"] == "interrupted"

@@ -122,7 +122,7 @@ def test_tiny_sweep_writes_every_file(reference):
     meta = json.loads((out / "sweep.json").read_text())
     assert meta["preset"] == "study" and meta["repeats"] == 2 and meta["runs"] == RUNS
     assert meta["axes"] == {TAU: [70.0, 90.0], RPM: [700.0]}
-    assert meta["config"]["flight"]["drag"] is False and meta["counts"] == {"ok": 4, "failed": 0, "pending": 0}
+    assert meta["config"]["flight"]["drag"] is False and meta["counts"] == {"ok": 4, "failed": 0, "interrupted": 0, "pending": 0}
     assert json.loads((out / "failures.json").read_text()) == []
     for png in ("single_disc_angles", "two_disc_angles", "throw_distance", "exit_speed"):
         assert (out / "plots" / f"{png}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

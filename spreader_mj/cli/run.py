@@ -93,6 +93,9 @@ def run_run(args: argparse.Namespace) -> int:
             summary = run_job(config, out, render=args.render, rerun=args.rerun,
                               progress=Progress(config.run.duration_s))
         except RunFailed as exc:
+            if exc.info.get("reason") == "interrupted":
+                print(f"spreader-mj run: interrupted: {exc}", file=sys.stderr)
+                return 130
             print(f"spreader-mj run: stopped: {exc}", file=sys.stderr)
             code = 3
             continue

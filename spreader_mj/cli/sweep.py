@@ -83,4 +83,4 @@ def run_sweep_command(args: argparse.Namespace) -> int:
     if counts["failed"]:
         for f in results.failures():
             print(f"  failed: {f['run']}: {f.get('reason')}: {f.get('message')}", file=sys.stderr)
-    return 0 if counts["failed"] == 0 and counts["pending"] == 0 else 1
+    return 0 if counts["failed"] == counts["interrupted"] == counts["pending"] == 0 else 1

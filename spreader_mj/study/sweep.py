@@ -7,7 +7,7 @@ Layout of ``sweeps/NAME/``:
 ``runs/RUN/``      one ordinary run directory per run (:mod:`spreader_mj.study.jobs`),
                    named ``tau80_rpm700_r0`` (grid values, then the repeat)
 ``summary.csv``    one row per run: the varied parameters, every numeric
-                   figure of its summary.json (dotted names), status and reason,
+                   figure of its summary.json (dotted names), status (ok, failed, interrupted, pending) and reason,
                    and the worker's wall and CPU time for runs made this time
 ``curves.csv``     one row per grid point: ``METRIC.mean``, ``.std``, ``.n``
                    over the repeats and ``.numerical_error`` when measured
@@ -39,6 +39,7 @@ import math
 import os
 import re
 import shutil
+import signal
 import statistics
 import sys
 import time
@@ -274,22 +275,50 @@ def stale_staging_dirs(runs_dir: Path, name: str) -> list[Path]:
     return [p for p in runs_dir.iterdir() if pattern.match(p.name) and p.is_dir()]
 
 
+_STOP = None
+"""In a local worker process: the pool's stop event, set by the client when the sweep is interrupted."""
+
+
+def _init_worker(stop) -> None:
+    """Local worker set-up: Ctrl-C reaches the client alone, which stops the workers through ``stop``.
+
+    Were the workers to take SIGINT themselves, an idle one would die and a busy
+    one would go on to the next queued run; through the event a busy worker stops
+    its run (``interrupted``) and starts no other.
+    """
+    global _STOP
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _STOP = stop
+
+
+def _stop_check(_t: float) -> None:
+    if _STOP is not None and _STOP.is_set():
+        raise KeyboardInterrupt
+
+
 def execute_run(task: Mapping[str, Any]) -> dict:
     """Worker entry point: run one job, never raise; returns a small status record.
 
     ``task``: ``{"name", "out", "config": to_dict(config), "render", "rerun"}``.
+    Status ``ok``, ``failed``, ``interrupted`` (stopped by an interrupt of the
+    sweep; its ``.failed`` directory says where) or ``pending`` (not started
+    because the sweep was interrupted first).
     """
     t0, c0 = time.perf_counter(), time.process_time()
     record: dict[str, Any] = {"name": task["name"], "status": "ok", "reason": "", "message": ""}
+    if _STOP is not None and _STOP.is_set():
+        return dict(record, status="pending", message="not started: the sweep was interrupted")
     try:
         from spreader_mj.study.jobs import RunFailed, run_job
 
         config = validate(from_dict(task["config"]))
         try:
-            run_job(config, task["out"], render=bool(task.get("render")), rerun=bool(task.get("rerun")))
+            run_job(config, task["out"], render=bool(task.get("render")), rerun=bool(task.get("rerun")),
+                    progress=_stop_check if _STOP is not None else None)
         except RunFailed as exc:
             info = exc.info
-            record.update(status="failed", reason=f"{info.get('reason', 'stopped')}:{info.get('guard') or ''}".rstrip(":"),
+            record.update(status="interrupted" if info.get("reason") == "interrupted" else "failed",
+                          reason=f"{info.get('reason', 'stopped')}:{info.get('guard') or ''}".rstrip(":"),
                           message=str(info.get("message", exc)), guard=info.get("guard"),
                           time_s=info.get("time_s"), failed_dir=str(exc.path))
     except Exception as exc:  # any error in the worker is this run's failure, not the sweep's
@@ -315,12 +344,13 @@ class SweepProgress:
 
     def __call__(self, record: Mapping[str, Any]) -> None:
         self.done += 1
-        self.failed += record["status"] != "ok"
+        self.failed += record["status"] == "failed"
         finished = self.skipped + self.done
         elapsed = time.perf_counter() - self.start
         left = self.total - finished
         eta = elapsed / self.done * left
-        status = "ok" if record["status"] == "ok" else f"FAILED ({record['reason']})"
+        status = {"ok": "ok", "interrupted": "interrupted", "pending": "not started"}.get(
+            record["status"], f"FAILED ({record['reason']})")
         self.stream.write(f"[{finished:>{len(str(self.total))}}/{self.total} done, {self.failed} failed] "
                           f"{record['name']} {status} in {record.get('wall_time_s', 0.0):.1f} s; "
                           f"elapsed {_duration(elapsed)}, eta {_duration(eta)}\n")
@@ -348,6 +378,11 @@ def run_local(tasks: list[dict], on_result: Callable[[dict], None], *, jobs: int
     A worker that dies (a crash, out of memory) breaks the pool and every run in
     flight or queued: those runs are retried once, one at a time in a fresh
     single-worker pool, so only the culprit is recorded as failed.
+
+    On Ctrl-C (KeyboardInterrupt here; the workers ignore SIGINT) no run starts
+    any more: the runs in flight stop as ``interrupted``, the queued ones come
+    back ``pending``, each is passed to ``on_result``, and KeyboardInterrupt is
+    raised again. A second Ctrl-C abandons the workers at once.
     """
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
@@ -356,19 +391,37 @@ def run_local(tasks: list[dict], on_result: Callable[[dict], None], *, jobs: int
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     context = _mp_context()
+    stop = context.Event()
+    new_pool = lambda n: ProcessPoolExecutor(max_workers=n, mp_context=context,  # noqa: E731
+                                             initializer=_init_worker, initargs=(stop,))
     broken: list[dict] = []
-    pool = ProcessPoolExecutor(max_workers=max(1, min(jobs, len(tasks))), mp_context=context)
+    pool = new_pool(max(1, min(jobs, len(tasks))))
+    futures = {}
+
+    def collect(fut) -> None:
+        try:
+            record = fut.result()
+        except BrokenProcessPool:
+            broken.append(futures[fut])
+            return
+        except Exception as exc:  # e.g. the task could not be sent to the worker
+            record = _executor_failure(futures[fut], exc)
+        on_result(record)
+
     try:
         futures = {pool.submit(fn, t): t for t in tasks}
-        for fut in as_completed(futures):
-            try:
-                record = fut.result()
-            except BrokenProcessPool:
-                broken.append(futures[fut])
-                continue
-            except Exception as exc:  # e.g. the task could not be sent to the worker
-                record = _executor_failure(futures[fut], exc)
-            on_result(record)
+        left = set(futures)
+        try:
+            for fut in as_completed(futures):
+                left.discard(fut)
+                collect(fut)
+        except KeyboardInterrupt:
+            stop.set()
+            for fut in left:  # those never handed to a worker stay pending, with nothing to report
+                fut.cancel()
+            for fut in as_completed([f for f in left if not f.cancelled()]):
+                collect(fut)
+            raise
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
         raise
@@ -377,7 +430,7 @@ def run_local(tasks: list[dict], on_result: Callable[[dict], None], *, jobs: int
     pool = None
     try:
         for task in sorted(broken, key=lambda t: tasks.index(t)):
-            pool = pool or ProcessPoolExecutor(max_workers=1, mp_context=context)
+            pool = pool or new_pool(1)
             try:
                 record = pool.submit(fn, task).result()
             except BrokenProcessPool:
@@ -578,7 +631,7 @@ class Results:
 
     def counts(self) -> dict[str, int]:
         states = [self.records.get(s.name, {}).get("status", "pending") for s in self.sweep.runs]
-        return {k: states.count(k) for k in ("ok", "failed", "pending")}
+        return {k: states.count(k) for k in ("ok", "failed", "interrupted", "pending")}
 
     def write(self) -> None:
         """Replace summary.csv, curves.csv and failures.json atomically."""
@@ -748,6 +801,8 @@ def run_sweep(sweep: Sweep, *, executor: str = "local", jobs: int | None = None,
     Raises:
       ParameterError: a complete run in ``sweep.out`` was made with other
         parameters, another sweep holds the directory, or the executor is unusable.
+      KeyboardInterrupt: after Ctrl-C, once the runs in flight have stopped and
+        the CSV and JSON files say what became of every run (plots are skipped).
     """
     stream = stream or sys.stderr
     if executor not in ("local", "dask"):
@@ -806,6 +861,12 @@ def run_sweep(sweep: Sweep, *, executor: str = "local", jobs: int | None = None,
                     run_local(tasks, on_result, jobs=jobs)
             else:
                 progress.begin(0, "no workers")
+        except KeyboardInterrupt:
+            counts = results.counts()
+            stream.write(f"sweep interrupted: no new run started; {counts['ok']} ok, {counts['failed']} failed, "
+                         f"{counts['interrupted']} interrupted, {counts['pending']} not started; "
+                         f"{SUMMARY_CSV} and {CURVES_CSV} list them; the same command finishes the grid\n")
+            raise
         finally:
             results.write()
             counts = results.counts()
