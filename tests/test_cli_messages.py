@@ -137,3 +137,57 @@ def test_run_interrupted_exits_130_not_the_guard_code(tmp_path, capsys, monkeypa
     assert "spreader-mj run: interrupted: interrupted at t = " in capsys.readouterr().err
     assert not out.exists()
     assert json.loads((tmp_path / "r.failed" / "error.json").read_text())["reason"] == "interrupted"
+
+
+# ------------------------------------------------------------------ item 3
+
+@pytest.mark.parametrize("command", ["run", "sweep"])
+@pytest.mark.parametrize("value, message", [
+    ("90:65:5", "--tau = '90:65:5': the range runs from start 90 up to stop 65, so stop must be >= start; "
+                "for 65 … 90 write 65:90:5"),
+    ("65:90:0", "--tau = '65:90:0': the step of start:stop:step must be > 0, not 0"),
+    ("abc", "--tau: 'abc' is not a number; expected a number, a list (a,b,c) or a range (start:stop:step)"),
+    ("65,x", "--tau: 'x' in '65,x' is not a number"),
+    ("nan", "--tau = 'nan': values must be finite numbers"),
+    ("65:90", "--tau = '65:90': a range has three parts, start:stop:step"),
+    # The range is the parameter's own, the same in every command: 0 and 180 are excluded.
+    ("0", "geometry.tau_deg = 0.0 is out of range; allowed: (0.0, 180.0)"),
+    ("180", "geometry.tau_deg = 180.0 is out of range; allowed: (0.0, 180.0)"),
+])
+def test_tau_messages_say_what_is_wrong(tmp_path, capsys, command, value, message):
+    assert main([command, "--tau", value, "--out", str(tmp_path / "out"), *TINY_RUN]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "[-inf, inf]" not in err
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.fixture(scope="module")
+def blank_image(tmp_path_factory):
+    import cv2
+    import numpy as np
+    path = tmp_path_factory.mktemp("img") / "blank.png"
+    cv2.imwrite(str(path), np.zeros((480, 640, 3), np.uint8))
+    return path
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--roi", "0,0,700,400"], "roi (0.0, 0.0, 700.0, 400.0) reaches beyond the 640x480 image: it must lie "
+                               "within 0 <= x0 < x1 <= 640 and 0 <= y0 < y1 <= 480"),
+    (["--roi", "700,0,800,400"], "roi (700.0, 0.0, 800.0, 400.0) lies outside the 640x480 image"),
+    # A negative list after the option, with or without '=': the same message, not an argparse error.
+    (["--roi", "-5,0,600,400"], "roi (-5.0, 0.0, 600.0, 400.0) reaches beyond the 640x480 image"),
+    (["--roi=-5,0,600,400"], "roi (-5.0, 0.0, 600.0, 400.0) reaches beyond the 640x480 image"),
+])
+def test_roi_messages(blank_image, capsys, argv, message):
+    before = sorted(blank_image.parent.iterdir())
+    assert main(["angle", str(blank_image), *argv]) == 2
+    assert message in capsys.readouterr().err
+    assert sorted(blank_image.parent.iterdir()) == before  # no _angles.png of a refused region
+
+
+def test_negative_value_after_an_option_is_its_value():
+    from spreader_mj.cli import _join_negative_values, build_parser
+    parser = build_parser()
+    assert parser.parse_args(_join_negative_values(parser, ["angle", "i.png", "--apex", "-3,4"])).apex == (-3.0, 4.0)
+    # A flag that takes no value is left alone.
+    assert _join_negative_values(parser, ["angle", "--json", "-3"]) == ["angle", "--json", "-3"]

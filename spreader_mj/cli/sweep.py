@@ -49,11 +49,11 @@ def register(subparsers) -> None:
 
 
 def axes_from_args(args: argparse.Namespace) -> dict[str, list]:
-    axes = {}
+    axes = {}  # each value's range is checked once, by the parameters' own validation (Sweep.plan)
     if args.tau is not None:
-        axes[TAU] = parse_values(args.tau, name="--tau", lo=0.0, hi=180.0)
+        axes[TAU] = parse_values(args.tau, name="--tau")
     if args.rpm is not None:
-        axes[RPM] = parse_values(args.rpm, name="--rpm", lo=0.0, hi=5000.0)
+        axes[RPM] = parse_values(args.rpm, name="--rpm")
     for key, values in parse_vary(args.vary).items():
         if key in axes:
             raise ParameterError(f"--vary {key} repeats --{'tau' if key == TAU else 'rpm'}; give it once")

@@ -22,34 +22,48 @@ def parse_values(text: str, *, name: str, lo: float = -math.inf, hi: float = mat
     ``*_inclusive`` flag says otherwise).
 
     Raises:
-      ParameterError: naming ``name``, the offending text or value and the
-        allowed range, for malformed text, a non-positive step, stop < start,
-        more than 10000 values, or a value out of range.
+      ParameterError: naming ``name``, the offending text or value and what
+        is wrong with it: not a number, not finite (nan, inf), a range with
+        other than three parts, a step <= 0, stop < start, more than 10000
+        values, or a value out of range (with the range, where one is given).
     """
-    allowed = describe_range(lo, hi, lo_inclusive, hi_inclusive)
+    bounded = math.isfinite(lo) or math.isfinite(hi)
+    allowed = f"; allowed: {describe_range(lo, hi, lo_inclusive, hi_inclusive)}" if bounded else ""
     raw = str(text).strip()
-    try:
-        if ":" in raw:
-            parts = [float(p) for p in raw.split(":")]
-            if len(parts) != 3 or not all(math.isfinite(p) for p in parts):
-                raise ValueError
-            start, stop, step = parts
-            if step <= 0 or stop < start:
-                raise ParameterError(f"{name} = {raw!r}: a range start:stop:step needs start <= stop "
-                                     f"and step > 0; allowed values: {allowed}")
-            count = int(math.floor((stop - start) / step + 1e-9)) + 1
-            if count > _MAX_VALUES:
-                raise ParameterError(f"{name} = {raw!r} gives {count} values; at most {_MAX_VALUES}")
-            values = [round(start + i * step, 10) for i in range(count)]
-        else:
-            values = [float(p) for p in raw.split(",") if p.strip()]
-            if not values:
-                raise ValueError
-    except ValueError:
-        raise ParameterError(f"{name} = {raw!r} is not a number, a list (a,b,c) or a range "
-                             f"(start:stop:step); allowed values: {allowed}") from None
+    if ":" in raw:
+        parts = [_number(p, name=name, text=raw) for p in raw.split(":")]
+        if len(parts) != 3:
+            raise ParameterError(f"{name} = {raw!r}: a range has three parts, start:stop:step "
+                                 f"(stop inclusive), e.g. 65:90:5")
+        start, stop, step = parts
+        if step <= 0:
+            raise ParameterError(f"{name} = {raw!r}: the step of start:stop:step must be > 0, not {step:g}")
+        if stop < start:
+            raise ParameterError(f"{name} = {raw!r}: the range runs from start {start:g} up to stop {stop:g}, "
+                                 f"so stop must be >= start; for {stop:g} … {start:g} write {stop:g}:{start:g}:{step:g}")
+        count = int(math.floor((stop - start) / step + 1e-9)) + 1
+        if count > _MAX_VALUES:
+            raise ParameterError(f"{name} = {raw!r} gives {count} values; at most {_MAX_VALUES}")
+        values = [round(start + i * step, 10) for i in range(count)]
+    else:
+        values = [_number(p, name=name, text=raw) for p in raw.split(",") if p.strip()]
+        if not values:
+            raise ParameterError(f"{name} = {raw!r}: expected a number, a list (a,b,c) or a range "
+                                 f"(start:stop:step){allowed}")
     for v in values:
-        ok = math.isfinite(v) and (v >= lo if lo_inclusive else v > lo) and (v <= hi if hi_inclusive else v < hi)
-        if not ok:
-            raise ParameterError(f"{name} = {v:g} is out of range; allowed: {allowed}")
+        if not ((v >= lo if lo_inclusive else v > lo) and (v <= hi if hi_inclusive else v < hi)):
+            raise ParameterError(f"{name} = {v:g} is out of range{allowed}")
     return values
+
+
+def _number(part: str, *, name: str, text: str) -> float:
+    """One finite number of ``text``; the error names ``name``, the part and the whole text."""
+    try:
+        value = float(part)
+    except ValueError:
+        where = "" if part.strip() == text else f" in {text!r}"
+        raise ParameterError(f"{name}: {part.strip()!r}{where} is not a number; expected a number, "
+                             f"a list (a,b,c) or a range (start:stop:step)") from None
+    if not math.isfinite(value):
+        raise ParameterError(f"{name} = {part.strip()!r}: values must be finite numbers")
+    return value

@@ -299,8 +299,11 @@ def _validate_roi(roi, shape) -> tuple[int, int, int, int]:
         raise ImageAnalysisError(f"roi must be four numbers (x0, y0, x1, y1), got {roi!r}") from exc
     if x1 <= x0 or y1 <= y0:
         raise ImageAnalysisError(f"roi {roi!r} is empty: need x1 > x0 and y1 > y0")
-    if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
+    if x1 <= 0 or y1 <= 0 or x0 >= w or y0 >= h:
         raise ImageAnalysisError(f"roi {roi!r} lies outside the {w}x{h} image")
+    if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
+        raise ImageAnalysisError(f"roi {roi!r} reaches beyond the {w}x{h} image: it must lie within "
+                                 f"0 <= x0 < x1 <= {w} and 0 <= y0 < y1 <= {h}")
     if x1 - x0 < MIN_REGION_SIDE_PX or y1 - y0 < MIN_REGION_SIDE_PX:
         raise ImageAnalysisError(
             f"roi {roi!r} is too small to hold a stream (sides must be >= {MIN_REGION_SIDE_PX} px)"
