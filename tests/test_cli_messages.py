@@ -191,3 +191,73 @@ def test_negative_value_after_an_option_is_its_value():
     assert parser.parse_args(_join_negative_values(parser, ["angle", "i.png", "--apex", "-3,4"])).apex == (-3.0, 4.0)
     # A flag that takes no value is left alone.
     assert _join_negative_values(parser, ["angle", "--json", "-3"]) == ["angle", "--json", "-3"]
+
+
+# ------------------------------------------------------------------ item 4
+
+@pytest.mark.parametrize("command", ["run", "sweep"])
+def test_full_scene_ending_before_the_baffle_opens_is_refused(tmp_path, capsys, command):
+    assert main([command, "--scene", "full", "--duration", "0.5", "--out", str(tmp_path / "full")]) == 2
+    assert ("run.duration_s = 0.5 s ends before the hopper's baffle opens at hopper.baffle_open_time_s = 2 s, "
+            "so scene 'full' would feed nothing to the discs; allowed: run.duration_s > 2 s"
+            in capsys.readouterr().err)
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.fixture(scope="module")
+def empty_full_run(tmp_path_factory):
+    """A full run that opens its baffle (0.1 s) but ends (0.15 s) before any parcel reaches the discs."""
+    import contextlib
+    import io
+    out = tmp_path_factory.mktemp("full") / "empty"
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        code = main(["run", "--scene", "full", "--duration", "0.15", "--set", "hopper.baffle_open_time_s=0.1",
+                     "--set", "hopper.fill_time_s=0.1", "--out", str(out)])
+    return out, code, err.getvalue()
+
+
+def test_a_run_with_no_parcel_says_why(empty_full_run, capsys):
+    out, code, err = empty_full_run
+    assert code == 0 and json.loads((out / "summary.json").read_text())["particles_simulated"] == 0
+    assert ("warning: no parcel was fed in 0.15 s (scene full: the hopper's baffle opens at "
+            "hopper.baffle_open_time_s" in err)
+
+
+def test_feed_on_a_run_that_fed_nothing_names_the_cause(empty_full_run, tmp_path, capsys):
+    out, _, _ = empty_full_run
+    assert main(["feed", str(out), "--out", str(tmp_path / "feed.toml")]) == 2
+    err = capsys.readouterr().err
+    assert (f"{out}: no parcel reached the discs in this run, so it measured no feed: it ended at t = 0.15 s, "
+            "and the hopper's baffle opens at hopper.baffle_open_time_s = 0.1 s" in err)
+    assert "with this version" not in err and not list(tmp_path.iterdir())
+
+
+def test_console_says_why_a_short_run_has_no_fan_and_no_parcel(tmp_path, capsys):
+    assert main(["run", "--duration", "0.2", "--render", "--out", str(tmp_path / "r"), *TINY_RUN[2:]]) == 0
+    err = capsys.readouterr().err
+    assert ("no fan angles: the snapshot is at t = 1 s (camera.snapshot_after_s after spreading starts) "
+            "and the run ended at 0.2 s" in err)
+    assert "fan (image) not measured: no snapshot: the run ended before t = 1 s" in err
+    assert main(["run", "--duration", "0.002", "--out", str(tmp_path / "none")]) == 0
+    assert "warning: no parcel was fed in 0.002 s, so every figure is n/a" in capsys.readouterr().err
+
+
+def test_single_disc_console_says_the_two_disc_values_are_mirrored(tmp_path, capsys):
+    assert main(["run", "--out", str(tmp_path / "r"), *TINY_RUN]) == 0
+    assert "two discs (one disc mirrored in x = 0): overall" in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------ item 5
+
+def test_failed_directory_holds_what_readme_says_and_a_rerun_says_it_replaces_it(tmp_path, capsys):
+    out = tmp_path / "tight"
+    guard = ["--set", "solver.max_penetration_ratio=0.02"]
+    assert main(["run", "--duration", "0.1", "--out", str(out), *guard]) == 3
+    failed = tmp_path / "tight.failed"
+    assert sorted(p.name for p in failed.iterdir()) == ["config.toml", "error.json", "events.npz", "model.xml"]
+    capsys.readouterr()
+    assert main(["run", "--out", str(out), *TINY_RUN]) == 0
+    assert f"note: {failed}/ of an earlier attempt (its recording included) is replaced by this run" \
+        in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tight"]

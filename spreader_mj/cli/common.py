@@ -58,3 +58,18 @@ def check_output_location(path: str | Path, *, name: str = "--out") -> None:
     except OSError as exc:
         raise ParameterError(f"{name} {path}: cannot create a directory in {parent} "
                              f"({exc.strerror or type(exc).__name__})") from None
+
+
+def check_feeds_in_time(config: Config) -> None:
+    """Refuse a ``full`` run that ends before its hopper's baffle opens: it would feed nothing.
+
+    The full scene's discs get their first parcel only after the baffle opens
+    at ``hopper.baffle_open_time_s`` (and the parcels have fallen from the
+    outlet), so such a run would succeed with no figure to show.
+    """
+    if config.run.scene == "full" and config.run.duration_s <= config.hopper.baffle_open_time_s:
+        raise ParameterError(
+            f"run.duration_s = {config.run.duration_s:g} s ends before the hopper's baffle opens at "
+            f"hopper.baffle_open_time_s = {config.hopper.baffle_open_time_s:g} s, so scene 'full' would feed "
+            f"nothing to the discs; allowed: run.duration_s > {config.hopper.baffle_open_time_s:g} s "
+            f"(the steady feed starts 0.2 s after the baffle is fully open)")

@@ -43,6 +43,14 @@ def run_feed(args: argparse.Namespace) -> int:
     if not path.is_file():
         raise ParameterError(f"{path} does not exist: RUN_DIR must be a complete run of scene 'full'")
     measured = json.loads(path.read_text())
+    if not measured.get("arrivals", {}).get("states", 1):
+        hopper = measured.get("hopper", {})
+        ran = (f"it ended at t = {load_config(run_dir / 'config.toml').run.duration_s:g} s"
+               if (run_dir / "config.toml").is_file() else "it ended")
+        raise ParameterError(
+            f"{run_dir}: no parcel reached the discs in this run, so it measured no feed: {ran}, and the "
+            f"hopper's baffle opens at hopper.baffle_open_time_s = {hopper.get('baffle_open_time_s', '?')} s, "
+            f"after which the parcels still fall to the discs; rerun the full scene with a longer run.duration_s")
     out = Path(args.out) if args.out else None
     if out is not None and out.exists() and not args.force:
         raise ParameterError(f"--out {out} exists; pass --force to replace it")

@@ -10,8 +10,8 @@ from pathlib import Path
 
 from spreader_mj.study.jobs import RunFailed, run_job
 from spreader_mj.config.params import SCENES, ParameterError
-from spreader_mj.study.rundir import is_complete
-from spreader_mj.cli.common import add_config_arguments, check_output_location, config_from_args
+from spreader_mj.study.rundir import FAILED_SUFFIX, is_complete
+from spreader_mj.cli.common import add_config_arguments, check_feeds_in_time, check_output_location, config_from_args
 from spreader_mj.config.values import parse_values
 
 
@@ -77,6 +77,8 @@ def run_run(args: argparse.Namespace) -> int:
     if configs[0].run.scene == "particle":
         raise ParameterError("run.scene = 'particle' is for `spreader-mj reference`/accuracy; "
                              "allowed here: single, dual, full")
+    for config in configs:
+        check_feeds_in_time(config)
     base = Path(args.out)
     outs = ([base] if len(configs) == 1 else
             [base / f"tau{c.geometry.tau_deg:g}_rpm{c.operation.speed_rpm:g}" for c in configs])
@@ -89,6 +91,10 @@ def run_run(args: argparse.Namespace) -> int:
     for config, out in zip(configs, outs):
         if len(configs) > 1:
             print(f"τ = {config.geometry.tau_deg:g}°, {config.operation.speed_rpm:g} rpm → {out}", file=sys.stderr)
+        failed = out.with_name(out.name + FAILED_SUFFIX)
+        if failed.exists():
+            print(f"note: {failed}/ of an earlier attempt (its recording included) is replaced by this run",
+                  file=sys.stderr)
         try:
             summary = run_job(config, out, render=args.render, rerun=args.rerun,
                               progress=Progress(config.run.duration_s))
@@ -114,15 +120,32 @@ def _print_summary(s: dict, out: Path) -> None:
     t, v, f, m = s["throw_distance_m"], s["exit_speed_mps"], s["fan_particles"], s["mass_balance_kg"]
     print(f"run written to {out}/ ({s['particles_simulated']} parcels, {s['wall_time_s']:.1f} s wall "
           f"for {s['sim_time_s']:.2f} s simulated)")
+    if not s["particles_simulated"]:
+        why = (" (scene full: the hopper's baffle opens at hopper.baffle_open_time_s and the parcels then "
+               "fall to the discs)" if s.get("scene") == "full" else "")
+        print(f"  warning: no parcel was fed in {s['sim_time_s']:g} s{why}, so every figure is n/a; "
+              f"run longer", file=sys.stderr)
     print(f"  throw distance p50/p90/p95: {_fmt(t['p50'])} / {_fmt(t['p90'])} / {_fmt(t['p95'], ' m')}"
           f"  (mass-weighted landing y, {t.get('parcels', 0)} landed parcels)")
     print(f"  exit speed mean (p5–p95): {_fmt(v['mean'])} ({_fmt(v['p5'])}–{_fmt(v['p95'], ' m/s')})")
+    two = "two discs (one disc mirrored in x = 0)" if s.get("scene") == "single" else "two discs"
     print(f"  fan (particles): inner {_fmt(f['inner_edge_deg'], '°')}, outer {_fmt(f['outer_edge_deg'], '°')}, "
-          f"scattering {_fmt(f['scattering_angle_deg'], '°')}; two discs: overall "
+          f"scattering {_fmt(f['scattering_angle_deg'], '°')}; {two}: overall "
           f"{_fmt(f['overall_scattering_angle_deg'], '°')}, overlap/separation {_fmt(f['overlap_separation_deg'], '°')}")
+    snapshot_s = f.get("snapshot_time_s")
+    if snapshot_s is not None and s["sim_time_s"] < snapshot_s:
+        print(f"  no fan angles: the snapshot is at t = {snapshot_s:g} s (camera.snapshot_after_s after "
+              f"spreading starts) and the run ended at {s['sim_time_s']:g} s; run longer or lower "
+              f"camera.snapshot_after_s", file=sys.stderr)
+    elif f.get("note") and f["scattering_angle_deg"] is None:
+        print(f"  fan (particles): {f['note']}", file=sys.stderr)
     if "fan_image" in s and s["fan_image"]:
         fi = s["fan_image"]
         print(f"  fan (image): inner {_fmt(fi.get('inner_edge_deg'), '°')}, outer {_fmt(fi.get('outer_edge_deg'), '°')}, "
               f"scattering {_fmt(fi.get('scattering_angle_deg'), '°')}")
+        errors = [fi.get("error")] + [f"{side}: {fi[side]['error']}" for side in ("px", "nx")
+                                      if isinstance(fi.get(side), dict) and fi[side].get("error")]
+        for error in filter(None, errors):
+            print(f"  fan (image) not measured: {error}", file=sys.stderr)
     print(f"  mass (kg): fed {m['fed']:.3f} = landed {m['landed']:.3f} + airborne {m['airborne']:.3f} "
           f"+ on unit {m['on_unit']:.3f} + lost {m['lost']:.3f}")

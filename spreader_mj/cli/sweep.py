@@ -7,7 +7,7 @@ import sys
 
 from spreader_mj.config.params import SCENES, ParameterError
 from spreader_mj.study.sweep import PRESET_NOTES, PRESETS, RPM, TAU, Sweep, base_config, parse_vary, run_sweep
-from spreader_mj.cli.common import add_config_arguments, check_output_location, overrides_from_sets
+from spreader_mj.cli.common import add_config_arguments, check_feeds_in_time, check_output_location, overrides_from_sets
 from spreader_mj.config.values import parse_values
 
 
@@ -73,6 +73,8 @@ def run_sweep_command(args: argparse.Namespace) -> int:
     base = base_config(args.preset, args.config, overrides)
     sweep = Sweep.plan(args.out, base, axes_from_args(args), repeats=args.repeats, preset=args.preset,
                        render=args.render, rerun=args.rerun)
+    for config in sweep.configs.values():
+        check_feeds_in_time(config)
     results = run_sweep(sweep, executor=args.executor, jobs=args.jobs, scheduler=args.scheduler,
                         plots=not args.no_plots,
                         arguments={k: v for k, v in vars(args).items() if k != "func"})
