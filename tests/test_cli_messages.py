@@ -261,3 +261,26 @@ def test_failed_directory_holds_what_readme_says_and_a_rerun_says_it_replaces_it
     assert f"note: {failed}/ of an earlier attempt (its recording included) is replaced by this run" \
         in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["tight"]
+
+
+def test_model_names_its_settings_and_refuses_to_overwrite(tmp_path, capsys):
+    out = tmp_path / "m"
+    argv = ["model", "--scene", "full", "--set", "geometry.housing=true", "--out", str(out)]
+    assert main(argv) == 0
+    path = out / "spreader_full_tau80_housingtrue.xml"
+    assert sorted(p.name for p in out.iterdir()) == [path.name]
+    stamp = path.stat().st_mtime_ns
+    capsys.readouterr()
+    assert main(argv) == 2
+    assert f"--out {out} already holds {path}; pass --force to replace" in capsys.readouterr().err
+    assert path.stat().st_mtime_ns == stamp
+    assert main([*argv, "--force"]) == 0 and sorted(p.name for p in out.iterdir()) == [path.name]
+
+
+def test_model_help_gives_the_defaults(capsys):
+    with pytest.raises(SystemExit):
+        main(["model", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for default in ("(default: geometry.tau_deg, 80)", "(default: dual)", "(default: operation.speed_rpm, 700)",
+                    "(default: models)"):
+        assert default in text

@@ -143,7 +143,7 @@ def test_written_xml_gives_the_same_model(tmp_path, scene):
 def test_model_command_writes_a_loadable_spinning_model(tmp_path):
     assert main(["model", "--tau", "80", "--scene", "dual", "--out", str(tmp_path),
                  "--set", "feed.pool_size=8"]) == 0
-    model = mujoco.MjModel.from_xml_path(str(tmp_path / "spreader_dual_tau80.xml"))
+    model = mujoco.MjModel.from_xml_path(str(tmp_path / "spreader_dual_tau80_pool_size8.xml"))
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, 0)
     for _ in range(500):
