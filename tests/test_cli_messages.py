@@ -284,3 +284,29 @@ def test_model_help_gives_the_defaults(capsys):
     for default in ("(default: geometry.tau_deg, 80)", "(default: dual)", "(default: operation.speed_rpm, 700)",
                     "(default: models)"):
         assert default in text
+
+
+def test_sweep_json_says_what_was_simulated_and_names_runs_of_an_earlier_grid(tmp_path, capsys):
+    out = tmp_path / "s"
+    small = ["sweep", "--rpm", "700", "--duration", "0.05", "--set", "feed.parcels_per_second=200",
+             "--jobs", "1", "--no-plots", "--out", str(out)]
+    assert main([*small, "--scene", "single", "--tau", "70"]) == 0
+    note = json.loads((out / "sweep.json").read_text())["preset_note"]
+    assert "one disc, mirrored in x = 0" in note and "both discs" not in note and "drag on" in note
+    capsys.readouterr()
+    assert main([*small, "--scene", "single", "--tau", "80"]) == 0
+    err = capsys.readouterr().err
+    assert "sweep: 1 complete run(s) in" in err and "are not in this grid and not in summary.csv" in err
+    assert json.loads((out / "sweep.json").read_text())["runs_outside_grid"] == ["tau70_rpm700_r0"]
+    assert (out / "runs" / "tau70_rpm700_r0" / "summary.json").is_file()  # kept
+
+
+def test_unreachable_dask_scheduler_fails_fast_and_writes_nothing(tmp_path, capsys):
+    import time
+    pytest.importorskip("distributed")
+    t0 = time.monotonic()
+    code = main(["sweep", "--executor", "dask", "--scheduler", "tcp://127.0.0.1:9", "--duration", "0.05",
+                 "--out", str(tmp_path / "s")])
+    assert code == 2 and time.monotonic() - t0 < 10
+    assert "--scheduler tcp://127.0.0.1:9: cannot connect to a Dask scheduler" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())

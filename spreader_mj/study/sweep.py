@@ -3,7 +3,8 @@
 Layout of ``sweeps/NAME/``:
 
 =================  ==========================================================
-``sweep.json``     the grid, the preset, the base configuration, the run names
+``sweep.json``     the grid, the preset and what it simulates, the base configuration, the run names,
+                   complete runs of an earlier grid left in ``runs/`` (``runs_outside_grid``)
 ``runs/RUN/``      one ordinary run directory per run (:mod:`spreader_mj.study.jobs`),
                    named ``tau80_rpm700_r0`` (grid values, then the repeat)
 ``summary.csv``    one row per run: the varied parameters, every numeric
@@ -212,6 +213,16 @@ def base_config(preset: str, config_path: str | Path | None,
     return config
 
 
+def conditions_note(config: Config) -> str:
+    """What a sweep on ``config`` simulates, in the words of :data:`PRESET_NOTES`, from the
+    configuration itself: a flag or ``--set`` may have changed what the preset chose."""
+    parts = ["drag on" if config.flight.drag else "no drag",
+             "both discs simulated together (two-disc angles direct)" if config.run.scene in ("dual", "full")
+             else "one disc, mirrored in x = 0 for the two-disc angles",
+             f"snapshot {config.camera.snapshot_after_s:g} s after spreading starts"]
+    return "; ".join(parts)
+
+
 def _diff(a: Config, b: Config) -> str:
     da, db = to_dict(a), to_dict(b)
     for section in da:
@@ -261,7 +272,7 @@ class Sweep:
         return self.runs_dir / spec.name
 
     def description(self) -> dict:
-        return {"preset": self.preset, "preset_note": PRESET_NOTES.get(self.preset, ""),
+        return {"preset": self.preset, "preset_note": conditions_note(self.base),
                 "axes": self.axes, "repeats": self.repeats, "base_seed": self.base.run.seed,
                 "seeds": "seed = base_seed + repeat", "render": self.render, "rerun": self.rerun,
                 "runs": [s.name for s in self.runs], "config": to_dict(self.base)}
@@ -451,16 +462,36 @@ def _executor_failure(task: Mapping[str, Any], exc: BaseException) -> dict:
             "message": str(exc)}
 
 
-def run_dask(tasks: list[dict], on_result: Callable[[dict], None], *, scheduler: str) -> None:
-    """Run ``tasks`` on the Dask cluster at ``scheduler``; workers write to the same paths."""
+def dask_client(scheduler: str):
+    """A ``dask.distributed.Client`` of the scheduler at ``tcp://HOST:PORT``.
+
+    A refused or unreachable address fails within seconds (a plain TCP
+    connection is tried first; the Client alone would retry for its 20 s).
+
+    Raises:
+      ParameterError: dask is not installed or no scheduler answers there.
+    """
+    import socket
+    from urllib.parse import urlsplit
+
     try:
-        from dask.distributed import Client, as_completed
+        from dask.distributed import Client
     except ImportError:
         raise ParameterError("--executor dask needs dask[distributed]: pip install 'spreader-mj[dask]'") from None
+    where = urlsplit(scheduler if "://" in scheduler else f"tcp://{scheduler}")
     try:
-        client = Client(scheduler, timeout="20s")
-    except (OSError, TimeoutError) as exc:
+        if where.scheme == "tcp" and where.hostname and where.port:
+            socket.create_connection((where.hostname, where.port), timeout=5).close()
+        return Client(scheduler, timeout="20s")
+    except (OSError, TimeoutError, ValueError) as exc:
         raise ParameterError(f"--scheduler {scheduler}: cannot connect to a Dask scheduler ({exc})") from None
+
+
+def run_dask(tasks: list[dict], on_result: Callable[[dict], None], *, client) -> None:
+    """Run ``tasks`` on the Dask cluster of ``client`` (:func:`dask_client`; the caller closes it);
+    workers write to the same paths."""
+    from dask.distributed import as_completed
+
     futures = []
     try:
         tag = f"{os.getpid()}-{time.time_ns()}"
@@ -478,8 +509,6 @@ def run_dask(tasks: list[dict], on_result: Callable[[dict], None], *, scheduler:
         if futures:
             client.cancel(futures)
         raise
-    finally:
-        client.close()
 
 
 # ------------------------------------------------------------------ results
@@ -809,6 +838,17 @@ def run_sweep(sweep: Sweep, *, executor: str = "local", jobs: int | None = None,
         raise ParameterError(f"--executor {executor!r}; allowed: local, dask")
     if executor == "dask" and not scheduler:
         raise ParameterError("--executor dask needs --scheduler tcp://HOST:PORT")
+    client = dask_client(scheduler) if executor == "dask" else None  # before anything is written
+    try:
+        return _run_sweep(sweep, executor=executor, client=client, jobs=jobs, scheduler=scheduler,
+                          plots=plots, stream=stream, arguments=arguments)
+    finally:
+        if client is not None:
+            client.close()
+
+
+def _run_sweep(sweep: Sweep, *, executor: str, client, jobs: int | None, scheduler: str | None,
+               plots: bool, stream, arguments: Mapping[str, Any] | None) -> Results:
     sweep.out.mkdir(parents=True, exist_ok=True)
     sweep.runs_dir.mkdir(exist_ok=True)
     with _Lock(sweep.out):
@@ -833,9 +873,16 @@ def run_sweep(sweep: Sweep, *, executor: str = "local", jobs: int | None = None,
                 shutil.rmtree(stale, ignore_errors=True)
             if sweep.run_dir(spec).exists():  # a directory without its summary is not a run
                 shutil.rmtree(sweep.run_dir(spec))
+        names = {s.name for s in sweep.runs}
+        outside = sorted(p.name for p in sweep.runs_dir.iterdir() if p.name not in names and is_complete(p))
+        if outside:  # an earlier grid's runs stay on disk but are no rows of this grid's CSVs
+            stream.write(f"sweep: {len(outside)} complete run(s) in {sweep.runs_dir} are not in this grid and "
+                         f"not in {SUMMARY_CSV} (listed in {SWEEP_JSON} as runs_outside_grid): "
+                         f"{', '.join(outside[:5])}{', …' if len(outside) > 5 else ''}\n")
         description = sweep.description()
         description.update(executor=executor, scheduler=scheduler, arguments=dict(arguments or {}),
-                           started=time.strftime("%Y-%m-%dT%H:%M:%S%z"), finished=None)
+                           started=time.strftime("%Y-%m-%dT%H:%M:%S%z"), finished=None,
+                           runs_outside_grid=outside)
         write_json(sweep.out / SWEEP_JSON, description)
         results.write()
 
@@ -856,7 +903,7 @@ def run_sweep(sweep: Sweep, *, executor: str = "local", jobs: int | None = None,
                          else f"{min(jobs, len(tasks))} local worker process(es)")
                 progress.begin(len(tasks), where)
                 if executor == "dask":
-                    run_dask(tasks, on_result, scheduler=scheduler)
+                    run_dask(tasks, on_result, client=client)
                 else:
                     run_local(tasks, on_result, jobs=jobs)
             else:
