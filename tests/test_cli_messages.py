@@ -131,6 +131,9 @@ def test_run_interrupted_exits_130_not_the_guard_code(tmp_path, capsys, monkeypa
         def __call__(self, t):
             raise KeyboardInterrupt
 
+        def close(self):
+            pass
+
     monkeypatch.setattr(run_cli, "Progress", Interrupt)
     out = tmp_path / "r"
     assert main(["run", "--out", str(out), *TINY_RUN]) == 130
@@ -310,3 +313,59 @@ def test_unreachable_dask_scheduler_fails_fast_and_writes_nothing(tmp_path, caps
     assert code == 2 and time.monotonic() - t0 < 10
     assert "--scheduler tcp://127.0.0.1:9: cannot connect to a Dask scheduler" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
+
+
+# ------------------------------------------------------------------ item 6
+
+def test_version(capsys):
+    from spreader_mj import __version__
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0 and capsys.readouterr().out == f"spreader-mj {__version__}\n"
+
+
+def test_reference_takes_set_like_every_command(capsys):
+    def speed(argv):
+        assert main(["reference", "--json", *argv]) == 0
+        return json.loads(capsys.readouterr().out)[0]["v_abs_speed_mps"]
+    # More blade friction holds the particle back: --set reaches the solver as --friction does.
+    assert speed(["--set", "contact.steel_friction=0.3"]) == speed(["--friction", "0.3"]) < speed([])
+    assert main(["reference", "--set", "contact.steel_friction=-1"]) == 2
+    assert "contact.steel_friction" in capsys.readouterr().err
+
+
+class _Terminal:
+    """A stderr stand-in that says it is a terminal and keeps what is written."""
+
+    def __init__(self):
+        self.text = ""
+
+    def write(self, s):
+        self.text += s
+
+    def flush(self):
+        pass
+
+    def isatty(self):
+        return True
+
+
+def test_progress_bars_are_tqdm_on_a_terminal_and_silent_elsewhere():
+    import io
+
+    from spreader_mj.cli.run import Progress
+    from spreader_mj.study.sweep import SweepProgress
+    term = _Terminal()
+    p = Progress(0.3, stream=term)
+    for t in (0.1, 0.2, 0.3):
+        p(t)
+    assert "100%" in term.text and "t = 0.30/0.30 s" in term.text
+    log = io.StringIO()
+    p = Progress(0.3, stream=log)
+    p(0.3)
+    assert log.getvalue() == ""
+    s = SweepProgress(3, 1, stream=log)
+    s.begin(2, "1 local worker process(es)")
+    s({"name": "a", "status": "ok", "reason": "", "wall_time_s": 1.0})
+    s.close()
+    assert log.getvalue().splitlines()[1].startswith("[2/3 done, 0 failed] a ok in 1.0 s")

@@ -7,6 +7,7 @@ import importlib
 import re
 import sys
 
+from spreader_mj import __version__
 from spreader_mj.config.params import ParameterError
 
 COMMANDS = ("model", "run", "reference", "accuracy", "angle", "replay", "sweep", "feed", "params")
@@ -16,6 +17,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="spreader-mj",
         description="Simulate side-throwing centrifugal fertilizer spreaders with MuJoCo.")
+    parser.add_argument("--version", action="version", version=f"spreader-mj {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMANDS:
         importlib.import_module(f"spreader_mj.cli.{name}").register(sub)

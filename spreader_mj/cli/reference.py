@@ -12,10 +12,12 @@ import json
 import math
 import sys
 
-from spreader_mj.config.params import ParameterError, load_config
+from spreader_mj.cli.common import add_config_arguments, config_from_args
+from spreader_mj.config.params import ParameterError
 from spreader_mj.study.reference import DETACH_RULES, BladeProblem, solve_euler, solve_reference
 from spreader_mj.config.values import describe_range as _allowed
 from spreader_mj.config.values import parse_values
+
 
 def _one(text: str | None, *, name: str, **bounds) -> float | None:
     if text is None:
@@ -57,20 +59,16 @@ def register(subparsers) -> None:
     p.add_argument("--euler-dt", default=None,
                    help="also run the study's explicit Euler scheme with this fixed step (s) and "
                         "report it under the key 'euler' (and its differences under 'euler_error')")
-    p.add_argument("--config", metavar="FILE", help="TOML file of parameters (see `spreader-mj params`)")
+    add_config_arguments(p)
     p.add_argument("--json", action="store_true", help="print a JSON list instead of a table")
     p.set_defaults(func=run_reference)
 
 
 def _solve_all(args: argparse.Namespace) -> list[dict]:
-    overrides: dict[str, dict] = {}
     rpm = _one(args.rpm, name="--rpm", lo=0.0, hi=5000.0, lo_inclusive=False)
     friction = _one(args.friction, name="--friction", lo=0.0, hi=5.0)
-    if rpm is not None:
-        overrides.setdefault("operation", {})["speed_rpm"] = rpm
-    if friction is not None:
-        overrides.setdefault("contact", {})["steel_friction"] = friction
-    base = load_config(args.config, overrides=overrides)  # validates every config field
+    base = config_from_args(args, operation={"speed_rpm": rpm},  # validates every config field
+                            contact={"steel_friction": friction})
     taus = ([base.geometry.tau_deg] if args.tau is None else
             parse_values(args.tau, name="--tau", lo=0.0, hi=180.0, lo_inclusive=False, hi_inclusive=False))
     g = base.geometry
@@ -87,7 +85,7 @@ def _solve_all(args: argparse.Namespace) -> list[dict]:
     euler_dt = _one(getattr(args, "euler_dt", None), name="--euler-dt", lo=1e-8, hi=t_end)
     rows = []
     for tau in taus:
-        config = load_config(args.config, overrides={**overrides, "geometry": {"tau_deg": tau}})
+        config = base.replace(geometry={"tau_deg": tau})
         problem = BladeProblem.from_config(config, particle_radius_m=radius, detach=args.detach)
         s_face = radius * math.tan(math.radians(tau) / 2.0)
         if height0 < s_face - 1e-12:

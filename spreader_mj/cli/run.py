@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 from spreader_mj.study.jobs import RunFailed, run_job
@@ -39,32 +38,22 @@ def register(subparsers) -> None:
 
 
 class Progress:
-    """A one-line progress bar on stderr (a line per 10 % when stderr is not a terminal)."""
+    """The simulated time as a ``tqdm`` bar on stderr (none when stderr is not a terminal)."""
 
     def __init__(self, total_s: float, *, stream=None):
-        self.total, self.stream = total_s, stream if stream is not None else sys.stderr
-        self.tty = self.stream.isatty()
-        self.start = time.perf_counter()
-        self.last_print = 0.0
-        self.last_decile = -1
+        from tqdm import tqdm
+
+        stream = stream if stream is not None else sys.stderr
+        self.bar = tqdm(total=total_s, file=stream, disable=not stream.isatty(), mininterval=0.2,
+                        bar_format="{l_bar}{bar}| t = {n:.2f}/{total:.2f} s [{elapsed}<{remaining}]")
 
     def __call__(self, t: float) -> None:
-        frac = min(t / self.total, 1.0) if self.total > 0 else 1.0
-        now = time.perf_counter()
-        decile = int(frac * 10)
-        if self.tty and now - self.last_print < 0.2 and frac < 1.0:
-            return
-        if not self.tty and decile == self.last_decile:
-            return
-        self.last_print, self.last_decile = now, decile
-        elapsed = now - self.start
-        eta = elapsed / frac - elapsed if frac > 0 else float("nan")
-        bar = "#" * int(frac * 30)
-        line = f"[{bar:<30}] {100 * frac:5.1f}%  t = {t:.2f}/{self.total:.2f} s  {elapsed:.0f} s, eta {eta:.0f} s"
-        self.stream.write(("\r" + line) if self.tty else line + "\n")
-        if self.tty and frac >= 1.0:
-            self.stream.write("\n")
-        self.stream.flush()
+        self.bar.update(min(t, self.bar.total) - self.bar.n)
+        if self.bar.n >= self.bar.total:
+            self.bar.close()
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 def run_run(args: argparse.Namespace) -> int:
@@ -95,9 +84,9 @@ def run_run(args: argparse.Namespace) -> int:
         if failed.exists():
             print(f"note: {failed}/ of an earlier attempt (its recording included) is replaced by this run",
                   file=sys.stderr)
+        progress = Progress(config.run.duration_s)
         try:
-            summary = run_job(config, out, render=args.render, rerun=args.rerun,
-                              progress=Progress(config.run.duration_s))
+            summary = run_job(config, out, render=args.render, rerun=args.rerun, progress=progress)
         except RunFailed as exc:
             if exc.info.get("reason") == "interrupted":
                 print(f"spreader-mj run: interrupted: {exc}", file=sys.stderr)
@@ -105,6 +94,8 @@ def run_run(args: argparse.Namespace) -> int:
             print(f"spreader-mj run: stopped: {exc}", file=sys.stderr)
             code = 3
             continue
+        finally:
+            progress.close()
         if args.json:
             print(json.dumps(summary, indent=2))
         else:

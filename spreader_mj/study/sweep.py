@@ -341,17 +341,24 @@ def execute_run(task: Mapping[str, Any]) -> dict:
 
 
 class SweepProgress:
-    """Overall progress on stderr: runs done/failed/total, elapsed and ETA, a line per finished run."""
+    """Overall progress on stderr: a line per finished run (done/failed/total, elapsed, ETA) and,
+    on a terminal, a ``tqdm`` bar of the runs below the lines."""
 
     def __init__(self, total: int, skipped: int, *, stream=None):
         self.total, self.skipped, self.stream = total, skipped, stream or sys.stderr
         self.done = self.failed = 0
         self.start = time.perf_counter()
+        self.bar = None
 
     def begin(self, to_run: int, workers: str) -> None:
+        from tqdm import tqdm
+
         self.stream.write(f"sweep: {self.total} runs, {self.skipped} already complete (skipped), "
                           f"{to_run} to run on {workers}\n")
         self.stream.flush()
+        isatty = getattr(self.stream, "isatty", lambda: False)
+        self.bar = tqdm(total=self.total, initial=self.skipped, unit="run", file=self.stream,
+                        disable=not to_run or not isatty(), leave=False, dynamic_ncols=True)
 
     def __call__(self, record: Mapping[str, Any]) -> None:
         self.done += 1
@@ -362,10 +369,20 @@ class SweepProgress:
         eta = elapsed / self.done * left
         status = {"ok": "ok", "interrupted": "interrupted", "pending": "not started"}.get(
             record["status"], f"FAILED ({record['reason']})")
-        self.stream.write(f"[{finished:>{len(str(self.total))}}/{self.total} done, {self.failed} failed] "
-                          f"{record['name']} {status} in {record.get('wall_time_s', 0.0):.1f} s; "
-                          f"elapsed {_duration(elapsed)}, eta {_duration(eta)}\n")
-        self.stream.flush()
+        line = (f"[{finished:>{len(str(self.total))}}/{self.total} done, {self.failed} failed] "
+                f"{record['name']} {status} in {record.get('wall_time_s', 0.0):.1f} s; "
+                f"elapsed {_duration(elapsed)}, eta {_duration(eta)}")
+        if self.bar is None:
+            self.stream.write(line + "\n")
+            self.stream.flush()
+            return
+        self.bar.write(line, file=self.stream)
+        self.bar.update(1)
+        self.bar.set_postfix(failed=self.failed, refresh=False)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _duration(s: float) -> str:
@@ -915,6 +932,7 @@ def _run_sweep(sweep: Sweep, *, executor: str, client, jobs: int | None, schedul
                          f"{SUMMARY_CSV} and {CURVES_CSV} list them; the same command finishes the grid\n")
             raise
         finally:
+            progress.close()
             results.write()
             counts = results.counts()
             description.update(finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"), counts=counts,
