@@ -186,11 +186,16 @@ def test_particle_positions_are_the_simulators(run):
     assert logged.keys() == sim.keys()
     for t in sim:
         np.testing.assert_allclose(logged[t], sim[t], atol=2e-6)
-    # radii are the parcels' and colours follow the size class
+    # radii are UI points (negative), 2 for the smallest size class to 5 for the largest, and
+    # grow with the diameter; colours follow the size class
     last_ids = np.array(rows["parcel"][-1])
-    np.testing.assert_allclose(rows["Points3D:radii"][-1], 0.5 * result.events.diameter_m[last_ids], rtol=1e-6)
-    colors = np.array(rows["Points3D:colors"][-1])
     d = result.events.diameter_m[last_ids]
+    radii = np.array(rows["Points3D:radii"][-1])
+    assert np.all(radii < 0) and np.all((-radii >= 2.0) & (-radii <= 5.0))
+    classes = np.array(result.config.material.size_classes_mm) / 1000.0
+    expected = -(2.0 + 3.0 * (d - classes.min()) / (classes.max() - classes.min()))
+    np.testing.assert_allclose(radii, expected, rtol=1e-5)
+    colors = np.array(rows["Points3D:colors"][-1])
     for size in np.unique(d):
         assert len(np.unique(colors[d == size])) == 1
     assert len(np.unique(colors)) == len(np.unique(d))
@@ -274,6 +279,41 @@ def test_image_with_edge_lines(run, tmp_path):
     assert [lab for lab, _ in edge_lines(dual, image.shape)] == ["px inner edge", "nx outer edge"]
 
 
+def test_snapshot_panel_says_why_it_shows_no_edge(run, tmp_path):
+    """A dual measurement whose every part failed (nested errors, as summary.json's fan_image has them)."""
+    from spreader_mj.measure.recording import default_blueprint, fit_errors
+    result, _ = run
+    image = np.full((120, 160, 3), 30, np.uint8)
+    fan = {"px": {"error": "only 50 particles in the band"}, "nx": {"error": "only 49 particles in the band"},
+           "edge_fit": {"error": "dual image: too few foreground pixels"}}
+    assert fit_errors(fan) == [("px disc's image angles", "only 50 particles in the band"),
+                               ("nx disc's image angles", "only 49 particles in the band"),
+                               ("edge-line fit", "dual image: too few foreground pixels")]
+    path = tmp_path / "failed_fit.rrd"
+    write_recording(result, path, image=image, fan_image=fan, tagged=0)
+    assert _verify(path).returncode == 0
+    why = _rows(path, "/image/why_no_edges", ["Points2D:labels"])
+    assert why["sim_time"] == [_ns(result.snapshot_time_s)]
+    assert why["Points2D:labels"][0] == ["no px disc's image angles: only 50 particles in the band",
+                                         "no nx disc's image angles: only 49 particles in the band",
+                                         "no edge-line fit: dual image: too few foreground pixels"]
+    status = " ".join(sum(_rows(path, "/status", ["TextLog:text"])["TextLog:text"], []))
+    assert "snapshot: edge-line fit not measured: dual image: too few foreground pixels" in status
+    assert not _chunks(path, "/image/edges")
+    # the panel's name says it too, and the viewer opens paused at the first frame
+    blueprint = default_blueprint(result, has_image=True, image_note=" (none fitted: see Status)")
+    names = []
+
+    def walk(item):
+        names.append(getattr(item, "name", None))
+        for child in getattr(item, "contents", None) or []:
+            walk(child)
+
+    walk(blueprint.root_container)
+    assert "Snapshot and fitted edges (none fitted: see Status)" in names
+    assert str(blueprint.time_panel.play_state).lower().endswith("paused")
+
+
 def test_stopped_run_says_so(tmp_path):
     config = Config().replace(run={"scene": "single", "duration_s": 0.3}, solver={"max_penetration_ratio": 0.01})
     result = simulate(config, frame_rate_hz=RATE_HZ)
@@ -354,6 +394,12 @@ def test_replay_prints_the_command_without_a_display(run, tmp_path, monkeypatch,
     out = capsys.readouterr().out.splitlines()
     target = str((run_dir / "recording.rrd").resolve())
     assert f"rerun {target}" in out and f"rerun --web-viewer {target}" in out
+    # --web with no display: nothing is started (no detached server), nothing claims to be open
+    assert main(["replay", str(run_dir), "--web"]) == 0
+    captured = capsys.readouterr()
+    assert "no display here (DISPLAY / WAYLAND_DISPLAY unset): nothing was opened" in captured.err
+    assert "opened" not in captured.err.replace("nothing was opened", "")
+    assert f"rerun --web-viewer {target}" in captured.out.splitlines()
     monkeypatch.setenv("DISPLAY", ":0")
     assert main(["replay", str(run_dir), "--print"]) == 0
     assert f"rerun {target}" in capsys.readouterr().out.splitlines()

@@ -19,8 +19,8 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "replay", help="open a run's recording.rrd in the Rerun viewer",
         description="Open RUN_DIR/recording.rrd (written by `spreader-mj run --rerun`) in the Rerun viewer. "
-                    "Without a display (no DISPLAY or WAYLAND_DISPLAY), or with --print, print the command "
-                    "that opens it elsewhere instead. The viewer must be the rerun-sdk version the file was "
+                    "Without a display (no DISPLAY or WAYLAND_DISPLAY; with --web too: there is no browser "
+                    "to open), or with --print, start nothing and print the command that opens it elsewhere. The viewer must be the rerun-sdk version the file was "
                     "written with.")
     p.add_argument("run_dir", metavar="RUN_DIR", help="run directory (or the .rrd file itself)")
     p.add_argument("--print", dest="print_only", action="store_true",
@@ -83,8 +83,8 @@ def run_replay(args: argparse.Namespace) -> int:
     if args.print_only:
         print_commands(path)
         return 0
-    if not args.web and not has_display():
-        print_commands(path, reason="no display here (DISPLAY / WAYLAND_DISPLAY unset)")
+    if not has_display():  # a web viewer, too, needs a browser here: start nothing that would linger
+        print_commands(path, reason="no display here (DISPLAY / WAYLAND_DISPLAY unset): nothing was opened")
         return 0
     argv = viewer_command(path, web=args.web)
     try:
@@ -95,7 +95,11 @@ def run_replay(args: argparse.Namespace) -> int:
     try:
         code = proc.wait(timeout=3.0)
     except subprocess.TimeoutExpired:  # the viewer is up and stays up
-        print(f"opened {path} in the Rerun viewer (pid {proc.pid})", file=sys.stderr)
+        if args.web:
+            print(f"serving {path} to the browser in the Rerun web viewer (pid {proc.pid}; it serves until "
+                  f"stopped: kill {proc.pid})", file=sys.stderr)
+        else:
+            print(f"opened {path} in the Rerun viewer (pid {proc.pid})", file=sys.stderr)
         return 0
     if code != 0:
         print_commands(path, reason=f"the viewer exited with status {code}")

@@ -19,7 +19,8 @@ def register(subparsers) -> None:
                     "and write summary.csv (one row per run), curves.csv (mean, std, n and numerical error "
                     "per grid point), failures.json, sweep.json and plots/*.png. Running the same command "
                     "again skips complete runs and redoes the rest. Exit code 0 if every run succeeded, "
-                    "1 if any failed, 2 for bad parameters.",
+                    "1 if any failed or did not finish, 2 for bad parameters, 130 when interrupted (Ctrl-C: no new run "
+                    "starts, the CSVs are written as they stand).",
         epilog="Presets: " + "; ".join(f"{k}: {v}" for k, v in PRESET_NOTES.items())
                + ". Precedence: preset < --config < --set < flags < the grid.")
     p.add_argument("--tau", metavar="VALUES", help="blade–disc angles τ in degrees: a list 65,80 or a range "

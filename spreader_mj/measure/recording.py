@@ -17,8 +17,10 @@ Entity tree (world frame of SPEC §2: x rear, y throw side, z up; metres; the
   ``/world`` itself, e.g. ``/world/ground``, a finite quad covering the
   landings. Pool particles are not geometry.
 - ``/world/particles``: ``Points3D`` of every parcel on the unit or in the air,
-  one row per frame: positions, true radii, colour and class id by size
-  class, and a ``parcel`` column with each point's row in the event table.
+  one row per frame: positions, radii in UI points by size class
+  (:data:`PARTICLE_RADIUS_UI`: visible at any zoom, larger for larger
+  spheres), colour and class id by size class, and a ``parcel`` column with
+  each point's row in the event table (its true diameter is there).
 - ``/world/tracks/<parcel>``: ``LineStrips3D``, a tagged parcel's path so far
   (frame positions, exit point, landing point).
 - ``/world/landings``: ``Points3D``, every landing so far (cumulative per frame).
@@ -63,6 +65,9 @@ STATUS = "/status"
 IMAGE = "/image"
 LANDING_RADIUS_UI = -3.0
 """Landing dots are drawn 3 UI points wide (negative radius), visible at field scale."""
+PARTICLE_RADIUS_UI = (2.0, 5.0)
+"""On-screen radius in UI points of the smallest and the largest size class (linear in
+diameter between them): true radii of 0.6-6 mm are 1-3 px dots from the default camera."""
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -268,6 +273,16 @@ def size_class_of(result) -> np.ndarray:
     return np.argmin(np.abs(d[:, None] - classes[None, :]), axis=1)
 
 
+def particle_radii_ui(size_classes_mm) -> np.ndarray:
+    """On-screen radius (UI points, positive) of each size class: :data:`PARTICLE_RADIUS_UI`
+    from the smallest diameter to the largest, linear in between."""
+    d = np.asarray(size_classes_mm, float)
+    lo, hi = PARTICLE_RADIUS_UI
+    span = float(d.max() - d.min()) if d.size else 0.0
+    frac = (d - d.min()) / span if span > 0 else np.zeros_like(d)
+    return (lo + (hi - lo) * frac).astype(np.float32)
+
+
 def _class_colors(n_classes: int) -> np.ndarray:
     rgba = [CLASS_RGBA[k % len(CLASS_RGBA)] for k in range(n_classes)]
     return np.round(np.asarray(rgba) * 255).astype(np.uint8)
@@ -279,8 +294,8 @@ def _log_particles(rec, rr, result, times, cls, colors) -> None:
     ids = np.concatenate([np.asarray(f.parcel, int) for f in frames]) if frames else np.zeros(0, int)
     pos = (np.concatenate([np.asarray(f.pos_m, float).reshape(-1, 3) for f in frames])
            if frames else np.zeros((0, 3)))
-    radii = (0.5 * result.events.diameter_m[ids]).astype(np.float32)
     c = cls[ids]
+    radii = -particle_radii_ui(result.config.material.size_classes_mm)[c]  # negative: UI points
     rec.send_columns(
         PARTICLES, indexes=[rr.TimeColumn(TIMELINE, duration=times)],
         columns=[*rr.Points3D.columns(positions=pos.astype(np.float32), radii=radii, colors=colors[c],
@@ -578,9 +593,35 @@ def _log_image(rec, rr, image, fan_image, t_snap: float) -> None:
         if apexes:
             rec.log(f"{IMAGE}/apex", rr.Points2D(np.array(apexes).reshape(-1, 2), radii=rr.Radius.ui_points(4.0),
                                                  colors=(255, 255, 0), draw_order=11.0))
-        if fan_image.get("error"):
-            rec.log(STATUS, rr.TextLog(f"snapshot not measured: {fan_image['error']}", level="WARN"))
+        errors = fit_errors(fan_image)
+        for what, why in errors:
+            rec.log(STATUS, rr.TextLog(f"snapshot: {what} not measured: {why}", level="WARN"))
+        if errors and not lines:  # say in the panel itself why it shows no edge
+            rec.log(f"{IMAGE}/why_no_edges", rr.Points2D(
+                [[12.0, 24.0 + 22.0 * i] for i in range(len(errors))],
+                labels=[f"no {what}: {why}" for what, why in errors], colors=(255, 200, 0),
+                radii=rr.Radius.ui_points(3.0), show_labels=True, draw_order=12.0))
     rec.reset_time()
+
+
+def fit_errors(fan_image) -> list[tuple[str, str]]:
+    """(what, why) of every part of an image measurement that failed: the whole, a disc's
+    (``px``/``nx``), the projected particles' or the study's edge-line fit (``edge_fit``)."""
+    names = {"": "image fan angles", "px": "px disc's image angles", "nx": "nx disc's image angles",
+             "particle_projected": "projected-particle angles", "edge_fit": "edge-line fit"}
+    out = []
+
+    def walk(d, where):
+        if not isinstance(d, dict):
+            return
+        if d.get("error"):
+            out.append((names.get(where, where), str(d["error"])))
+        for key, value in d.items():
+            if key in ("px", "nx", "particle_projected", "edge_fit"):
+                walk(value, key if not where else f"{where}.{key}")
+
+    walk(fan_image, "")
+    return out
 
 
 # ----------------------------------------------------------------------------- status and layout
@@ -616,8 +657,13 @@ def _log_status(rec, rr, result, times) -> None:
     rec.reset_time()
 
 
-def default_blueprint(result, *, has_image: bool):
-    """3-D view beside the time series; snapshot and status log below them."""
+def default_blueprint(result, *, has_image: bool, image_note: str = ""):
+    """3-D view beside the time series; snapshot and status log below them.
+
+    ``image_note`` is added to the snapshot panel's name (why it shows no
+    edge). The time panel is paused, so that every viewer opens the recording
+    at its first frame rather than following it to the last.
+    """
     import rerun.blueprint as rrb
 
     discs = [side_name(s) for s in scene_sides(result.config.run.scene)]
@@ -630,7 +676,7 @@ def default_blueprint(result, *, has_image: bool):
         name="Time series")
     bottom = [rrb.TextLogView(origin=STATUS, name="Status")]
     if has_image:
-        bottom.insert(0, rrb.Spatial2DView(origin=IMAGE, name="Snapshot and fitted edges"))
+        bottom.insert(0, rrb.Spatial2DView(origin=IMAGE, name=f"Snapshot and fitted edges{image_note}"))
     right = rrb.Vertical(series, rrb.Horizontal(*bottom) if len(bottom) > 1 else bottom[0], row_shares=[3, 2])
     return rrb.Blueprint(
         rrb.Horizontal(rrb.Spatial3DView(
@@ -639,7 +685,9 @@ def default_blueprint(result, *, has_image: bool):
             eye_controls=rrb.EyeControls3D(position=[4.0, -3.0, 2.0], look_target=[0.0, 2.5, -0.5],
                                            eye_up=[0.0, 0.0, 1.0])),
             right, column_shares=[3, 2]),
-        rrb.TimePanel(timeline=TIMELINE, expanded=True),
+        # Paused: a viewer then puts the cursor at the timeline's start; its default for a
+        # file streamed to the web viewer is to follow the data, i.e. to sit at the last frame.
+        rrb.TimePanel(timeline=TIMELINE, state="expanded", play_state="paused"),
         collapse_panels=False)
 
 
@@ -678,7 +726,9 @@ def write_recording(result, path, *, image=None, fan_image=None, tagged: int = 5
         c = result.config
         rec.set_log_time_enabled(False)  # one clock: the simulated time
         rec.set_log_tick_enabled(False)
-        rec.save(tmp, default_blueprint=default_blueprint(result, has_image=image is not None))
+        no_edges = image is not None and fit_errors(fan_image) and not edge_lines(fan_image, np.shape(image))
+        rec.save(tmp, default_blueprint=default_blueprint(
+            result, has_image=image is not None, image_note=" (none fitted: see Status)" if no_edges else ""))
         rec.send_recording_name(f"{c.run.scene} τ={c.geometry.tau_deg:g}° {c.operation.speed_rpm:g} rpm "
                                 f"seed {c.run.seed}" + (" (stopped)" if result.stopped else ""))
         times = frame_times_s(result)
