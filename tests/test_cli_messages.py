@@ -369,3 +369,19 @@ def test_progress_bars_are_tqdm_on_a_terminal_and_silent_elsewhere():
     s({"name": "a", "status": "ok", "reason": "", "wall_time_s": 1.0})
     s.close()
     assert log.getvalue().splitlines()[1].startswith("[2/3 done, 0 failed] a ok in 1.0 s")
+
+
+def test_run_directory_modes_follow_the_umask(tmp_path):
+    import os
+    import stat
+    old = os.umask(0o022)
+    try:
+        assert main(["run", "--out", str(tmp_path / "r"), *TINY_RUN]) == 0
+        assert main(["run", "--out", str(tmp_path / "g"), *TINY_RUN, "--set", "solver.max_penetration_ratio=0.02",
+                     "--duration", "0.1"]) == 3
+    finally:
+        os.umask(old)
+    for directory in (tmp_path / "r", tmp_path / "g.failed"):
+        assert stat.S_IMODE(directory.stat().st_mode) == 0o755, directory
+        for f in directory.iterdir():
+            assert stat.S_IMODE(f.stat().st_mode) == 0o644, f

@@ -26,6 +26,7 @@ A run stopped by a guard or interrupted leaves ``runs/NAME.failed/`` with
 from __future__ import annotations
 
 import dataclasses
+import os
 import shutil
 import time
 from pathlib import Path
@@ -62,44 +63,67 @@ def run_job(config: Config, out: str | Path, *, render: bool = False, rerun: boo
     out = Path(out)
     t0 = time.perf_counter()
     with staged_directory(out) as tmp:
-        hopper = None
-        if config.run.scene == "full":  # the hopper fills, opens and feeds (spreader_mj.sim.hopper)
-            from spreader_mj.sim.hopper import ARRIVALS_FILE, HopperRun
-            hopper = HopperRun(config)
-        result = simulate(config, frame_rate_hz=recording_rate_hz if rerun else 0.0,
-                          keep_snapshot_qpos=render, progress=progress,
-                          stepper_hook=hopper.attach if hopper is not None else None)
-        if hopper is not None:
-            measured = hopper.measurement(result)
-            write_json(tmp / "feed_measured.json", measured)
-            write_landings(tmp / ARRIVALS_FILE, hopper.arrivals())
-        landings = None
-        if config.feed.landings_file:  # the run directory keeps the landing set its inlets resampled
-            landings = landing_record(config.feed.landings_file)
-            shutil.copyfile(config.feed.landings_file, tmp / RUN_COPY)
-            repeat = dataclasses.replace(config, feed=dataclasses.replace(config.feed, landings_file=RUN_COPY))
-            (tmp / "config.toml").write_text(to_toml(repeat))
-        else:
-            (tmp / "config.toml").write_text(to_toml(config))
-        (tmp / "model.xml").write_text(result.spec.to_xml())
-        save_events(tmp / "events.npz", result.events)
-        fan_image = image = None
-        if render and result.stopped is None:
-            from spreader_mj.measure.rendering import render_run
-            fan_image, image = render_run(result, tmp)
-        if rerun:
-            from spreader_mj.measure.recording import write_recording
-            write_recording(result, tmp / "recording.rrd", image=image, fan_image=fan_image)
-        if result.stopped is not None:
-            write_json(tmp / "error.json", result.stopped)
-            raise RunFailed(result.stopped, out.with_name(out.name + ".failed"))
-        summary = build_summary(result, wall_time_s=time.perf_counter() - t0)
-        if render:
-            summary["fan_image"] = fan_image
-        if hopper is not None:
-            from spreader_mj.sim.hopper import feed_summary
-            summary["feed_measured"] = feed_summary(measured)
-        if landings is not None:
-            summary["feed_landings"] = landings
-        write_json(tmp / "summary.json", summary)
+        try:
+            return _write_run(config, out, tmp, t0=t0, render=render, rerun=rerun,
+                              recording_rate_hz=recording_rate_hz, progress=progress)
+        finally:  # complete or .failed, the directory is readable as the user's umask says
+            _permissions_by_umask(tmp)
+
+
+def _permissions_by_umask(directory: Path) -> None:
+    """Give ``directory`` and its files the modes a plain mkdir/open would (0777/0666 less the
+    umask): the staging directory is made 0700 and atomic writes make their files 0600."""
+    umask = os.umask(0)
+    os.umask(umask)
+    directory.chmod(0o777 & ~umask)
+    for path in directory.rglob("*"):
+        if path.is_file():
+            path.chmod(0o666 & ~umask)
+        elif path.is_dir():
+            path.chmod(0o777 & ~umask)
+
+
+def _write_run(config: Config, out: Path, tmp: Path, *, t0: float, render: bool, rerun: bool,
+               recording_rate_hz: float, progress) -> dict:
+    """The body of :func:`run_job`: simulate and write every file into the staging directory ``tmp``."""
+    hopper = None
+    if config.run.scene == "full":  # the hopper fills, opens and feeds (spreader_mj.sim.hopper)
+        from spreader_mj.sim.hopper import ARRIVALS_FILE, HopperRun
+        hopper = HopperRun(config)
+    result = simulate(config, frame_rate_hz=recording_rate_hz if rerun else 0.0,
+                      keep_snapshot_qpos=render, progress=progress,
+                      stepper_hook=hopper.attach if hopper is not None else None)
+    if hopper is not None:
+        measured = hopper.measurement(result)
+        write_json(tmp / "feed_measured.json", measured)
+        write_landings(tmp / ARRIVALS_FILE, hopper.arrivals())
+    landings = None
+    if config.feed.landings_file:  # the run directory keeps the landing set its inlets resampled
+        landings = landing_record(config.feed.landings_file)
+        shutil.copyfile(config.feed.landings_file, tmp / RUN_COPY)
+        repeat = dataclasses.replace(config, feed=dataclasses.replace(config.feed, landings_file=RUN_COPY))
+        (tmp / "config.toml").write_text(to_toml(repeat))
+    else:
+        (tmp / "config.toml").write_text(to_toml(config))
+    (tmp / "model.xml").write_text(result.spec.to_xml())
+    save_events(tmp / "events.npz", result.events)
+    fan_image = image = None
+    if render and result.stopped is None:
+        from spreader_mj.measure.rendering import render_run
+        fan_image, image = render_run(result, tmp)
+    if rerun:
+        from spreader_mj.measure.recording import write_recording
+        write_recording(result, tmp / "recording.rrd", image=image, fan_image=fan_image)
+    if result.stopped is not None:
+        write_json(tmp / "error.json", result.stopped)
+        raise RunFailed(result.stopped, out.with_name(out.name + ".failed"))
+    summary = build_summary(result, wall_time_s=time.perf_counter() - t0)
+    if render:
+        summary["fan_image"] = fan_image
+    if hopper is not None:
+        from spreader_mj.sim.hopper import feed_summary
+        summary["feed_measured"] = feed_summary(measured)
+    if landings is not None:
+        summary["feed_landings"] = landings
+    write_json(tmp / "summary.json", summary)
     return summary
