@@ -385,3 +385,91 @@ def test_run_directory_modes_follow_the_umask(tmp_path):
         assert stat.S_IMODE(directory.stat().st_mode) == 0o755, directory
         for f in directory.iterdir():
             assert stat.S_IMODE(f.stat().st_mode) == 0o644, f
+
+
+# ------------------------------------------------------------------ item 7
+
+def _hidden_worker(scheduler: str, *, hide: Path, cwd: Path, env: dict):
+    """A Dask worker process in its own mount namespace, where an empty tmpfs covers ``hide``
+    (the client's disk as a cloud worker sees it: the path, if at all, on another disk), run
+    from ``cwd``; None when this machine allows no mount namespace."""
+    import shutil
+    import subprocess
+    import sys
+    unshare = shutil.which("unshare")
+    if unshare is None:
+        return None
+    script = (f'mount -t tmpfs tmpfs "{hide}" && cd "{cwd}" && exec "{sys.executable}" -m '
+              f'distributed.cli.dask_worker {scheduler} --nworkers 1 --nthreads 1 --no-nanny --no-dashboard')
+    for flags in (["-m"], ["-r", "-m"]):  # as root, else in a user namespace
+        probe = subprocess.run([unshare, *flags, "--propagation", "private", "sh", "-c",
+                                f'mount -t tmpfs tmpfs "{hide}"'], capture_output=True)
+        if probe.returncode == 0:
+            return subprocess.Popen([unshare, *flags, "--propagation", "private", "sh", "-c", script],
+                                    env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                    start_new_session=True)
+    return None
+
+
+def test_dask_worker_without_the_clients_disk_returns_each_run_packed(tmp_path):
+    import os
+    import signal
+
+    distributed = pytest.importorskip("distributed")
+    from spreader_mj.study.rundir import is_complete
+
+    client_disk, worker_cwd = tmp_path / "client", tmp_path / "worker"
+    client_disk.mkdir()
+    worker_cwd.mkdir()
+    (client_disk / "only_on_the_client").write_text("")
+    out = client_disk / "sweep"
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    with distributed.LocalCluster(n_workers=0, processes=True, dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        worker = _hidden_worker(cluster.scheduler_address, hide=client_disk, cwd=worker_cwd, env=env)
+        if worker is None:
+            pytest.skip("no mount namespace here (unshare -m / -rm) to hide the client's disk from a worker")
+        try:
+            client.wait_for_workers(1, timeout=60)
+            # The worker runs elsewhere and does not see the client's --out.
+            assert client.submit(os.getcwd, pure=False).result() == str(worker_cwd)
+            assert client.submit(os.listdir, str(client_disk), pure=False).result() == []
+            code = main(["sweep", "--preset", "study", "--tau", "80", "--duration", "0.2",
+                         "--set", "feed.parcels_per_second=200",
+                         "--vary", "solver.max_penetration_ratio=0.001,0.9", "--no-plots",
+                         "--executor", "dask", "--scheduler", cluster.scheduler_address, "--out", str(out)])
+        finally:
+            os.killpg(worker.pid, signal.SIGTERM)
+            worker.wait(timeout=30)
+    assert code == 1  # the 0.001 run fails by design
+    bad, good = "tau80_rpm700_max_penetration_ratio0.001_r0", "tau80_rpm700_max_penetration_ratio0.9_r0"
+    runs = out / "runs"
+    assert sorted(p.name for p in runs.iterdir()) == [f"{bad}.failed", good]  # no marker, no staging left
+    assert is_complete(runs / good)
+    assert sorted(p.name for p in (runs / good).iterdir()) == ["config.toml", "events.npz", "model.xml",
+                                                               "summary.json"]
+    assert json.loads((runs / f"{bad}.failed" / "error.json").read_text())["guard"] == "penetration"
+    rows = _rows(out / "summary.csv")
+    assert rows[good]["status"] == "ok" and rows[good]["exit_speed_mps.mean"]
+    assert rows[bad]["status"] == "failed" and rows[bad]["reason"] == "guard:penetration"
+    failures = json.loads((out / "failures.json").read_text())
+    assert failures[0]["failed_dir"] == str((runs / f"{bad}.failed").resolve())  # the client's path
+    # the same numbers as the run made in place
+    assert main(["run", "--config", str(runs / good / "config.toml"), "--out", str(tmp_path / "here")]) == 0
+    assert (tmp_path / "here" / "events.npz").read_bytes() == (runs / good / "events.npz").read_bytes()
+
+
+def test_a_damaged_transfer_is_refused(tmp_path):
+    from spreader_mj.study.transfer import pack_run, unpack_run
+    run = tmp_path / "made" / "tau80_rpm700_r0"
+    run.mkdir(parents=True)
+    (run / "summary.json").write_text("{}")
+    packed = pack_run(run)
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    with pytest.raises(ValueError, match="SHA-256 does not match"):
+        unpack_run({**packed, "data": packed["data"][:-1] + b"x"}, runs)
+    with pytest.raises(ValueError, match="is not a run directory's name"):
+        unpack_run({**packed, "name": "../evil"}, runs)
+    assert not list(runs.iterdir())
+    assert (unpack_run(packed, runs) / "summary.json").read_text() == "{}"

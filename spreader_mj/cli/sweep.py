@@ -41,7 +41,7 @@ def register(subparsers) -> None:
     p.add_argument("--executor", choices=("local", "dask"), default="local",
                    help="local process pool (default) or a Dask distributed cluster")
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="the Dask scheduler (with --executor dask); "
-                   "its workers must see --out at the same path")
+                   "workers that do not see --out return each run directory packed and checksummed")
     p.add_argument("--render", action="store_true", help="render each run's snapshot and measure angles from it")
     p.add_argument("--rerun", action="store_true", help="write a Rerun recording per run")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")

@@ -25,8 +25,9 @@ finished run and at the end. A lock file keeps two sweeps out of one directory.
 
 Runs execute in worker processes (:func:`execute_run`, a plain top-level
 function): locally in a :class:`concurrent.futures.ProcessPoolExecutor`
-(forkserver, else spawn), or on a Dask distributed cluster whose workers see
-the same file system.
+(forkserver, else spawn), or on a Dask distributed cluster, whose workers
+write in place where they see the client's disk and otherwise return each run
+directory packed (:mod:`spreader_mj.study.transfer`).
 """
 
 from __future__ import annotations
@@ -504,28 +505,41 @@ def dask_client(scheduler: str):
         raise ParameterError(f"--scheduler {scheduler}: cannot connect to a Dask scheduler ({exc})") from None
 
 
-def run_dask(tasks: list[dict], on_result: Callable[[dict], None], *, client) -> None:
-    """Run ``tasks`` on the Dask cluster of ``client`` (:func:`dask_client`; the caller closes it);
-    workers write to the same paths."""
+def run_dask(tasks: list[dict], on_result: Callable[[dict], None], *, client, runs_dir: Path) -> None:
+    """Run ``tasks`` on the Dask cluster of ``client`` (:func:`dask_client`; the caller closes it).
+
+    A worker that sees ``runs_dir`` writes there; one that does not (no shared
+    disk) returns each run directory packed, which is checked and unpacked
+    into ``runs_dir`` here (:mod:`spreader_mj.study.transfer`).
+    """
     from dask.distributed import as_completed
 
+    from spreader_mj.study.transfer import execute_anywhere, unpack_run, visibility_marker
+
+    marker, token = visibility_marker(runs_dir)
     futures = []
     try:
         tag = f"{os.getpid()}-{time.time_ns()}"
-        futures = [client.submit(execute_run, t, key=f"spreader-mj-{t['name']}-{tag}", pure=False)
+        futures = [client.submit(execute_anywhere, {**t, "marker": str(marker.resolve()), "token": token},
+                                 key=f"spreader-mj-{t['name']}-{tag}", pure=False)
                    for t in tasks]
         by_key = {f.key: t for f, t in zip(futures, tasks)}
         for fut in as_completed(futures):
             task = by_key[fut.key]
             try:
                 record = fut.result()
-            except Exception as exc:  # KilledWorker, lost connection...
+                packed = record.pop("packed", None)
+                if packed is not None:
+                    unpack_run(packed, runs_dir)
+            except Exception as exc:  # KilledWorker, lost connection, a damaged transfer...
                 record = _executor_failure(task, exc)
             on_result(record)
     except BaseException:
         if futures:
             client.cancel(futures)
         raise
+    finally:
+        marker.unlink(missing_ok=True)
 
 
 # ------------------------------------------------------------------ results
@@ -920,7 +934,7 @@ def _run_sweep(sweep: Sweep, *, executor: str, client, jobs: int | None, schedul
                          else f"{min(jobs, len(tasks))} local worker process(es)")
                 progress.begin(len(tasks), where)
                 if executor == "dask":
-                    run_dask(tasks, on_result, client=client)
+                    run_dask(tasks, on_result, client=client, runs_dir=sweep.runs_dir)
                 else:
                     run_local(tasks, on_result, jobs=jobs)
             else:
