@@ -326,8 +326,9 @@ def fan_image():
     ((250, 300, 290, 340), "too few foreground"),   # a small piece of the stream's edge
     ((310, 395, 335, 425), "no stream|too few"),    # inside the dense core: nothing stands out
     ((0, 0, 10, 10), "too small"),
-    ((600, 0, 700, 100), "outside"),
-    ((-5, 0, 100, 100), "outside"),
+    ((600, 0, 700, 100), "reaches beyond the 640x480 image"),  # partly outside
+    ((-5, 0, 100, 100), "reaches beyond the 640x480 image"),
+    ((700, 0, 800, 100), "lies outside the 640x480 image"),
     ((100, 100, 100, 200), "empty"),
 ])
 def test_bad_regions_raise(fan_image, roi, match):
