@@ -76,7 +76,7 @@ def test_the_blade_offset_is_geometry_and_shows_in_the_absolute_velocity():
     aligned = A.run_particle(config, align="plane")
     real = A.run_particle(config, align="none")
     g = config.geometry
-    omega = config.operation.speed_rpm * math.pi / 30
+    omega = config.operation.omega_radps
     offset = A.particle_radius_m(config) + g.blade_thickness_m / 2
     z2 = frames.blade_axes(side=1, tilt_rad=math.radians(g.disc_tilt_deg),
                            phi_rad=math.radians(A.REFERENCE_START["phi0_deg"]) - omega * aligned.t_s)[2]
@@ -109,6 +109,23 @@ def test_setting_key_is_the_summary_key():
                    f"speculative={c.speculative}")
     soft = _defaults(friction_steps=SOFT).apply(config)
     assert A.Setting.of(soft).key() == key + ",friction_timeconst_steps=100"
+
+
+@pytest.mark.parametrize("solver, contact", [
+    ({}, {}),
+    ({"timestep_s": 2.5e-5, "integrator": "RK4", "solver": "CG"}, {"friction_timeconst_s": 8.75e-5}),
+    ({"timestep_s": 1e-4}, {"cone": "pyramidal", "speculative": False, "friction_timeconst_s": 1e-2}),
+    ({"timestep_s": 3e-5}, {"friction_timeconst_s": 3e-5 * 7.25}),
+])
+def test_a_summary_looks_up_the_key_the_study_writes(monkeypatch, solver, contact):
+    """The writer (``Setting.key``) and the reader (``summary.numerical_error``) share one key function."""
+    from spreader_mj.study import summary
+
+    config = Config().replace(solver=solver, contact=contact)
+    key = A.Setting.of(config).key()
+    monkeypatch.setattr(summary, "numerical_error_table", lambda: {
+        "contact": summary.contact_fingerprint(config), "settings": {key: {"found": key}}})
+    assert numerical_error(config) == {"found": key}
 
 
 def test_the_package_table_serves_run_summaries():

@@ -146,21 +146,26 @@ def test_run_interrupted_exits_130_not_the_guard_code(tmp_path, capsys, monkeypa
 
 @pytest.mark.parametrize("command", ["run", "sweep"])
 @pytest.mark.parametrize("value, message", [
-    ("90:65:5", "--tau = '90:65:5': the range runs from start 90 up to stop 65, so stop must be >= start; "
+    ("90:65:5", "--tau (geometry.tau_deg) = '90:65:5': the range runs from start 90 up to stop 65, so stop must be >= start; "
                 "for 65 … 90 write 65:90:5"),
-    ("65:90:0", "--tau = '65:90:0': the step of start:stop:step must be > 0, not 0"),
-    ("abc", "--tau: 'abc' is not a number; expected a number, a list (a,b,c) or a range (start:stop:step)"),
-    ("65,x", "--tau: 'x' in '65,x' is not a number"),
-    ("nan", "--tau = 'nan': values must be finite numbers"),
-    ("65:90", "--tau = '65:90': a range has three parts, start:stop:step"),
+    ("65:90:0", "--tau (geometry.tau_deg) = '65:90:0': the step of start:stop:step must be > 0, not 0"),
+    ("abc", "--tau (geometry.tau_deg): 'abc' is not a number; expected a number, a list (a,b,c) or a range (start:stop:step)"),
+    ("65,x", "--tau (geometry.tau_deg): 'x' in '65,x' is not a number"),
+    ("nan", "--tau (geometry.tau_deg) = 'nan': values must be finite numbers"),
+    ("65:90", "--tau (geometry.tau_deg) = '65:90': a range has three parts, start:stop:step"),
     # The range is the parameter's own, the same in every command: 0 and 180 are excluded.
-    ("0", "geometry.tau_deg = 0.0 is out of range; allowed: (0.0, 180.0)"),
-    ("180", "geometry.tau_deg = 180.0 is out of range; allowed: (0.0, 180.0)"),
+    ("0", "--tau (geometry.tau_deg) = 0 is out of range; allowed: (0, 180)"),
+    ("180", "--tau (geometry.tau_deg) = 180 is out of range; allowed: (0, 180)"),
 ])
 def test_tau_messages_say_what_is_wrong(tmp_path, capsys, command, value, message):
+    from spreader_mj.config.params import Geometry
+    from spreader_mj.config.rules import allowed
+
     assert main([command, "--tau", value, "--out", str(tmp_path / "out"), *TINY_RUN]) == 2
     err = capsys.readouterr().err
-    assert message in err and "[-inf, inf]" not in err
+    # Every message names the flag, the parameter it sets and that parameter's own range.
+    assert message in err and "--tau (geometry.tau_deg)" in err and "[-inf, inf]" not in err
+    assert err.rstrip().endswith(f"allowed: {allowed(Geometry, 'tau_deg')}") and allowed(Geometry, "tau_deg") == "(0, 180)"
     assert not list(tmp_path.iterdir())
 
 
