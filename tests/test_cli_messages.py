@@ -19,11 +19,12 @@ def _tree(root: Path) -> list[str]:
 
 # ------------------------------------------------------------------ item 1
 
-@pytest.mark.parametrize("command", ["run", "sweep"])
-def test_out_that_is_a_file_is_refused_before_simulating(tmp_path, capsys, command):
+@pytest.mark.parametrize("argv", [["run", "--force", *TINY_RUN], ["sweep", *TINY_RUN], ["model", "--force"],
+                                  ["accuracy", "--quick"]])
+def test_out_that_is_a_file_is_refused_before_simulating(tmp_path, capsys, argv):
     afile = tmp_path / "afile"
     afile.write_text("keep me")
-    code = main([command, "--out", str(afile), *(["--force"] if command == "run" else []), *TINY_RUN])
+    code = main([*argv, "--out", str(afile)])
     assert code == 2
     assert f"--out {afile} is a file, not a directory" in capsys.readouterr().err
     assert _tree(tmp_path) == ["afile"] and afile.read_text() == "keep me"

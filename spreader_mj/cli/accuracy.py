@@ -19,7 +19,7 @@ from pathlib import Path
 from spreader_mj.config.files import write_atomic
 from spreader_mj.config.params import INTEGRATORS, ParameterError, Solver
 from spreader_mj.config.rules import Bounds, allowed, field_bounds, out_of_range
-from spreader_mj.cli.common import add_config_arguments, config_from_args
+from spreader_mj.cli.common import add_config_arguments, check_output_location, config_from_args
 from spreader_mj.config.values import parse_values
 
 
@@ -47,6 +47,7 @@ def run_accuracy(args: argparse.Namespace) -> int:
     from spreader_mj.study.summary import NUMERICAL_ERROR_FILE
 
     config = config_from_args(args)
+    check_output_location(args.out)  # before a study of minutes
     say = (lambda text: print(text, file=sys.stderr, flush=True)) if args.verbose else None
     timesteps = (parse_values(args.timesteps, name="--timesteps", bounds=field_bounds(Solver, "timestep_s"))
                  if args.timesteps else None)
