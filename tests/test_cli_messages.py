@@ -267,6 +267,13 @@ def test_failed_directory_holds_what_readme_says_and_a_rerun_says_it_replaces_it
     assert sorted(p.name for p in failed.iterdir()) == ["config.toml", "error.json", "events.npz", "model.xml"]
     capsys.readouterr()
     assert main(["run", "--out", str(out), *TINY_RUN]) == 0
+    assert f"note: {failed}/ of an earlier attempt is replaced by this run" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tight"]
+    # With a recording the note says that it goes too.
+    assert main(["run", "--duration", "0.1", "--out", str(out), "--force", "--rerun", *guard]) == 3
+    assert (failed / "recording.rrd").is_file()
+    capsys.readouterr()
+    assert main(["run", "--out", str(out), "--force", *TINY_RUN]) == 0
     assert f"note: {failed}/ of an earlier attempt (its recording included) is replaced by this run" \
         in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["tight"]

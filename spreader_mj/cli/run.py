@@ -82,8 +82,8 @@ def run_run(args: argparse.Namespace) -> int:
             print(f"τ = {config.geometry.tau_deg:g}°, {config.operation.speed_rpm:g} rpm → {out}", file=sys.stderr)
         failed = out.with_name(out.name + FAILED_SUFFIX)
         if failed.exists():
-            print(f"note: {failed}/ of an earlier attempt (its recording included) is replaced by this run",
-                  file=sys.stderr)
+            held = " (its recording included)" if (failed / "recording.rrd").exists() else ""
+            print(f"note: {failed}/ of an earlier attempt{held} is replaced by this run", file=sys.stderr)
         progress = Progress(config.run.duration_s)
         try:
             summary = run_job(config, out, render=args.render, rerun=args.rerun, progress=progress)
