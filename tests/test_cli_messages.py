@@ -380,8 +380,13 @@ def test_progress_bars_are_tqdm_on_a_terminal_and_silent_elsewhere():
     s = SweepProgress(3, 1, stream=log)
     s.begin(2, "1 local worker process(es)")
     s({"name": "a", "status": "ok", "reason": "", "wall_time_s": 1.0})
+    # After Ctrl-C: the runs stopped and the ones never started are not counted as done.
+    s({"name": "b", "status": "interrupted", "reason": "interrupted", "wall_time_s": 0.2})
+    s({"name": "c", "status": "pending", "reason": ""})
     s.close()
-    assert log.getvalue().splitlines()[1].startswith("[2/3 done, 0 failed] a ok in 1.0 s")
+    lines = log.getvalue().splitlines()
+    assert lines[1].startswith("[2/3 done, 0 failed] a ok in 1.0 s")
+    assert lines[2:] == ["[2/3 done, 0 failed] b interrupted", "[2/3 done, 0 failed] c not started"]
 
 
 def test_run_directory_modes_follow_the_umask(tmp_path):

@@ -347,24 +347,27 @@ class SweepProgress:
                         disable=not to_run or not isatty(), leave=False, dynamic_ncols=True)
 
     def __call__(self, record: Mapping[str, Any]) -> None:
-        self.done += 1
-        self.failed += record["status"] == "failed"
-        finished = self.skipped + self.done
-        elapsed = time.perf_counter() - self.start
-        left = self.total - finished
-        eta = elapsed / self.done * left
         status = {"ok": "ok", "interrupted": "interrupted", "pending": "not started"}.get(
             record["status"], f"FAILED ({record['reason']})")
-        line = (f"[{finished:>{len(str(self.total))}}/{self.total} done, {self.failed} failed] "
-                f"{record['name']} {status} in {record.get('wall_time_s', 0.0):.1f} s; "
-                f"elapsed {_duration(elapsed)}, eta {_duration(eta)}")
+        stopped = record["status"] in ("interrupted", "pending")  # the sweep is stopping: not done, no ETA
+        if not stopped:
+            self.done += 1
+            self.failed += record["status"] == "failed"
+        finished = self.skipped + self.done
+        line = f"[{finished:>{len(str(self.total))}}/{self.total} done, {self.failed} failed] {record['name']} {status}"
+        if not stopped:
+            elapsed = time.perf_counter() - self.start
+            eta = elapsed / self.done * (self.total - finished)
+            line += (f" in {record.get('wall_time_s', 0.0):.1f} s; "
+                     f"elapsed {_duration(elapsed)}, eta {_duration(eta)}")
         if self.bar is None:
             self.stream.write(line + "\n")
             self.stream.flush()
             return
         self.bar.write(line, file=self.stream)
-        self.bar.update(1)
-        self.bar.set_postfix(failed=self.failed, refresh=False)
+        if not stopped:
+            self.bar.update(1)
+            self.bar.set_postfix(failed=self.failed, refresh=False)
 
     def close(self) -> None:
         if self.bar is not None:
