@@ -333,6 +333,8 @@ def test_unreadable_files_raise(tmp_path):
         ia.load_image(bad)
     with pytest.raises(ia.ImageAnalysisError, match="no such file"):
         ia.load_image(tmp_path / "missing.png")
+    with pytest.raises(ia.ImageAnalysisError, match="not a regular file"):  # it exists: not "no such file"
+        ia.load_image(tmp_path)
 
 
 def test_bad_arguments_raise_value_error(fan_image):

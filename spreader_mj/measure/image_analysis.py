@@ -320,7 +320,8 @@ def load_image(path) -> np.ndarray:
     """Read an image file as cv2 does (BGR uint8, or grayscale); ImageAnalysisError if unreadable."""
     p = Path(path)
     if not p.is_file():
-        raise ImageAnalysisError(f"cannot read image {str(p)!r}: no such file")
+        raise ImageAnalysisError(f"cannot read image {str(p)!r}: "
+                                 f"{'not a regular file' if p.exists() else 'no such file'}")
     # IMREAD_UNCHANGED keeps 16-bit photographs at full depth.
     img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     if img is None or img.size == 0:
