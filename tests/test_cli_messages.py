@@ -491,3 +491,25 @@ def test_a_damaged_transfer_is_refused(tmp_path):
         unpack_run({**packed, "name": "../evil"}, runs)
     assert not list(runs.iterdir())
     assert (unpack_run(packed, runs) / "summary.json").read_text() == "{}"
+
+
+# ------------------------------------------------------------------ README
+
+def test_readme_documents_every_command_and_option():
+    """Each sub-command has a README section ``### `spreader-mj NAME` `` that names each of its options."""
+    import argparse
+    import re
+
+    from spreader_mj.cli import build_parser
+
+    readme = (ROOT / "README.md").read_text()
+    sections = dict(re.findall(r"### `spreader-mj (\w+)`\n(.*?)(?=\n### |\n## |\Z)", readme, re.S))
+    parser = build_parser()
+    assert all(o in readme for a in parser._actions for o in a.option_strings if o.startswith("--"))  # --version
+    (commands,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    missing = [f"{name} (no section)" for name in commands.choices if name not in sections]
+    missing += [f"{name} {option}" for name, sub in commands.choices.items() if name in sections
+                for action in sub._actions for option in action.option_strings
+                if option.startswith("--") and option != "--help"
+                and not re.search(re.escape(option) + r"(?![\w-])", sections[name])]
+    assert not missing, f"not in README.md: {', '.join(missing)}"
