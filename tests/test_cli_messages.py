@@ -337,6 +337,35 @@ def test_version(capsys):
     assert exit_.value.code == 0 and capsys.readouterr().out == f"spreader-mj {__version__}\n"
 
 
+def test_python_m_spreader_mj_is_the_command():
+    import os
+    import subprocess
+    import sys
+
+    from spreader_mj import __version__
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    done = subprocess.run([sys.executable, "-m", "spreader_mj", "--version"], capture_output=True, text=True, env=env)
+    assert (done.returncode, done.stdout) == (0, f"spreader-mj {__version__}\n")
+    done = subprocess.run([sys.executable, "-m", "spreader_mj", "run", "--tau", "0", "--out", "x"],
+                          capture_output=True, text=True, env=env)
+    assert done.returncode == 2 and "--tau (geometry.tau_deg) = 0 is out of range" in done.stderr
+
+
+@pytest.mark.parametrize("argv", [["params"], ["reference", "--tau", "80", "--json"]])
+def test_output_into_a_closed_pipe_stops_quietly(argv):
+    """``spreader-mj params | head -0``: the reader is gone; exit 141 (128 + SIGPIPE), no traceback."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen([sys.executable, "-m", "spreader_mj", *argv], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)
+    proc.stdout.close()  # before the command writes: a small output, too, meets a closed pipe
+    err = proc.stderr.read()
+    assert (proc.wait(timeout=60), err) == (141, "")
+
+
 def test_reference_takes_set_like_every_command(capsys):
     def speed(argv):
         assert main(["reference", "--json", *argv]) == 0
