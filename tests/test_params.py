@@ -49,8 +49,9 @@ def test_wrong_types_are_refused():
         load_config(None, overrides={"flight": {"drag": "maybe"}})
 
 
-_OFF_EDGE = {"recovery_timeconst_s": 1e-3}
-"""Defaults at the edge of a rule across fields: 0 (off), and the next float up is below 5 steps."""
+_OFF_EDGE = {"recovery_timeconst_s": 1e-3, "tray_spacing_m": 0.75}
+"""Defaults at the edge of a rule across fields: 0 (off), and the next float up is below 5 steps;
+trays side by side, and the next float down would make them overlap."""
 
 
 def _nearby(part, f):
