@@ -510,7 +510,7 @@ def run_dask(tasks: list[dict], on_result: Callable[[dict], None], *, client, ru
     try:
         tag = f"{os.getpid()}-{time.time_ns()}"
         futures = [client.submit(execute_anywhere, {**t, "marker": str(marker.resolve()), "token": token},
-                                 key=f"spreader-mj-{t['name']}-{tag}", pure=False)
+                                 execute_run=execute_run, key=f"spreader-mj-{t['name']}-{tag}", pure=False)
                    for t in tasks]
         by_key = {f.key: t for f, t in zip(futures, tasks)}
         for fut in as_completed(futures):

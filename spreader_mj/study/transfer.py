@@ -23,7 +23,7 @@ import shutil
 import tarfile
 import tempfile
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 from spreader_mj.study.rundir import FAILED_SUFFIX, staged_directory
 
@@ -85,15 +85,15 @@ def unpack_run(packed: Mapping[str, Any], runs_dir: Path) -> Path:
     return runs_dir / name
 
 
-def execute_anywhere(task: Mapping[str, Any]) -> dict:
-    """Worker entry point for a cluster: :func:`~spreader_mj.study.sweep.execute_run` in place
-    when this worker sees the client's disk, else in a scratch directory, returned packed.
+def execute_anywhere(task: Mapping[str, Any], *, execute_run: Callable[[Mapping[str, Any]], dict]) -> dict:
+    """Worker entry point for a cluster: ``execute_run`` (the sweep's,
+    :func:`~spreader_mj.study.sweep.execute_run`, passed in so that this module does not import
+    the sweep that imports it) in place when this worker sees the client's disk, else in a
+    scratch directory, returned packed.
 
     ``task`` is execute_run's plus ``"marker"`` and ``"token"`` (:func:`visibility_marker`).
     The record then carries ``"packed"`` (:func:`pack_run`) and names the client's paths.
     """
-    from spreader_mj.study.sweep import execute_run
-
     if sees_client_disk(task["marker"], task["token"]):
         return execute_run(task)
     client_out = Path(task["out"])
