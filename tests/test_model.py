@@ -143,7 +143,7 @@ def test_written_xml_gives_the_same_model(tmp_path, scene):
 def test_model_command_writes_a_loadable_spinning_model(tmp_path):
     assert main(["model", "--tau", "80", "--scene", "dual", "--out", str(tmp_path),
                  "--set", "feed.pool_size=8"]) == 0
-    model = mujoco.MjModel.from_xml_path(str(tmp_path / "spreader_dual_tau80.xml"))
+    model = mujoco.MjModel.from_xml_path(str(tmp_path / "spreader_dual_tau80_pool_size8.xml"))
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, 0)
     for _ in range(500):
@@ -269,7 +269,7 @@ def test_model_command_writes_the_machine_alone_or_with_its_pool(tmp_path):
     args = ["model", "--tau", "70", "--scene", "full", "--out", str(tmp_path), "--set", "feed.pool_size=8"]
     assert main(args + ["--no-pool"]) == 0 and main(args) == 0
     alone = mujoco.MjModel.from_xml_path(str(tmp_path / "spreader_full_nopool_tau70.xml"))
-    pooled = mujoco.MjModel.from_xml_path(str(tmp_path / "spreader_full_tau70.xml"))
+    pooled = mujoco.MjModel.from_xml_path(str(tmp_path / "spreader_full_tau70_pool_size8.xml"))
     assert alone.npair == 0 and pooled.npair > 0
     assert [p for p in _names(pooled, mujoco.mjtObj.mjOBJ_BODY, pooled.nbody) if p.startswith("particle_")]
     # The pool is all that differs: the same machine, body for body.
