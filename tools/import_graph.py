@@ -18,6 +18,9 @@ import argparse
 import sys
 from pathlib import Path
 
+# The tree this script sits in, not an editable install of another checkout.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 import grimp
 
 ROOT = Path(__file__).resolve().parent.parent
