@@ -482,6 +482,8 @@ def test_dask_worker_without_the_clients_disk_returns_each_run_packed(tmp_path):
             assert client.submit(os.listdir, str(client_disk), pure=False).result() == []
             code = main(["sweep", "--preset", "study", "--tau", "80", "--duration", "0.2",
                          "--set", "feed.parcels_per_second=200",
+                         # a steady window that fits 0.2 s, so the good run has stream metrics
+                         "--set", "measure.steady_start_s=0.02", "--set", "measure.steady_end_margin_s=0.05",
                          "--vary", "solver.max_penetration_ratio=0.001,0.9", "--no-plots",
                          "--executor", "dask", "--scheduler", cluster.scheduler_address, "--out", str(out)])
         finally:
