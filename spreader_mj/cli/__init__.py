@@ -8,7 +8,8 @@ import sys
 
 from spreader_mj.config.params import ParameterError
 
-COMMANDS = ("model", "run", "reference", "accuracy", "angle", "replay", "sweep", "feed", "params")
+COMMANDS = ("model", "run", "reference", "accuracy", "angle", "replay", "sweep", "sensitivity", "fit", "feed",
+            "params")
 
 
 def build_parser() -> argparse.ArgumentParser:

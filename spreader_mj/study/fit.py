@@ -1,0 +1,466 @@
+"""Fitting parameters to a real machine's measurements: noise-aware χ² minimisation with optuna.
+
+Measurements (:func:`read_measurements`) are a CSV with the columns
+``tau_deg, speed_rpm, metric, value, uncertainty``, one row per measured
+figure:
+
+* ``metric`` is a summary.json dotted name, e.g. ``fan_particles.inner_edge_deg``
+  or ``throw_distance_m.p95``. **Units rule**: a figure's unit is the one in its
+  name (``_deg`` degrees, ``_m`` metres, ``_mps`` m/s, ``_s`` seconds, ``_kg``
+  kilograms, …; in ``throw_distance_m.p95`` the ``_m`` of the group), and
+  ``value`` and ``uncertainty`` are in that unit. A name without a unit is
+  refused.
+* ``uncertainty`` is the measurement's standard uncertainty (1σ, > 0).
+* ``value`` may instead be ``@FILE.json``: the number is read from that file,
+  e.g. the output of ``spreader-mj angle PHOTO --json > FILE.json`` on a
+  photograph of the machine at that τ and speed; the key is the metric's
+  path in the file, or the path less its first component
+  (``fan_particles.inner_edge_deg`` reads ``inner_edge_deg``,
+  ``fan_particles.mirrored.overall_scattering_angle_deg`` reads
+  ``mirrored.overall_scattering_angle_deg``). A relative path is relative to
+  the CSV's folder.
+
+The fit minimises χ²(θ) = Σ (sim_i(θ) − value_i)² / (uncertainty_i² + se_i²)
+over the ``--vary`` box, where se_i is the simulation's own standard error of
+that figure when summary.json reports one (``*_se`` keys): the simulator is
+noisy, so neither side is trusted beyond its spread. Each trial simulates
+every measured (τ, speed) once, all with the same seed (common random
+numbers). Trials come from optuna's TPE sampler (seeded, the range centre
+first); the fitted value is **not the luckiest trial** but the minimum of a
+quadratic surface fitted (least squares) to the best trials' χ² in the box, and
+the uncertainty is **from that surface's curvature**: cov = 2 H⁻¹ (Δχ² = 1),
+scaled by χ²_min/dof when that exceeds 1 (the measurements scatter more than
+their uncertainties say). Where the surface is not a bowl (not positive
+definite), the best trial is reported with the standard deviation of the
+trials within Δχ²(k, 68.3 %) of it (at least the best three) as its
+uncertainty, and ``uncertainty_method`` says so.
+
+After the trials, one run per measured condition at the fitted values gives
+the residuals, and one per condition in ``predict`` the predictions there.
+``budget`` (simulations) pays for all: trials × conditions + those final runs.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import itertools
+import json
+import math
+import os
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from spreader_mj.config.params import ParameterError
+from spreader_mj.study.evaluate import Factor, Point, metric_value
+from spreader_mj.study.sweep import RPM, TAU, _csv_text, _write_atomic, format_value
+
+COLUMNS = ("tau_deg", "speed_rpm", "metric", "value", "uncertainty")
+UNIT_SUFFIXES = ("_deg", "_m", "_mps", "_s", "_kg", "_kgps", "_rpm", "_radps", "_mps2", "_kgpm3", "_px")
+"""A metric name carries its unit: some component of it ends with one of these."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Measurement:
+    """One measured figure at one condition; ``value`` and ``uncertainty`` in the unit of ``metric``'s name."""
+
+    tau_deg: float
+    speed_rpm: float
+    metric: str
+    value: float
+    uncertainty: float
+
+    @property
+    def condition(self) -> tuple[float, float]:
+        return (self.tau_deg, self.speed_rpm)
+
+
+def has_unit(metric: str) -> bool:
+    return any(part.endswith(UNIT_SUFFIXES) for part in metric.split("."))
+
+
+def read_measurements(path: str | Path) -> list[Measurement]:
+    """The measured CSV (module docstring) → measurements, in file order.
+
+    Raises:
+      ParameterError: unreadable file, missing columns, a metric without a unit,
+        a value or uncertainty that is not a finite number (uncertainty > 0),
+        an ``@FILE.json`` without the metric, or the same figure twice.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ParameterError(f"--measured {path}: cannot read it ({exc.strerror})") from None
+    reader = csv.DictReader(text.splitlines())
+    header = [h.strip() for h in (reader.fieldnames or [])]
+    missing = [c for c in COLUMNS if c not in header]
+    if missing:
+        raise ParameterError(f"--measured {path}: missing column(s) {', '.join(missing)}; the columns are "
+                             f"{', '.join(COLUMNS)} (units: those in each metric's name)")
+    out: list[Measurement] = []
+    seen = set()
+    for line, raw in enumerate(reader, start=2):
+        row = {(k or "").strip(): (v or "").strip() for k, v in raw.items()}
+        where = f"--measured {path} line {line}"
+        metric = row["metric"]
+        if not metric:
+            raise ParameterError(f"{where}: empty metric")
+        if not has_unit(metric):
+            raise ParameterError(f"{where}: metric {metric!r} has no unit in its name (units rule: a summary.json "
+                                 f"dotted name whose unit is in it, e.g. fan_particles.inner_edge_deg, "
+                                 f"throw_distance_m.p95; unit suffixes {', '.join(UNIT_SUFFIXES)})")
+        numbers = {}
+        for column in ("tau_deg", "speed_rpm", "uncertainty"):
+            numbers[column] = _finite(row[column], where=where, column=column)
+        if numbers["uncertainty"] <= 0:
+            raise ParameterError(f"{where}: uncertainty = {row['uncertainty']} is out of range; allowed: > 0 "
+                                 f"(1σ, in the unit of {metric})")
+        value = (_from_json(row["value"][1:], path.parent, metric, where=where) if row["value"].startswith("@")
+                 else _finite(row["value"], where=where, column="value"))
+        m = Measurement(numbers["tau_deg"], numbers["speed_rpm"], metric, value, numbers["uncertainty"])
+        key = (m.tau_deg, m.speed_rpm, metric)
+        if key in seen:
+            raise ParameterError(f"{where}: {metric} at τ {m.tau_deg:g}°, {m.speed_rpm:g} rpm is measured twice")
+        seen.add(key)
+        out.append(m)
+    if not out:
+        raise ParameterError(f"--measured {path}: no measurements")
+    return out
+
+
+def _finite(text: str, *, where: str, column: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise ParameterError(f"{where}: {column} = {text!r} is not a finite number")
+    return value
+
+
+def _from_json(name: str, folder: Path, metric: str, *, where: str) -> float:
+    path = Path(name) if Path(name).is_absolute() else folder / name
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ParameterError(f"{where}: value @{name}: not a readable JSON file ({exc})") from None
+    tail = metric.partition(".")[2]
+    for key in (metric, tail):
+        try:
+            value = metric_value(data, key) if key else math.nan
+        except KeyError:
+            continue
+        if math.isfinite(value):
+            return value
+    raise ParameterError(f"{where}: value @{name}: the file has no number at {metric!r} or {tail!r}")
+
+
+# ---------------------------------------------------------------------- fit
+
+def min_trials(k: int) -> int:
+    """Fewest trials for ``k`` parameters: the quadratic surface's (k+1)(k+2)/2 coefficients, plus k."""
+    return (k + 1) * (k + 2) // 2 + k
+
+
+def conditions_of(measurements: Sequence[Measurement]) -> list[tuple[float, float]]:
+    return list(dict.fromkeys(m.condition for m in measurements))
+
+
+def prediction_conditions(measurements: Sequence[Measurement], *, taus: Sequence[float] = (),
+                          rpms: Sequence[float] = ()) -> list[tuple[float, float]]:
+    """(measured τ ∪ ``taus``) × (measured speeds ∪ ``rpms``), less the measured conditions."""
+    measured = conditions_of(measurements)
+    all_tau = list(dict.fromkeys([c[0] for c in measured] + list(taus)))
+    all_rpm = list(dict.fromkeys([c[1] for c in measured] + list(rpms)))
+    return [c for c in itertools.product(all_tau, all_rpm) if c not in measured]
+
+
+def trial_count(*, k: int, conditions: int, predictions: int, budget: int) -> int:
+    """Trials that ``budget`` simulations pay for after the final runs.
+
+    Raises:
+      ParameterError: fewer than :func:`min_trials`; the message names the smallest budget.
+    """
+    final = conditions + predictions
+    trials = (budget - final) // conditions
+    if trials < min_trials(k):
+        need = min_trials(k) * conditions + final
+        raise ParameterError(f"--budget {budget} is too small for a {k}-parameter fit on {conditions} measured "
+                             f"condition(s) and {predictions} prediction(s): {min_trials(k)} trials × {conditions} + "
+                             f"{final} final runs; the smallest allowed budget is {need}")
+    return trials
+
+
+@dataclasses.dataclass
+class FitResult:
+    """The fit: values, uncertainties, trials, residuals and predictions (see :func:`fit`)."""
+
+    factors: list[Factor]
+    values: dict[str, float]
+    uncertainties: dict[str, float]
+    uncertainty_method: str
+    chi2_min: float
+    dof: int
+    trials: list[dict[str, Any]]
+    residuals: list[dict[str, Any]]
+    predictions: list[dict[str, Any]]
+    budget: int
+    simulations: int
+
+
+def _name(prefix: str, condition: tuple[float, float]) -> str:
+    return f"{prefix}_tau{format_value(condition[0])}_rpm{format_value(condition[1])}"
+
+
+def _points(prefix: str, params: Mapping[str, float], conditions) -> list[Point]:
+    return [(_name(prefix, c), {**params, TAU: c[0], RPM: c[1]}) for c in conditions]
+
+
+def _standard_errors(evaluator, name: str, metrics: Sequence[str]) -> dict[str, float]:
+    fn = getattr(evaluator, "standard_errors", None)
+    return fn(name, metrics) if fn is not None else {m: math.nan for m in metrics}
+
+
+def chi2_terms(measurements: Sequence[Measurement], simulated: Mapping[tuple, float],
+               se: Mapping[tuple, float]) -> list[float]:
+    """Each measurement's (sim − value)² / (uncertainty² + se²); ``simulated`` keyed by (τ, rpm, metric)."""
+    out = []
+    for m in measurements:
+        key = (m.tau_deg, m.speed_rpm, m.metric)
+        s = se.get(key, math.nan)
+        var = m.uncertainty ** 2 + (s ** 2 if math.isfinite(s) else 0.0)
+        out.append((simulated[key] - m.value) ** 2 / var)
+    return out
+
+
+def fit(*, measurements: Sequence[Measurement], factors: Sequence[Factor], budget: int, evaluator,
+        predict: Sequence[tuple[float, float]] = (), seed: int = 1, batch: int = 1,
+        progress: Callable[[str], None] | None = None) -> FitResult:
+    """Fit ``factors`` to ``measurements`` with at most ``budget`` evaluations (module docstring).
+
+    ``evaluator``: see :func:`spreader_mj.study.sensitivity.run_study`; its
+    points carry ``geometry.tau_deg`` and ``operation.speed_rpm`` besides the
+    factors. ``batch`` trials are asked and evaluated together (their runs in
+    parallel). Raises ParameterError for a budget too small or an unknown metric
+    before anything is evaluated.
+    """
+    import optuna
+
+    factors = list(factors)
+    k = len(factors)
+    conditions = conditions_of(measurements)
+    predict = [c for c in dict.fromkeys(predict) if c not in conditions]
+    trials = trial_count(k=k, conditions=len(conditions), predictions=len(predict), budget=budget)
+    metrics = list(dict.fromkeys(m.metric for m in measurements))
+    centre = {f.key: 0.5 * (f.lo + f.hi) for f in factors}
+    evaluator.probe(_points("t0000", centre, conditions)[0], metrics)
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        sampler = optuna.samplers.TPESampler(seed=seed, n_startup_trials=max(k + 2, trials // 3),
+                                             multivariate=True)
+    study = optuna.create_study(direction="minimize", sampler=sampler)
+    study.enqueue_trial(centre)
+    distributions = {f.key: optuna.distributions.FloatDistribution(f.lo, f.hi) for f in factors}
+    rows: list[dict[str, Any]] = []
+    while len(rows) < trials:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            asked = [study.ask(distributions) for _ in range(min(batch, trials - len(rows)))]
+        pts = [p for t in asked for p in _points(f"t{t.number:04d}", t.params, conditions)]
+        values = evaluator.evaluate(pts, metrics)
+        for t in asked:
+            prefix = f"t{t.number:04d}"
+            sim, se = _collect(evaluator, prefix, conditions, metrics, pts, values)
+            chi2 = math.fsum(chi2_terms(measurements, sim, se))
+            if math.isfinite(chi2):
+                study.tell(t, chi2)
+            else:
+                study.tell(t, state=optuna.trial.TrialState.FAIL)
+            rows.append({"trial": t.number, **t.params, "chi2": chi2})
+            if progress:
+                progress(f"trial {t.number + 1}/{trials}: " + ", ".join(f"{k_}={v:.4g}" for k_, v in t.params.items())
+                         + f" → χ² {chi2:.4g}")
+
+    values_u, sigma_u, method = surrogate_minimum(factors, rows)
+    fitted = {f.key: float(f.lo + f.width * u) for f, u in zip(factors, values_u)}
+    sigma = {f.key: float(f.width * s) for f, s in zip(factors, sigma_u)}
+
+    final = _points("fit", fitted, conditions + predict)
+    final_values = evaluator.evaluate(final, metrics)
+    sim, se = _collect(evaluator, "fit", conditions + predict, metrics, final, final_values)
+    terms = chi2_terms(measurements, sim, se)
+    residuals = []
+    for m, term in zip(measurements, terms):
+        key = (m.tau_deg, m.speed_rpm, m.metric)
+        s = se.get(key, math.nan)
+        total = math.hypot(m.uncertainty, s if math.isfinite(s) else 0.0)
+        residuals.append({"kind": "measured", "tau_deg": m.tau_deg, "speed_rpm": m.speed_rpm, "metric": m.metric,
+                          "measured": m.value, "uncertainty": m.uncertainty, "simulated": sim[key],
+                          "simulated_se": s, "residual": sim[key] - m.value, "pull": (sim[key] - m.value) / total})
+    predictions = [{"kind": "predicted", "tau_deg": c[0], "speed_rpm": c[1], "metric": metric,
+                    "simulated": sim[(c[0], c[1], metric)], "simulated_se": se[(c[0], c[1], metric)]}
+                   for c in predict for metric in metrics]
+    dof = len(measurements) - k
+    chi2_final = math.fsum(terms)
+    sigma = {key: s * math.sqrt(max(1.0, chi2_final / dof)) if dof > 0 and method == "chi2_curvature" else s
+             for key, s in sigma.items()}
+    return FitResult(factors, fitted, sigma, method, chi2_final, dof, rows, residuals, predictions, budget,
+                     len(rows) * len(conditions) + len(final))
+
+
+def _collect(evaluator, prefix, conditions, metrics, pts, values):
+    """Simulated values and their standard errors by (τ, rpm, metric) for the runs named ``prefix_…``."""
+    by_name = {p[0]: v for p, v in zip(pts, values)}
+    sim, se = {}, {}
+    for c in conditions:
+        name = _name(prefix, c)
+        errors = _standard_errors(evaluator, name, metrics)
+        for metric in metrics:
+            sim[(c[0], c[1], metric)] = by_name[name][metric]
+            se[(c[0], c[1], metric)] = errors[metric]
+    return sim, se
+
+
+def _features(u: np.ndarray) -> np.ndarray:
+    """Quadratic features of (n, k) scaled points: 1, u_i, u_i·u_j (i <= j)."""
+    n, k = u.shape
+    cols = [np.ones(n)] + [u[:, i] for i in range(k)]
+    cols += [u[:, i] * u[:, j] for i in range(k) for j in range(i, k)]
+    return np.stack(cols, axis=1)
+
+
+def surrogate_minimum(factors: Sequence[Factor], rows: Sequence[Mapping[str, Any]]):
+    """The fitted point and 1σ in scaled units [0, 1]^k, and the method that gave the uncertainty.
+
+    ``chi2_curvature``: a quadratic fitted by least squares to the best
+    max(2·coefficients, half) trials; its minimum in the box, σ from
+    cov = 2 H⁻¹. Otherwise ``near_best_spread``: the best trial, σ the standard
+    deviation of the trials within Δχ²(k, 68.3 %) of it (at least the best three).
+    """
+    from scipy.optimize import minimize
+    from scipy.stats import chi2 as chi2_dist
+
+    k = len(factors)
+    ok = [r for r in rows if math.isfinite(r["chi2"])]
+    if not ok:
+        raise ParameterError("every trial failed (see evaluations/failures.json): nothing to fit")
+    ok.sort(key=lambda r: r["chi2"])
+    u = np.array([[(r[f.key] - f.lo) / f.width for f in factors] for r in ok])
+    y = np.array([r["chi2"] for r in ok])
+    n_coef = (k + 1) * (k + 2) // 2
+    n_sel = min(len(ok), max(2 * n_coef, len(ok) // 2))
+    if n_sel > n_coef:
+        coef, *_ = np.linalg.lstsq(_features(u[:n_sel]), y[:n_sel], rcond=None)
+        b = coef[1:1 + k]
+        H = np.zeros((k, k))
+        for c, (i, j) in zip(coef[1 + k:], [(i, j) for i in range(k) for j in range(i, k)]):
+            H[i, j] += c
+            H[j, i] += c  # the diagonal gets 2·c_ii, the off-diagonal c_ij: the Hessian
+        if np.all(np.linalg.eigvalsh(H) > 0):
+            res = minimize(lambda x: float(b @ x + 0.5 * x @ H @ x), u[0], jac=lambda x: b + H @ x,
+                           bounds=[(0.0, 1.0)] * k, method="L-BFGS-B")
+            cov = 2.0 * np.linalg.inv(H)
+            return res.x, np.sqrt(np.diag(cov)), "chi2_curvature"
+    near = u[y <= y[0] + chi2_dist.ppf(0.683, k)]
+    if len(near) < 3:
+        near = u[:3]
+    return u[0], near.std(axis=0, ddof=1) if len(near) > 1 else np.full(k, math.nan), "near_best_spread"
+
+
+# ------------------------------------------------------------------- output
+
+FIT_JSON, FIT_CSV, TRIALS_CSV, FIT_PNG = "fit.json", "fit.csv", "trials.csv", "fit.png"
+FIT_COLUMNS = ["kind", "tau_deg", "speed_rpm", "metric", "measured", "uncertainty", "simulated", "simulated_se",
+               "residual", "pull"]
+
+
+def _clean(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    return value
+
+
+def write_fit(result: FitResult, out: str | Path, *, description: Mapping[str, Any]) -> list[Path]:
+    """``fit.json`` (values, uncertainties, χ², residuals, predictions), ``fit.csv``, ``trials.csv``, ``fit.png``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    info = {"parameters": {f.key: {"value": result.values[f.key], "uncertainty": result.uncertainties[f.key],
+                                   "lo": f.lo, "hi": f.hi} for f in result.factors},
+            "uncertainty_method": result.uncertainty_method,
+            "uncertainty_note": ("1σ from the χ² surface's curvature (quadratic fit to the best trials), scaled by "
+                                 "sqrt(χ²/dof) when above 1" if result.uncertainty_method == "chi2_curvature" else
+                                 "1σ: standard deviation of the trials within Δχ²(k, 68.3 %) of the best"),
+            "chi2": result.chi2_min, "dof": result.dof, "trials": len(result.trials),
+            "budget": result.budget, "simulations": result.simulations,
+            "residuals": result.residuals, "predictions": result.predictions, **description}
+    _write_atomic(out / FIT_JSON, json.dumps(_clean(info), indent=2, allow_nan=False) + "\n")
+    _write_atomic(out / FIT_CSV, _csv_text(FIT_COLUMNS, result.residuals + result.predictions))
+    keys = [f.key for f in result.factors]
+    _write_atomic(out / TRIALS_CSV, _csv_text(["trial", *keys, "chi2"], result.trials))
+    png = out / FIT_PNG
+    tmp = png.with_name(f".{png.name}.{os.getpid()}.tmp")
+    plot_fit(result, tmp)
+    os.replace(tmp, png)
+    return [out / FIT_JSON, out / FIT_CSV, out / TRIALS_CSV, png]
+
+
+def plot_fit(result: FitResult, path) -> None:
+    """Top: each metric measured (±1σ) and simulated at the fitted values against τ, per speed.
+    Bottom: χ² of every trial against each parameter, with the fitted value ±1σ."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    metrics = list(dict.fromkeys(r["metric"] for r in result.residuals))
+    cols = max(len(metrics), len(result.factors))
+    fig, axes = plt.subplots(2, cols, figsize=(4.6 * cols, 7.6), squeeze=False)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    rpms = sorted({r["speed_rpm"] for r in result.residuals + result.predictions})
+    for ax, metric in zip(axes[0], metrics):
+        for i, rpm in enumerate(rpms):
+            colour = colours[i % len(colours)]
+            meas = sorted((r for r in result.residuals if r["metric"] == metric and r["speed_rpm"] == rpm),
+                          key=lambda r: r["tau_deg"])
+            sim = sorted((r for r in result.residuals + result.predictions
+                          if r["metric"] == metric and r["speed_rpm"] == rpm), key=lambda r: r["tau_deg"])
+            if meas:
+                ax.errorbar([r["tau_deg"] for r in meas], [r["measured"] for r in meas],
+                            yerr=[r["uncertainty"] for r in meas], fmt="o", capsize=3, color=colour,
+                            label=f"measured, {rpm:g} rpm")
+            if sim:
+                ax.plot([r["tau_deg"] for r in sim], [r["simulated"] for r in sim], "x--", color=colour,
+                        label=f"fitted simulation, {rpm:g} rpm")
+        ax.set_xlabel("τ (deg)")
+        ax.set_title(metric, fontsize=9)
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    for ax, f in zip(axes[1], result.factors):
+        xs = [r[f.key] for r in result.trials if math.isfinite(r["chi2"])]
+        ys = [r["chi2"] for r in result.trials if math.isfinite(r["chi2"])]
+        ax.semilogy(xs, ys, ".", color="grey", label="trials")
+        v, s = result.values[f.key], result.uncertainties[f.key]
+        ax.axvline(v, color="C3", label=f"fit {v:.4g} ± {s:.2g}")
+        if math.isfinite(s):
+            ax.axvspan(v - s, v + s, color="C3", alpha=0.15)
+        ax.set_xlim(f.lo, f.hi)
+        ax.set_xlabel(f.key)
+        ax.set_ylabel("χ²")
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    for ax in list(axes[0][len(metrics):]) + list(axes[1][len(result.factors):]):
+        ax.set_visible(False)
+    fig.suptitle(f"fit: χ² = {result.chi2_min:.3g} for {result.dof} dof; uncertainty: {result.uncertainty_method}",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, format="png", dpi=110)
+    plt.close(fig)
