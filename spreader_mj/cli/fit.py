@@ -20,8 +20,9 @@ def register(subparsers) -> None:
                     "@FILE.json, e.g. the output of `spreader-mj angle PHOTO --json`), simulate every measured "
                     "(τ, speed) per optuna trial as run directories OUT/evaluations/runs/tNNNN_tau…_rpm…/, "
                     "and minimise χ² = Σ (sim − value)² / (uncertainty² + the simulation's standard error²). "
-                    "The fitted values are the minimum of a quadratic fitted to the best trials' χ², their "
-                    "1σ uncertainty from its curvature. Writes OUT/fit.json, fit.csv (residual per measurement, "
+                    "Each measured figure gets a quadratic response surface over the trials (its scatter: the "
+                    "simulator's noise); the fitted values minimise χ² on those surfaces, their 1σ from its "
+                    "curvature (Jacobian). Writes OUT/fit.json, fit.csv (residual per measurement, "
                     "predictions at the τ/speed not measured), trials.csv and fit.png. Rerunning the same "
                     "command resumes (complete runs are not simulated again). Exit 2 for bad input (nothing "
                     "written), 1 if any simulation failed.",
@@ -64,7 +65,7 @@ def run_fit_command(args: argparse.Namespace) -> int:
           f"to {args.out}/: {', '.join(p.name for p in written)}")
     for f in result.factors:
         print(f"  {f.key} = {result.values[f.key]:.5g} ± {result.uncertainties[f.key]:.2g} "
-              f"({result.uncertainty_method})")
+              "(1σ from the response surfaces' Jacobian)")
     print(f"  χ² = {result.chi2_min:.3g} for {result.dof} degrees of freedom")
     for r in result.residuals:
         print(f"  τ {r['tau_deg']:g}° {r['speed_rpm']:g} rpm {r['metric']}: measured {r['measured']:.4g} ± "

@@ -26,14 +26,13 @@ that figure when summary.json reports one (``*_se`` keys): the simulator is
 noisy, so neither side is trusted beyond its spread. Each trial simulates
 every measured (τ, speed) once, all with the same seed (common random
 numbers). Trials come from optuna's TPE sampler (seeded, the range centre
-first); the fitted value is **not the luckiest trial** but the minimum of a
-quadratic surface fitted (least squares) to the best trials' χ² in the box, and
-the uncertainty is **from that surface's curvature**: cov = 2 H⁻¹ (Δχ² = 1),
-scaled by χ²_min/dof when that exceeds 1 (the measurements scatter more than
-their uncertainties say). Where the surface is not a bowl (not positive
-definite), the best trial is reported with the standard deviation of the
-trials within Δχ²(k, 68.3 %) of it (at least the best three) as its
-uncertainty, and ``uncertainty_method`` says so.
+first). The fitted values are **not the luckiest trial**: each measured
+figure gets a least-squares response surface over the trials (a quadratic in
+the parameters; :func:`fit_surface`), whose residual scatter measures the
+simulator's noise, and the fit is the weighted least-squares minimum on those
+smooth surfaces. The uncertainty is **from the curvature of χ² on the
+surfaces**: cov = (JᵀWJ)⁻¹ with J their Jacobian at the fit and W = 1 /
+(uncertainty² + simulation noise²), scaled by χ²/dof when that exceeds 1.
 
 After the trials, one run per measured condition at the fitted values gives
 the residuals, and one per condition in ``predict`` the predictions there.
@@ -202,8 +201,9 @@ class FitResult:
     factors: list[Factor]
     values: dict[str, float]
     uncertainties: dict[str, float]
-    uncertainty_method: str
+    surface: "Surface"
     chi2_min: float
+    """χ² of the final runs at the fitted values (each measurement's term as in the trials)."""
     dof: int
     trials: list[dict[str, Any]]
     residuals: list[dict[str, Any]]
@@ -268,6 +268,8 @@ def fit(*, measurements: Sequence[Measurement], factors: Sequence[Factor], budge
     study.enqueue_trial(centre)
     distributions = {f.key: optuna.distributions.FloatDistribution(f.lo, f.hi) for f in factors}
     rows: list[dict[str, Any]] = []
+    simulated: list[list[float]] = []  # per trial, one value per measurement
+    sim_se: list[list[float]] = []
     while len(rows) < trials:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
@@ -275,21 +277,25 @@ def fit(*, measurements: Sequence[Measurement], factors: Sequence[Factor], budge
         pts = [p for t in asked for p in _points(f"t{t.number:04d}", t.params, conditions)]
         values = evaluator.evaluate(pts, metrics)
         for t in asked:
-            prefix = f"t{t.number:04d}"
-            sim, se = _collect(evaluator, prefix, conditions, metrics, pts, values)
+            sim, se = _collect(evaluator, f"t{t.number:04d}", conditions, metrics, pts, values)
             chi2 = math.fsum(chi2_terms(measurements, sim, se))
-            if math.isfinite(chi2):
-                study.tell(t, chi2)
-            else:
-                study.tell(t, state=optuna.trial.TrialState.FAIL)
+            study.tell(t, chi2) if math.isfinite(chi2) else study.tell(t, state=optuna.trial.TrialState.FAIL)
             rows.append({"trial": t.number, **t.params, "chi2": chi2})
+            simulated.append([sim[(m.tau_deg, m.speed_rpm, m.metric)] for m in measurements])
+            sim_se.append([se[(m.tau_deg, m.speed_rpm, m.metric)] for m in measurements])
             if progress:
                 progress(f"trial {t.number + 1}/{trials}: " + ", ".join(f"{k_}={v:.4g}" for k_, v in t.params.items())
                          + f" → χ² {chi2:.4g}")
 
-    values_u, sigma_u, method = surrogate_minimum(factors, rows)
-    fitted = {f.key: float(f.lo + f.width * u) for f, u in zip(factors, values_u)}
-    sigma = {f.key: float(f.width * s) for f, s in zip(factors, sigma_u)}
+    U = np.array([[(r[f.key] - f.lo) / f.width for f in factors] for r in rows])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: no standard error reported
+        se_median = np.nanmedian(np.array(sim_se, float), axis=0)
+    surface = fit_surface(U, np.array(simulated, float), np.array([r["chi2"] for r in rows]),
+                          values=np.array([m.value for m in measurements]),
+                          uncertainty=np.array([m.uncertainty for m in measurements]), sim_se=se_median)
+    fitted = {f.key: float(f.lo + f.width * u) for f, u in zip(factors, surface.u)}
+    sigma = {f.key: float(f.width * s) for f, s in zip(factors, surface.sigma_u)}
 
     final = _points("fit", fitted, conditions + predict)
     final_values = evaluator.evaluate(final, metrics)
@@ -306,12 +312,8 @@ def fit(*, measurements: Sequence[Measurement], factors: Sequence[Factor], budge
     predictions = [{"kind": "predicted", "tau_deg": c[0], "speed_rpm": c[1], "metric": metric,
                     "simulated": sim[(c[0], c[1], metric)], "simulated_se": se[(c[0], c[1], metric)]}
                    for c in predict for metric in metrics]
-    dof = len(measurements) - k
-    chi2_final = math.fsum(terms)
-    sigma = {key: s * math.sqrt(max(1.0, chi2_final / dof)) if dof > 0 and method == "chi2_curvature" else s
-             for key, s in sigma.items()}
-    return FitResult(factors, fitted, sigma, method, chi2_final, dof, rows, residuals, predictions, budget,
-                     len(rows) * len(conditions) + len(final))
+    return FitResult(factors, fitted, sigma, surface, math.fsum(terms), len(measurements) - k, rows, residuals,
+                     predictions, budget, len(rows) * len(conditions) + len(final))
 
 
 def _collect(evaluator, prefix, conditions, metrics, pts, values):
@@ -327,55 +329,117 @@ def _collect(evaluator, prefix, conditions, metrics, pts, values):
     return sim, se
 
 
-def _features(u: np.ndarray) -> np.ndarray:
-    """Quadratic features of (n, k) scaled points: 1, u_i, u_i·u_j (i <= j)."""
+@dataclasses.dataclass
+class Surface:
+    """Response surfaces of every measured figure over the scaled box [0, 1]^k, and the fit on them.
+
+    ``u`` (k,): the fitted point; ``sigma_u`` (k,): its 1σ (NaN where the
+    measurements do not constrain it); ``degree`` 2 (quadratic) or 1;
+    ``trials_used``; ``noise`` (m,): each figure's scatter about its surface
+    (the simulator's noise, misfit included); ``chi2``: the surfaces' χ² at ``u``;
+    ``scale``: the factor sqrt(max(1, χ²/dof)) applied to the uncertainties.
+    """
+
+    u: np.ndarray
+    sigma_u: np.ndarray
+    degree: int
+    trials_used: int
+    noise: np.ndarray
+    chi2: float
+    scale: float
+
+
+def fit_surface(U: np.ndarray, S: np.ndarray, chi2: np.ndarray, *, values: np.ndarray, uncertainty: np.ndarray,
+                sim_se: np.ndarray) -> Surface:
+    """Least-squares response surfaces and the weighted least-squares fit on them.
+
+    ``U`` (n, k): trial points scaled to [0, 1]; ``S`` (n, m): simulated value
+    of each measurement per trial; ``chi2`` (n,); ``values``, ``uncertainty``,
+    ``sim_se`` (m,): the measurements, their 1σ and the simulation's median
+    own standard error (NaN: none reported).
+
+    Each figure gets a quadratic in u (linear with too few trials) fitted to
+    the trials: all of them while they are few, the best half by χ² once
+    there are more than 6 per coefficient (the surface is then local). Its
+    residual scatter r_j is the simulator's noise, so a figure is weighted by
+    1 / (uncertainty_j² + max(r_j, se_j)²): the simulated side is as noisy as
+    its scatter or its own standard error, whichever is larger. The fitted
+    point minimises Σ (surface_j(u) − value_j)² · weight_j in the box; its
+    covariance is (JᵀWJ)⁻¹ with J the surfaces' Jacobian there, scaled by
+    max(1, χ²/dof) (dof = m − k; the measurements scatter more than their
+    uncertainties say).
+    """
+    from scipy.optimize import minimize
+
+    n, k = U.shape
+    ok = np.all(np.isfinite(S), axis=1) & np.isfinite(chi2)
+    order = np.flatnonzero(ok)[np.argsort(chi2[ok])]
+    n_quad = (k + 1) * (k + 2) // 2
+    use = order if len(order) <= 6 * n_quad else order[:max(6 * n_quad, len(order) // 2)]
+    degree = 2 if len(use) >= n_quad + k else 1
+    if len(use) < k + 2:
+        raise ParameterError(f"only {len(use)} trial(s) gave every measured figure (see evaluations/failures.json):"
+                             f" at least {k + 2} are needed for a {k}-parameter fit")
+    F = _features(U[use], degree)
+    coef, *_ = np.linalg.lstsq(F, S[use], rcond=None)  # (p, m)
+    resid = S[use] - F @ coef
+    noise = np.sqrt((resid ** 2).sum(axis=0) / max(len(use) - F.shape[1], 1))
+    sim = np.where(np.isfinite(sim_se), np.maximum(noise, np.nan_to_num(sim_se)), noise)
+    weight = 1.0 / (uncertainty ** 2 + sim ** 2)
+
+    def objective(u):
+        r = _features(u[None, :], degree)[0] @ coef - values
+        return float((weight * r * r).sum())
+
+    starts = [U[order[0]], np.full(k, 0.5)]
+    best = min((minimize(objective, x0, bounds=[(0.0, 1.0)] * k, method="L-BFGS-B") for x0 in starts),
+               key=lambda res: res.fun)
+    u = np.clip(best.x, 0.0, 1.0)
+    J = _jacobian(u, coef, degree)  # (m, k)
+    info = J.T @ (weight[:, None] * J)
+    dof = len(values) - k
+    chi2_u = objective(u)
+    scale = math.sqrt(max(1.0, chi2_u / dof)) if dof > 0 else 1.0
+    try:
+        cov = np.linalg.inv(info)
+        sigma_u = np.sqrt(np.where(np.diag(cov) > 0, np.diag(cov), np.nan)) * scale
+    except np.linalg.LinAlgError:
+        sigma_u = np.full(k, np.nan)
+    if np.linalg.cond(info) > 1e12:  # a direction the measurements do not see
+        sigma_u = np.full(k, np.nan)
+    return Surface(u, sigma_u, degree, int(len(use)), noise, chi2_u, scale)
+
+
+def _features(u: np.ndarray, degree: int) -> np.ndarray:
+    """Polynomial features of (n, k) scaled points: 1, u_i and, for degree 2, u_i·u_j (i <= j)."""
     n, k = u.shape
     cols = [np.ones(n)] + [u[:, i] for i in range(k)]
-    cols += [u[:, i] * u[:, j] for i in range(k) for j in range(i, k)]
+    if degree == 2:
+        cols += [u[:, i] * u[:, j] for i in range(k) for j in range(i, k)]
     return np.stack(cols, axis=1)
 
 
-def surrogate_minimum(factors: Sequence[Factor], rows: Sequence[Mapping[str, Any]]):
-    """The fitted point and 1σ in scaled units [0, 1]^k, and the method that gave the uncertainty.
-
-    ``chi2_curvature``: a quadratic fitted by least squares to the best
-    max(2·coefficients, half) trials; its minimum in the box, σ from
-    cov = 2 H⁻¹. Otherwise ``near_best_spread``: the best trial, σ the standard
-    deviation of the trials within Δχ²(k, 68.3 %) of it (at least the best three).
-    """
-    from scipy.optimize import minimize
-    from scipy.stats import chi2 as chi2_dist
-
-    k = len(factors)
-    ok = [r for r in rows if math.isfinite(r["chi2"])]
-    if not ok:
-        raise ParameterError("every trial failed (see evaluations/failures.json): nothing to fit")
-    ok.sort(key=lambda r: r["chi2"])
-    u = np.array([[(r[f.key] - f.lo) / f.width for f in factors] for r in ok])
-    y = np.array([r["chi2"] for r in ok])
-    n_coef = (k + 1) * (k + 2) // 2
-    n_sel = min(len(ok), max(2 * n_coef, len(ok) // 2))
-    if n_sel > n_coef:
-        coef, *_ = np.linalg.lstsq(_features(u[:n_sel]), y[:n_sel], rcond=None)
-        b = coef[1:1 + k]
-        H = np.zeros((k, k))
-        for c, (i, j) in zip(coef[1 + k:], [(i, j) for i in range(k) for j in range(i, k)]):
-            H[i, j] += c
-            H[j, i] += c  # the diagonal gets 2·c_ii, the off-diagonal c_ij: the Hessian
-        if np.all(np.linalg.eigvalsh(H) > 0):
-            res = minimize(lambda x: float(b @ x + 0.5 * x @ H @ x), u[0], jac=lambda x: b + H @ x,
-                           bounds=[(0.0, 1.0)] * k, method="L-BFGS-B")
-            cov = 2.0 * np.linalg.inv(H)
-            return res.x, np.sqrt(np.diag(cov)), "chi2_curvature"
-    near = u[y <= y[0] + chi2_dist.ppf(0.683, k)]
-    if len(near) < 3:
-        near = u[:3]
-    return u[0], near.std(axis=0, ddof=1) if len(near) > 1 else np.full(k, math.nan), "near_best_spread"
+def _jacobian(u: np.ndarray, coef: np.ndarray, degree: int) -> np.ndarray:
+    """∂surface_j/∂u_i at ``u``: (m, k)."""
+    k = len(u)
+    d = np.zeros((coef.shape[0], k))
+    d[1 + np.arange(k), np.arange(k)] = 1.0
+    if degree == 2:
+        row = 1 + k
+        for i in range(k):
+            for j in range(i, k):
+                d[row, i] += u[j]
+                d[row, j] += u[i]
+                row += 1
+    return coef.T @ d
 
 
 # ------------------------------------------------------------------- output
 
 FIT_JSON, FIT_CSV, TRIALS_CSV, FIT_PNG = "fit.json", "fit.csv", "trials.csv", "fit.png"
+UNCERTAINTY_NOTE = ("1σ = sqrt(diag((JᵀWJ)⁻¹)) · scale, J the Jacobian of each measured figure's response surface "
+                    "(least-squares polynomial over the trials) at the fitted values, W = 1 / (uncertainty² + "
+                    "simulation noise²); scale = sqrt(max(1, χ²/dof)). null: the measurements do not constrain it.")
 FIT_COLUMNS = ["kind", "tau_deg", "speed_rpm", "metric", "measured", "uncertainty", "simulated", "simulated_se",
                "residual", "pull"]
 
@@ -396,10 +460,12 @@ def write_fit(result: FitResult, out: str | Path, *, description: Mapping[str, A
     out.mkdir(parents=True, exist_ok=True)
     info = {"parameters": {f.key: {"value": result.values[f.key], "uncertainty": result.uncertainties[f.key],
                                    "lo": f.lo, "hi": f.hi} for f in result.factors},
-            "uncertainty_method": result.uncertainty_method,
-            "uncertainty_note": ("1σ from the χ² surface's curvature (quadratic fit to the best trials), scaled by "
-                                 "sqrt(χ²/dof) when above 1" if result.uncertainty_method == "chi2_curvature" else
-                                 "1σ: standard deviation of the trials within Δχ²(k, 68.3 %) of the best"),
+            "uncertainty_method": "surrogate_jacobian",
+            "uncertainty_note": UNCERTAINTY_NOTE,
+            "surface": {"degree": result.surface.degree, "trials_used": result.surface.trials_used,
+                        "chi2": result.surface.chi2, "scale": result.surface.scale,
+                        "noise": {f"{m['metric']} @ tau {m['tau_deg']:g}, {m['speed_rpm']:g} rpm": float(x)
+                                  for m, x in zip(result.residuals, result.surface.noise)}},
             "chi2": result.chi2_min, "dof": result.dof, "trials": len(result.trials),
             "budget": result.budget, "simulations": result.simulations,
             "residuals": result.residuals, "predictions": result.predictions, **description}
@@ -459,8 +525,8 @@ def plot_fit(result: FitResult, path) -> None:
         ax.grid(alpha=0.3)
     for ax in list(axes[0][len(metrics):]) + list(axes[1][len(result.factors):]):
         ax.set_visible(False)
-    fig.suptitle(f"fit: χ² = {result.chi2_min:.3g} for {result.dof} dof; uncertainty: {result.uncertainty_method}",
-                 fontsize=9)
+    fig.suptitle(f"fit: χ² = {result.chi2_min:.3g} for {result.dof} dof at the fitted values; 1σ from the response "
+                 f"surfaces' Jacobian ({result.surface.trials_used} trials, degree {result.surface.degree})", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, format="png", dpi=110)
     plt.close(fig)

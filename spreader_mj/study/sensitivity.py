@@ -186,7 +186,7 @@ def design_table(study: Study) -> tuple[list[str], list[dict]]:
     header = ["name"] + [f.key for f in study.factors] + study.metrics
     rows = []
     for i, (name, params) in enumerate(points(study.factors, study.X)):
-        rows.append({"name": name, **params, **{m: study.Y[m][i] for m in study.metrics}})
+        rows.append({"name": name, **params, **{m: float(study.Y[m][i]) for m in study.metrics}})
     return header, rows
 
 
