@@ -8,8 +8,8 @@ Shared by :mod:`spreader_mj.study.sensitivity` and :mod:`spreader_mj.study.fit`:
   (``fan_particles.inner_edge_deg``, ``throw_distance_m.p95``), any path to a
   number, so keys added to summary.json work without code changes;
   :func:`metric_se`: its ``*_se`` companion when summary.json has one;
-* evaluators, objects with ``evaluate(points) -> list[dict]`` and
-  ``probe(point, metrics)``: :class:`SimulatorEvaluator` runs every point as
+* evaluators, objects with ``evaluate(points, metrics) -> list[dict]``,
+  ``probe(point, metrics)`` and ``standard_errors(name, metrics)``: :class:`SimulatorEvaluator` runs every point as
   a run directory of a sweep (local processes or Dask, resumable, through
   :func:`spreader_mj.study.sweep.run_sweep`), :class:`FunctionEvaluator`
   calls a plain ``f(params: dict) -> dict[metric, value]`` in this process
@@ -187,6 +187,10 @@ class FunctionEvaluator:
             result = self.fn(dict(params))
             out.append({m: metric_value(result, m) for m in metrics})
         return out
+
+    def standard_errors(self, name: str, metrics: Sequence[str]) -> dict[str, float]:
+        """None known: NaN for every metric (a function's noise shows in the fit's response surfaces)."""
+        return {m: math.nan for m in metrics}
 
 
 class SimulatorEvaluator:

@@ -220,11 +220,6 @@ def _points(prefix: str, params: Mapping[str, float], conditions) -> list[Point]
     return [(_name(prefix, c), {**params, TAU: c[0], RPM: c[1]}) for c in conditions]
 
 
-def _standard_errors(evaluator, name: str, metrics: Sequence[str]) -> dict[str, float]:
-    fn = getattr(evaluator, "standard_errors", None)
-    return fn(name, metrics) if fn is not None else {m: math.nan for m in metrics}
-
-
 def chi2_terms(measurements: Sequence[Measurement], simulated: Mapping[tuple, float],
                se: Mapping[tuple, float]) -> list[float]:
     """Each measurement's (sim − value)² / (uncertainty² + se²); ``simulated`` keyed by (τ, rpm, metric)."""
@@ -279,7 +274,10 @@ def fit(*, measurements: Sequence[Measurement], factors: Sequence[Factor], budge
         for t in asked:
             sim, se = _collect(evaluator, f"t{t.number:04d}", conditions, metrics, pts, values)
             chi2 = math.fsum(chi2_terms(measurements, sim, se))
-            study.tell(t, chi2) if math.isfinite(chi2) else study.tell(t, state=optuna.trial.TrialState.FAIL)
+            if math.isfinite(chi2):
+                study.tell(t, chi2)
+            else:  # a run failed or a figure is null: the sampler learns to avoid the place
+                study.tell(t, state=optuna.trial.TrialState.FAIL)
             rows.append({"trial": t.number, **t.params, "chi2": chi2})
             simulated.append([sim[(m.tau_deg, m.speed_rpm, m.metric)] for m in measurements])
             sim_se.append([se[(m.tau_deg, m.speed_rpm, m.metric)] for m in measurements])
@@ -322,7 +320,7 @@ def _collect(evaluator, prefix, conditions, metrics, pts, values):
     sim, se = {}, {}
     for c in conditions:
         name = _name(prefix, c)
-        errors = _standard_errors(evaluator, name, metrics)
+        errors = evaluator.standard_errors(name, metrics)
         for metric in metrics:
             sim[(c[0], c[1], metric)] = by_name[name][metric]
             se[(c[0], c[1], metric)] = errors[metric]
