@@ -141,6 +141,34 @@ def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, csv_text, ex
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["m.csv"]
 
 
+def test_tiny_simulator_fit_end_to_end_and_resumes(tmp_path, capsys):
+    """One parameter, one measured condition, 0.2 s runs: the files, a prediction, and a rerun that simulates nothing."""
+    measured = tmp_path / "m.csv"
+    measured.write_text(HEADER + "80,700,exit_speed_mps.mean,19.5,0.5\n")
+    out = tmp_path / "fit"
+    argv = ["fit", "--measured", str(measured), "--vary", "feed.feed_phi_deg=85:105", "--budget", "6",
+            "--rpm", "800", *TINY, "--out", str(out)]
+    assert main(argv) == 0
+    result = json.loads((out / "fit.json").read_text())
+    assert result["trials"] == 4 and result["simulations"] == 6  # 4 trials + the fit and one prediction
+    assert 85.0 <= result["parameters"][PHI]["value"] <= 105.0
+    assert [(p["tau_deg"], p["speed_rpm"]) for p in result["predictions"]] == [(80.0, 800.0)]
+    runs = sorted(p.name for p in (out / "evaluations" / "runs").iterdir())
+    assert runs == ["fit_tau80_rpm700", "fit_tau80_rpm800", "t0000_tau80_rpm700", "t0001_tau80_rpm700",
+                    "t0002_tau80_rpm700", "t0003_tau80_rpm700"]
+    with open(out / "fit.csv", newline="") as f:
+        row = next(csv.DictReader(f))
+    made = json.loads((out / "evaluations" / "runs" / "fit_tau80_rpm700" / "summary.json").read_text())
+    assert float(row["simulated"]) == pytest.approx(made["exit_speed_mps"]["mean"], rel=1e-12)
+    assert float(row["residual"]) == pytest.approx(made["exit_speed_mps"]["mean"] - 19.5, rel=1e-9)
+    before = (out / "fit.json").read_text()
+    capsys.readouterr()
+    assert main(argv) == 0  # the same command again: the same trials, every run found complete
+    err = capsys.readouterr().err
+    assert "to run" not in err.replace("0 to run", "")
+    assert json.loads((out / "fit.json").read_text())["parameters"] == json.loads(before)["parameters"]
+
+
 @pytest.mark.slow
 def test_simulator_recovers_feed_point_from_its_own_measurements(tmp_path):
     """Measurements made by the simulator at hidden φ_f = 100°, r_f = 0.095 m (seed 7), fitted with seed 1.
