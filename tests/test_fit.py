@@ -122,9 +122,9 @@ TINY = ["--scene", "single", "--duration", "0.2", "--set", "camera.snapshot_afte
     ("tau_deg,speed_rpm,metric,value\n80,700,exit_speed_mps.mean,20\n", [], "missing column(s) uncertainty"),
     (HEADER + "80,700,exit_speed_mps.mean,20,0.5\n", ["--budget", "4"], "smallest allowed budget is 5"),
     (HEADER + "80,700,exit_speed_mps.mean,20,0.5\n", ["--vary", "feed.feed_radius_m=-0.1:0.1"],
-     "feed.feed_radius_m = -0.1 is out of range; allowed: [0.0, inf)"),
+     "feed.feed_radius_m = -0.1 is out of range; allowed: [0, inf)"),
     (HEADER + "80,700,exit_speed_mps.average_mps,20,0.5\n", [], "unknown metric"),
-    (HEADER + "80,9000,exit_speed_mps.mean,20,0.5\n", [], "operation.speed_rpm = 9000.0 is out of range"),
+    (HEADER + "80,9000,exit_speed_mps.mean,20,0.5\n", [], "operation.speed_rpm = 9000 is out of range; allowed: (0, 5000]"),
 ])
 def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, csv_text, extra, message):
     measured = tmp_path / "m.csv"

@@ -92,7 +92,7 @@ def test_sobol_uses_the_largest_power_of_two_that_fits():
 def test_ranges_are_checked_at_both_bounds():
     base = Config()
     assert parse_ranges(["feed.feed_phi_deg=85:105"], base) == [Factor("feed.feed_phi_deg", 85.0, 105.0)]
-    with pytest.raises(ParameterError, match=r"contact\.steel_friction = 6\.0 is out of range; allowed: \[0\.0, 5\.0\]"):
+    with pytest.raises(ParameterError, match=r"contact\.steel_friction = 6 is out of range; allowed: \[0, 5\]"):
         parse_ranges(["contact.steel_friction=0.11:6"], base)
     for bad, why in [("feed.feed_phi_deg=105:85", "LO < HI"), ("feed.nothing=1:2", "unknown parameter"),
                      ("feed.feed_phi_deg=85", "LO:HI"), ("geometry.tau_deg=70:90", "run conditions"),
@@ -148,7 +148,7 @@ def test_tiny_simulator_study_end_to_end_and_resumes(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("change, message", [
-    (["--vary", "feed.feed_phi_deg=85:400"], "feed.feed_phi_deg = 400.0 is out of range; allowed: [0.0, 360.0]"),
+    (["--vary", "feed.feed_phi_deg=85:400"], "feed.feed_phi_deg = 400 is out of range; allowed: [0, 360]"),
     (["--budget", "3"], "smallest allowed budget is 4"),
     (["--metric", "fan_particles.inner_edge"], "unknown metric"),
     (["--method", "sobol", "--budget", "23"], "smallest allowed budget is 24"),

@@ -6,9 +6,10 @@ import argparse
 import sys
 
 from spreader_mj.config.params import ParameterError
-from spreader_mj.config.values import parse_values
 from spreader_mj.study.evaluate import parse_ranges
+from spreader_mj.study.sweep import RPM, TAU
 from spreader_mj.study.fit import fit, prediction_conditions, read_measurements, write_fit
+from spreader_mj.cli.common import parse_field_values
 from spreader_mj.cli.study_options import add_run_arguments, base_from_args, check_executor, simulator
 
 
@@ -45,9 +46,8 @@ def run_fit_command(args: argparse.Namespace) -> int:
     check_executor(args)
     if args.batch < 1:
         raise ParameterError(f"--batch = {args.batch} is out of range; allowed: >= 1")
-    taus = parse_values(args.tau, name="--tau", lo=0.0, hi=180.0, lo_inclusive=False, hi_inclusive=False) \
-        if args.tau else []
-    rpms = parse_values(args.rpm, name="--rpm", lo=0.0, hi=5000.0, lo_inclusive=False) if args.rpm else []
+    taus = parse_field_values(args.tau, flag="--tau", key=TAU) if args.tau else []
+    rpms = parse_field_values(args.rpm, flag="--rpm", key=RPM) if args.rpm else []
     base = base_from_args(args)
     factors = parse_ranges(args.vary, base)
     measurements = read_measurements(args.measured)

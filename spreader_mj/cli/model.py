@@ -7,8 +7,7 @@ from pathlib import Path
 
 from spreader_mj.machine.model import build_spec, model_filename, write_model
 from spreader_mj.config.params import SCENES
-from spreader_mj.cli.common import add_config_arguments, config_from_args
-from spreader_mj.config.values import parse_values
+from spreader_mj.cli.common import add_config_arguments, config_from_args, parse_field_values
 
 
 def register(subparsers) -> None:
@@ -21,16 +20,19 @@ def register(subparsers) -> None:
     p.add_argument("--scene", choices=SCENES, default="dual")
     p.add_argument("--rpm", type=float, default=None, help="disc speed (default 700)")
     p.add_argument("--out", default="models", help="output directory (default models/)")
+    p.add_argument("--no-pool", dest="pool", action="store_false",
+                   help="leave the particle pool and its contact pairs out: the machine alone, for the viewer "
+                        "(writes spreader_<scene>_nopool_tau<τ>.xml)")
     add_config_arguments(p)
     p.set_defaults(func=run_model)
 
 
 def run_model(args: argparse.Namespace) -> int:
-    taus = parse_values(args.tau, name="tau")  # the range is checked once, by params.validate
+    taus = parse_field_values(args.tau, flag="--tau", key="geometry.tau_deg")
     configs = [config_from_args(args, geometry={"tau_deg": t}, operation={"speed_rpm": args.rpm},
                                 run={"scene": args.scene}) for t in taus]
     for config in configs:
-        spec, pool = build_spec(config)
-        path = write_model(spec, Path(args.out) / model_filename(args.scene, config.geometry.tau_deg))
+        spec, pool = build_spec(config, pool=args.pool)
+        path = write_model(spec, Path(args.out) / model_filename(args.scene, config.geometry.tau_deg, pool=args.pool))
         print(f"wrote {path} ({pool.size} pool particles)")
     return 0

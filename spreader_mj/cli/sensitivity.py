@@ -6,9 +6,10 @@ import argparse
 import sys
 
 from spreader_mj.config.params import ParameterError
-from spreader_mj.config.values import parse_values
 from spreader_mj.study.evaluate import parse_ranges
+from spreader_mj.study.sweep import RPM, TAU
 from spreader_mj.study.sensitivity import METHODS, run_study, write_study
+from spreader_mj.cli.common import parse_field_values
 from spreader_mj.cli.study_options import add_run_arguments, base_from_args, check_executor, simulator
 
 
@@ -35,19 +36,19 @@ def register(subparsers) -> None:
     p.set_defaults(func=run_sensitivity_command)
 
 
-def _one(text: str | None, *, name: str, lo: float, hi: float) -> float | None:
+def _one(text: str | None, *, flag: str, key: str) -> float | None:
     if text is None:
         return None
-    values = parse_values(text, name=name, lo=lo, hi=hi)
+    values = parse_field_values(text, flag=flag, key=key)
     if len(values) != 1:
-        raise ParameterError(f"{name} = {text!r}: a sensitivity study runs at one value")
+        raise ParameterError(f"{flag} = {text!r}: a sensitivity study runs at one value")
     return values[0]
 
 
 def run_sensitivity_command(args: argparse.Namespace) -> int:
     check_executor(args)
-    tau = _one(args.tau, name="--tau", lo=0.0, hi=180.0)
-    rpm = _one(args.rpm, name="--rpm", lo=0.0, hi=5000.0)
+    tau = _one(args.tau, flag="--tau", key=TAU)
+    rpm = _one(args.rpm, flag="--rpm", key=RPM)
     base = base_from_args(args, geometry={"tau_deg": tau}, operation={"speed_rpm": rpm})
     factors = parse_ranges(args.vary, base)
     evaluator = simulator(args, base, render=any(m.startswith("fan_image.") for m in args.metric),

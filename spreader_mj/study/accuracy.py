@@ -73,16 +73,14 @@ from spreader_mj.sim import events as ev
 from spreader_mj.machine import frames
 from spreader_mj.sim.feeding import FeedPlan
 from spreader_mj.machine.model import build_spec
+from spreader_mj.config.files import write_json
 from spreader_mj.config.params import Config, to_dict
 from spreader_mj.study.reference import BladeProblem, BladeResult, solve_reference
 from spreader_mj.sim.stepping import GuardError, Stepper
-from spreader_mj.study.summary import contact_fingerprint
+from spreader_mj.study.summary import FRICTION_TIMECONST_STEPS, contact_fingerprint, numerical_error_key
 
 REFERENCE_START = {"r0_m": 0.08, "height0_m": 0.02, "phi0_deg": 95.0}
 """SPEC §5's start: 0.08 m out, 0.02 m up the blade, at the default feed angle."""
-
-FRICTION_TIMECONST_STEPS = 3.5
-"""``contact.friction_timeconst_s`` follows the step at this ratio (docs/contact_calibration.md)."""
 
 SPEED_TOL = 0.01
 """Target of the study: relative exit-speed error."""
@@ -117,11 +115,9 @@ class Setting:
 
     def key(self) -> str:
         """``summary.numerical_error``'s key for these settings (friction at the calibrated rule)."""
-        key = (f"dt={self.timestep_s:g},integrator={self.integrator},cone={self.cone},"
-               f"solver={self.solver},speculative={self.speculative}")
-        if not math.isclose(self.friction_steps, FRICTION_TIMECONST_STEPS, rel_tol=1e-6):
-            key += f",friction_timeconst_steps={round(self.friction_steps, 6):g}"
-        return key
+        return numerical_error_key(timestep_s=self.timestep_s, integrator=self.integrator, cone=self.cone,
+                                   solver=self.solver, speculative=self.speculative,
+                                   friction_steps=self.friction_steps)
 
     def apply(self, config: Config) -> Config:
         """``config`` with these settings; ``contact.friction_timeconst_s = friction_steps · dt``.
@@ -264,7 +260,7 @@ def run_particle(config: Config, *, point_mass: bool = True, align: str = "plane
     data.qpos[spin_q] = -math.radians(phi0_deg)
     mujoco.mj_forward(model, data)
 
-    omega = config.operation.speed_rpm * math.pi / 30
+    omega = config.operation.omega_radps
     rho = float(pool.diameter_m[0]) / 2
     rest = rho + g.blade_thickness_m / 2 - shift  # the centre's distance in front of the blade plane
     _, _, z0, u0, n0 = (a[0] for a in _blade_coordinates(config, np.array([math.radians(phi0_deg)])))
@@ -877,7 +873,6 @@ def plot(study: Study, path) -> None:
 
 def write_outputs(study: Study, out_dir) -> dict[str, Any]:
     """CSV files, the PNG plot, ``numerical_error.json`` and ``study.json`` under ``out_dir``."""
-    import json
     from pathlib import Path
 
     out = Path(out_dir)
@@ -889,13 +884,13 @@ def write_outputs(study: Study, out_dir) -> dict[str, Any]:
                             **v["setting"].as_dict()} for k, v in study.jet.items()])
     plot(study, out / "accuracy.png")
     table = numerical_error_table(study)
-    (out / "numerical_error.json").write_text(json.dumps(table, indent=1, sort_keys=False) + "\n")
+    write_json(out / "numerical_error.json", table, indent=1)
     meta = {"quick": study.quick, "cpu_s": study.cpu_s, "refined": study.refined_key,
             "seed_noise_1sigma": study.noise, "refined_seeds": study.n_refined,
             "chosen_default": study.chosen["key"] if study.chosen else None,
             "chosen_default_soft_friction": study.chosen_soft["key"] if study.chosen_soft else None,
             "config": to_dict(study.config)}
-    (out / "study.json").write_text(json.dumps(meta, indent=1) + "\n")
+    write_json(out / "study.json", meta, indent=1)
     return table
 
 

@@ -46,16 +46,16 @@ import dataclasses
 import itertools
 import json
 import math
-import os
 import warnings
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from spreader_mj.config.files import atomic_path, write_atomic, write_json
 from spreader_mj.config.params import ParameterError
 from spreader_mj.study.evaluate import Factor, Point, metric_value
-from spreader_mj.study.sweep import RPM, TAU, _csv_text, _write_atomic, format_value
+from spreader_mj.study.sweep import RPM, TAU, csv_text, format_value
 
 COLUMNS = ("tau_deg", "speed_rpm", "metric", "value", "uncertainty")
 UNIT_SUFFIXES = ("_deg", "_m", "_mps", "_s", "_kg", "_kgps", "_rpm", "_radps", "_mps2", "_kgpm3", "_px")
@@ -114,12 +114,12 @@ def read_measurements(path: str | Path) -> list[Measurement]:
                                  f"throw_distance_m.p95; unit suffixes {', '.join(UNIT_SUFFIXES)})")
         numbers = {}
         for column in ("tau_deg", "speed_rpm", "uncertainty"):
-            numbers[column] = _finite(row[column], where=where, column=column)
+            numbers[column] = _number(row[column], where=where, column=column)
         if numbers["uncertainty"] <= 0:
             raise ParameterError(f"{where}: uncertainty = {row['uncertainty']} is out of range; allowed: > 0 "
                                  f"(1σ, in the unit of {metric})")
         value = (_from_json(row["value"][1:], path.parent, metric, where=where) if row["value"].startswith("@")
-                 else _finite(row["value"], where=where, column="value"))
+                 else _number(row["value"], where=where, column="value"))
         m = Measurement(numbers["tau_deg"], numbers["speed_rpm"], metric, value, numbers["uncertainty"])
         key = (m.tau_deg, m.speed_rpm, metric)
         if key in seen:
@@ -131,7 +131,7 @@ def read_measurements(path: str | Path) -> list[Measurement]:
     return out
 
 
-def _finite(text: str, *, where: str, column: str) -> float:
+def _number(text: str, *, where: str, column: str) -> float:
     try:
         value = float(text)
     except ValueError:
@@ -442,16 +442,6 @@ FIT_COLUMNS = ["kind", "tau_deg", "speed_rpm", "metric", "measured", "uncertaint
                "residual", "pull"]
 
 
-def _clean(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    if isinstance(value, (float, np.floating)):
-        return float(value) if math.isfinite(value) else None
-    return value
-
-
 def write_fit(result: FitResult, out: str | Path, *, description: Mapping[str, Any]) -> list[Path]:
     """``fit.json`` (values, uncertainties, χ², residuals, predictions), ``fit.csv``, ``trials.csv``, ``fit.png``."""
     out = Path(out)
@@ -467,14 +457,13 @@ def write_fit(result: FitResult, out: str | Path, *, description: Mapping[str, A
             "chi2": result.chi2_min, "dof": result.dof, "trials": len(result.trials),
             "budget": result.budget, "simulations": result.simulations,
             "residuals": result.residuals, "predictions": result.predictions, **description}
-    _write_atomic(out / FIT_JSON, json.dumps(_clean(info), indent=2, allow_nan=False) + "\n")
-    _write_atomic(out / FIT_CSV, _csv_text(FIT_COLUMNS, result.residuals + result.predictions))
+    write_json(out / FIT_JSON, info)
+    write_atomic(out / FIT_CSV, csv_text(FIT_COLUMNS, result.residuals + result.predictions))
     keys = [f.key for f in result.factors]
-    _write_atomic(out / TRIALS_CSV, _csv_text(["trial", *keys, "chi2"], result.trials))
+    write_atomic(out / TRIALS_CSV, csv_text(["trial", *keys, "chi2"], result.trials))
     png = out / FIT_PNG
-    tmp = png.with_name(f".{png.name}.{os.getpid()}.tmp")
-    plot_fit(result, tmp)
-    os.replace(tmp, png)
+    with atomic_path(png) as tmp:
+        plot_fit(result, tmp)
     return [out / FIT_JSON, out / FIT_CSV, out / TRIALS_CSV, png]
 
 

@@ -25,17 +25,16 @@ the same points and the simulator evaluator skips every complete run.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from spreader_mj.config.files import atomic_path, write_atomic, write_json
 from spreader_mj.config.params import ParameterError
 from spreader_mj.study.evaluate import Factor, Point
-from spreader_mj.study.sweep import _csv_text, _write_atomic
+from spreader_mj.study.sweep import csv_text
 
 METHODS = ("morris", "sobol")
 MORRIS_LEVELS = 4
@@ -245,27 +244,17 @@ def write_study(study: Study, out: str | Path, *, description: Mapping[str, Any]
     """Write ``sensitivity.csv``, ``design.csv``, ``sensitivity.json`` and ``sensitivity.png`` into ``out``, atomically."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    _write_atomic(out / SENSITIVITY_CSV, _csv_text(*table(study)))
-    _write_atomic(out / DESIGN_CSV, _csv_text(*design_table(study)))
+    write_atomic(out / SENSITIVITY_CSV, csv_text(*table(study)))
+    write_atomic(out / DESIGN_CSV, csv_text(*design_table(study)))
     info = {"method": study.method, "budget": study.budget, "evaluations": len(study.X),
             "factors": [dataclasses.asdict(f) for f in study.factors], "metrics": study.metrics,
             "confidence_level": CONF_LEVEL, "bootstrap_resamples": RESAMPLES,
             "units": ("mu_star, mu, sigma: metric units per the parameter's whole range [lo, hi]"
                       if study.method == "morris" else "S1, ST: fractions of the metric's variance"),
             "used": {ind.metric: ind.n_used for ind in study.indices}, **description}
-    _write_atomic(out / SENSITIVITY_JSON, json.dumps(_finite(info), indent=2, allow_nan=False) + "\n")
+    write_json(out / SENSITIVITY_JSON, info)
     png = out / SENSITIVITY_PNG
-    tmp = png.with_name(f".{png.name}.{os.getpid()}.tmp")
-    plot(study, tmp, subtitle=subtitle)
-    os.replace(tmp, png)
+    with atomic_path(png) as tmp:
+        plot(study, tmp, subtitle=subtitle)
     return [out / SENSITIVITY_CSV, out / DESIGN_CSV, out / SENSITIVITY_JSON, png]
 
-
-def _finite(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
