@@ -164,8 +164,8 @@ def test_tiny_simulator_fit_end_to_end_and_resumes(tmp_path, capsys):
     before = (out / "fit.json").read_text()
     capsys.readouterr()
     assert main(argv) == 0  # the same command again: the same trials, every run found complete
-    err = capsys.readouterr().err
-    assert "to run" not in err.replace("0 to run", "")
+    counts = [line for line in capsys.readouterr().err.splitlines() if "already complete" in line]
+    assert counts and all(", 0 to run" in line for line in counts)  # one line per batch of trials
     assert json.loads((out / "fit.json").read_text())["parameters"] == json.loads(before)["parameters"]
 
 

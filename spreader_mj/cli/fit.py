@@ -54,7 +54,8 @@ def run_fit_command(args: argparse.Namespace) -> int:
     for m in measurements:  # every condition must be a valid run before anything runs
         base.replace(geometry={"tau_deg": m.tau_deg}, operation={"speed_rpm": m.speed_rpm})
     predict = prediction_conditions(measurements, taus=taus, rpms=rpms)
-    evaluator = simulator(args, base, render=any(m.metric.startswith("fan_image.") for m in measurements))
+    evaluator = simulator(args, base, render=any(m.metric.startswith("fan_image.") for m in measurements),
+                          stream=sys.stderr)
     result = fit(measurements=measurements, factors=factors, budget=args.budget, evaluator=evaluator,
                  predict=predict, seed=base.run.seed, batch=args.batch,
                  progress=lambda line: print(f"fit: {line}", file=sys.stderr, flush=True))
