@@ -99,6 +99,26 @@ def test_measurements_csv_and_angle_json(tmp_path):
         ("throw_distance_m.p95", 11.2, 0.4)]
 
 
+def test_measurement_read_from_the_angle_command_on_a_photograph(tmp_path, capsys):
+    """A synthetic fan photograph (inner edge 10°, outer 40°) through `spreader-mj angle PHOTO --json`."""
+    import cv2
+    from spreader_mj.measure.image_analysis import synthetic_fan
+
+    photo = tmp_path / "photos" / "tau80_rpm700.png"
+    photo.parent.mkdir()
+    cv2.imwrite(str(photo), synthetic_fan(inner_deg=10, outer_deg=40, disc="px", seed=3))
+    capsys.readouterr()
+    assert main(["angle", str(photo), "--json"]) == 0
+    angles = json.loads(capsys.readouterr().out)
+    (photo.parent / "tau80_rpm700.json").write_text(json.dumps(angles))
+    path = tmp_path / "m.csv"
+    path.write_text(HEADER + "80,700,fan_particles.inner_edge_deg,@photos/tau80_rpm700.json,1.5\n"
+                    "80,700,fan_particles.outer_edge_deg,@photos/tau80_rpm700.json,1.5\n")
+    inner, outer = fitting.read_measurements(path)
+    assert (inner.value, outer.value) == (angles["inner_edge_deg"], angles["outer_edge_deg"])
+    assert inner.value == pytest.approx(10, abs=1.5) and outer.value == pytest.approx(40, abs=1.5)
+
+
 @pytest.mark.parametrize("text, message", [
     ("tau_deg,speed_rpm,metric,value\n80,700,exit_speed_mps.mean,20\n", "missing column(s) uncertainty"),
     (HEADER + "80,700,fan_particles.inner_edge,-3,1\n", "has no unit in its name"),
