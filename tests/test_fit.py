@@ -173,6 +173,10 @@ def test_tiny_simulator_fit_end_to_end_and_resumes(tmp_path, capsys):
     assert result["trials"] == 4 and result["simulations"] == 6  # 4 trials + the fit and one prediction
     assert 85.0 <= result["parameters"][PHI]["value"] <= 105.0
     assert [(p["tau_deg"], p["speed_rpm"]) for p in result["predictions"]] == [(80.0, 800.0)]
+    printed = capsys.readouterr().out
+    made_800 = json.loads((out / "evaluations" / "runs" / "fit_tau80_rpm800" / "summary.json").read_text())
+    assert f"predicted at τ 80° 800 rpm (not measured) exit_speed_mps.mean: {made_800['exit_speed_mps']['mean']:.4g}" \
+        in printed
     runs = sorted(p.name for p in (out / "evaluations" / "runs").iterdir())
     assert runs == ["fit_tau80_rpm700", "fit_tau80_rpm800", "t0000_tau80_rpm700", "t0001_tau80_rpm700",
                     "t0002_tau80_rpm700", "t0003_tau80_rpm700"]

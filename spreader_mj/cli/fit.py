@@ -71,6 +71,9 @@ def run_fit_command(args: argparse.Namespace) -> int:
     for r in result.residuals:
         print(f"  τ {r['tau_deg']:g}° {r['speed_rpm']:g} rpm {r['metric']}: measured {r['measured']:.4g} ± "
               f"{r['uncertainty']:.2g}, simulated {r['simulated']:.4g}, pull {r['pull']:+.2f}")
+    for r in result.predictions:
+        print(f"  predicted at τ {r['tau_deg']:g}° {r['speed_rpm']:g} rpm (not measured) {r['metric']}: "
+              f"{r['simulated']:.4g}")
     if evaluator.failures:
         for name, f in sorted(evaluator.failures.items()):
             print(f"  failed: {name}: {f.get('reason')}: {f.get('message')}", file=sys.stderr)
