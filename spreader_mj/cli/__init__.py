@@ -11,7 +11,8 @@ import sys
 from spreader_mj import __version__
 from spreader_mj.config.params import ParameterError
 
-COMMANDS = ("model", "run", "reference", "accuracy", "angle", "replay", "sweep", "feed", "pattern", "params")
+COMMANDS = ("model", "run", "reference", "accuracy", "angle", "replay", "sweep", "sensitivity", "fit", "feed",
+            "pattern", "params")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -580,7 +580,8 @@ def _cell(value: Any) -> str:
     return str(value)
 
 
-def _csv_text(header: list[str], rows: list[Mapping[str, Any]]) -> str:
+def csv_text(header: list[str], rows: list[Mapping[str, Any]]) -> str:
+    """CSV of ``rows`` in ``header``'s column order; null and non-finite numbers as empty cells."""
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(header)
@@ -688,8 +689,8 @@ class Results:
     def write(self) -> None:
         """Replace summary.csv, curves.csv and failures.json atomically."""
         out = self.sweep.out
-        write_atomic(out / SUMMARY_CSV, _csv_text(*self.summary_rows()))
-        write_atomic(out / CURVES_CSV, _csv_text(*self.curve_rows()))
+        write_atomic(out / SUMMARY_CSV, csv_text(*self.summary_rows()))
+        write_atomic(out / CURVES_CSV, csv_text(*self.curve_rows()))
         write_json(out / FAILURES_JSON, self.failures())
 
 
