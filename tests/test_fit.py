@@ -135,7 +135,9 @@ def test_bad_measurements_are_refused(tmp_path, text, message):
         fitting.read_measurements(path)
 
 
-TINY = ["--scene", "single", "--duration", "0.2", "--set", "camera.snapshot_after_s=0.15", "--jobs", "2"]
+TINY = ["--scene", "single", "--duration", "0.2", "--set", "camera.snapshot_after_s=0.15", "--jobs", "2",
+        # a steady window that fits 0.2 s (the default one, 0.2 s to 0.25 s before the end, is empty)
+        "--set", "measure.steady_start_s=0.02", "--set", "measure.steady_end_margin_s=0.05"]
 
 
 @pytest.mark.parametrize("csv_text, extra, message", [

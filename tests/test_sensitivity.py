@@ -116,7 +116,9 @@ def test_metric_names_resolve_any_dotted_path():
 
 
 TINY = ["--scene", "single", "--duration", "0.2",
-        "--set", "camera.snapshot_after_s=0.15", "--jobs", "2"]
+        "--set", "camera.snapshot_after_s=0.15", "--jobs", "2",
+        # a steady window that fits 0.2 s (the default one, 0.2 s to 0.25 s before the end, is empty)
+        "--set", "measure.steady_start_s=0.02", "--set", "measure.steady_end_margin_s=0.05"]
 
 
 def test_tiny_simulator_study_end_to_end_and_resumes(tmp_path, capsys):
