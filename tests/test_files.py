@@ -74,3 +74,15 @@ def test_write_json_reads_back(tmp_path):
     path = write_json(tmp_path / "s.json", {"x": np.float64(1.25), "y": [np.nan]}, indent=1)
     assert json.loads(path.read_text()) == {"x": 1.25, "y": [None]}
     assert path.read_text().startswith('{\n "x"')
+
+
+def test_an_atomic_file_gets_the_modes_of_a_plain_open_under_the_umask(tmp_path):
+    import os
+    old = os.umask(0o027)
+    try:
+        write_atomic(tmp_path / "a.txt", "x")
+        (tmp_path / "plain.txt").write_text("x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o640  # 0666 less 027, not mkstemp's 0600
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == (tmp_path / "plain.txt").stat().st_mode & 0o777

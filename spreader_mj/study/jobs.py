@@ -28,7 +28,6 @@ A run stopped by a guard or interrupted leaves ``runs/NAME.failed/`` with
 from __future__ import annotations
 
 import dataclasses
-import os
 import shutil
 import time
 from pathlib import Path
@@ -37,7 +36,7 @@ from typing import Callable
 from spreader_mj.sim.events import save_events
 from spreader_mj.config.landings import RUN_COPY, landing_record, write_landings
 from spreader_mj.config.params import Config, to_toml
-from spreader_mj.config.files import write_json
+from spreader_mj.config.files import current_umask, write_json
 from spreader_mj.study.rundir import staged_directory
 from spreader_mj.sim.simulation import simulate
 from spreader_mj.study.summary import build_summary
@@ -75,9 +74,8 @@ def run_job(config: Config, out: str | Path, *, render: bool = False, rerun: boo
 
 def _permissions_by_umask(directory: Path) -> None:
     """Give ``directory`` and its files the modes a plain mkdir/open would (0777/0666 less the
-    umask): the staging directory is made 0700 and atomic writes make their files 0600."""
-    umask = os.umask(0)
-    os.umask(umask)
+    umask): the staging directory is made 0700 (``mkdtemp``)."""
+    umask = current_umask()
     directory.chmod(0o777 & ~umask)
     for path in directory.rglob("*"):
         if path.is_file():
