@@ -33,3 +33,10 @@ def sphere_mass_kg(diameter_m, density_kgpm3: float):
     # the last bit between machines, and the golden run compares bits.
     d = np.asarray(diameter_m, float)
     return density_kgpm3 * math.pi / 6.0 * (d * d * d)
+
+
+def spreading_start_s(config: Config) -> float:
+    """When material starts reaching the discs (s): at once, or, in scene ``full``, when the
+    hopper's baffle opens. The feeders' ``spreading_start_s`` read it from here; the steady
+    window and the long exposure, which are fixed before any feeder exists, too."""
+    return config.hopper.baffle_open_time_s if config.run.scene == "full" else 0.0

@@ -17,7 +17,7 @@ import numpy as np
 
 from spreader_mj.config.params import Config
 from spreader_mj.sim.events import AIRBORNE, LANDED, ON_UNIT, PENDING, Events
-from spreader_mj.sim.simulation import spreading_start_s
+from spreader_mj.config.derived import spreading_start_s
 
 FAN_BAND_M = (0.5, 2.0)
 """Near-outlet band of the fan: x-z distance from the apex (m) of the particles whose angles count.

@@ -88,7 +88,7 @@ import tomli_w
 
 from spreader_mj.sim import events as ev
 from spreader_mj.machine import frames
-from spreader_mj.config.derived import class_probabilities, sphere_mass_kg
+from spreader_mj.config.derived import class_probabilities, sphere_mass_kg, spreading_start_s
 from spreader_mj.sim.flight import FlightModel, step as flight_step
 from spreader_mj.config.landings import LandingSet
 from spreader_mj.machine.hopper import build_hopper_model, expected_outlet_flow_kgps
@@ -287,7 +287,7 @@ class HopperRun:
     @property
     def spreading_start_s(self) -> float:
         """Material reaches the discs once the baffle opens."""
-        return self.config.hopper.baffle_open_time_s
+        return spreading_start_s(self.config)
 
     def releases(self) -> FeedPlan:
         """Nothing for the stepper to release: the hopper places its parcels itself."""

@@ -22,6 +22,7 @@ from spreader_mj.sim.feeding import Feeder
 from spreader_mj.sim.flight import FlightModel, fly_to_ground
 from spreader_mj.sim.guards import GuardError
 from spreader_mj.machine.model import Pool, build_model
+from spreader_mj.config.derived import spreading_start_s
 from spreader_mj.config.params import Config
 from spreader_mj.sim.stepping import Stepper
 
@@ -30,12 +31,6 @@ FLIGHT_DT_S = 2e-3
 FLIGHT_TIME_LIMIT_S = 30.0
 """Longest flight the flight model follows (s): a 40 m/s throw 45 deg up in vacuum lands within 6 s,
 so a parcel still in the air after this is reported airborne (it never is in a sane run)."""
-
-
-def spreading_start_s(config: Config) -> float:
-    """When material starts reaching the discs: at once, or when the hopper's baffle opens (the
-    feeders' ``spreading_start_s``, from the configuration alone, for the steady window)."""
-    return config.hopper.baffle_open_time_s if config.run.scene == "full" else 0.0
 
 
 def exposure_times_s(config: Config) -> np.ndarray:
