@@ -57,6 +57,7 @@ import numpy as np
 
 __all__ = [
     "ImageAnalysisError",
+    "MIN_CONFIDENCE",
     "EdgeLine",
     "FanMeasurement",
     "DualMeasurement",
@@ -71,6 +72,8 @@ __all__ = [
     "estimate_dot_spacing",
     "close_stream",
     "stream_contour_points",
+    "local_background",
+    "solid_regions",
     "preprocess",
     "fit_edge_line",
     "edge_angles_from_points",
@@ -89,6 +92,8 @@ DISCS = ("px", "nx")
 MIN_FOREGROUND_PX = 200
 # A region narrower than this cannot hold a fan plus the closing kernel.
 MIN_REGION_SIDE_PX = 16
+# Below this confidence (see FanMeasurement) a fan is refused, not reported.
+MIN_CONFIDENCE = math.exp(-1.5)
 # Quantile levels of the slice envelopes matched to the envelope model.
 ENVELOPE_QUANTILES = (0.2, 0.7)
 
@@ -123,20 +128,17 @@ class EdgeLine:
 class FanMeasurement:
     """The two edges of one disc's stream and the angles derived from them.
 
-    ``confidence`` in [0, 1] is the product of four factors, each 1 when the
-    measurement looks sound:
-
-    * ``n_foreground_px / 2000`` capped at 1 (enough stream pixels);
-    * the number of radial bands that produced an edge point on the worse edge,
-      divided by 6, capped at 1 (the edge was seen over a useful length);
-    * ``exp(-e / 1 deg)`` where ``e`` is the angle that the worse edge's RMS
-      point-to-line residual subtends over the fitted radial span (straightness);
-    * ``exp(-d / 3 deg)`` where ``d`` is the mean disagreement between the
-      contour fit (the study's method) and the final edges (0.5 if the
-      contour fit failed).
-
-    On the synthetic test fans it falls below ~0.2 mainly for sparse, noisy
-    streams, where errors of 1-3 degrees occur.
+    ``confidence`` in [0, 1] is ``exp(-D / 1 deg)``, where ``D`` is the larger, over the two edges, of the
+    disagreement between the quantile-refined edge and the final
+    (envelope-model) edge: two estimators that read the same pixels
+    differently agree within a few tenths of a degree on a clean stream and
+    part where the edge is hidden, cut or confused with something else
+    (``D`` undefined, confidence 0, where the quantile stage could not run).
+    :func:`measure_fan` and :func:`measure_dual` refuse a fan below
+    ``min_confidence`` (default :data:`MIN_CONFIDENCE` = exp(-1.5) = 0.22,
+    i.e. ``D`` > 1.5 deg): on the
+    photo-like benchmark (``tools/bench_image_analysis.py --photos``) every
+    fan measured at or above it was within 2.5 deg of the truth.
 
     ``contour_inner_edge_deg`` / ``contour_outer_edge_deg`` are the
     study-style values (Canny -> contours -> Huber line fits),
@@ -227,6 +229,7 @@ class Preprocessed:
     spacing_px: float  # centre-to-centre dot spacing
     dot_diameter_px: float
     closed: np.ndarray  # bool, foreground closed with a kernel scaled to the dot gaps
+    excluded: np.ndarray  # bool, solid shapes (machine, glare, merged core) and their margin: not measured
 
 
 # ----------------------------------------------------------------------------
@@ -603,17 +606,86 @@ def close_stream(mask: np.ndarray, *, spacing_px: float, dot_diameter_px: float,
     return closed[pad:-pad, pad:-pad].astype(bool)
 
 
+def local_background(residual: np.ndarray, *, size_px: int) -> np.ndarray:
+    """The scene behind the granules: a grey-level opening of the (noise-blurred) residual.
+
+    An opening with a disc of ``size_px`` removes every bright feature
+    narrower than the disc (granules, and the gaps between them in all but a
+    merged core) and keeps larger shapes at their own level: the machine's
+    hopper and chassis, the ground, a sky edge.  Subtracting it measures the
+    granules that pass in front of the machine against the machine, which a
+    smooth surface cannot (a photograph's hopper is a sharp-edged grey shape
+    right behind the stream).  The blur keeps the opening's minimum from
+    following the sensor noise down.
+    """
+    r = np.asarray(residual, dtype=np.float32)
+    if size_px < 3:
+        raise ValueError(f"size_px must be >= 3, got {size_px}")
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size_px | 1, size_px | 1))
+    smooth = cv2.GaussianBlur(r, (0, 0), 2.0)
+    pad = size_px
+    padded = cv2.copyMakeBorder(smooth, pad, pad, pad, pad, cv2.BORDER_REFLECT)
+    return cv2.morphologyEx(padded, cv2.MORPH_OPEN, kernel)[pad:-pad, pad:-pad]
+
+
+def solid_regions(residual: np.ndarray, mask: np.ndarray, *, window_px: int = 5, min_area_px: int = 80,
+                  margin_px: int = 4) -> np.ndarray:
+    """Foreground that is smooth, not granular: the machine's parts, a glare, a saturated core.
+
+    Granules have texture at their own scale (dots of different brightness
+    with gaps between them) however densely they lie; a disc, a blade, a
+    frame bar or a glare is flat up to the sensor noise.  A foreground pixel
+    is smooth where the residual's standard deviation over a ``window_px``
+    square is below twice the image's noise sigma (plus 2 grey levels for
+    noiseless renders).  Smooth patches of ``min_area_px`` or more whose
+    surroundings are not mostly granular foreground are returned, grown by ``margin_px`` so the edge points next to them are
+    dropped with the region boundary (``_away_from_boundary``).
+    """
+    r = np.asarray(residual, dtype=np.float32)
+    m = np.asarray(mask, dtype=bool)
+    _, sigma = _robust_center_sigma(r)
+    mean = cv2.boxFilter(r, -1, (window_px, window_px))
+    var = cv2.boxFilter(r * r, -1, (window_px, window_px)) - mean * mean
+    flat = m & (var < (2.0 * sigma + 2.0) ** 2)
+    # A 3 x 3 opening drops the odd flat pixel inside a dot.
+    flat = cv2.morphologyEx(flat.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(flat, connectivity=8)
+    # A flat patch ringed by granular foreground is the stream's own merged
+    # core, not a solid in front of or behind it: keep it as stream.
+    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
+    near = cv2.dilate(labels.astype(np.float32), grow).astype(np.int64)
+    ring = (labels == 0) & (near > 0)
+    granular = (m & ~flat.astype(bool))[ring]
+    ring_px = np.bincount(near[ring], minlength=n)
+    ring_granular = np.bincount(near[ring], weights=granular, minlength=n)
+    core = ring_granular > 0.5 * np.maximum(ring_px, 1)
+    big = np.flatnonzero((stats[:, cv2.CC_STAT_AREA] >= min_area_px) & ~core)
+    big = big[big > 0]
+    if big.size == 0:
+        return np.zeros(m.shape, bool)
+    return cv2.dilate(np.isin(labels, big).astype(np.uint8), grow).astype(bool)
+
+
 def preprocess(image, *, polarity: str = "auto", k: float = 4.0, blur_sigma: float = 1.0,
                min_contrast: float = 8.0, background_degree: int = 2) -> Preprocessed:
-    """Steps (1)-(2): grayscale, background removal, blur, noise threshold, stray removal, closing."""
+    """Steps (1)-(2): grayscale, background removal, blur, noise threshold, solids, stray removal, closing.
+
+    The background is the smooth surface (uneven light) and then the local
+    scene (:func:`local_background`, a disc of a 24th of the smaller image
+    side); solid shapes (:func:`solid_regions`) are taken out of the
+    foreground and marked ``excluded``, so that neither the machine nor a
+    glare is measured as stream.
+    """
     gray = to_gray(image)
     residual = remove_background(gray, polarity=polarity, degree=background_degree, k=k)
+    residual = residual - local_background(residual, size_px=max(15, min(gray.shape) // 24))
     raw, t, blurred = threshold_foreground(residual, k=k, blur_sigma=blur_sigma, min_contrast=min_contrast)
-    fg = remove_stray_components(raw)
+    excluded = solid_regions(residual, raw)
+    fg = remove_stray_components(raw & ~excluded)
     spacing, diameter = estimate_dot_spacing(fg)
     closed = close_stream(fg, spacing_px=spacing, dot_diameter_px=diameter) if fg.any() else fg.copy()
     return Preprocessed(gray=gray, residual=blurred, threshold=t, foreground=fg,
-                        spacing_px=spacing, dot_diameter_px=diameter, closed=closed)
+                        spacing_px=spacing, dot_diameter_px=diameter, closed=closed, excluded=excluded)
 
 
 # ----------------------------------------------------------------------------
@@ -818,6 +890,40 @@ def _lowest_dense_point(region: np.ndarray, spacing: float) -> np.ndarray:
     return np.array([float(np.median(xs[near])), float(y_bot)])
 
 
+def _hull_apex(region: np.ndarray, spacing: float) -> np.ndarray:
+    """First apex guess: where the fan's two long hull sides meet, else its lowest dense point.
+
+    A fan's convex hull is a wedge: its longest side on either side of the
+    lowest vertex runs along an edge.  Extending the two meets at the outlet
+    even where the stream's lower part is hidden (a merged core or a machine
+    part in front of it, both excluded), where the lowest stream pixel is
+    far above the outlet.
+    """
+    ys, xs = np.nonzero(region)
+    hull = cv2.convexHull(np.column_stack([xs, ys]).astype(np.int32)).reshape(-1, 2).astype(float)
+    low = _lowest_dense_point(region, spacing)
+    if hull.shape[0] < 4:
+        return low
+    seg = np.roll(hull, -1, axis=0) - hull
+    length = np.hypot(seg[:, 0], seg[:, 1])
+    # A side, not the top: within 80 deg of the vertical.
+    steep = np.abs(seg[:, 1]) > np.cos(np.radians(80.0)) * length
+    mid_x = hull[:, 0] + 0.5 * seg[:, 0]
+    cx = float(np.median(xs))
+    sides = []
+    for on_side in (mid_x < cx, mid_x >= cx):
+        cand = np.flatnonzero(steep & on_side)
+        if cand.size == 0:
+            return low
+        sides.append(int(cand[np.argmax(length[cand])]))
+    (i, j) = sides
+    x = _intersect(hull[i], seg[i] / length[i], hull[j], seg[j] / length[j])
+    # The sides must meet below the stream's middle and not far below its lowest pixel.
+    if x is None or not (np.median(ys) < x[1] < ys.max() + (ys.max() - ys.min())):
+        return low
+    return x
+
+
 @dataclass
 class _Edges:
     """Working state of the two edge fits (region coordinates)."""
@@ -835,7 +941,8 @@ class _Edges:
 
 
 def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, offset,
-                    radial_range: tuple[float, float], n_bands: int, edge_quantile: float) -> FanMeasurement:
+                    radial_range: tuple[float, float], n_bands: int, edge_quantile: float,
+                    min_confidence: float) -> FanMeasurement:
     """Measure one fan inside the boolean ``valid`` part of a preprocessed region."""
     ox, oy = offset
     spacing = pre.spacing_px
@@ -843,12 +950,17 @@ def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, of
     # and none could be measured, 2 px stands in (the result is insensitive
     # to it within about a factor of two).
     rho = max(pre.dot_diameter_px / 2.0, 2.0)
+    # Solid shapes are boundaries like the image border: no edge point next to them.
+    valid = valid & ~pre.excluded
     closed = pre.closed & valid
     n, labels, stats, _ = cv2.connectedComponentsWithStats(closed.astype(np.uint8), connectivity=8)
     if n <= 1:
         raise ImageAnalysisError("no stream found: nothing stands out of the background noise")
-    main = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    region = labels == main
+    # A machine part in front of the stream (a frame bar, excluded as solid)
+    # cuts it in pieces: every piece of at least a sixth of the largest counts.
+    areas = stats[:, cv2.CC_STAT_AREA].copy()
+    areas[0] = 0
+    region = np.isin(labels, np.flatnonzero(areas >= areas.max() / 6.0))
     fg = pre.foreground & region
     n_fg = int(np.count_nonzero(fg))
     if n_fg < MIN_FOREGROUND_PX:
@@ -876,7 +988,7 @@ def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, of
     margin = max(3.0, 1.5 * spacing, 2.0 * rho)
 
     apex_fixed = apex is not None
-    a = np.asarray(apex, float).reshape(2) - (ox, oy) if apex_fixed else _lowest_dense_point(region, spacing)
+    a = np.asarray(apex, float).reshape(2) - (ox, oy) if apex_fixed else _hull_apex(region, spacing)
 
     def extent(a_):
         r_, _ = _polar(fg_xy, a_)
@@ -993,15 +1105,17 @@ def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, of
         inner_line, outer_line = final.left, final.right
         inner_res, outer_res = final.res_left, final.res_right
 
-    span = max(r_hi - r_lo, 1.0)
-    c_count = min(1.0, n_fg / 2000.0)
-    c_points = min(1.0, min(final.n_left, final.n_right) / 6.0)
-    c_straight = math.exp(-math.degrees(max(final.res_left, final.res_right) / span) / 1.0)
-    if contour_edges is None:
-        c_agree = 0.5
-    else:
-        c_agree = math.exp(-0.5 * (abs(c_inner - inner) + abs(c_outer - outer)) / 3.0)
-    confidence = float(np.clip(c_count * c_points * c_straight * c_agree, 0.0, 1.0))
+    # Two estimators of each edge, the quantile fit and the envelope model,
+    # see the same pixels in different ways; where they part, neither holds.
+    disagreement = max(abs(q_inner - inner), abs(q_outer - outer))
+    confidence = float(math.exp(-disagreement / 1.0)) if math.isfinite(disagreement) else 0.0
+
+    if confidence < min_confidence:
+        why = ("the quantile refinement found no edge points" if not math.isfinite(disagreement) else
+               f"the two edge estimators differ by {disagreement:.1f} deg")
+        raise ImageAnalysisError(
+            f"edges not measured with confidence: confidence {confidence:.2f} < {min_confidence:.2f} ({why}, "
+            f"{n_fg} stream pixels)")
 
     def to_image(line):
         c, d = line
@@ -1030,13 +1144,13 @@ def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, of
 
 def measure_fan(image, *, disc: str = "px", roi=None, apex=None, polarity: str = "auto",
                 radial_range: tuple[float, float] = (0.12, 0.75), n_bands: int = 10,
-                edge_quantile: float = 0.01) -> FanMeasurement:
+                edge_quantile: float = 0.01, min_confidence: float = MIN_CONFIDENCE) -> FanMeasurement:
     """Measure one disc's stream: inner and outer edge angles and the scattering angle.
 
     image: HxW or HxWx3 (BGR) uint8 / uint16 / float.  roi: (x0, y0, x1, y1)
     pixel box to analyse.  apex: (x, y) of the outlet in full-image pixels, or
     None to estimate it as the intersection of the two fitted edges (started
-    from the lowest dense point of the stream).  With a given apex the edge
+    where the stream's hull sides meet, :func:`_hull_apex`).  With a given apex the edge
     lines are still fitted freely (a dot-radius offset must not rotate them);
     the apex only anchors the radial bands.  radial_range: the part of the
     stream, as fractions of its length from the apex, whose edges are fitted
@@ -1044,12 +1158,14 @@ def measure_fan(image, *, disc: str = "px", roi=None, apex=None, polarity: str =
     "bright" stream on a dark background (renders), "dark" particles against
     the sky, or "auto".  edge_quantile: the extreme angle quantile of the
     refinement (0.01 = the 1 % / 99 % of the notes); n_bands: radial bands
-    per edge.
+    per edge; min_confidence: the fan is refused below it (see
+    :class:`FanMeasurement`; 0 reports every fit that could be made).
 
     Raises:
       ImageAnalysisError: no stream stands out, too few stream pixels in the
-        region, no fan shape (the edges cannot be fitted or coincide), or a
-        roi that is empty, too small or outside the image.
+        region, no fan shape (the edges cannot be fitted or coincide), a
+        confidence below ``min_confidence``, or a roi that is empty, too
+        small or outside the image.
       ValueError: malformed arguments (disc, image shape, ranges).
     """
     _check_disc(disc)
@@ -1060,7 +1176,7 @@ def measure_fan(image, *, disc: str = "px", roi=None, apex=None, polarity: str =
         raise ImageAnalysisError("no stream found: nothing stands out of the background noise")
     valid = np.ones(pre.foreground.shape, bool)
     return _measure_region(pre, valid, disc=disc, apex=apex, offset=(x0, y0), radial_range=radial_range,
-                           n_bands=n_bands, edge_quantile=edge_quantile)
+                           n_bands=n_bands, edge_quantile=edge_quantile, min_confidence=min_confidence)
 
 
 def _split_column(fg: np.ndarray, spacing: float) -> float:
@@ -1088,7 +1204,8 @@ def _split_column(fg: np.ndarray, spacing: float) -> float:
 
 def measure_dual(image, *, roi=None, apex_px=None, apex_nx=None, split_x=None,
                  polarity: str = "auto", radial_range: tuple[float, float] = (0.12, 0.75),
-                 n_bands: int = 10, edge_quantile: float = 0.01) -> DualMeasurement:
+                 n_bands: int = 10, edge_quantile: float = 0.01,
+                 min_confidence: float = MIN_CONFIDENCE) -> DualMeasurement:
     """Measure both discs' fans in one image (px fan on the image left, nx on the right).
 
     The image is split at ``split_x`` (full-image column) or, if None, at the
@@ -1120,7 +1237,8 @@ def measure_dual(image, *, roi=None, apex_px=None, apex_nx=None, split_x=None,
     cols = np.arange(w)[None, :]
     valid_px = np.broadcast_to(cols < sx, pre.foreground.shape)
     valid_nx = np.broadcast_to(cols >= sx, pre.foreground.shape)
-    kw = dict(offset=(x0, y0), radial_range=radial_range, n_bands=n_bands, edge_quantile=edge_quantile)
+    kw = dict(offset=(x0, y0), radial_range=radial_range, n_bands=n_bands, edge_quantile=edge_quantile,
+              min_confidence=min_confidence)
     try:
         m_px = _measure_region(pre, valid_px, disc="px", apex=apex_px, **kw)
         m_nx = _measure_region(pre, valid_nx, disc="nx", apex=apex_nx, **kw)
