@@ -7,6 +7,14 @@ edges) for the final result and for the two earlier stages: the study's
 contour fit and the quantile refinement.
 
     python tools/bench_image_analysis.py [--n 20] [--seed 2024] [--repeat 3] [--json]
+    python tools/bench_image_analysis.py --photos [--n 24] [--json]
+
+``--photos`` measures the photo-like pictures of ``tools/photo_fans.py``
+instead (the machine in the frame, uneven light, noise, stray dots, px / nx
+/ dual, and pictures that must be refused) as ``spreader-mj angle`` does,
+refusals included, and prints how many fans were measured, their mean and
+worst edge errors against the targets (mean <= 1 deg, worst <= 2.5 deg) and
+how many refusals were due and given.
 
 The cases are drawn at random (fixed seed) over: widths 15-60 deg, edges
 leaning both ways, px and nx, 1500-8000 dots, density falloff 0.4-1.4, noise
@@ -30,6 +38,76 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from spreader_mj.measure import image_analysis as ia  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import photo_fans  # noqa: E402
+
+MEAN_TARGET_DEG, WORST_TARGET_DEG = 1.0, 2.5
+
+
+def measure_photo(image, disc: str) -> dict:
+    """{disc: FanMeasurement} as ``spreader-mj angle --disc`` measures; ImageAnalysisError on refusal."""
+    if disc == "dual":
+        m = ia.measure_dual(image)
+        return {"px": m.px, "nx": m.nx}
+    return {disc: ia.measure_fan(image, disc=disc)}
+
+
+def photo_benchmark(n: int) -> dict:
+    """Every picture of ``photo_fans.benchmark_cases(n)`` measured: errors, refusals, wrong numbers."""
+    rows, times = [], []
+    for case in photo_fans.benchmark_cases(n):
+        img, truth = photo_fans.photo_fan(case)
+        t0 = time.perf_counter()
+        try:
+            fans = measure_photo(img, case.disc)
+            outcome = None
+        except ia.ImageAnalysisError as exc:
+            fans, outcome = {}, str(exc)
+        times.append(time.perf_counter() - t0)
+        row = {"name": case.name, "must_refuse": case.must_refuse, "refused": outcome}
+        if fans and not case.must_refuse:
+            row["errors_deg"] = {d: [m.inner_edge_deg - truth["edges"][d]["inner_edge_deg"],
+                                     m.outer_edge_deg - truth["edges"][d]["outer_edge_deg"]]
+                                 for d, m in fans.items()}
+            row["confidence"] = {d: m.confidence for d, m in fans.items()}
+        rows.append(row)
+    fans_due = [r for r in rows if not r["must_refuse"]]
+    measured = [r for r in fans_due if r["refused"] is None]
+    err = np.abs([e for r in measured for pair in r["errors_deg"].values() for e in pair])
+    refusals_due = [r for r in rows if r["must_refuse"]]
+    return {
+        "pictures": len(rows),
+        "fans": len(fans_due),
+        "fans_measured": len(measured),
+        "fans_refused": [f"{r['name']}: {r['refused']}" for r in fans_due if r["refused"] is not None],
+        "edges_measured": int(err.size),
+        "edge_error_deg": {"mean_abs": float(err.mean()), "max_abs": float(err.max())} if err.size else None,
+        "refusals_due": len(refusals_due),
+        "refusals_given": sum(r["refused"] is not None for r in refusals_due),
+        "wrong_numbers": [r["name"] for r in refusals_due if r["refused"] is None],
+        "time_s": {"mean": statistics.fmean(times), "max": max(times)},
+        "rows": rows,
+    }
+
+
+def print_photo_benchmark(s: dict) -> bool:
+    """Print the figures; True when every target is met."""
+    e = s["edge_error_deg"]
+    ok = (e is not None and e["mean_abs"] <= MEAN_TARGET_DEG and e["max_abs"] <= WORST_TARGET_DEG
+          and not s["wrong_numbers"] and s["fans_measured"] == s["fans"])
+    print(f"photo-like pictures: {s['pictures']} ({s['fans']} with fans, {s['refusals_due']} to be refused); "
+          f"time per picture mean {s['time_s']['mean']:.2f} s, max {s['time_s']['max']:.2f} s")
+    print(f"fans measured: {s['fans_measured']} of {s['fans']} ({s['edges_measured']} edges)")
+    if e is not None:
+        print(f"edge error: mean |err| {e['mean_abs']:.2f} deg (target <= {MEAN_TARGET_DEG}), "
+              f"worst {e['max_abs']:.2f} deg (target <= {WORST_TARGET_DEG})")
+    print(f"refusals due: {s['refusals_due']}, given: {s['refusals_given']}; wrong numbers given: "
+          f"{len(s['wrong_numbers'])} {s['wrong_numbers'] or ''}")
+    for f in s["fans_refused"]:
+        print(f"fan refused: {f}")
+    print("targets met" if ok else "targets NOT met")
+    return ok
 
 
 def make_cases(n: int, seed: int) -> list[dict]:
@@ -56,9 +134,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=2024, help="seed of the case draw (default 2024)")
     ap.add_argument("--repeat", type=int, default=3, help="timed runs per image; the fastest counts (default 3)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    ap.add_argument("--photos", action="store_true", help="the photo-like pictures of tools/photo_fans.py")
     args = ap.parse_args(argv)
     if args.n < 1 or args.repeat < 1:
         ap.error("--n and --repeat must be >= 1")
+    if args.photos:
+        s = photo_benchmark(args.n if args.n != 20 else 24)
+        if args.json:
+            print(json.dumps(s, indent=2))
+            return 0
+        return 0 if print_photo_benchmark(s) else 1
 
     times, errors, failures = [], {"final": [], "quantile": [], "contour": []}, []
     for c in make_cases(args.n, args.seed):

@@ -615,16 +615,17 @@ def local_background(residual: np.ndarray, *, size_px: int) -> np.ndarray:
     hopper and chassis, the ground, a sky edge.  Subtracting it measures the
     granules that pass in front of the machine against the machine, which a
     smooth surface cannot (a photograph's hopper is a sharp-edged grey shape
-    right behind the stream).  The blur keeps the opening's minimum from
-    following the sensor noise down.
+    right behind the stream).  It is taken on the unblurred residual: a blur
+    would fill the narrow gaps of a dense core, which would then be kept as
+    background.  The sensor noise lowers it by about two noise sigmas
+    everywhere alike, which the median-based threshold absorbs.
     """
     r = np.asarray(residual, dtype=np.float32)
     if size_px < 3:
         raise ValueError(f"size_px must be >= 3, got {size_px}")
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size_px | 1, size_px | 1))
-    smooth = cv2.GaussianBlur(r, (0, 0), 2.0)
     pad = size_px
-    padded = cv2.copyMakeBorder(smooth, pad, pad, pad, pad, cv2.BORDER_REFLECT)
+    padded = cv2.copyMakeBorder(r, pad, pad, pad, pad, cv2.BORDER_REFLECT)
     return cv2.morphologyEx(padded, cv2.MORPH_OPEN, kernel)[pad:-pad, pad:-pad]
 
 
