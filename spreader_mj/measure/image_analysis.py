@@ -92,6 +92,9 @@ DISCS = ("px", "nx")
 MIN_FOREGROUND_PX = 200
 # A region narrower than this cannot hold a fan plus the closing kernel.
 MIN_REGION_SIDE_PX = 16
+# Least share of the wedge between the fitted edges (within the fitted radii)
+# that the closed stream must cover.
+MIN_WEDGE_FILL = 0.5
 # Below this confidence (see FanMeasurement) a fan is refused, not reported.
 MIN_CONFIDENCE = math.exp(-1.5)
 # Quantile levels of the slice envelopes matched to the envelope model.
@@ -1111,6 +1114,17 @@ def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, of
     disagreement = max(abs(q_inner - inner), abs(q_outer - outer))
     confidence = float(math.exp(-disagreement / 1.0)) if math.isfinite(disagreement) else 0.0
 
+    # A fan fills the wedge between its edges: the closed stream covers most
+    # of it.  A chain of specks that happens to give two straight "edges"
+    # covers a sliver.
+    rr, tt = _polar(np.column_stack(np.nonzero(region)[::-1]).astype(float), a)
+    inside = (rr >= r_lo) & (rr <= r_hi) & (tt >= th_l) & (tt <= th_r)
+    wedge_px = 0.5 * math.radians(th_r - th_l) * (r_hi**2 - r_lo**2)
+    fill = float(np.count_nonzero(inside)) / max(wedge_px, 1.0)
+    if fill < MIN_WEDGE_FILL:
+        raise ImageAnalysisError(
+            f"no fan-shaped stream found: the stream covers {100 * fill:.0f}% of the wedge between the fitted "
+            f"edges (at least {100 * MIN_WEDGE_FILL:.0f}% needed)")
     if confidence < min_confidence:
         why = ("the quantile refinement found no edge points" if not math.isfinite(disagreement) else
                f"the two edge estimators differ by {disagreement:.1f} deg")
