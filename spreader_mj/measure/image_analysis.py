@@ -97,6 +97,12 @@ MIN_REGION_SIDE_PX = 16
 MIN_WEDGE_FILL = 0.5
 # Below this confidence (see FanMeasurement) a fan is refused, not reported.
 MIN_CONFIDENCE = math.exp(-1.5)
+# Edge-angle standard error at which the confidence is 1/e.
+CONFIDENCE_SE_DEG = 0.5
+# Fewest rings about the outlet in which an edge must be found.
+MIN_EDGE_POINTS = 5
+# Least ratio of the stream's dot density to its surroundings' (stray dots, noise).
+MIN_CONTRAST = 4.0
 # Quantile levels of the slice envelopes matched to the envelope model.
 ENVELOPE_QUANTILES = (0.2, 0.7)
 
@@ -682,7 +688,7 @@ def preprocess(image, *, polarity: str = "auto", k: float = 4.0, blur_sigma: flo
     """
     gray = to_gray(image)
     residual = remove_background(gray, polarity=polarity, degree=background_degree, k=k)
-    residual = residual - local_background(residual, size_px=max(15, min(gray.shape) // 24))
+    residual = residual - local_background(residual, size_px=max(15, min(gray.shape) // 10))
     raw, t, blurred = threshold_foreground(residual, k=k, blur_sigma=blur_sigma, min_contrast=min_contrast)
     excluded = solid_regions(residual, raw)
     fg = remove_stray_components(raw & ~excluded)
@@ -866,6 +872,123 @@ def _envelope_edge_points(fg_xy, *, origin, direction, outward, t_lo, t_hi, n_ba
     e = _envelope_edge_offsets(np.array(xa), np.array(xb), a=q_a, b=q_b, rho=rho)
     tm = np.array(tm)
     return origin + tm[:, None] * direction + e[:, None] * outward
+
+
+PROFILE_BIN_DEG = 0.25
+# A crossing counts once the profile stays below the level for this long outward.
+PROFILE_HOLD_DEG = 3.0
+
+
+def _profile_edge_points(fg: np.ndarray, valid: np.ndarray, apex: np.ndarray, *, theta_l: float, theta_r: float,
+                         r_lo: float, r_hi: float, n_bands: int, rho: float):
+    """Edge points from the angular coverage profile of the stream, ring by ring about the apex.
+
+    In each of ``n_bands`` rings the share p(theta) of valid pixels that are
+    stream is turned into a dot density d = -ln(1 - p) (the Boolean model of
+    overlapping dots: coverage saturates, density adds up), which near an
+    edge is the centres' step smoothed by one dot; its half-way point between
+    the inside level (median between the current edges) and the outside
+    floor (stray dots, 5-15 deg outside) is the edge for dense and sparse
+    streams alike.  Pixels outside ``valid`` (image border, the split of a
+    dual image, solid shapes such as the machine) count neither as stream
+    nor as gap; a ring whose crossing lies where under 90 % of the pixels
+    are valid gives no point.  The crossing is the first, going outward from
+    the middle, after which the profile stays below the level for
+    PROFILE_HOLD_DEG (a gap between sparse dots does not).
+
+    Returns (left points, right points, contrast): points (n, 2) in pixels,
+    contrast the median ratio of inside density to outside floor.
+    """
+    h, w = fg.shape
+    if not (math.isfinite(theta_l) and math.isfinite(theta_r) and theta_l < theta_r and r_lo < r_hi):
+        return np.zeros((0, 2)), np.zeros((0, 2)), 0.0
+    yy, xx = np.mgrid[0:h, 0:w]
+    dx, dy = xx - apex[0], yy - apex[1]
+    r = np.hypot(dx, dy)
+    th = np.degrees(np.arctan2(dx, -dy))
+    lo_t, hi_t = theta_l - 20.0, theta_r + 20.0
+    sel = (r >= r_lo) & (r < r_hi) & (th >= lo_t) & (th < hi_t)
+    ring = ((r[sel] - r_lo) / (r_hi - r_lo) * n_bands).astype(int)
+    n_bins = int(math.ceil((hi_t - lo_t) / PROFILE_BIN_DEG))
+    b = np.minimum(((th[sel] - lo_t) / PROFILE_BIN_DEG).astype(int), n_bins - 1)
+    idx = ring * n_bins + b
+    size = n_bands * n_bins
+    total = np.bincount(idx, minlength=size).reshape(n_bands, n_bins).astype(np.float32)
+    val = np.bincount(idx, weights=valid[sel], minlength=size).reshape(n_bands, n_bins).astype(np.float32)
+    hit = np.bincount(idx, weights=fg[sel] & valid[sel], minlength=size).reshape(n_bands, n_bins).astype(np.float32)
+    centres = lo_t + PROFILE_BIN_DEG * (np.arange(n_bins) + 0.5)
+    hold = int(round(PROFILE_HOLD_DEG / PROFILE_BIN_DEG))
+    left, right, contrast = [], [], []
+    for k in range(n_bands):
+        r_mid = r_lo + (k + 0.5) * (r_hi - r_lo) / n_bands
+        # Smooth over about a dot's angular size (at least 0.5 deg): the ratio of smoothed counts.
+        sig = max(0.5, math.degrees(rho / r_mid)) / PROFILE_BIN_DEG
+        vs = cv2.GaussianBlur(val[k].reshape(1, -1), (0, 0), sig).ravel()
+        hs = cv2.GaussianBlur(hit[k].reshape(1, -1), (0, 0), sig).ravel()
+        ts = cv2.GaussianBlur(total[k].reshape(1, -1), (0, 0), sig).ravel()
+        with np.errstate(invalid="ignore", divide="ignore"):
+            p = np.where(vs > 0.5, hs / vs, np.nan)
+            okv = np.where(ts > 0, vs / ts, 0.0) >= 0.9
+        d = -np.log1p(-np.clip(p, 0.0, 0.98))
+        inside = (centres > theta_l + 0.2 * (theta_r - theta_l)) & (centres < theta_r - 0.2 * (theta_r - theta_l))
+        outside = ((centres > theta_l - 15) & (centres < theta_l - 5)) | ((centres > theta_r + 5) & (centres < theta_r + 15))
+        d_in = np.nanmedian(d[inside]) if np.any(inside & np.isfinite(d)) else np.nan
+        d_out = np.nanmedian(d[outside]) if np.any(outside & np.isfinite(d)) else 0.0
+        if not np.isfinite(d_in) or d_in <= 0:
+            continue
+        d_out = float(d_out) if np.isfinite(d_out) else 0.0
+        contrast.append(d_in / max(d_out, 1e-3 * d_in))
+        level = d_out + 0.5 * (d_in - d_out)
+        mid = int(np.clip(np.searchsorted(centres, 0.5 * (theta_l + theta_r)), 1, n_bins - 2))
+        for step, out in ((-1, left), (1, right)):
+            below = np.where(np.isfinite(d), d < level, False)
+            i = mid
+            found = None
+            while 0 < i < n_bins - 1:
+                j = i + step
+                stop = j + step * hold
+                if not 0 <= stop < n_bins:
+                    break
+                run = below[j:stop:step] if step > 0 else below[stop + 1:j + 1][::-1]
+                if below[j] and not below[i] and run.mean() >= 0.8:
+                    found = (i, j)
+                    break
+                i = j
+            if found is None:
+                continue
+            i, j = found
+            if not (okv[i] and okv[j] and np.isfinite(d[i]) and np.isfinite(d[j])):
+                continue
+            t = centres[i] + (centres[j] - centres[i]) * (d[i] - level) / max(d[i] - d[j], 1e-9)
+            out.append(apex + r_mid * _theta_direction(float(t)))
+    c = float(np.median(contrast)) if contrast else 0.0
+    return np.array(left).reshape(-1, 2), np.array(right).reshape(-1, 2), c
+
+
+def _robust_edge_fit(points: np.ndarray):
+    """Huber line fit, points farther than 3 robust sigmas (at least 2 px) dropped, refitted.
+
+    Returns (point, direction, RMS residual px, kept points, standard error
+    of the direction in degrees from the kept points' perpendicular scatter).
+    A ring whose crossing fell into a gap between sparse dots, or onto a
+    stray dot, gives a point far off the edge: it is dropped, and does not
+    count toward the standard error.
+    """
+    c, d, _ = fit_edge_line(points)
+    rel = points - c
+    res = rel[:, 0] * d[1] - rel[:, 1] * d[0]
+    mad = 1.4826 * float(np.median(np.abs(res - np.median(res))))
+    kept = points[np.abs(res) <= max(3.0 * mad, 2.0)]
+    if kept.shape[0] < 3:
+        return c, d, float(np.sqrt(np.mean(res**2))), kept, float("inf")
+    c, d, rms = fit_edge_line(kept)
+    rel = kept - c
+    t = rel @ d
+    res = rel[:, 0] * d[1] - rel[:, 1] * d[0]
+    spread = math.sqrt(float(np.sum((t - t.mean()) ** 2)))
+    dof = max(kept.shape[0] - 2, 1)
+    se = math.degrees(math.sqrt(float(np.sum(res**2)) / dof) / spread) if spread > 0 else float("inf")
+    return c, d, rms, kept, se
 
 
 def _away_from_boundary(points: np.ndarray, boundary_dist: np.ndarray, margin: float) -> np.ndarray:
@@ -1089,6 +1212,41 @@ def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, of
         cr_, dr, rr = fit_edge_line(pr)
         final = _Edges((cl, dl), (cr_, dr), rl, rr, pl.shape[0], pr.shape[0])
         a, _ = update_apex(a, final)
+    envelope_edges = final
+
+    # Final stage: the angular coverage profile, ring by ring; it sees the
+    # stream's dots wherever they are valid, not only the closed region's.
+    fg_all = pre.foreground & valid
+    profile = None
+    se = (float("inf"), float("inf"))
+    contrast = 0.0
+    for _ in range(3):
+        th_l, th_r = final.thetas
+        pl, pr, contrast = _profile_edge_points(fg_all, valid, a, theta_l=th_l, theta_r=th_r, r_lo=r_lo,
+                                                r_hi=r_hi, n_bands=max(n_bands, 12), rho=rho)
+        pl = _away_from_boundary(pl, bdist, margin)
+        pr = _away_from_boundary(pr, bdist, margin)
+        if pl.shape[0] < MIN_EDGE_POINTS or pr.shape[0] < MIN_EDGE_POINTS:
+            profile = None
+            break
+        ll, lr = _robust_edge_fit(pl), _robust_edge_fit(pr)
+        if ll[3].shape[0] < MIN_EDGE_POINTS or lr[3].shape[0] < MIN_EDGE_POINTS:
+            profile = None
+            break
+        profile = _Edges(ll[:2], lr[:2], ll[2], lr[2], ll[3].shape[0], lr[3].shape[0])
+        se = (ll[4], lr[4])
+        final = profile
+        a_new, moved = update_apex(a, profile)
+        if not moved or float(np.hypot(*(a_new - a))) < 0.5:
+            a = a_new
+            break
+        a = a_new
+        length = extent(a)
+        r_lo, r_hi = radii(length)
+    if profile is None:
+        raise ImageAnalysisError(
+            f"edges not measured with confidence: an edge was found in fewer than {MIN_EDGE_POINTS} rings about "
+            "the outlet (hidden, cut by the frame or the machine, or no edge stands out)")
 
     th_l, th_r = final.thetas
     if th_r - th_l < 0.5:
@@ -1109,10 +1267,13 @@ def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, of
         inner_line, outer_line = final.left, final.right
         inner_res, outer_res = final.res_left, final.res_right
 
-    # Two estimators of each edge, the quantile fit and the envelope model,
-    # see the same pixels in different ways; where they part, neither holds.
-    disagreement = max(abs(q_inner - inner), abs(q_outer - outer))
-    confidence = float(math.exp(-disagreement / 1.0)) if math.isfinite(disagreement) else 0.0
+    e_inner, e_outer = disc_angles(envelope_edges)
+    se_worst = max(se)
+    confidence = float(math.exp(-se_worst / CONFIDENCE_SE_DEG)) if math.isfinite(se_worst) else 0.0
+    if contrast < MIN_CONTRAST:
+        raise ImageAnalysisError(
+            f"no stream stands out: its dot density is only {contrast:.1f} times the surroundings' "
+            f"(at least {MIN_CONTRAST:g} needed)")
 
     # A fan fills the wedge between its edges: the closed stream covers most
     # of it.  A chain of specks that happens to give two straight "edges"
@@ -1126,11 +1287,9 @@ def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, of
             f"no fan-shaped stream found: the stream covers {100 * fill:.0f}% of the wedge between the fitted "
             f"edges (at least {100 * MIN_WEDGE_FILL:.0f}% needed)")
     if confidence < min_confidence:
-        why = ("the quantile refinement found no edge points" if not math.isfinite(disagreement) else
-               f"the two edge estimators differ by {disagreement:.1f} deg")
         raise ImageAnalysisError(
-            f"edges not measured with confidence: confidence {confidence:.2f} < {min_confidence:.2f} ({why}, "
-            f"{n_fg} stream pixels)")
+            f"edges not measured with confidence: confidence {confidence:.2f} < {min_confidence:.2f} (an edge's "
+            f"angle has a standard error of {se_worst:.2f} deg from the scatter of its edge points)")
 
     def to_image(line):
         c, d = line
