@@ -522,6 +522,10 @@ PHOTO_FANS = [
     photo_fans.PhotoCase(name="nx_leaning_in", disc="nx", edges={"nx": (-25.0, -5.0)}, n_dots=5000,
                          noise_sigma=8.0, seed=11),
 ]
+# From the benchmark set: the hopper's top bar touches the stream (a solid
+# joined to its merged core), and two streams that cross above the outlets.
+_BENCH = {c.name: c for c in photo_fans.benchmark_cases(24)}
+PHOTO_FANS += [_BENCH["fan04_nx"], _BENCH["fan23_dual"]]
 PHOTO_REFUSALS = [photo_fans.PhotoCase(name=f"{k}_{d}", disc=d, kind=k, noise_sigma=14.0, seed=50 + i)
                   for i, (k, d) in enumerate([("empty", "px"), ("noise", "nx"), ("blob", "px"), ("empty", "dual")])]
 
@@ -568,3 +572,23 @@ def test_photo_generator_truth_follows_the_convention():
     pre = ia.preprocess(img)
     ys, xs = np.nonzero(pre.foreground & (np.arange(img.shape[0])[:, None] < ay - 50))
     assert np.median(xs) < ax - 50
+
+
+def test_a_low_confidence_image_exits_non_zero(tmp_path, capsys):
+    # A stream plain to see whose density fades out instead of stopping: it
+    # has no edges to measure, so every edge fit is uncertain.
+    from spreader_mj import cli
+
+    case = photo_fans.PhotoCase(name="fuzzy", disc="px", kind="fuzzy", edges={"px": (-5.0, 30.0)},
+                                noise_sigma=8.0, seed=0)
+    img, _ = photo_fans.photo_fan(case)
+    assert ia.measure_fan(img, disc="px", min_confidence=0.0).confidence < ia.MIN_CONFIDENCE
+    path = tmp_path / "fuzzy.png"
+    cv2.imwrite(str(path), img)
+    for extra in ([], ["--json"]):
+        assert cli.main(["angle", str(path), *extra]) == 2
+        out, err = capsys.readouterr()
+        assert out == ""
+        assert "not measured with confidence" in err
+        assert "edge_deg" not in err and "scattering" not in err
+    assert not (tmp_path / "fuzzy_angles.png").exists()

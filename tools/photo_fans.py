@@ -25,7 +25,7 @@ vertical, positive when it leans away from the central plane.
 benchmark (``tools/bench_image_analysis.py``) and the tests measure: fans
 10-60 deg wide leaning either way, sparse and dense, for ``px``, ``nx`` and
 ``dual``, and the pictures that must be refused (no stream, pure noise, a
-blob of light at the outlet).
+blob of light at the outlet, a stream whose density fades out with no edge).
 
     python tools/photo_fans.py OUT_DIR      # writes the benchmark set as PNGs with truth.json
 """
@@ -42,7 +42,9 @@ import cv2
 import numpy as np
 
 WIDTH_PX, HEIGHT_PX = 960, 720
-KINDS = ("fan", "empty", "noise", "blob")
+KINDS = ("fan", "empty", "noise", "blob", "fuzzy")
+# A fuzzy stream's directions: normal about the middle, this share of the nominal width as sigma.
+FUZZY_SIGMA_SHARE = 0.4
 
 
 @dataclass(frozen=True)
@@ -54,8 +56,11 @@ class PhotoCase:
     ("px", "nx" or "dual").  ``n_dots`` per stream; ``falloff`` in [0, 2);
     ``noise_sigma`` in grey levels; ``dark_dots``: dark granules against a
     bright sky.  ``kind``: "fan" (must be measured), "empty" (the machine,
-    no stream), "noise" (pure noise and stray dots, no machine) or "blob"
-    (a smooth glare at the outlet): the last three must be refused.
+    no stream), "noise" (pure noise and stray dots, no machine), "blob"
+    (a smooth glare at the outlet) or "fuzzy" (a stream plain to see but
+    with no edges: its directions spread normally about the middle of
+    ``edges``, sigma FUZZY_SIGMA_SHARE of its width, so that its density
+    fades out instead of stopping): all but "fan" must be refused.
     """
 
     name: str
@@ -132,11 +137,16 @@ def _draw_machine(img: np.ndarray, apexes: dict, rng, dark_sky: bool) -> None:
                           grey - 45, -1, cv2.LINE_AA)
 
 
-def _stream_dots(rng, apex, inner_deg: float, outer_deg: float, disc: str, n: int, falloff: float) -> np.ndarray:
-    """(n, 2) dot centres spread uniformly in angle between the edges, areal density ~ r**-falloff."""
+def _stream_dots(rng, apex, inner_deg: float, outer_deg: float, disc: str, n: int, falloff: float,
+                 fuzzy: bool = False) -> np.ndarray:
+    """(n, 2) dot centres spread uniformly in angle between the edges, areal density ~ r**-falloff.
+
+    ``fuzzy``: spread normally about the middle instead (no edges).
+    """
     # Image angle from image-up, positive to the right; the px disc leans away toward the image left.
     lo, hi = (-outer_deg, -inner_deg) if disc == "px" else (inner_deg, outer_deg)
-    th = np.radians(rng.uniform(lo, hi, n))
+    th = np.radians(rng.normal(0.5 * (lo + hi), FUZZY_SIGMA_SHARE * (hi - lo), n) if fuzzy
+                    else rng.uniform(lo, hi, n))
     length = 0.8 * apex[1]
     p = 2.0 - falloff
     r0 = 0.02 * length
@@ -171,11 +181,12 @@ def photo_fan(case: PhotoCase) -> tuple[np.ndarray, dict]:
     if case.kind != "noise":
         _draw_machine(img, apexes, rng, case.dark_dots)
     dots = [rng.uniform((0, 0), (WIDTH_PX, HEIGHT_PX), (case.stray_dots, 2))]
-    if case.kind == "fan":
+    if case.kind in ("fan", "fuzzy"):
         for d, (i, o) in case.edges.items():
             if not -80.0 < i < o < 80.0:
                 raise ValueError(f"edges of {d} must satisfy -80 < inner < outer < 80, got {i}, {o}")
-            dots.append(_stream_dots(rng, apexes[d], i, o, d, case.n_dots, case.falloff))
+            dots.append(_stream_dots(rng, apexes[d], i, o, d, case.n_dots, case.falloff,
+                                     fuzzy=case.kind == "fuzzy"))
     layer = _dots_layer(rng, np.vstack(dots))
     if case.kind == "blob":
         # Glare at the outlet: a large smooth bright patch, no granules in it.
@@ -195,7 +206,7 @@ def photo_fan(case: PhotoCase) -> tuple[np.ndarray, dict]:
 
 
 def benchmark_cases(n: int = 24, *, seed: int = 2026) -> list[PhotoCase]:
-    """``n`` fans drawn at random (fixed seed) plus the eight pictures that must be refused.
+    """``n`` fans drawn at random (fixed seed) plus the ten pictures that must be refused.
 
     Fans: widths 10-60 deg, the inner edge -35..+15 deg (leaning toward or
     away from the central plane), px / nx / dual in turn, 1500-9000 dots per
@@ -223,6 +234,9 @@ def benchmark_cases(n: int = 24, *, seed: int = 2026) -> list[PhotoCase]:
                                       ("blob", "px"), ("blob", "nx"), ("empty", "nx"), ("noise", "nx")]):
         cases.append(PhotoCase(name=f"refuse{j}_{kind}_{disc}", disc=disc, kind=kind, noise_sigma=14.0,
                                stray_dots=120, dark_dots=j % 2 == 1, seed=seed + 100 + j))
+    for j, (disc, edges) in enumerate([("px", {"px": (-5.0, 30.0)}), ("nx", {"nx": (0.0, 45.0)})], start=8):
+        cases.append(PhotoCase(name=f"refuse{j}_fuzzy_{disc}", disc=disc, kind="fuzzy", edges=edges,
+                               noise_sigma=8.0, seed=seed + 100 + j))
     return cases
 
 

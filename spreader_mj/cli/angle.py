@@ -3,13 +3,13 @@
 Runs :mod:`spreader_mj.measure.image_analysis` on a render or a photograph, prints the
 angles (JSON with ``--json``) and writes an annotated copy next to the image
 as ``<stem>_angles.png``.  An image without a measurable stream is an error
-(exit status 2, the reason on stderr), never a number; so is a stream whose
-edges are not measured with confidence: ``confidence`` = exp(-D / 1 deg),
-D the larger disagreement, over the two edges, between the quantile-refined
-and the envelope-model edge, and a fan below
-``image_analysis.MIN_CONFIDENCE`` (0.22, D > 1.5 deg) is refused (see
-:class:`spreader_mj.measure.image_analysis.FanMeasurement`).  With
-``--disc dual`` both fans must pass.
+(exit status 2, the reason on stderr, nothing on stdout and no overlay),
+never a number; so is a stream whose edges are not measured with
+confidence: ``confidence`` = exp(-SE / 0.5 deg), SE the larger standard
+error of the two edge lines' angles from the scatter of their edge points,
+and a fan below ``image_analysis.MIN_CONFIDENCE`` (0.22, SE > 0.75 deg) is
+refused (see :class:`spreader_mj.measure.image_analysis.FanMeasurement`).
+With ``--disc dual`` both fans must pass.
 """
 
 from __future__ import annotations

@@ -27,6 +27,15 @@ to get within a degree of the truth:
   (random centres inside the edge, a Boolean model) in thin slices across
   each edge and solves for the edge and the local density together, which
   removes most of that drift (see ``_envelope_edge_offsets``).
+* the final edges come from the stream's angular coverage profile, ring by
+  ring about the outlet (``_profile_edge_points``): the crossing of each
+  edge, refined by fitting the Boolean model's density ramp where the mask
+  is not saturated (``_ramp_model_edge``), one point per ring, and a robust
+  line through the points.  Solid shapes (the machine, a glare), the image
+  border and, in a two-disc image, the other fan are left out of the
+  profile, and the scatter of the points gives each edge's standard error,
+  from which the confidence is taken: a fan whose edges cannot be measured
+  with confidence is refused (:class:`ImageAnalysisError`), never reported.
 
 Every stage's angles are kept in the result (``contour_*``, ``quantile_*``)
 so the study-style numbers can still be compared.
@@ -101,6 +110,8 @@ MIN_CONFIDENCE = math.exp(-1.5)
 CONFIDENCE_SE_DEG = 0.5
 # Fewest rings about the outlet in which an edge must be found.
 MIN_EDGE_POINTS = 5
+# Rings this many times thinner, from nearer the outlet, for an edge hidden farther out.
+NEAR_RING_FACTOR = 3
 # Least ratio of the stream's dot density to its surroundings' (stray dots, noise).
 MIN_CONTRAST = 4.0
 # Quantile levels of the slice envelopes matched to the envelope model.
@@ -137,17 +148,17 @@ class EdgeLine:
 class FanMeasurement:
     """The two edges of one disc's stream and the angles derived from them.
 
-    ``confidence`` in [0, 1] is ``exp(-D / 1 deg)``, where ``D`` is the larger, over the two edges, of the
-    disagreement between the quantile-refined edge and the final
-    (envelope-model) edge: two estimators that read the same pixels
-    differently agree within a few tenths of a degree on a clean stream and
-    part where the edge is hidden, cut or confused with something else
-    (``D`` undefined, confidence 0, where the quantile stage could not run).
-    :func:`measure_fan` and :func:`measure_dual` refuse a fan below
-    ``min_confidence`` (default :data:`MIN_CONFIDENCE` = exp(-1.5) = 0.22,
-    i.e. ``D`` > 1.5 deg): on the
-    photo-like benchmark (``tools/bench_image_analysis.py --photos``) every
-    fan measured at or above it was within 2.5 deg of the truth.
+    ``confidence`` in [0, 1] is ``exp(-SE / CONFIDENCE_SE_DEG)`` (0.5 deg),
+    SE the larger, over the two edges, of the standard error of the final
+    edge line's angle, from the scatter of its edge points (one per ring
+    about the outlet) about the fitted line.  An edge that is hidden, cut or
+    confused with something else gives scattered points (or too few: the fan
+    is refused outright).  :func:`measure_fan` and :func:`measure_dual`
+    refuse a fan below ``min_confidence`` (default :data:`MIN_CONFIDENCE` =
+    exp(-1.5) = 0.22, i.e. SE > 0.75 deg): on the photo-like benchmark
+    (``tools/bench_image_analysis.py --photos``) every fan measured at or
+    above it was within 2.5 deg of the truth, while fans refused below it
+    had errors up to 20 deg.
 
     ``contour_inner_edge_deg`` / ``contour_outer_edge_deg`` are the
     study-style values (Canny -> contours -> Huber line fits),
@@ -638,18 +649,24 @@ def local_background(residual: np.ndarray, *, size_px: int) -> np.ndarray:
     return cv2.morphologyEx(padded, cv2.MORPH_OPEN, kernel)[pad:-pad, pad:-pad]
 
 
-def solid_regions(residual: np.ndarray, mask: np.ndarray, *, window_px: int = 5, min_area_px: int = 80,
-                  margin_px: int = 4) -> np.ndarray:
-    """Foreground that is smooth, not granular: the machine's parts, a glare, a saturated core.
+def solid_regions(residual: np.ndarray, mask: np.ndarray, *, level: np.ndarray, window_px: int = 5,
+                  min_area_px: int = 80, margin_px: int = 4) -> np.ndarray:
+    """Foreground that is smooth, not granular, and not as bright as the granules: the machine, a glare.
 
     Granules have texture at their own scale (dots of different brightness
-    with gaps between them) however densely they lie; a disc, a blade, a
-    frame bar or a glare is flat up to the sensor noise.  A foreground pixel
-    is smooth where the residual's standard deviation over a ``window_px``
-    square is below twice the image's noise sigma (plus 2 grey levels for
-    noiseless renders).  Smooth patches of ``min_area_px`` or more whose
-    surroundings are not mostly granular foreground are returned, grown by ``margin_px`` so the edge points next to them are
-    dropped with the region boundary (``_away_from_boundary``).
+    with gaps between them); a disc, a blade, a frame bar or a glare is flat
+    up to the sensor noise.  A foreground pixel is smooth where the
+    residual's standard deviation over a ``window_px`` square is below twice
+    the image's noise sigma (plus 2 grey levels for noiseless renders).  A
+    stream so dense that its dots merged is smooth too, but it keeps the
+    granules' own brightness: a smooth pixel is stream when its ``level``
+    (the image above the smooth lighting, stream positive; averaged over the
+    window) reaches three quarters of the granular pixels' 90th percentile.
+    Judged pixel by pixel, a machine part that touches the merged core is
+    not taken for stream with it.  The other smooth patches of
+    ``min_area_px`` or more are returned, grown by ``margin_px`` so that the
+    edge points next to them are dropped with the region boundary
+    (``_away_from_boundary``).
     """
     r = np.asarray(residual, dtype=np.float32)
     m = np.asarray(mask, dtype=bool)
@@ -657,19 +674,17 @@ def solid_regions(residual: np.ndarray, mask: np.ndarray, *, window_px: int = 5,
     mean = cv2.boxFilter(r, -1, (window_px, window_px))
     var = cv2.boxFilter(r * r, -1, (window_px, window_px)) - mean * mean
     flat = m & (var < (2.0 * sigma + 2.0) ** 2)
+    granular_px = m & ~flat
+    lv = cv2.boxFilter(np.asarray(level, dtype=np.float32), -1, (window_px, window_px))
+    peak = float(np.percentile(lv[granular_px], 90)) if granular_px.any() else float("inf")
+    dim = flat & (lv < 0.75 * peak)
     # A 3 x 3 opening drops the odd flat pixel inside a dot.
-    flat = cv2.morphologyEx(flat.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(flat, connectivity=8)
-    # A flat patch ringed by granular foreground is the stream's own merged
-    # core, not a solid in front of or behind it: keep it as stream.
+    dim = cv2.morphologyEx(dim.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(dim, connectivity=8)
+    if n <= 1:
+        return np.zeros(m.shape, bool)
     grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
-    near = cv2.dilate(labels.astype(np.float32), grow).astype(np.int64)
-    ring = (labels == 0) & (near > 0)
-    granular = (m & ~flat.astype(bool))[ring]
-    ring_px = np.bincount(near[ring], minlength=n)
-    ring_granular = np.bincount(near[ring], weights=granular, minlength=n)
-    core = ring_granular > 0.5 * np.maximum(ring_px, 1)
-    big = np.flatnonzero((stats[:, cv2.CC_STAT_AREA] >= min_area_px) & ~core)
+    big = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= min_area_px)
     big = big[big > 0]
     if big.size == 0:
         return np.zeros(m.shape, bool)
@@ -681,16 +696,16 @@ def preprocess(image, *, polarity: str = "auto", k: float = 4.0, blur_sigma: flo
     """Steps (1)-(2): grayscale, background removal, blur, noise threshold, solids, stray removal, closing.
 
     The background is the smooth surface (uneven light) and then the local
-    scene (:func:`local_background`, a disc of a 24th of the smaller image
+    scene (:func:`local_background`, a disc of a tenth of the smaller image
     side); solid shapes (:func:`solid_regions`) are taken out of the
     foreground and marked ``excluded``, so that neither the machine nor a
     glare is measured as stream.
     """
     gray = to_gray(image)
-    residual = remove_background(gray, polarity=polarity, degree=background_degree, k=k)
-    residual = residual - local_background(residual, size_px=max(15, min(gray.shape) // 10))
+    lit = remove_background(gray, polarity=polarity, degree=background_degree, k=k)
+    residual = lit - local_background(lit, size_px=max(15, min(gray.shape) // 10))
     raw, t, blurred = threshold_foreground(residual, k=k, blur_sigma=blur_sigma, min_contrast=min_contrast)
-    excluded = solid_regions(residual, raw)
+    excluded = solid_regions(residual, raw, level=lit)
     fg = remove_stray_components(raw & ~excluded)
     spacing, diameter = estimate_dot_spacing(fg)
     closed = close_stream(fg, spacing_px=spacing, dot_diameter_px=diameter) if fg.any() else fg.copy()
@@ -886,15 +901,16 @@ def _profile_edge_points(fg: np.ndarray, valid: np.ndarray, apex: np.ndarray, *,
     In each of ``n_bands`` rings the share p(theta) of valid pixels that are
     stream is turned into a dot density d = -ln(1 - p) (the Boolean model of
     overlapping dots: coverage saturates, density adds up), which near an
-    edge is the centres' step smoothed by one dot; its half-way point between
-    the inside level (median between the current edges) and the outside
-    floor (stray dots, 5-15 deg outside) is the edge for dense and sparse
-    streams alike.  Pixels outside ``valid`` (image border, the split of a
+    edge is the centres' step smoothed by one dot.  Its half-way point
+    between the inside level (median between the current edges) and the
+    outside floor (stray dots, 5-15 deg outside) locates the edge roughly
+    (exactly only where the inside coverage does not saturate).  Pixels outside ``valid`` (image border, the split of a
     dual image, solid shapes such as the machine) count neither as stream
     nor as gap; a ring whose crossing lies where under 90 % of the pixels
     are valid gives no point.  The crossing is the first, going outward from
     the middle, after which the profile stays below the level for
-    PROFILE_HOLD_DEG (a gap between sparse dots does not).
+    PROFILE_HOLD_DEG (a gap between sparse dots does not), and is then
+    refined from the shape of the ramp around it (:func:`_ramp_model_edge`).
 
     Returns (left points, right points, contrast): points (n, 2) in pixels,
     contrast the median ratio of inside density to outside floor.
@@ -960,9 +976,63 @@ def _profile_edge_points(fg: np.ndarray, valid: np.ndarray, apex: np.ndarray, *,
             if not (okv[i] and okv[j] and np.isfinite(d[i]) and np.isfinite(d[j])):
                 continue
             t = centres[i] + (centres[j] - centres[i]) * (d[i] - level) / max(d[i] - d[j], 1e-9)
+            t = _ramp_model_edge(hit[k], val[k], total[k], centres, t, step=step, d_out=d_out, r_mid=r_mid,
+                                 rho=rho)
+            if t is None:
+                continue
             out.append(apex + r_mid * _theta_direction(float(t)))
     c = float(np.median(contrast)) if contrast else 0.0
     return np.array(left).reshape(-1, 2), np.array(right).reshape(-1, 2), c
+
+
+def _seg_area(y: np.ndarray) -> np.ndarray:
+    """Area of a unit disc on the far side of a line at signed distance y from its centre, for any y.
+
+    pi where the line lies a radius or more outside (y <= -1), pi / 2 at the
+    centre, 0 beyond +1: the share of a dot's possible centres, inside an
+    edge, that cover a point y dot radii outside it.
+    """
+    y = np.clip(y, -1.0, 1.0)
+    return np.arccos(y) - y * np.sqrt(1.0 - y * y)
+
+
+def _ramp_model_edge(hit, val, total, centres, t, *, step, d_out, r_mid, rho, p_max=0.9):
+    """One ring's edge from the shape of its density ramp: the Boolean model fitted where it is not saturated.
+
+    hit / val / total: (n_bins,) stream, valid and all pixel counts per
+    angular bin of width PROFILE_BIN_DEG centred at ``centres`` (deg); t:
+    the half-way crossing (deg), ``step`` +1 for an edge at larger angles,
+    -1 for one at smaller; d_out: the outside density floor; r_mid: the
+    ring's radius and rho the dot radius (px).  Within 4 rho of t the dot
+    density is modelled as d(x) = d_out + L * _seg_area((x - e) / rho)
+    (centres uniform up to the edge e, x px outward) and (L, e) are fitted
+    by least squares to the bins whose coverage is below ``p_max``.  The
+    half-way level needs the inside density, which a thresholded dense
+    stream cannot show (its mask is all but solid, coverage saturates): the
+    half-way crossing then lies outside the edge where the stream is dense
+    and inside it where sparse, which rotates the fitted edges toward the
+    axis.  The ramp's unsaturated flank fixes both L and e; an error in rho
+    moves e alike in every ring, which shifts the edge line but does not
+    turn it.  Returns the edge angle (deg), or None where too few bins fit.
+    """
+    x = (centres - t) * step * math.radians(1.0) * r_mid  # px, outward positive
+    sel = (np.abs(x) <= 4.0 * rho) & (val > 0) & (val >= 0.9 * total)
+    if np.count_nonzero(sel) < 6:
+        return None
+    p = hit[sel] / val[sel]
+    x = x[sel]
+    keep = p < p_max
+    if np.count_nonzero(keep) < 4:
+        return None
+    x, dd = x[keep], -np.log1p(-p[keep]) - d_out
+    e = np.arange(-3.0 * rho, 3.0 * rho, 0.05)
+    a = _seg_area((x[None, :] - e[:, None]) / rho)
+    aa = np.einsum("ij,ij->i", a, a)
+    lam = (a @ dd) / np.maximum(aa, 1e-12)
+    err = np.where((aa > 0) & (lam > 0), np.sum((dd[None, :] - lam[:, None] * a) ** 2, axis=1), np.inf)
+    if not np.isfinite(err).any():
+        return None
+    return t + step * math.degrees(float(e[int(np.argmin(err))]) / r_mid)
 
 
 def _robust_edge_fit(points: np.ndarray):
@@ -1220,12 +1290,25 @@ def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, of
     profile = None
     se = (float("inf"), float("inf"))
     contrast = 0.0
+    n_rings = max(n_bands, 12)
     for _ in range(3):
         th_l, th_r = final.thetas
         pl, pr, contrast = _profile_edge_points(fg_all, valid, a, theta_l=th_l, theta_r=th_r, r_lo=r_lo,
-                                                r_hi=r_hi, n_bands=max(n_bands, 12), rho=rho)
+                                                r_hi=r_hi, n_bands=n_rings, rho=rho)
         pl = _away_from_boundary(pl, bdist, margin)
         pr = _away_from_boundary(pr, bdist, margin)
+        if min(pl.shape[0], pr.shape[0]) < MIN_EDGE_POINTS:
+            # An edge hidden beyond a short way from the outlet (the other
+            # disc's stream crossing it): thinner rings from nearer the
+            # outlet, for that edge only; its standard error judges the
+            # shorter baseline.
+            r_near = max(2.0 * spacing, 4.0 * rho, 0.03 * length)
+            fl, fr, _ = _profile_edge_points(fg_all, valid, a, theta_l=th_l, theta_r=th_r, r_lo=r_near,
+                                             r_hi=r_hi, n_bands=NEAR_RING_FACTOR * n_rings, rho=rho)
+            if pl.shape[0] < MIN_EDGE_POINTS:
+                pl = _away_from_boundary(fl, bdist, margin)
+            if pr.shape[0] < MIN_EDGE_POINTS:
+                pr = _away_from_boundary(fr, bdist, margin)
         if pl.shape[0] < MIN_EDGE_POINTS or pr.shape[0] < MIN_EDGE_POINTS:
             profile = None
             break
@@ -1278,10 +1361,12 @@ def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, of
     # A fan fills the wedge between its edges: the closed stream covers most
     # of it.  A chain of specks that happens to give two straight "edges"
     # covers a sliver.
-    rr, tt = _polar(np.column_stack(np.nonzero(region)[::-1]).astype(float), a)
+    # Only the valid part of the wedge counts: the machine, the frame or
+    # another fan may hide the rest.
+    vy, vx = np.nonzero(valid)
+    rr, tt = _polar(np.column_stack([vx, vy]).astype(float), a)
     inside = (rr >= r_lo) & (rr <= r_hi) & (tt >= th_l) & (tt <= th_r)
-    wedge_px = 0.5 * math.radians(th_r - th_l) * (r_hi**2 - r_lo**2)
-    fill = float(np.count_nonzero(inside)) / max(wedge_px, 1.0)
+    fill = float(np.count_nonzero(region[vy[inside], vx[inside]])) / max(float(np.count_nonzero(inside)), 1.0)
     if fill < MIN_WEDGE_FILL:
         raise ImageAnalysisError(
             f"no fan-shaped stream found: the stream covers {100 * fill:.0f}% of the wedge between the fitted "
@@ -1411,13 +1496,40 @@ def measure_dual(image, *, roi=None, apex_px=None, apex_nx=None, split_x=None,
     cols = np.arange(w)[None, :]
     valid_px = np.broadcast_to(cols < sx, pre.foreground.shape)
     valid_nx = np.broadcast_to(cols >= sx, pre.foreground.shape)
-    kw = dict(offset=(x0, y0), radial_range=radial_range, n_bands=n_bands, edge_quantile=edge_quantile,
-              min_confidence=min_confidence)
+    kw = dict(offset=(x0, y0), radial_range=radial_range, n_bands=n_bands, edge_quantile=edge_quantile)
+    split = {"px": valid_px, "nx": valid_nx}
+    apexes = {"px": apex_px, "nx": apex_nx}
+    # First look: each fan on its side of the split, kept if confident.
+    first = {}
+    for d in DISCS:
+        try:
+            m = _measure_region(pre, split[d], disc=d, apex=apexes[d], min_confidence=0.0, **kw)
+        except ImageAnalysisError as exc:
+            first[d] = exc
+            continue
+        first[d] = m if m.confidence >= min_confidence else None
+    # Streams that cross: above the crossing each fan's side of the split
+    # holds the other's stream too, and an edge of one may run inside the
+    # other.  The other fan's wedge, where it was measured, is then left out
+    # like the machine, and the fan is measured again.
+    fans = {}
     try:
-        m_px = _measure_region(pre, valid_px, disc="px", apex=apex_px, **kw)
-        m_nx = _measure_region(pre, valid_nx, disc="nx", apex=apex_nx, **kw)
+        for d, other in (("px", "nx"), ("nx", "px")):
+            o = first[other]
+            wedge = _fan_wedge(pre.foreground.shape, o, (x0, y0), pad_px=2.0 * pre.dot_diameter_px) \
+                if isinstance(o, FanMeasurement) else None
+            own = pre.foreground & split[d]
+            if wedge is not None and np.count_nonzero(own & wedge) > 0.01 * max(np.count_nonzero(own), 1):
+                fans[d] = _measure_region(pre, split[d] & ~wedge, disc=d, apex=apexes[d],
+                                          min_confidence=min_confidence, **kw)
+            elif isinstance(first[d], Exception):
+                raise first[d]
+            else:
+                fans[d] = _measure_region(pre, split[d], disc=d, apex=apexes[d], min_confidence=min_confidence,
+                                          **kw) if first[d] is None else first[d]
     except ImageAnalysisError as exc:
         raise ImageAnalysisError(f"dual image: {exc}") from exc
+    m_px, m_nx = fans["px"], fans["nx"]
     return DualMeasurement(
         px=m_px,
         nx=m_nx,
@@ -1425,6 +1537,25 @@ def measure_dual(image, *, roi=None, apex_px=None, apex_nx=None, split_x=None,
         overlap_separation_deg=m_px.inner_edge_deg + m_nx.inner_edge_deg,
         split_x=float(sx + x0),
     )
+
+
+def _fan_wedge(shape, m: FanMeasurement, offset, *, pad_px: float) -> np.ndarray:
+    """(H, W) bool: the pixels between a measured fan's two edge lines, above its apex, grown by ``pad_px``."""
+    h, w = shape
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    x = xx + np.float32(offset[0]) - np.float32(m.apex_px[0])
+    y = yy + np.float32(offset[1]) - np.float32(m.apex_px[1])
+    d_in, d_out = np.array(m.inner_line.direction), np.array(m.outer_line.direction)
+    axis = d_in + d_out
+    inside = (x * axis[0] + y * axis[1]) > 0
+    for line in (m.inner_line, m.outer_line):
+        (cx, cy), (dx, dy) = line.point, line.direction
+        nx_, ny_ = -dy, dx
+        # Signed distance from the edge line, positive toward the fan's axis.
+        sign = 1.0 if (axis[0] * nx_ + axis[1] * ny_) > 0 else -1.0
+        dist = sign * ((xx + offset[0] - cx) * nx_ + (yy + offset[1] - cy) * ny_)
+        inside &= dist > -pad_px
+    return inside
 
 
 def mirror_single(m: FanMeasurement) -> dict[str, float]:
