@@ -157,8 +157,8 @@ class FanMeasurement:
     refuse a fan below ``min_confidence`` (default :data:`MIN_CONFIDENCE` =
     exp(-1.5) = 0.22, i.e. SE > 0.75 deg): on the photo-like benchmark
     (``tools/bench_image_analysis.py --photos``) every fan measured at or
-    above it was within 2.5 deg of the truth, while fans refused below it
-    had errors up to 20 deg.
+    above it was within 1.5 deg of the truth, while the fits refused below it
+    were off by up to 7 deg.
 
     ``contour_inner_edge_deg`` / ``contour_outer_edge_deg`` are the
     study-style values (Canny -> contours -> Huber line fits),
