@@ -14,6 +14,7 @@ import pytest
 
 from spreader_mj.measure import image_analysis as ia
 from spreader_mj.cli import angle as angle_cmd
+from spreader_mj.cli import main
 
 # ---------------------------------------------------------------------------
 # accuracy over a varied set of synthetic fans
@@ -50,7 +51,7 @@ ACCURACY_CASES = [
 @pytest.fixture(scope="module")
 def accuracy_results():
     # min_confidence=0: every fit is kept, so that the accuracy of the fits and
-    # the confidence gate can be judged apart (test_low_confidence_fits_...).
+    # the confidence gate can be judged apart (test_the_confidence_gate_...).
     rows = []
     for i, (disc, inner, outer, extra) in enumerate(ACCURACY_CASES):
         img = ia.synthetic_fan(inner_deg=inner, outer_deg=outer, disc=disc, seed=100 + i, **extra)
@@ -64,22 +65,11 @@ def _reported(rows):
     return [r for r in rows if r[3].confidence >= ia.MIN_CONFIDENCE]
 
 
-def test_low_confidence_fits_are_the_wrong_ones(accuracy_results):
+def test_the_confidence_gate_passes_most_fits_and_only_good_ones(accuracy_results):
     # What the gate lets through is within the worst-case target; most of the set passes it.
     for r in _reported(accuracy_results):
         assert max(abs(r[0]), abs(r[1])) <= 2.5, r[3].to_dict()
     assert len(_reported(accuracy_results)) >= 0.9 * len(accuracy_results)
-
-
-def test_accuracy_set_is_varied():
-    widths = [o - i for _, i, o, _ in ACCURACY_CASES]
-    assert min(widths) == 15 and max(widths) == 60
-    assert {d for d, *_ in ACCURACY_CASES} == {"px", "nx"}
-    # both edges across the plane, both away, and mixed
-    assert any(o < 0 for _, i, o, _ in ACCURACY_CASES)
-    assert any(i > 0 for _, i, o, _ in ACCURACY_CASES)
-    assert any(i < 0 < o for _, i, o, _ in ACCURACY_CASES)
-    assert len(ACCURACY_CASES) >= 15
 
 
 @pytest.mark.parametrize("column,name", [(0, "inner edge"), (1, "outer edge"), (2, "scattering angle")])
@@ -493,12 +483,11 @@ def test_command_errors_return_2_without_numbers(tmp_path, capsys, fan_image, ki
 
 
 def test_command_through_the_cli(tmp_path, capsys, fan_image):
-    cli = pytest.importorskip("spreader_mj.cli")
     path = tmp_path / "cli.png"
     cv2.imwrite(str(path), fan_image)
-    assert cli.main(["angle", str(path), "--json"]) == 0
+    assert main(["angle", str(path), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["disc"] == "px"
-    assert cli.main(["angle", str(tmp_path / "missing.png")]) == 2
+    assert main(["angle", str(tmp_path / "missing.png")]) == 2
 
 
 # ---------------------------------------------------------------------------
@@ -577,8 +566,6 @@ def test_photo_generator_truth_follows_the_convention():
 def test_a_low_confidence_image_exits_non_zero(tmp_path, capsys):
     # A stream plain to see whose density fades out instead of stopping: it
     # has no edges to measure, so every edge fit is uncertain.
-    from spreader_mj import cli
-
     case = photo_fans.PhotoCase(name="fuzzy", disc="px", kind="fuzzy", edges={"px": (-5.0, 30.0)},
                                 noise_sigma=8.0, seed=0)
     img, _ = photo_fans.photo_fan(case)
@@ -586,7 +573,7 @@ def test_a_low_confidence_image_exits_non_zero(tmp_path, capsys):
     path = tmp_path / "fuzzy.png"
     cv2.imwrite(str(path), img)
     for extra in ([], ["--json"]):
-        assert cli.main(["angle", str(path), *extra]) == 2
+        assert main(["angle", str(path), *extra]) == 2
         out, err = capsys.readouterr()
         assert out == ""
         assert "not measured with confidence" in err

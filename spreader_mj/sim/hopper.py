@@ -18,9 +18,9 @@ Two models, one clock
   parcel–steel (walls, floor, baffle, as priority geoms); no steel pairs, no
   discs, no ground. Contacts are soft and critically damped
   (``hopper.contact_timeconst_s``) and the CG solver stops at
-  ``hopper.solver_tolerance``: the one-step damper of the unit's contacts made
-  the pile's constraint problem so stiff that CG ran out of iterations at
-  ~5x the cost (measured). Settled islands sleep (MuJoCo sleeping,
+  ``hopper.solver_tolerance``: the one-step damper of the unit's contacts
+  makes the pile's constraint problem too stiff for CG (docs/full_machine.md,
+  "Measurements behind the hopper's settings"). Settled islands sleep (MuJoCo sleeping,
   ``hopper.sleep_tolerance_mps``).
 * The **full scene** (:func:`spreader_mj.machine.model.build_model`) holds the discs,
   the hopper's shell, the ground and a pool of the unit's parcels (SPEC size
@@ -36,9 +36,8 @@ across its fall, a hopper-parcel radius apart; nudged apart where two would
 overlap) and with its velocity. These
 fall ballistically (gravity and the flight model's drag, no contacts: the
 falling stream is dilute) until they come within :data:`INSERT_MARGIN_M` of a
-disc's bladed volume, and only then enter MuJoCo (``Stepper.place`` +
-``Stepper.adopt``), so the unit's model carries only the parcels near the
-discs. Parcels that never come near a disc land on the ground ballistically.
+disc's bladed volume, and only then enter MuJoCo (``Stepper.adopt``), so
+the unit's model carries only the parcels near the discs. Parcels that never come near a disc land on the ground ballistically.
 
 The baffle of both models follows the same schedule (closed until
 ``baffle_open_time_s``, then sliding ``baffle_opening_m`` along +y in
@@ -50,8 +49,7 @@ opens, with belt friction μ_steel·N (regularised below :data:`BELT_SLIP_MPS`),
 using the previous step's contact forces; the pile above follows by its own
 friction, so the conveyor, not the opening, meters a steady flow. With 0 there
 is no conveyor: the outlet drains what lies above it by gravity and the flow
-falls as the pile's slope recedes from the opening (measured: ~8.5 kg/s for
-0.25 s, then down to ~2 kg/s within a second for a 6 kg pile).
+falls as the pile's slope recedes from the opening (docs/full_machine.md).
 
 Measured feed
 -------------
@@ -86,6 +84,7 @@ import time
 
 import mujoco
 import numpy as np
+import tomli_w
 
 from spreader_mj.sim import events as ev
 from spreader_mj.machine import frames
@@ -93,7 +92,9 @@ from spreader_mj.config.derived import class_probabilities, sphere_mass_kg
 from spreader_mj.sim.flight import FlightModel, step as flight_step
 from spreader_mj.config.landings import LandingSet
 from spreader_mj.machine.hopper import build_hopper_model, expected_outlet_flow_kgps
-from spreader_mj.sim.stepping import GuardError
+from spreader_mj.sim.feeding import FeedOutputs, FeedPlan
+from spreader_mj.sim.guards import GuardError
+from spreader_mj.config.files import json_clean
 from spreader_mj.config.params import Config, ParameterError
 
 GENERATION_SPEED_MPS = 1.0
@@ -204,8 +205,11 @@ def landing_stats(rec: dict, rows: np.ndarray) -> dict | None:
 class HopperRun:
     """Fill, baffle and outlet of the full machine, driven alongside the full scene's Stepper.
 
-    Use ``simulate(config, stepper_hook=run.attach)``; after it returns,
-    :meth:`measurement` holds what was measured. One instance serves one run.
+    The full scene's feeder (:class:`~spreader_mj.sim.feeding.Feeder`;
+    :func:`~spreader_mj.sim.simulation.simulate` makes one and keeps it as the
+    result's ``feeder``): after the run, :meth:`measurement` holds what was
+    measured and :meth:`outputs` the files it adds to the run directory. One
+    instance serves one run; :meth:`run_alone` runs the hopper without the unit.
     """
 
     def __init__(self, config: Config):
@@ -280,19 +284,42 @@ class HopperRun:
 
     # -- wiring ----------------------------------------------------------------
 
-    def attach(self, stepper) -> None:
-        """``stepper_hook`` of :func:`spreader_mj.sim.simulation.simulate`: take over the feed."""
-        if stepper.plan.size:
-            raise ParameterError("the full scene is fed by its hopper; its feed plan must be empty")
-        self.stepper = stepper
+    @property
+    def spreading_start_s(self) -> float:
+        """Material reaches the discs once the baffle opens."""
+        return self.config.hopper.baffle_open_time_s
+
+    def releases(self) -> FeedPlan:
+        """Nothing for the stepper to release: the hopper places its parcels itself."""
+        return FeedPlan.empty()
+
+    def event_table(self, config: Config) -> ev.Events:
+        """One row per unit parcel the whole fill stands for (``config`` is the hopper's own)."""
         lay, E = self.layout, ev.Events.allocate(self.layout.rows)
         E.diameter_m[:] = self.row_diameter
         E.mass_kg[:] = lay.unit_parcel_mass_kg
         E.count[:] = E.mass_kg / sphere_mass_kg(E.diameter_m, self.config.material.particle_density_kgpm3)
-        stepper.events = E
+        return E
+
+    def start(self, stepper) -> None:
+        """Take over the feed of the full scene's ``stepper``: drive fill, baffle and outlet every round."""
+        if stepper.plan.size:
+            raise ParameterError("the full scene is fed by its hopper; its feed plan must be empty")
+        self.stepper = stepper
+        h = self.config.hopper
+        # the hopper's shell, with 3 cm above its walls
+        half_diag = math.sqrt((h.width_m / 2) ** 2 + (h.depth_m / 2) ** 2 + (h.height_m / 2 + 0.03) ** 2)
+        stepper.keep_near(np.array([0.0, 0.0, h.outlet_height_m + h.height_m / 2]), half_diag)
         self.main_baffle_act = stepper.m.actuator("baffle_motor").id
         self.phase_marks["start"] = self._marks()
-        stepper.round_hooks.append(self._round)
+        stepper.add_round_hook(self._round)
+
+    def outputs(self) -> FeedOutputs:
+        """``feed_measured.json`` (:meth:`measurement`), ``feed_landings.npz`` (:meth:`arrivals`)
+        and summary.json's ``feed_measured`` entry (:func:`feed_summary`)."""
+        measured = self.measurement()
+        return FeedOutputs(json_files={"feed_measured.json": measured}, landing_files={ARRIVALS_FILE: self.arrivals()},
+                           summary={"feed_measured": feed_summary(measured)})
 
     def _marks(self) -> dict:
         s = self.stepper
@@ -302,8 +329,8 @@ class HopperRun:
 
     # -- one round ----------------------------------------------------------------
 
-    def _round(self, t: float) -> None:
-        s = self.stepper
+    def _round(self, s, t: float) -> None:
+        """Round hook of the full scene's stepper ``s`` at time ``t``."""
         if not self._skipped:
             self._skipped = True
             t = self._fill_alone(t)
@@ -318,8 +345,8 @@ class HopperRun:
         s.d.ctrl[self.main_baffle_act] = baffle_schedule(self.config, t)[0]
         slots = s.active_slots()
         self.prev_rows = s.slot_parcel[slots].copy()
-        self.prev_pos = s._positions(slots).copy()
-        self.prev_vel = s._velocities(slots).copy()
+        self.prev_pos = s.positions(slots).copy()
+        self.prev_vel = s.velocities(slots).copy()
         if t >= self._next_record - 1e-12:
             self._record(t)
             self._next_record += RECORD_INTERVAL_S
@@ -356,12 +383,8 @@ class HopperRun:
                 self._record(t_h)
                 next_record += RECORD_INTERVAL_S
         self._next_record = next_record
-        d = s.d
-        for side, q, dof in zip(s.sides, s.spin_qpos, s.spin_dof):
-            d.qpos[q] = math.remainder(d.qpos[q] + d.qvel[dof] * (t_new - d.time), 2 * math.pi)
-        self.skipped_s = t_new - d.time
-        d.time = t_new
-        mujoco.mj_forward(s.m, d)
+        self.skipped_s = t_new - s.d.time
+        s.skip_to(t_new)
         return t_new
 
     def _advance_hopper(self, t: float) -> None:
@@ -573,7 +596,7 @@ class HopperRun:
             E.state[rows] = ev.LANDED
         if near.any():
             active = s.active_slots()
-            others = s._positions(active)
+            others = s.positions(active)
             others_r = s.radius[active]
             for a in np.flatnonzero(near):
                 row = int(self.fall_row[a])
@@ -585,17 +608,11 @@ class HopperRun:
                         continue
                     self.insert_overlaps += 1  # about to reach the unit: in it goes, overlapping
                 self.max_insert_nudge_m = max(self.max_insert_nudge_m, float(np.linalg.norm(p - p0)))
-                try:
-                    slot = s.slots.take(0, int(self.row_class[row]))
-                except Exception as exc:  # PoolExhausted
-                    raise GuardError("pool", t, f"{exc}; the hopper's outlet passes more than the pool "
-                                     f"was sized for: raise feed.pool_size") from None
-                s.place(slot, p, self.fall_vel[a])
+                # fed when it left the hopper
+                s.adopt(row, pos=p, vel=self.fall_vel[a], size_class=int(self.row_class[row]),
+                        feed_time_s=E.feed_time_s[row])
                 for key, value in zip(self.arrival, (row, t, p.tolist(), self.fall_vel[a].tolist())):
                     self.arrival[key].append(value)
-                feed_time = E.feed_time_s[row]
-                s.adopt(slot, row, t)
-                E.feed_time_s[row] = feed_time  # when it left the hopper
                 others = np.vstack([others, p])
                 others_r = np.append(others_r, r[a])
         keep = ~(near | down)
@@ -725,7 +742,7 @@ class HopperRun:
             if t >= self._next_record - 1e-12:
                 self._record(t)
                 self._next_record += RECORD_INTERVAL_S
-        return _clean(self.hopper_measurement(t_end))
+        return json_clean(self.hopper_measurement(t_end))
 
     def hopper_measurement(self, t_end: float) -> dict:
         """The hopper's part of the measurement: outlet flow, steady window, settling, cost."""
@@ -807,7 +824,7 @@ class HopperRun:
                           mass_kg=np.full(n, self.layout.unit_parcel_mass_kg), time_s=time_s - t0,
                           window_s=window)
 
-    def measurement(self, result=None) -> dict:
+    def measurement(self) -> dict:
         """Everything measured, as plain JSON-ready values (``feed_measured.json``)."""
         cfg, lay = self.config, self.layout
         s = self.stepper
@@ -857,7 +874,7 @@ class HopperRun:
             out["feed_settings"] = feed_settings(out, cfg)
         except ValueError:
             out["feed_settings"] = None
-        return _clean(out)
+        return json_clean(out)
 
 
 DEFINITIONS = {
@@ -879,22 +896,6 @@ DEFINITIONS = {
     "settle": ("left_while_closed counts hopper parcels that crossed the conversion plane or escaped before the "
                "baffle opened; kinetic energy is translational + rotational of all hopper parcels."),
 }
-
-
-def _clean(value):
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _clean(value.tolist())
-    if isinstance(value, (np.floating, float)):
-        return None if not math.isfinite(float(value)) else float(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.bool_):
-        return bool(value)
-    return value
 
 
 # -- the feed of the cheap scenes -------------------------------------------------
@@ -995,8 +996,6 @@ def feed_summary(measured: dict) -> dict:
 
 def feed_settings_toml(settings: dict, *, source: str = "") -> str:
     """TOML text of a ``[feed]`` section."""
-    lines = ["# [feed] of the single/dual scenes, measured on the full machine" + (f" ({source})" if source else ""),
-             "# `spreader-mj run --scene dual --config THIS_FILE` feeds the cheap scene like it", "", "[feed]"]
-    for key, value in settings.items():
-        lines.append(f"{key} = {value!r}")
-    return "\n".join(lines) + "\n"
+    header = ("# [feed] of the single/dual scenes, measured on the full machine" + (f" ({source})" if source else "")
+              + "\n# `spreader-mj run --scene dual --config THIS_FILE` feeds the cheap scene like it\n\n")
+    return header + tomli_w.dumps({"feed": json_clean(settings)})

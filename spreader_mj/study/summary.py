@@ -10,10 +10,12 @@ from pathlib import Path
 import numpy as np
 
 from spreader_mj.measure import metrics
+from spreader_mj.measure import pattern
 from spreader_mj.sim.events import PENDING
 from spreader_mj.machine.model import scene_sides
-from spreader_mj.config.params import to_dict
-from spreader_mj.sim.simulation import SimulationResult
+from spreader_mj.config.files import json_clean
+from spreader_mj.config.params import ParameterError, to_dict
+from spreader_mj.sim.simulation import SimulationResult, spreading_start_s
 
 NUMERICAL_ERROR_FILE = Path(__file__).resolve().parent / "numerical_error.json"
 """Where ``spreader-mj accuracy --install`` writes the table (package data of ``spreader_mj.study``)."""
@@ -88,16 +90,33 @@ def contact_fingerprint(config) -> dict:
     return {k: v for k, v in to_dict(config)["contact"].items() if k not in varied}
 
 
+FRICTION_TIMECONST_STEPS = 3.5
+"""``contact.friction_timeconst_s`` follows the step at this ratio (docs/contact_calibration.md)."""
+
+
+def numerical_error_key(*, timestep_s: float, integrator: str, cone: str, solver: str, speculative: bool,
+                        friction_steps: float) -> str:
+    """Key of ``numerical_error.json``'s entry for these solver settings.
+
+    ``dt=…,integrator=…,cone=…,solver=…,speculative=…``, with
+    ``,friction_timeconst_steps=…`` appended when the friction time constant
+    is not :data:`FRICTION_TIMECONST_STEPS` steps (an entry holds for its
+    ratio only). Written by ``spreader-mj accuracy``, read by every summary.
+    """
+    key = f"dt={timestep_s:g},integrator={integrator},cone={cone},solver={solver},speculative={speculative}"
+    if not math.isclose(friction_steps, FRICTION_TIMECONST_STEPS, rel_tol=1e-6):
+        key += f",friction_timeconst_steps={round(friction_steps, 6):g}"
+    return key
+
+
 def numerical_error(config) -> dict | None:
     """Measured numerical error of each metric at this run's solver settings, if studied."""
     table = numerical_error_table()
     if table is None:
         return None
     s, c = config.solver, config.contact
-    key = f"dt={s.timestep_s:g},integrator={s.integrator},cone={c.cone},solver={s.solver},speculative={c.speculative}"
-    steps = c.friction_timeconst_s / s.timestep_s  # the study's entries hold for this ratio only
-    if not math.isclose(steps, 3.5, rel_tol=1e-6):
-        key += f",friction_timeconst_steps={round(steps, 6):g}"
+    key = numerical_error_key(timestep_s=s.timestep_s, integrator=s.integrator, cone=c.cone, solver=s.solver,
+                              speculative=c.speculative, friction_steps=c.friction_timeconst_s / s.timestep_s)
     if table.get("contact") != contact_fingerprint(config):
         return {"note": "the contact model differs from the one the accuracy study measured "
                         "(rerun `spreader-mj accuracy --install`)", "study": table.get("source")}
@@ -107,16 +126,31 @@ def numerical_error(config) -> dict | None:
     return entry
 
 
-def _clean(value):
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    if isinstance(value, (np.floating, float)):
-        return None if not math.isfinite(float(value)) else float(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
+STAND_IN_MARGIN_S = 0.2
+"""Margin of :func:`steady_window_from_config` after spreading starts and before the run ends."""
+
+
+def steady_window_from_config(config) -> tuple[float, float]:
+    """Stand-in for summary.json's ``steady_window_s`` (not made on this branch): feed times
+    from ``STAND_IN_MARGIN_S`` after spreading starts to ``STAND_IN_MARGIN_S`` before the run ends."""
+    return spreading_start_s(config) + STAND_IN_MARGIN_S, config.run.duration_s - STAND_IN_MARGIN_S
+
+
+def spread_pattern(result: SimulationResult) -> dict:
+    """summary.json's ``spread_pattern``: the headline of :func:`spreader_mj.measure.pattern.spread_pattern`.
+
+    A run without a pattern (too short for the window, nothing landed) gets a ``note`` saying why.
+    """
+    window = steady_window_from_config(result.config)
+    try:
+        sp = pattern.spread_pattern(result.events, window_s=window, config=result.config)
+    except ParameterError as exc:
+        return {"steady_window_s": {"start": window[0], "end": window[1]}, "note": f"no spread pattern: {exc}"}
+    head = sp.headline()
+    if sp.not_landed_kg > 0:
+        head["note"] = (f"{sp.not_landed_kg:.3f} kg of the {sp.fed_kg:.3f} kg fed in the window had not landed "
+                        f"when the run ended; the pattern is of the landed parcels")
+    return head
 
 
 def build_summary(result: SimulationResult, *, wall_time_s: float) -> dict:
@@ -153,11 +187,12 @@ def build_summary(result: SimulationResult, *, wall_time_s: float) -> dict:
         "solver_checks": result.stats,
         "stopped": result.stopped,
         "numerical_error": numerical_error(result.config),
-        "definitions": dict(metrics.DEFINITIONS, particles_simulated=(
+        "spread_pattern": spread_pattern(result),
+        "definitions": dict(metrics.DEFINITIONS, **pattern.DEFINITIONS, particles_simulated=(
             "Number of parcels released; every figure rests on the parcels named in its own 'parcels' "
             "or 'particles' field. Each parcel stands for parcel_mass_kg of real material."),
             mass_balance_fed_kg="Mass of the parcels released up to the end of the run.",
             exit_speed_population=("Exit speeds are over thrown parcels: those that left the rim's sphere "
                                    "after touching the unit at a bookkeeping round.")),
     }
-    return _clean(summary)
+    return json_clean(summary)
