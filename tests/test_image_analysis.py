@@ -392,6 +392,29 @@ def test_stray_dots_do_not_reach_the_stream_region():
     assert b.outer_edge_deg == pytest.approx(a.outer_edge_deg, abs=0.5)
 
 
+# Cases 16 and 18 of tools/bench_image_analysis.py's make_cases(20, 2024): a
+# dense, bright core wider than local_background's disc.  Subtracted as scene,
+# the core left two thin sheets whose edges were 9 deg off (refused); the
+# smooth-background hypothesis measures them.
+DENSE_CORE_CASES = [
+    dict(inner_deg=-2.2587552200682808, outer_deg=45.02493170133911, disc="nx", n_dots=4960,
+         density_falloff=1.1426883948517361, noise_sigma=16.66913510815129, blur_sigma=0.0315276586987302,
+         lighting_gradient=0.5382897085694569, stray_dots=0, dot_radius_px=2.814929872890745, dark_dots=False,
+         apex=(330, 430), seed=2024016),
+    dict(inner_deg=12.636939636667485, outer_deg=40.41255684121955, disc="nx", n_dots=3933,
+         density_falloff=1.1710462459277347, noise_sigma=19.746687937984483, blur_sigma=1.2189592279962254,
+         lighting_gradient=0.5922001975642978, stray_dots=120, dot_radius_px=2.927051774958122, dark_dots=True,
+         apex=(318, 409), seed=2024018),
+]
+
+
+@pytest.mark.parametrize("case", DENSE_CORE_CASES, ids=["bench16", "bench18"])
+def test_a_dense_core_wider_than_the_scene_disc_is_measured(case):
+    m = ia.measure_fan(ia.synthetic_fan(**case), disc=case["disc"])
+    assert m.inner_edge_deg == pytest.approx(case["inner_deg"], abs=1.5)
+    assert m.outer_edge_deg == pytest.approx(case["outer_deg"], abs=1.5)
+
+
 def test_dot_spacing_grows_with_sparser_dots():
     dense = ia.estimate_dot_spacing(ia.preprocess(ia.synthetic_fan(inner_deg=0, outer_deg=40, seed=15,
                                                                    n_dots=3000)).foreground)

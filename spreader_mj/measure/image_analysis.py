@@ -37,6 +37,19 @@ to get within a degree of the truth:
   from which the confidence is taken: a fan whose edges cannot be measured
   with confidence is refused (:class:`ImageAnalysisError`), never reported.
 
+Two background hypotheses.  Behind a photographed stream there is a scene
+(the machine's hopper, the ground): subtracting the local scene
+(:func:`local_background`, a grey-level opening) measures the granules
+against it, and without it the hopper becomes stream.  But the opening
+cannot tell a scene from a merged stream core wider than its disc, which it
+subtracts too: the rest of the stream is then two thin sheets, the edges are
+refused (standard errors of 9-30 deg, honestly) or, in a milder case, pulled
+toward the axis by a degree with no rise in the standard error.  So each
+image is measured with the smooth surface as the only background and, where
+that fit is refused or not sure, with the local scene subtracted as well;
+the local-scene fit is kept only when it is clearly more confident
+(``_best_hypothesis``), and the image is refused only when both are.
+
 Every stage's angles are kept in the result (``contour_*``, ``quantile_*``)
 so the study-style numbers can still be compared.
 
@@ -108,6 +121,12 @@ MIN_WEDGE_FILL = 0.5
 MIN_CONFIDENCE = math.exp(-1.5)
 # Edge-angle standard error at which the confidence is 1/e.
 CONFIDENCE_SE_DEG = 0.5
+# At or above this confidence (edge SE <= 0.25 deg) the smooth-background fit
+# is kept without measuring the local-scene hypothesis (see _best_hypothesis).
+SURE_CONFIDENCE = math.exp(-0.5)
+# How many times smaller the local-scene fit's standard error must be to be
+# kept over the smooth-background fit.
+SCENE_SE_FACTOR = 2.0
 # Fewest rings about the outlet in which an edge must be found.
 MIN_EDGE_POINTS = 5
 # Rings this many times thinner, from nearer the outlet, for an edge hidden farther out.
@@ -692,18 +711,21 @@ def solid_regions(residual: np.ndarray, mask: np.ndarray, *, level: np.ndarray, 
 
 
 def preprocess(image, *, polarity: str = "auto", k: float = 4.0, blur_sigma: float = 1.0,
-               min_contrast: float = 8.0, background_degree: int = 2) -> Preprocessed:
+               min_contrast: float = 8.0, background_degree: int = 2, local_scene: bool = True) -> Preprocessed:
     """Steps (1)-(2): grayscale, background removal, blur, noise threshold, solids, stray removal, closing.
 
-    The background is the smooth surface (uneven light) and then the local
-    scene (:func:`local_background`, a disc of a tenth of the smaller image
-    side); solid shapes (:func:`solid_regions`) are taken out of the
-    foreground and marked ``excluded``, so that neither the machine nor a
-    glare is measured as stream.
+    The background is the smooth surface (uneven light) and then, with
+    ``local_scene``, the local scene (:func:`local_background`, a disc of a
+    tenth of the smaller image side); solid shapes (:func:`solid_regions`)
+    are taken out of the foreground and marked ``excluded``, so that neither
+    the machine nor a glare is measured as stream.  ``local_scene=False`` is
+    the other background hypothesis of :func:`measure_fan`: nothing but the
+    smooth surface behind the stream, so that a merged core wider than the
+    disc is kept as stream.
     """
     gray = to_gray(image)
     lit = remove_background(gray, polarity=polarity, degree=background_degree, k=k)
-    residual = lit - local_background(lit, size_px=max(15, min(gray.shape) // 10))
+    residual = lit - local_background(lit, size_px=max(15, min(gray.shape) // 10)) if local_scene else lit
     raw, t, blurred = threshold_foreground(residual, k=k, blur_sigma=blur_sigma, min_contrast=min_contrast)
     excluded = solid_regions(residual, raw, level=lit)
     fg = remove_stray_components(raw & ~excluded)
@@ -1430,12 +1452,49 @@ def measure_fan(image, *, disc: str = "px", roi=None, apex=None, polarity: str =
     _check_disc(disc)
     arr = _check_fit_args(image, radial_range, n_bands, edge_quantile)
     x0, y0, x1, y1 = _validate_roi(roi, arr.shape)
-    pre = preprocess(arr[y0:y1, x0:x1], polarity=polarity)
-    if not pre.foreground.any():
-        raise ImageAnalysisError("no stream found: nothing stands out of the background noise")
-    valid = np.ones(pre.foreground.shape, bool)
-    return _measure_region(pre, valid, disc=disc, apex=apex, offset=(x0, y0), radial_range=radial_range,
-                           n_bands=n_bands, edge_quantile=edge_quantile, min_confidence=min_confidence)
+
+    def measure(pre: Preprocessed) -> FanMeasurement:
+        if not pre.foreground.any():
+            raise ImageAnalysisError("no stream found: nothing stands out of the background noise")
+        valid = np.ones(pre.foreground.shape, bool)
+        return _measure_region(pre, valid, disc=disc, apex=apex, offset=(x0, y0), radial_range=radial_range,
+                               n_bands=n_bands, edge_quantile=edge_quantile, min_confidence=min_confidence)
+
+    return _best_hypothesis(arr[y0:y1, x0:x1], polarity=polarity, measure=measure,
+                            confidence=lambda m: m.confidence)
+
+
+def _best_hypothesis(image: np.ndarray, *, polarity: str, measure, confidence):
+    """``measure(preprocessed)`` under the two background hypotheses (see the module notes).
+
+    The smooth surface alone is tried first; where that fit is refused or
+    below :data:`SURE_CONFIDENCE`, the local scene is subtracted too and
+    measured again.  Of two fits the local-scene one is kept only when its
+    edge standard error is under 1 / :data:`SCENE_SE_FACTOR` of the other's:
+    subtracting the scene can only take stream away, from the edges inward,
+    a bias that does not show in the scatter of the edge points.  Raises the
+    local-scene hypothesis's :class:`ImageAnalysisError` when both are
+    refused.
+    """
+    def se_deg(m) -> float:
+        c = confidence(m)
+        return -CONFIDENCE_SE_DEG * math.log(c) if c > 0 else math.inf
+
+    try:
+        smooth = measure(preprocess(image, polarity=polarity, local_scene=False))
+    except ImageAnalysisError:
+        smooth = None
+    if smooth is not None and confidence(smooth) >= SURE_CONFIDENCE:
+        return smooth
+    try:
+        scene = measure(preprocess(image, polarity=polarity, local_scene=True))
+    except ImageAnalysisError:
+        if smooth is None:
+            raise
+        return smooth
+    if smooth is None or SCENE_SE_FACTOR * se_deg(scene) < se_deg(smooth):
+        return scene
+    return smooth
 
 
 def _split_column(fg: np.ndarray, spacing: float) -> float:
@@ -1481,13 +1540,26 @@ def measure_dual(image, *, roi=None, apex_px=None, apex_nx=None, split_x=None,
     """
     arr = _check_fit_args(image, radial_range, n_bands, edge_quantile)
     x0, y0, x1, y1 = _validate_roi(roi, arr.shape)
-    pre = preprocess(arr[y0:y1, x0:x1], polarity=polarity)
+    apexes = {"px": apex_px, "nx": apex_nx}
+
+    def measure(pre: Preprocessed) -> DualMeasurement:
+        return _measure_dual_pre(pre, offset=(x0, y0), apexes=apexes, split_x=split_x, radial_range=radial_range,
+                                 n_bands=n_bands, edge_quantile=edge_quantile, min_confidence=min_confidence)
+
+    return _best_hypothesis(arr[y0:y1, x0:x1], polarity=polarity, measure=measure,
+                            confidence=lambda m: min(m.px.confidence, m.nx.confidence))
+
+
+def _measure_dual_pre(pre: Preprocessed, *, offset, apexes, split_x, radial_range, n_bands, edge_quantile,
+                      min_confidence) -> DualMeasurement:
+    """:func:`measure_dual` on one preprocessed image (one background hypothesis)."""
+    x0, y0 = offset
     if np.count_nonzero(pre.foreground) < 2 * MIN_FOREGROUND_PX:
         raise ImageAnalysisError("no stream found: too few foreground pixels for two fans")
     if split_x is not None:
         sx = float(split_x) - x0
-    elif apex_px is not None and apex_nx is not None:
-        sx = 0.5 * (float(apex_px[0]) + float(apex_nx[0])) - x0
+    elif apexes["px"] is not None and apexes["nx"] is not None:
+        sx = 0.5 * (float(apexes["px"][0]) + float(apexes["nx"][0])) - x0
     else:
         sx = _split_column(pre.foreground, pre.spacing_px)
     w = pre.foreground.shape[1]
@@ -1498,7 +1570,6 @@ def measure_dual(image, *, roi=None, apex_px=None, apex_nx=None, split_x=None,
     valid_nx = np.broadcast_to(cols >= sx, pre.foreground.shape)
     kw = dict(offset=(x0, y0), radial_range=radial_range, n_bands=n_bands, edge_quantile=edge_quantile)
     split = {"px": valid_px, "nx": valid_nx}
-    apexes = {"px": apex_px, "nx": apex_nx}
     # First look: each fan on its side of the split, kept if confident.
     first = {}
     for d in DISCS:
