@@ -110,20 +110,24 @@ def test_friction_time_constant_must_scale_with_the_timestep():
     assert kept_fixed > 0.9  # the unscaled constant is too soft for a one-step impact
 
 
-def test_probes_use_the_model_settings():
-    m, _, _ = cal._surface_scene(DEFAULTS, "steel", 0.00375, 0.01)
-    pair = parts.steel_pair_settings(DEFAULTS)
+@pytest.mark.parametrize("config", [DEFAULTS, DEFAULTS.replace(contact={"steel_rolling_friction": 0.11,
+                                                                        "particle_rolling_friction": 0.1})],
+                         ids=["defaults", "rolling"])
+def test_probes_use_the_model_settings(config):
+    m, _, _ = cal._surface_scene(config, "steel", 0.00375, 0.01)
+    pair = parts.steel_pair_settings(config, radius_m=0.00375 / 2)
     assert m.npair == 1
     np.testing.assert_allclose(m.pair_solref[0], pair["solref"])
     np.testing.assert_allclose(m.pair_solreffriction[0], pair["solreffriction"])
     np.testing.assert_allclose(m.pair_solimp[0], pair["solimp"])
     np.testing.assert_allclose(m.pair_friction[0], pair["friction"])
     assert m.pair_dim[0] == pair["condim"]
-    geom = parts.particle_geom_settings(DEFAULTS)
+    geom = parts.particle_geom_settings(config, radius_m=0.00375 / 2)
     g = m.geom("p0").id
+    assert m.geom_condim[g] == geom["condim"]
     np.testing.assert_allclose(m.geom_solref[g], geom["solref"])
     np.testing.assert_allclose(m.geom_friction[g], geom["friction"])
     np.testing.assert_allclose(m.geom_solimp[g], geom["solimp"])
-    assert m.opt.cone == getattr(mujoco.mjtCone, f"mjCONE_{DEFAULTS.contact.cone.upper()}")
-    assert m.opt.timestep == DEFAULTS.solver.timestep_s
+    assert m.opt.cone == getattr(mujoco.mjtCone, f"mjCONE_{config.contact.cone.upper()}")
+    assert m.opt.timestep == config.solver.timestep_s
     assert m.opt.density == 0.0  # the contact alone: no air drag in the probes

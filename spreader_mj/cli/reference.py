@@ -12,7 +12,8 @@ import json
 import math
 import sys
 
-from spreader_mj.config.params import Contact, Geometry, Operation, ParameterError, load_config
+from spreader_mj.cli.common import add_config_arguments, config_from_args
+from spreader_mj.config.params import Contact, Geometry, Operation, ParameterError
 from spreader_mj.config.rules import Bounds, field_bounds
 from spreader_mj.config.values import parse_values
 from spreader_mj.study.reference import (DETACH_RULES, PHI0_BOUNDS, T_END_BOUNDS, BladeProblem, euler_dt_bounds,
@@ -62,20 +63,16 @@ def register(subparsers) -> None:
     p.add_argument("--euler-dt", default=None,
                    help="also run the study's explicit Euler scheme with this fixed step (s) and "
                         "report it under the key 'euler' (and its differences under 'euler_error')")
-    p.add_argument("--config", metavar="FILE", help="TOML file of parameters (see `spreader-mj params`)")
+    add_config_arguments(p)
     p.add_argument("--json", action="store_true", help="print a JSON list instead of a table")
     p.set_defaults(func=run_reference)
 
 
 def _solve_all(args: argparse.Namespace) -> list[dict]:
-    overrides: dict[str, dict] = {}
     rpm = _one(args.rpm, name="--rpm", bounds=field_bounds(Operation, "speed_rpm"))
     friction = _one(args.friction, name="--friction", bounds=field_bounds(Contact, "steel_friction"))
-    if rpm is not None:
-        overrides.setdefault("operation", {})["speed_rpm"] = rpm
-    if friction is not None:
-        overrides.setdefault("contact", {})["steel_friction"] = friction
-    base = load_config(args.config, overrides=overrides)  # validates every config field
+    base = config_from_args(args, operation={"speed_rpm": rpm},  # validates every config field
+                            contact={"steel_friction": friction})
     taus = ([base.geometry.tau_deg] if args.tau is None else
             parse_values(args.tau, name="--tau", bounds=field_bounds(Geometry, "tau_deg")))
     g = base.geometry
@@ -89,7 +86,7 @@ def _solve_all(args: argparse.Namespace) -> list[dict]:
     euler_dt = _one(getattr(args, "euler_dt", None), name="--euler-dt", bounds=euler_dt_bounds(t_end))
     rows = []
     for tau in taus:
-        config = load_config(args.config, overrides={**overrides, "geometry": {"tau_deg": tau}})
+        config = base.replace(geometry={"tau_deg": tau})
         problem = BladeProblem.from_config(config, particle_radius_m=radius, detach=args.detach)
         check_start(problem, r0_m=r0, height0_m=height0, phi0_deg=phi0, t_end_s=t_end, labels=_START_FLAGS)
         result = solve_reference(problem, r0_m=r0, height0_m=height0, phi0_deg=phi0, t_end_s=t_end)

@@ -5,13 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 from spreader_mj.study.jobs import RunFailed, run_job
 from spreader_mj.config.params import SCENES, ParameterError
-from spreader_mj.study.rundir import is_complete
-from spreader_mj.cli.common import add_config_arguments, config_from_args, parse_field_values
+from spreader_mj.study.rundir import FAILED_SUFFIX, is_complete
+from spreader_mj.cli.common import (add_config_arguments, check_feeds_in_time, check_output_location, config_from_args,
+                                    parse_field_values)
 
 
 def register(subparsers) -> None:
@@ -38,32 +38,22 @@ def register(subparsers) -> None:
 
 
 class Progress:
-    """A one-line progress bar on stderr (a line per 10 % when stderr is not a terminal)."""
+    """The simulated time as a ``tqdm`` bar on stderr (none when stderr is not a terminal)."""
 
     def __init__(self, total_s: float, *, stream=None):
-        self.total, self.stream = total_s, stream if stream is not None else sys.stderr
-        self.tty = self.stream.isatty()
-        self.start = time.perf_counter()
-        self.last_print = 0.0
-        self.last_decile = -1
+        from tqdm import tqdm
+
+        stream = stream if stream is not None else sys.stderr
+        self.bar = tqdm(total=total_s, file=stream, disable=not stream.isatty(), mininterval=0.2,
+                        bar_format="{l_bar}{bar}| t = {n:.2f}/{total:.2f} s [{elapsed}<{remaining}]")
 
     def __call__(self, t: float) -> None:
-        frac = min(t / self.total, 1.0) if self.total > 0 else 1.0
-        now = time.perf_counter()
-        decile = int(frac * 10)
-        if self.tty and now - self.last_print < 0.2 and frac < 1.0:
-            return
-        if not self.tty and decile == self.last_decile:
-            return
-        self.last_print, self.last_decile = now, decile
-        elapsed = now - self.start
-        eta = elapsed / frac - elapsed if frac > 0 else float("nan")
-        bar = "#" * int(frac * 30)
-        line = f"[{bar:<30}] {100 * frac:5.1f}%  t = {t:.2f}/{self.total:.2f} s  {elapsed:.0f} s, eta {eta:.0f} s"
-        self.stream.write(("\r" + line) if self.tty else line + "\n")
-        if self.tty and frac >= 1.0:
-            self.stream.write("\n")
-        self.stream.flush()
+        self.bar.update(min(t, self.bar.total) - self.bar.n)
+        if self.bar.n >= self.bar.total:
+            self.bar.close()
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 def run_run(args: argparse.Namespace) -> int:
@@ -76,10 +66,13 @@ def run_run(args: argparse.Namespace) -> int:
     if configs[0].run.scene == "particle":
         raise ParameterError("run.scene = 'particle' is for `spreader-mj reference`/accuracy; "
                              f"allowed here: {', '.join(SCENES[1:])}")
+    for config in configs:
+        check_feeds_in_time(config)
     base = Path(args.out)
     outs = ([base] if len(configs) == 1 else
             [base / f"tau{c.geometry.tau_deg:g}_rpm{c.operation.speed_rpm:g}" for c in configs])
     for out in outs:
+        check_output_location(out)
         if out.exists() and not args.force:
             state = "a complete run" if is_complete(out) else "something"
             raise ParameterError(f"--out {out} already holds {state}; pass --force to replace it")
@@ -87,13 +80,22 @@ def run_run(args: argparse.Namespace) -> int:
     for config, out in zip(configs, outs):
         if len(configs) > 1:
             print(f"τ = {config.geometry.tau_deg:g}°, {config.operation.speed_rpm:g} rpm → {out}", file=sys.stderr)
+        failed = out.with_name(out.name + FAILED_SUFFIX)
+        if failed.exists():
+            held = " (its recording included)" if (failed / "recording.rrd").exists() else ""
+            print(f"note: {failed}/ of an earlier attempt{held} is replaced by this run", file=sys.stderr)
+        progress = Progress(config.run.duration_s)
         try:
-            summary = run_job(config, out, render=args.render, rerun=args.rerun,
-                              progress=Progress(config.run.duration_s))
+            summary = run_job(config, out, render=args.render, rerun=args.rerun, progress=progress)
         except RunFailed as exc:
+            if exc.info.get("reason") == "interrupted":
+                print(f"spreader-mj run: interrupted: {exc}", file=sys.stderr)
+                return 130
             print(f"spreader-mj run: stopped: {exc}", file=sys.stderr)
             code = 3
             continue
+        finally:
+            progress.close()
         if args.json:
             print(json.dumps(summary, indent=2))
         else:
@@ -109,16 +111,33 @@ def _print_summary(s: dict, out: Path) -> None:
     t, v, f, m = s["throw_distance_m"], s["exit_speed_mps"], s["fan_particles"], s["mass_balance_kg"]
     print(f"run written to {out}/ ({s['particles_simulated']} parcels, {s['wall_time_s']:.1f} s wall "
           f"for {s['sim_time_s']:.2f} s simulated)")
+    if not s["particles_simulated"]:
+        why = (" (scene full: the hopper's baffle opens at hopper.baffle_open_time_s and the parcels then "
+               "fall to the discs)" if s.get("scene") == "full" else "")
+        print(f"  warning: no parcel was fed in {s['sim_time_s']:g} s{why}, so every figure is n/a; "
+              f"run longer", file=sys.stderr)
     print(f"  throw distance p50/p90/p95: {_fmt(t['p50'])} / {_fmt(t['p90'])} / {_fmt(t['p95'], ' m')}"
           f"  (mass-weighted landing y, {t.get('parcels', 0)} landed parcels)")
     print(f"  exit speed mean (p5–p95): {_fmt(v['mean'])} ({_fmt(v['p5'])}–{_fmt(v['p95'], ' m/s')})")
+    two = "two discs (one disc mirrored in x = 0)" if s.get("scene") == "single" else "two discs"
     print(f"  fan (particles): inner {_fmt(f['inner_edge_deg'], '°')}, outer {_fmt(f['outer_edge_deg'], '°')}, "
-          f"scattering {_fmt(f['scattering_angle_deg'], '°')}; two discs: overall "
+          f"scattering {_fmt(f['scattering_angle_deg'], '°')}; {two}: overall "
           f"{_fmt(f['overall_scattering_angle_deg'], '°')}, overlap/separation {_fmt(f['overlap_separation_deg'], '°')}")
+    snapshot_s = f.get("snapshot_time_s")
+    if snapshot_s is not None and s["sim_time_s"] < snapshot_s:
+        print(f"  no fan angles: the snapshot is at t = {snapshot_s:g} s (camera.snapshot_after_s after "
+              f"spreading starts) and the run ended at {s['sim_time_s']:g} s; run longer or lower "
+              f"camera.snapshot_after_s", file=sys.stderr)
+    elif f.get("note") and f["scattering_angle_deg"] is None:
+        print(f"  fan (particles): {f['note']}", file=sys.stderr)
     if "fan_image" in s and s["fan_image"]:
         fi = s["fan_image"]
         print(f"  fan (image): inner {_fmt(fi.get('inner_edge_deg'), '°')}, outer {_fmt(fi.get('outer_edge_deg'), '°')}, "
               f"scattering {_fmt(fi.get('scattering_angle_deg'), '°')}")
+        errors = [fi.get("error")] + [f"{side}: {fi[side]['error']}" for side in ("px", "nx")
+                                      if isinstance(fi.get(side), dict) and fi[side].get("error")]
+        for error in filter(None, errors):
+            print(f"  fan (image) not measured: {error}", file=sys.stderr)
     print(f"  mass (kg): fed {m['fed']:.3f} = landed {m['landed']:.3f} + airborne {m['airborne']:.3f} "
           f"+ on unit {m['on_unit']:.3f} + lost {m['lost']:.3f}")
     sp = s.get("spread_pattern") or {}
