@@ -27,6 +27,28 @@ to get within a degree of the truth:
   (random centres inside the edge, a Boolean model) in thin slices across
   each edge and solves for the edge and the local density together, which
   removes most of that drift (see ``_envelope_edge_offsets``).
+* the final edges come from the stream's angular coverage profile, ring by
+  ring about the outlet (``_profile_edge_points``): the crossing of each
+  edge, refined by fitting the Boolean model's density ramp where the mask
+  is not saturated (``_ramp_model_edge``), one point per ring, and a robust
+  line through the points.  Solid shapes (the machine, a glare), the image
+  border and, in a two-disc image, the other fan are left out of the
+  profile, and the scatter of the points gives each edge's standard error,
+  from which the confidence is taken: a fan whose edges cannot be measured
+  with confidence is refused (:class:`ImageAnalysisError`), never reported.
+
+Two background hypotheses.  Behind a photographed stream there is a scene
+(the machine's hopper, the ground): subtracting the local scene
+(:func:`local_background`, a grey-level opening) measures the granules
+against it, and without it the hopper becomes stream.  But the opening
+cannot tell a scene from a merged stream core wider than its disc, which it
+subtracts too: the rest of the stream is then two thin sheets, the edges are
+refused (standard errors of 9-30 deg, honestly) or, in a milder case, pulled
+toward the axis by a degree with no rise in the standard error.  So each
+image is measured with the smooth surface as the only background and, where
+that fit is refused or not sure, with the local scene subtracted as well;
+the local-scene fit is kept only when it is clearly more confident
+(``_best_hypothesis``), and the image is refused only when both are.
 
 Every stage's angles are kept in the result (``contour_*``, ``quantile_*``)
 so the study-style numbers can still be compared.
@@ -57,6 +79,7 @@ import numpy as np
 
 __all__ = [
     "ImageAnalysisError",
+    "MIN_CONFIDENCE",
     "EdgeLine",
     "FanMeasurement",
     "DualMeasurement",
@@ -71,6 +94,8 @@ __all__ = [
     "estimate_dot_spacing",
     "close_stream",
     "stream_contour_points",
+    "local_background",
+    "solid_regions",
     "preprocess",
     "fit_edge_line",
     "edge_angles_from_points",
@@ -89,6 +114,25 @@ DISCS = ("px", "nx")
 MIN_FOREGROUND_PX = 200
 # A region narrower than this cannot hold a fan plus the closing kernel.
 MIN_REGION_SIDE_PX = 16
+# Least share of the wedge between the fitted edges (within the fitted radii)
+# that the closed stream must cover.
+MIN_WEDGE_FILL = 0.5
+# Below this confidence (see FanMeasurement) a fan is refused, not reported.
+MIN_CONFIDENCE = math.exp(-1.5)
+# Edge-angle standard error at which the confidence is 1/e.
+CONFIDENCE_SE_DEG = 0.5
+# At or above this confidence (edge SE <= 0.25 deg) the smooth-background fit
+# is kept without measuring the local-scene hypothesis (see _best_hypothesis).
+SURE_CONFIDENCE = math.exp(-0.5)
+# How many times smaller the local-scene fit's standard error must be to be
+# kept over the smooth-background fit.
+SCENE_SE_FACTOR = 2.0
+# Fewest rings about the outlet in which an edge must be found.
+MIN_EDGE_POINTS = 5
+# Rings this many times thinner, from nearer the outlet, for an edge hidden farther out.
+NEAR_RING_FACTOR = 3
+# Least ratio of the stream's dot density to its surroundings' (stray dots, noise).
+MIN_CONTRAST = 4.0
 # Quantile levels of the slice envelopes matched to the envelope model.
 ENVELOPE_QUANTILES = (0.2, 0.7)
 
@@ -123,20 +167,17 @@ class EdgeLine:
 class FanMeasurement:
     """The two edges of one disc's stream and the angles derived from them.
 
-    ``confidence`` in [0, 1] is the product of four factors, each 1 when the
-    measurement looks sound:
-
-    * ``n_foreground_px / 2000`` capped at 1 (enough stream pixels);
-    * the number of radial bands that produced an edge point on the worse edge,
-      divided by 6, capped at 1 (the edge was seen over a useful length);
-    * ``exp(-e / 1 deg)`` where ``e`` is the angle that the worse edge's RMS
-      point-to-line residual subtends over the fitted radial span (straightness);
-    * ``exp(-d / 3 deg)`` where ``d`` is the mean disagreement between the
-      contour fit (the study's method) and the final edges (0.5 if the
-      contour fit failed).
-
-    On the synthetic test fans it falls below ~0.2 mainly for sparse, noisy
-    streams, where errors of 1-3 degrees occur.
+    ``confidence`` in [0, 1] is ``exp(-SE / CONFIDENCE_SE_DEG)`` (0.5 deg),
+    SE the larger, over the two edges, of the standard error of the final
+    edge line's angle, from the scatter of its edge points (one per ring
+    about the outlet) about the fitted line.  An edge that is hidden, cut or
+    confused with something else gives scattered points (or too few: the fan
+    is refused outright).  :func:`measure_fan` and :func:`measure_dual`
+    refuse a fan below ``min_confidence`` (default :data:`MIN_CONFIDENCE` =
+    exp(-1.5) = 0.22, i.e. SE > 0.75 deg): on the photo-like benchmark
+    (``tools/bench_image_analysis.py --photos``) every fan measured at or
+    above it was within 1.5 deg of the truth, while the fits refused below it
+    were off by up to 7 deg.
 
     ``contour_inner_edge_deg`` / ``contour_outer_edge_deg`` are the
     study-style values (Canny -> contours -> Huber line fits),
@@ -227,6 +268,7 @@ class Preprocessed:
     spacing_px: float  # centre-to-centre dot spacing
     dot_diameter_px: float
     closed: np.ndarray  # bool, foreground closed with a kernel scaled to the dot gaps
+    excluded: np.ndarray  # bool, solid shapes (machine, glare, merged core) and their margin: not measured
 
 
 # ----------------------------------------------------------------------------
@@ -607,17 +649,94 @@ def close_stream(mask: np.ndarray, *, spacing_px: float, dot_diameter_px: float,
     return closed[pad:-pad, pad:-pad].astype(bool)
 
 
+def local_background(residual: np.ndarray, *, size_px: int) -> np.ndarray:
+    """The scene behind the granules: a grey-level opening of the (noise-blurred) residual.
+
+    An opening with a disc of ``size_px`` removes every bright feature
+    narrower than the disc (granules, and the gaps between them in all but a
+    merged core) and keeps larger shapes at their own level: the machine's
+    hopper and chassis, the ground, a sky edge.  Subtracting it measures the
+    granules that pass in front of the machine against the machine, which a
+    smooth surface cannot (a photograph's hopper is a sharp-edged grey shape
+    right behind the stream).  It is taken on the unblurred residual: a blur
+    would fill the narrow gaps of a dense core, which would then be kept as
+    background.  The sensor noise lowers it by about two noise sigmas
+    everywhere alike, which the median-based threshold absorbs.
+    """
+    r = np.asarray(residual, dtype=np.float32)
+    if size_px < 3:
+        raise ValueError(f"size_px must be >= 3, got {size_px}")
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size_px | 1, size_px | 1))
+    pad = size_px
+    padded = cv2.copyMakeBorder(r, pad, pad, pad, pad, cv2.BORDER_REFLECT)
+    return cv2.morphologyEx(padded, cv2.MORPH_OPEN, kernel)[pad:-pad, pad:-pad]
+
+
+def solid_regions(residual: np.ndarray, mask: np.ndarray, *, level: np.ndarray, window_px: int = 5,
+                  min_area_px: int = 80, margin_px: int = 4) -> np.ndarray:
+    """Foreground that is smooth, not granular, and not as bright as the granules: the machine, a glare.
+
+    Granules have texture at their own scale (dots of different brightness
+    with gaps between them); a disc, a blade, a frame bar or a glare is flat
+    up to the sensor noise.  A foreground pixel is smooth where the
+    residual's standard deviation over a ``window_px`` square is below twice
+    the image's noise sigma (plus 2 grey levels for noiseless renders).  A
+    stream so dense that its dots merged is smooth too, but it keeps the
+    granules' own brightness: a smooth pixel is stream when its ``level``
+    (the image above the smooth lighting, stream positive; averaged over the
+    window) reaches three quarters of the granular pixels' 90th percentile.
+    Judged pixel by pixel, a machine part that touches the merged core is
+    not taken for stream with it.  The other smooth patches of
+    ``min_area_px`` or more are returned, grown by ``margin_px`` so that the
+    edge points next to them are dropped with the region boundary
+    (``_away_from_boundary``).
+    """
+    r = np.asarray(residual, dtype=np.float32)
+    m = np.asarray(mask, dtype=bool)
+    _, sigma = _robust_center_sigma(r)
+    mean = cv2.boxFilter(r, -1, (window_px, window_px))
+    var = cv2.boxFilter(r * r, -1, (window_px, window_px)) - mean * mean
+    flat = m & (var < (2.0 * sigma + 2.0) ** 2)
+    granular_px = m & ~flat
+    lv = cv2.boxFilter(np.asarray(level, dtype=np.float32), -1, (window_px, window_px))
+    peak = float(np.percentile(lv[granular_px], 90)) if granular_px.any() else float("inf")
+    dim = flat & (lv < 0.75 * peak)
+    # A 3 x 3 opening drops the odd flat pixel inside a dot.
+    dim = cv2.morphologyEx(dim.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(dim, connectivity=8)
+    if n <= 1:
+        return np.zeros(m.shape, bool)
+    grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
+    big = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= min_area_px)
+    big = big[big > 0]
+    if big.size == 0:
+        return np.zeros(m.shape, bool)
+    return cv2.dilate(np.isin(labels, big).astype(np.uint8), grow).astype(bool)
+
+
 def preprocess(image, *, polarity: str = "auto", k: float = 4.0, blur_sigma: float = 1.0,
-               min_contrast: float = 8.0, background_degree: int = 2) -> Preprocessed:
-    """Steps (1)-(2): grayscale, background removal, blur, noise threshold, stray removal, closing."""
+               min_contrast: float = 8.0, background_degree: int = 2, local_scene: bool = True) -> Preprocessed:
+    """Steps (1)-(2): grayscale, background removal, blur, noise threshold, solids, stray removal, closing.
+
+    The background is the smooth surface (uneven light) and then, with
+    ``local_scene``, the local scene (:func:`local_background`, a disc of a
+    tenth of the smaller image side); solid shapes (:func:`solid_regions`)
+    are taken out of the foreground and marked ``excluded``, so that neither
+    the machine nor a glare is measured as stream.  ``local_scene=False`` is
+    the other background hypothesis of :func:`measure_fan`: nothing but the
+    smooth surface behind the stream, so that a merged core wider than the
+    disc is kept as stream.
+    """
     gray = to_gray(image)
-    residual = remove_background(gray, polarity=polarity, degree=background_degree, k=k)
+    lit = remove_background(gray, polarity=polarity, degree=background_degree, k=k)
+    residual = lit - local_background(lit, size_px=max(15, min(gray.shape) // 10)) if local_scene else lit
     raw, t, blurred = threshold_foreground(residual, k=k, blur_sigma=blur_sigma, min_contrast=min_contrast)
-    fg = remove_stray_components(raw)
+    excluded = solid_regions(residual, raw, level=lit)
+    fg = remove_stray_components(raw & ~excluded)
     spacing, diameter = estimate_dot_spacing(fg)
     closed = close_stream(fg, spacing_px=spacing, dot_diameter_px=diameter) if fg.any() else fg.copy()
     return Preprocessed(gray=gray, residual=blurred, threshold=t, foreground=fg,
-                        spacing_px=spacing, dot_diameter_px=diameter, closed=closed)
+                        spacing_px=spacing, dot_diameter_px=diameter, closed=closed, excluded=excluded)
 
 
 # ----------------------------------------------------------------------------
@@ -796,6 +915,178 @@ def _envelope_edge_points(fg_xy, *, origin, direction, outward, t_lo, t_hi, n_ba
     return origin + tm[:, None] * direction + e[:, None] * outward
 
 
+PROFILE_BIN_DEG = 0.25
+# A crossing counts once the profile stays below the level for this long outward.
+PROFILE_HOLD_DEG = 3.0
+
+
+def _profile_edge_points(fg: np.ndarray, valid: np.ndarray, apex: np.ndarray, *, theta_l: float, theta_r: float,
+                         r_lo: float, r_hi: float, n_bands: int, rho: float):
+    """Edge points from the angular coverage profile of the stream, ring by ring about the apex.
+
+    In each of ``n_bands`` rings the share p(theta) of valid pixels that are
+    stream is turned into a dot density d = -ln(1 - p) (the Boolean model of
+    overlapping dots: coverage saturates, density adds up), which near an
+    edge is the centres' step smoothed by one dot.  Its half-way point
+    between the inside level (median between the current edges) and the
+    outside floor (stray dots, 5-15 deg outside) locates the edge roughly
+    (exactly only where the inside coverage does not saturate).  Pixels outside ``valid`` (image border, the split of a
+    dual image, solid shapes such as the machine) count neither as stream
+    nor as gap; a ring whose crossing lies where under 90 % of the pixels
+    are valid gives no point.  The crossing is the first, going outward from
+    the middle, after which the profile stays below the level for
+    PROFILE_HOLD_DEG (a gap between sparse dots does not), and is then
+    refined from the shape of the ramp around it (:func:`_ramp_model_edge`).
+
+    Returns (left points, right points, contrast): points (n, 2) in pixels,
+    contrast the median ratio of inside density to outside floor.
+    """
+    h, w = fg.shape
+    if not (math.isfinite(theta_l) and math.isfinite(theta_r) and theta_l < theta_r and r_lo < r_hi):
+        return np.zeros((0, 2)), np.zeros((0, 2)), 0.0
+    yy, xx = np.mgrid[0:h, 0:w]
+    dx, dy = xx - apex[0], yy - apex[1]
+    r = np.hypot(dx, dy)
+    th = np.degrees(np.arctan2(dx, -dy))
+    lo_t, hi_t = theta_l - 20.0, theta_r + 20.0
+    sel = (r >= r_lo) & (r < r_hi) & (th >= lo_t) & (th < hi_t)
+    ring = ((r[sel] - r_lo) / (r_hi - r_lo) * n_bands).astype(int)
+    n_bins = int(math.ceil((hi_t - lo_t) / PROFILE_BIN_DEG))
+    b = np.minimum(((th[sel] - lo_t) / PROFILE_BIN_DEG).astype(int), n_bins - 1)
+    idx = ring * n_bins + b
+    size = n_bands * n_bins
+    total = np.bincount(idx, minlength=size).reshape(n_bands, n_bins).astype(np.float32)
+    val = np.bincount(idx, weights=valid[sel], minlength=size).reshape(n_bands, n_bins).astype(np.float32)
+    hit = np.bincount(idx, weights=fg[sel] & valid[sel], minlength=size).reshape(n_bands, n_bins).astype(np.float32)
+    centres = lo_t + PROFILE_BIN_DEG * (np.arange(n_bins) + 0.5)
+    hold = int(round(PROFILE_HOLD_DEG / PROFILE_BIN_DEG))
+    left, right, contrast = [], [], []
+    for k in range(n_bands):
+        r_mid = r_lo + (k + 0.5) * (r_hi - r_lo) / n_bands
+        # Smooth over about a dot's angular size (at least 0.5 deg): the ratio of smoothed counts.
+        sig = max(0.5, math.degrees(rho / r_mid)) / PROFILE_BIN_DEG
+        vs = cv2.GaussianBlur(val[k].reshape(1, -1), (0, 0), sig).ravel()
+        hs = cv2.GaussianBlur(hit[k].reshape(1, -1), (0, 0), sig).ravel()
+        ts = cv2.GaussianBlur(total[k].reshape(1, -1), (0, 0), sig).ravel()
+        with np.errstate(invalid="ignore", divide="ignore"):
+            p = np.where(vs > 0.5, hs / vs, np.nan)
+            okv = np.where(ts > 0, vs / ts, 0.0) >= 0.9
+        d = -np.log1p(-np.clip(p, 0.0, 0.98))
+        inside = (centres > theta_l + 0.2 * (theta_r - theta_l)) & (centres < theta_r - 0.2 * (theta_r - theta_l))
+        outside = ((centres > theta_l - 15) & (centres < theta_l - 5)) | ((centres > theta_r + 5) & (centres < theta_r + 15))
+        d_in = np.nanmedian(d[inside]) if np.any(inside & np.isfinite(d)) else np.nan
+        d_out = np.nanmedian(d[outside]) if np.any(outside & np.isfinite(d)) else 0.0
+        if not np.isfinite(d_in) or d_in <= 0:
+            continue
+        d_out = float(d_out) if np.isfinite(d_out) else 0.0
+        contrast.append(d_in / max(d_out, 1e-3 * d_in))
+        level = d_out + 0.5 * (d_in - d_out)
+        mid = int(np.clip(np.searchsorted(centres, 0.5 * (theta_l + theta_r)), 1, n_bins - 2))
+        for step, out in ((-1, left), (1, right)):
+            below = np.where(np.isfinite(d), d < level, False)
+            i = mid
+            found = None
+            while 0 < i < n_bins - 1:
+                j = i + step
+                stop = j + step * hold
+                if not 0 <= stop < n_bins:
+                    break
+                run = below[j:stop:step] if step > 0 else below[stop + 1:j + 1][::-1]
+                if below[j] and not below[i] and run.mean() >= 0.8:
+                    found = (i, j)
+                    break
+                i = j
+            if found is None:
+                continue
+            i, j = found
+            if not (okv[i] and okv[j] and np.isfinite(d[i]) and np.isfinite(d[j])):
+                continue
+            t = centres[i] + (centres[j] - centres[i]) * (d[i] - level) / max(d[i] - d[j], 1e-9)
+            t = _ramp_model_edge(hit[k], val[k], total[k], centres, t, step=step, d_out=d_out, r_mid=r_mid,
+                                 rho=rho)
+            if t is None:
+                continue
+            out.append(apex + r_mid * _theta_direction(float(t)))
+    c = float(np.median(contrast)) if contrast else 0.0
+    return np.array(left).reshape(-1, 2), np.array(right).reshape(-1, 2), c
+
+
+def _seg_area(y: np.ndarray) -> np.ndarray:
+    """Area of a unit disc on the far side of a line at signed distance y from its centre, for any y.
+
+    pi where the line lies a radius or more outside (y <= -1), pi / 2 at the
+    centre, 0 beyond +1: the share of a dot's possible centres, inside an
+    edge, that cover a point y dot radii outside it.
+    """
+    y = np.clip(y, -1.0, 1.0)
+    return np.arccos(y) - y * np.sqrt(1.0 - y * y)
+
+
+def _ramp_model_edge(hit, val, total, centres, t, *, step, d_out, r_mid, rho, p_max=0.9):
+    """One ring's edge from the shape of its density ramp: the Boolean model fitted where it is not saturated.
+
+    hit / val / total: (n_bins,) stream, valid and all pixel counts per
+    angular bin of width PROFILE_BIN_DEG centred at ``centres`` (deg); t:
+    the half-way crossing (deg), ``step`` +1 for an edge at larger angles,
+    -1 for one at smaller; d_out: the outside density floor; r_mid: the
+    ring's radius and rho the dot radius (px).  Within 4 rho of t the dot
+    density is modelled as d(x) = d_out + L * _seg_area((x - e) / rho)
+    (centres uniform up to the edge e, x px outward) and (L, e) are fitted
+    by least squares to the bins whose coverage is below ``p_max``.  The
+    half-way level needs the inside density, which a thresholded dense
+    stream cannot show (its mask is all but solid, coverage saturates): the
+    half-way crossing then lies outside the edge where the stream is dense
+    and inside it where sparse, which rotates the fitted edges toward the
+    axis.  The ramp's unsaturated flank fixes both L and e; an error in rho
+    moves e alike in every ring, which shifts the edge line but does not
+    turn it.  Returns the edge angle (deg), or None where too few bins fit.
+    """
+    x = (centres - t) * step * math.radians(1.0) * r_mid  # px, outward positive
+    sel = (np.abs(x) <= 4.0 * rho) & (val > 0) & (val >= 0.9 * total)
+    if np.count_nonzero(sel) < 6:
+        return None
+    p = hit[sel] / val[sel]
+    x = x[sel]
+    keep = p < p_max
+    if np.count_nonzero(keep) < 4:
+        return None
+    x, dd = x[keep], -np.log1p(-p[keep]) - d_out
+    e = np.arange(-3.0 * rho, 3.0 * rho, 0.05)
+    a = _seg_area((x[None, :] - e[:, None]) / rho)
+    aa = np.einsum("ij,ij->i", a, a)
+    lam = (a @ dd) / np.maximum(aa, 1e-12)
+    err = np.where((aa > 0) & (lam > 0), np.sum((dd[None, :] - lam[:, None] * a) ** 2, axis=1), np.inf)
+    if not np.isfinite(err).any():
+        return None
+    return t + step * math.degrees(float(e[int(np.argmin(err))]) / r_mid)
+
+
+def _robust_edge_fit(points: np.ndarray):
+    """Huber line fit, points farther than 3 robust sigmas (at least 2 px) dropped, refitted.
+
+    Returns (point, direction, RMS residual px, kept points, standard error
+    of the direction in degrees from the kept points' perpendicular scatter).
+    A ring whose crossing fell into a gap between sparse dots, or onto a
+    stray dot, gives a point far off the edge: it is dropped, and does not
+    count toward the standard error.
+    """
+    c, d, _ = fit_edge_line(points)
+    rel = points - c
+    res = rel[:, 0] * d[1] - rel[:, 1] * d[0]
+    mad = 1.4826 * float(np.median(np.abs(res - np.median(res))))
+    kept = points[np.abs(res) <= max(3.0 * mad, 2.0)]
+    if kept.shape[0] < 3:
+        return c, d, float(np.sqrt(np.mean(res**2))), kept, float("inf")
+    c, d, rms = fit_edge_line(kept)
+    rel = kept - c
+    t = rel @ d
+    res = rel[:, 0] * d[1] - rel[:, 1] * d[0]
+    spread = math.sqrt(float(np.sum((t - t.mean()) ** 2)))
+    dof = max(kept.shape[0] - 2, 1)
+    se = math.degrees(math.sqrt(float(np.sum(res**2)) / dof) / spread) if spread > 0 else float("inf")
+    return c, d, rms, kept, se
+
+
 def _away_from_boundary(points: np.ndarray, boundary_dist: np.ndarray, margin: float) -> np.ndarray:
     """Keep points farther than margin from the analysed region's boundary.
 
@@ -822,6 +1113,40 @@ def _lowest_dense_point(region: np.ndarray, spacing: float) -> np.ndarray:
     return np.array([float(np.median(xs[near])), float(y_bot)])
 
 
+def _hull_apex(region: np.ndarray, spacing: float) -> np.ndarray:
+    """First apex guess: where the fan's two long hull sides meet, else its lowest dense point.
+
+    A fan's convex hull is a wedge: its longest side on either side of the
+    lowest vertex runs along an edge.  Extending the two meets at the outlet
+    even where the stream's lower part is hidden (a merged core or a machine
+    part in front of it, both excluded), where the lowest stream pixel is
+    far above the outlet.
+    """
+    ys, xs = np.nonzero(region)
+    hull = cv2.convexHull(np.column_stack([xs, ys]).astype(np.int32)).reshape(-1, 2).astype(float)
+    low = _lowest_dense_point(region, spacing)
+    if hull.shape[0] < 4:
+        return low
+    seg = np.roll(hull, -1, axis=0) - hull
+    length = np.hypot(seg[:, 0], seg[:, 1])
+    # A side, not the top: within 80 deg of the vertical.
+    steep = np.abs(seg[:, 1]) > np.cos(np.radians(80.0)) * length
+    mid_x = hull[:, 0] + 0.5 * seg[:, 0]
+    cx = float(np.median(xs))
+    sides = []
+    for on_side in (mid_x < cx, mid_x >= cx):
+        cand = np.flatnonzero(steep & on_side)
+        if cand.size == 0:
+            return low
+        sides.append(int(cand[np.argmax(length[cand])]))
+    (i, j) = sides
+    x = _intersect(hull[i], seg[i] / length[i], hull[j], seg[j] / length[j])
+    # The sides must meet below the stream's middle and not far below its lowest pixel.
+    if x is None or not (np.median(ys) < x[1] < ys.max() + (ys.max() - ys.min())):
+        return low
+    return x
+
+
 @dataclass
 class _Edges:
     """Working state of the two edge fits (region coordinates)."""
@@ -839,7 +1164,8 @@ class _Edges:
 
 
 def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, offset,
-                    radial_range: tuple[float, float], n_bands: int, edge_quantile: float) -> FanMeasurement:
+                    radial_range: tuple[float, float], n_bands: int, edge_quantile: float,
+                    min_confidence: float) -> FanMeasurement:
     """Measure one fan inside the boolean ``valid`` part of a preprocessed region."""
     ox, oy = offset
     spacing = pre.spacing_px
@@ -847,12 +1173,17 @@ def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, of
     # and none could be measured, 2 px stands in (the result is insensitive
     # to it within about a factor of two).
     rho = max(pre.dot_diameter_px / 2.0, 2.0)
+    # Solid shapes are boundaries like the image border: no edge point next to them.
+    valid = valid & ~pre.excluded
     closed = pre.closed & valid
     n, labels, stats, _ = cv2.connectedComponentsWithStats(closed.astype(np.uint8), connectivity=8)
     if n <= 1:
         raise ImageAnalysisError("no stream found: nothing stands out of the background noise")
-    main = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    region = labels == main
+    # A machine part in front of the stream (a frame bar, excluded as solid)
+    # cuts it in pieces: every piece of at least a sixth of the largest counts.
+    areas = stats[:, cv2.CC_STAT_AREA].copy()
+    areas[0] = 0
+    region = np.isin(labels, np.flatnonzero(areas >= areas.max() / 6.0))
     fg = pre.foreground & region
     n_fg = int(np.count_nonzero(fg))
     if n_fg < MIN_FOREGROUND_PX:
@@ -880,7 +1211,7 @@ def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, of
     margin = max(3.0, 1.5 * spacing, 2.0 * rho)
 
     apex_fixed = apex is not None
-    a = np.asarray(apex, float).reshape(2) - (ox, oy) if apex_fixed else _lowest_dense_point(region, spacing)
+    a = np.asarray(apex, float).reshape(2) - (ox, oy) if apex_fixed else _hull_apex(region, spacing)
 
     def extent(a_):
         r_, _ = _polar(fg_xy, a_)
@@ -977,6 +1308,54 @@ def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, of
         cr_, dr, rr = fit_edge_line(pr)
         final = _Edges((cl, dl), (cr_, dr), rl, rr, pl.shape[0], pr.shape[0])
         a, _ = update_apex(a, final)
+    envelope_edges = final
+
+    # Final stage: the angular coverage profile, ring by ring; it sees the
+    # stream's dots wherever they are valid, not only the closed region's.
+    fg_all = pre.foreground & valid
+    profile = None
+    se = (float("inf"), float("inf"))
+    contrast = 0.0
+    n_rings = max(n_bands, 12)
+    for _ in range(3):
+        th_l, th_r = final.thetas
+        pl, pr, contrast = _profile_edge_points(fg_all, valid, a, theta_l=th_l, theta_r=th_r, r_lo=r_lo,
+                                                r_hi=r_hi, n_bands=n_rings, rho=rho)
+        pl = _away_from_boundary(pl, bdist, margin)
+        pr = _away_from_boundary(pr, bdist, margin)
+        if min(pl.shape[0], pr.shape[0]) < MIN_EDGE_POINTS:
+            # An edge hidden beyond a short way from the outlet (the other
+            # disc's stream crossing it): thinner rings from nearer the
+            # outlet, for that edge only; its standard error judges the
+            # shorter baseline.
+            r_near = max(2.0 * spacing, 4.0 * rho, 0.03 * length)
+            fl, fr, _ = _profile_edge_points(fg_all, valid, a, theta_l=th_l, theta_r=th_r, r_lo=r_near,
+                                             r_hi=r_hi, n_bands=NEAR_RING_FACTOR * n_rings, rho=rho)
+            if pl.shape[0] < MIN_EDGE_POINTS:
+                pl = _away_from_boundary(fl, bdist, margin)
+            if pr.shape[0] < MIN_EDGE_POINTS:
+                pr = _away_from_boundary(fr, bdist, margin)
+        if pl.shape[0] < MIN_EDGE_POINTS or pr.shape[0] < MIN_EDGE_POINTS:
+            profile = None
+            break
+        ll, lr = _robust_edge_fit(pl), _robust_edge_fit(pr)
+        if ll[3].shape[0] < MIN_EDGE_POINTS or lr[3].shape[0] < MIN_EDGE_POINTS:
+            profile = None
+            break
+        profile = _Edges(ll[:2], lr[:2], ll[2], lr[2], ll[3].shape[0], lr[3].shape[0])
+        se = (ll[4], lr[4])
+        final = profile
+        a_new, moved = update_apex(a, profile)
+        if not moved or float(np.hypot(*(a_new - a))) < 0.5:
+            a = a_new
+            break
+        a = a_new
+        length = extent(a)
+        r_lo, r_hi = radii(length)
+    if profile is None:
+        raise ImageAnalysisError(
+            f"edges not measured with confidence: an edge was found in fewer than {MIN_EDGE_POINTS} rings about "
+            "the outlet (hidden, cut by the frame or the machine, or no edge stands out)")
 
     th_l, th_r = final.thetas
     if th_r - th_l < 0.5:
@@ -997,15 +1376,31 @@ def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, of
         inner_line, outer_line = final.left, final.right
         inner_res, outer_res = final.res_left, final.res_right
 
-    span = max(r_hi - r_lo, 1.0)
-    c_count = min(1.0, n_fg / 2000.0)
-    c_points = min(1.0, min(final.n_left, final.n_right) / 6.0)
-    c_straight = math.exp(-math.degrees(max(final.res_left, final.res_right) / span) / 1.0)
-    if contour_edges is None:
-        c_agree = 0.5
-    else:
-        c_agree = math.exp(-0.5 * (abs(c_inner - inner) + abs(c_outer - outer)) / 3.0)
-    confidence = float(np.clip(c_count * c_points * c_straight * c_agree, 0.0, 1.0))
+    e_inner, e_outer = disc_angles(envelope_edges)
+    se_worst = max(se)
+    confidence = float(math.exp(-se_worst / CONFIDENCE_SE_DEG)) if math.isfinite(se_worst) else 0.0
+    if contrast < MIN_CONTRAST:
+        raise ImageAnalysisError(
+            f"no stream stands out: its dot density is only {contrast:.1f} times the surroundings' "
+            f"(at least {MIN_CONTRAST:g} needed)")
+
+    # A fan fills the wedge between its edges: the closed stream covers most
+    # of it.  A chain of specks that happens to give two straight "edges"
+    # covers a sliver.
+    # Only the valid part of the wedge counts: the machine, the frame or
+    # another fan may hide the rest.
+    vy, vx = np.nonzero(valid)
+    rr, tt = _polar(np.column_stack([vx, vy]).astype(float), a)
+    inside = (rr >= r_lo) & (rr <= r_hi) & (tt >= th_l) & (tt <= th_r)
+    fill = float(np.count_nonzero(region[vy[inside], vx[inside]])) / max(float(np.count_nonzero(inside)), 1.0)
+    if fill < MIN_WEDGE_FILL:
+        raise ImageAnalysisError(
+            f"no fan-shaped stream found: the stream covers {100 * fill:.0f}% of the wedge between the fitted "
+            f"edges (at least {100 * MIN_WEDGE_FILL:.0f}% needed)")
+    if confidence < min_confidence:
+        raise ImageAnalysisError(
+            f"edges not measured with confidence: confidence {confidence:.2f} < {min_confidence:.2f} (an edge's "
+            f"angle has a standard error of {se_worst:.2f} deg from the scatter of its edge points)")
 
     def to_image(line):
         c, d = line
@@ -1034,13 +1429,13 @@ def _measure_region(pre: Preprocessed, valid: np.ndarray, *, disc: str, apex, of
 
 def measure_fan(image, *, disc: str = "px", roi=None, apex=None, polarity: str = "auto",
                 radial_range: tuple[float, float] = (0.12, 0.75), n_bands: int = 10,
-                edge_quantile: float = 0.01) -> FanMeasurement:
+                edge_quantile: float = 0.01, min_confidence: float = MIN_CONFIDENCE) -> FanMeasurement:
     """Measure one disc's stream: inner and outer edge angles and the scattering angle.
 
     image: HxW or HxWx3 (BGR) uint8 / uint16 / float.  roi: (x0, y0, x1, y1)
     pixel box to analyse.  apex: (x, y) of the outlet in full-image pixels, or
     None to estimate it as the intersection of the two fitted edges (started
-    from the lowest dense point of the stream).  With a given apex the edge
+    where the stream's hull sides meet, :func:`_hull_apex`).  With a given apex the edge
     lines are still fitted freely (a dot-radius offset must not rotate them);
     the apex only anchors the radial bands.  radial_range: the part of the
     stream, as fractions of its length from the apex, whose edges are fitted
@@ -1048,23 +1443,62 @@ def measure_fan(image, *, disc: str = "px", roi=None, apex=None, polarity: str =
     "bright" stream on a dark background (renders), "dark" particles against
     the sky, or "auto".  edge_quantile: the extreme angle quantile of the
     refinement (0.01 = the 1 % / 99 % of the notes); n_bands: radial bands
-    per edge.
+    per edge; min_confidence: the fan is refused below it (see
+    :class:`FanMeasurement`; 0 reports every fit that could be made).
 
     Raises:
       ImageAnalysisError: no stream stands out, too few stream pixels in the
-        region, no fan shape (the edges cannot be fitted or coincide), or a
-        roi that is empty, too small or outside the image.
+        region, no fan shape (the edges cannot be fitted or coincide), a
+        confidence below ``min_confidence``, or a roi that is empty, too
+        small or outside the image.
       ValueError: malformed arguments (disc, image shape, ranges).
     """
     _check_disc(disc)
     arr = _check_fit_args(image, radial_range, n_bands, edge_quantile)
     x0, y0, x1, y1 = _validate_roi(roi, arr.shape)
-    pre = preprocess(arr[y0:y1, x0:x1], polarity=polarity)
-    if not pre.foreground.any():
-        raise ImageAnalysisError("no stream found: nothing stands out of the background noise")
-    valid = np.ones(pre.foreground.shape, bool)
-    return _measure_region(pre, valid, disc=disc, apex=apex, offset=(x0, y0), radial_range=radial_range,
-                           n_bands=n_bands, edge_quantile=edge_quantile)
+
+    def measure(pre: Preprocessed) -> FanMeasurement:
+        if not pre.foreground.any():
+            raise ImageAnalysisError("no stream found: nothing stands out of the background noise")
+        valid = np.ones(pre.foreground.shape, bool)
+        return _measure_region(pre, valid, disc=disc, apex=apex, offset=(x0, y0), radial_range=radial_range,
+                               n_bands=n_bands, edge_quantile=edge_quantile, min_confidence=min_confidence)
+
+    return _best_hypothesis(arr[y0:y1, x0:x1], polarity=polarity, measure=measure,
+                            confidence=lambda m: m.confidence)
+
+
+def _best_hypothesis(image: np.ndarray, *, polarity: str, measure, confidence):
+    """``measure(preprocessed)`` under the two background hypotheses (see the module notes).
+
+    The smooth surface alone is tried first; where that fit is refused or
+    below :data:`SURE_CONFIDENCE`, the local scene is subtracted too and
+    measured again.  Of two fits the local-scene one is kept only when its
+    edge standard error is under 1 / :data:`SCENE_SE_FACTOR` of the other's:
+    subtracting the scene can only take stream away, from the edges inward,
+    a bias that does not show in the scatter of the edge points.  Raises the
+    local-scene hypothesis's :class:`ImageAnalysisError` when both are
+    refused.
+    """
+    def se_deg(m) -> float:
+        c = confidence(m)
+        return -CONFIDENCE_SE_DEG * math.log(c) if c > 0 else math.inf
+
+    try:
+        smooth = measure(preprocess(image, polarity=polarity, local_scene=False))
+    except ImageAnalysisError:
+        smooth = None
+    if smooth is not None and confidence(smooth) >= SURE_CONFIDENCE:
+        return smooth
+    try:
+        scene = measure(preprocess(image, polarity=polarity, local_scene=True))
+    except ImageAnalysisError:
+        if smooth is None:
+            raise
+        return smooth
+    if smooth is None or SCENE_SE_FACTOR * se_deg(scene) < se_deg(smooth):
+        return scene
+    return smooth
 
 
 def _split_column(fg: np.ndarray, spacing: float) -> float:
@@ -1092,7 +1526,8 @@ def _split_column(fg: np.ndarray, spacing: float) -> float:
 
 def measure_dual(image, *, roi=None, apex_px=None, apex_nx=None, split_x=None,
                  polarity: str = "auto", radial_range: tuple[float, float] = (0.12, 0.75),
-                 n_bands: int = 10, edge_quantile: float = 0.01) -> DualMeasurement:
+                 n_bands: int = 10, edge_quantile: float = 0.01,
+                 min_confidence: float = MIN_CONFIDENCE) -> DualMeasurement:
     """Measure both discs' fans in one image (px fan on the image left, nx on the right).
 
     The image is split at ``split_x`` (full-image column) or, if None, at the
@@ -1109,13 +1544,26 @@ def measure_dual(image, *, roi=None, apex_px=None, apex_nx=None, split_x=None,
     """
     arr = _check_fit_args(image, radial_range, n_bands, edge_quantile)
     x0, y0, x1, y1 = _validate_roi(roi, arr.shape)
-    pre = preprocess(arr[y0:y1, x0:x1], polarity=polarity)
+    apexes = {"px": apex_px, "nx": apex_nx}
+
+    def measure(pre: Preprocessed) -> DualMeasurement:
+        return _measure_dual_pre(pre, offset=(x0, y0), apexes=apexes, split_x=split_x, radial_range=radial_range,
+                                 n_bands=n_bands, edge_quantile=edge_quantile, min_confidence=min_confidence)
+
+    return _best_hypothesis(arr[y0:y1, x0:x1], polarity=polarity, measure=measure,
+                            confidence=lambda m: min(m.px.confidence, m.nx.confidence))
+
+
+def _measure_dual_pre(pre: Preprocessed, *, offset, apexes, split_x, radial_range, n_bands, edge_quantile,
+                      min_confidence) -> DualMeasurement:
+    """:func:`measure_dual` on one preprocessed image (one background hypothesis)."""
+    x0, y0 = offset
     if np.count_nonzero(pre.foreground) < 2 * MIN_FOREGROUND_PX:
         raise ImageAnalysisError("no stream found: too few foreground pixels for two fans")
     if split_x is not None:
         sx = float(split_x) - x0
-    elif apex_px is not None and apex_nx is not None:
-        sx = 0.5 * (float(apex_px[0]) + float(apex_nx[0])) - x0
+    elif apexes["px"] is not None and apexes["nx"] is not None:
+        sx = 0.5 * (float(apexes["px"][0]) + float(apexes["nx"][0])) - x0
     else:
         sx = _split_column(pre.foreground, pre.spacing_px)
     w = pre.foreground.shape[1]
@@ -1125,11 +1573,38 @@ def measure_dual(image, *, roi=None, apex_px=None, apex_nx=None, split_x=None,
     valid_px = np.broadcast_to(cols < sx, pre.foreground.shape)
     valid_nx = np.broadcast_to(cols >= sx, pre.foreground.shape)
     kw = dict(offset=(x0, y0), radial_range=radial_range, n_bands=n_bands, edge_quantile=edge_quantile)
+    split = {"px": valid_px, "nx": valid_nx}
+    # First look: each fan on its side of the split, kept if confident.
+    first = {}
+    for d in DISCS:
+        try:
+            m = _measure_region(pre, split[d], disc=d, apex=apexes[d], min_confidence=0.0, **kw)
+        except ImageAnalysisError as exc:
+            first[d] = exc
+            continue
+        first[d] = m if m.confidence >= min_confidence else None
+    # Streams that cross: above the crossing each fan's side of the split
+    # holds the other's stream too, and an edge of one may run inside the
+    # other.  The other fan's wedge, where it was measured, is then left out
+    # like the machine, and the fan is measured again.
+    fans = {}
     try:
-        m_px = _measure_region(pre, valid_px, disc="px", apex=apex_px, **kw)
-        m_nx = _measure_region(pre, valid_nx, disc="nx", apex=apex_nx, **kw)
+        for d, other in (("px", "nx"), ("nx", "px")):
+            o = first[other]
+            wedge = _fan_wedge(pre.foreground.shape, o, (x0, y0), pad_px=2.0 * pre.dot_diameter_px) \
+                if isinstance(o, FanMeasurement) else None
+            own = pre.foreground & split[d]
+            if wedge is not None and np.count_nonzero(own & wedge) > 0.01 * max(np.count_nonzero(own), 1):
+                fans[d] = _measure_region(pre, split[d] & ~wedge, disc=d, apex=apexes[d],
+                                          min_confidence=min_confidence, **kw)
+            elif isinstance(first[d], Exception):
+                raise first[d]
+            else:
+                fans[d] = _measure_region(pre, split[d], disc=d, apex=apexes[d], min_confidence=min_confidence,
+                                          **kw) if first[d] is None else first[d]
     except ImageAnalysisError as exc:
         raise ImageAnalysisError(f"dual image: {exc}") from exc
+    m_px, m_nx = fans["px"], fans["nx"]
     return DualMeasurement(
         px=m_px,
         nx=m_nx,
@@ -1137,6 +1612,25 @@ def measure_dual(image, *, roi=None, apex_px=None, apex_nx=None, split_x=None,
         overlap_separation_deg=m_px.inner_edge_deg + m_nx.inner_edge_deg,
         split_x=float(sx + x0),
     )
+
+
+def _fan_wedge(shape, m: FanMeasurement, offset, *, pad_px: float) -> np.ndarray:
+    """(H, W) bool: the pixels between a measured fan's two edge lines, above its apex, grown by ``pad_px``."""
+    h, w = shape
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    x = xx + np.float32(offset[0]) - np.float32(m.apex_px[0])
+    y = yy + np.float32(offset[1]) - np.float32(m.apex_px[1])
+    d_in, d_out = np.array(m.inner_line.direction), np.array(m.outer_line.direction)
+    axis = d_in + d_out
+    inside = (x * axis[0] + y * axis[1]) > 0
+    for line in (m.inner_line, m.outer_line):
+        (cx, cy), (dx, dy) = line.point, line.direction
+        nx_, ny_ = -dy, dx
+        # Signed distance from the edge line, positive toward the fan's axis.
+        sign = 1.0 if (axis[0] * nx_ + axis[1] * ny_) > 0 else -1.0
+        dist = sign * ((xx + offset[0] - cx) * nx_ + (yy + offset[1] - cy) * ny_)
+        inside &= dist > -pad_px
+    return inside
 
 
 def mirror_single(m: FanMeasurement) -> dict[str, float]:
