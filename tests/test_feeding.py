@@ -11,7 +11,7 @@ from spreader_mj.config.derived import class_probabilities, parcel_mass_kg
 from spreader_mj.sim.feeders import feeder_for
 from spreader_mj.sim.feeding import RELEASE_ALTERNATIVES, FeedPlan, plan_feed, release_times
 from spreader_mj.sim.hopper import HopperRun
-from spreader_mj.config.params import Config
+from spreader_mj.config.params import Config, ParameterError
 
 
 def test_mass_fractions_hold_within_sampling_error():
@@ -38,12 +38,20 @@ def test_parcel_mass_and_rate():
     assert len(t) == 2000 and np.all(np.diff(t) > 0) and t.max() < 2.0
 
 
-def test_pulsed_feed_releases_in_step_with_the_blades():
-    config = Config().replace(feed={"pulsed": True})
-    t = release_times(config, duration_s=1.0, rng=np.random.default_rng(0))
-    period = 2 * math.pi / (4 * 700 * math.pi / 30)
-    phase = (t % period) / period
-    assert len(t) == 1000 and phase.max() < 0.2 + 1e-9
+def test_pulsed_feed_releases_at_the_set_blade_phase():
+    # Blade k stands at φ = 90°·k at t = 0 and φ falls at ω: at time t the last blade
+    # to pass the feed point φ_f = 95° is (95° + ω t) mod 90° past it.
+    omega = 700 * math.pi / 30
+    period = 2 * math.pi / (4 * omega)
+    for phase_deg, duty in ((45.0, 0.2), (10.0, 0.5), (80.0, 0.0)):
+        config = Config().replace(feed={"pulsed": True, "pulse_blade_phase_deg": phase_deg, "pulse_duty": duty})
+        t = release_times(config, duration_s=1.0, rng=np.random.default_rng(0))
+        past = np.degrees(math.radians(95.0) + omega * t) % 90.0
+        lag = (past - phase_deg + 1e-6) % 90.0 - 1e-6  # blade turn since the pulse started (rounding at 0)
+        assert np.all(lag <= 90.0 * duty + 1e-6), (phase_deg, duty, lag.max())
+        assert len(np.unique(np.floor((t - t.min()) / period + 1e-9))) >= 20  # a pulse every blade passing
+        # the same parcels, less at most one pulse cut by the run's end
+        assert 1000 - 1000 * period - 1 <= len(t) <= 1000 and t.max() < 1.0
 
 
 def test_release_points_lie_on_the_far_side_and_do_not_overlap():
@@ -60,23 +68,89 @@ def test_release_points_lie_on_the_far_side_and_do_not_overlap():
         assert np.all(np.linalg.norm(later - plan.pos_m[i], axis=1) >= radii[j] + radii[i]), i
 
 
-def test_alternative_release_points_cover_the_same_patch_at_the_same_height():
+def test_release_and_alternative_points_fill_the_release_box():
     config = Config().replace(run={"scene": "dual"})
     f, g = config.feed, config.geometry
     plan = plan_feed(config, duration_s=0.2, seed=2)
     assert plan.alt_pos_m.shape == (plan.size, RELEASE_ALTERNATIVES, 3)
     tilt = math.radians(g.disc_tilt_deg)
+    radii = np.asarray(config.material.size_classes_mm)[plan.size_class] / 2000
     for side in (1, -1):
         rows = plan.disc == side
         axes = frames.disc_axes(side=side, tilt_rad=tilt)
         radial = frames.face_direction(side=side, tilt_rad=tilt, phi_rad=math.radians(f.feed_phi_deg))
         feed_point = frames.disc_centre(side=side, spacing_m=g.disc_spacing_m) + radial * f.feed_radius_m
-        rel = plan.alt_pos_m[rows] - feed_point
-        # same height off the face as the planned point, inside the square patch, and spread over it
-        assert np.allclose(rel @ axes[0], ((plan.pos_m[rows] - feed_point) @ axes[0])[:, None], atol=1e-12)
-        u, v = rel @ radial, rel @ np.cross(axes[0], radial)
-        assert np.abs(u).max() <= f.feed_spread_m and np.abs(v).max() <= f.feed_spread_m
+        for points in (plan.pos_m[rows][:, None, :], plan.alt_pos_m[rows]):
+            rel = points - feed_point
+            # sphere surfaces from inlet_gap_m to inlet_gap_m + inlet_height_m off the face, inside the square
+            gap = rel @ axes[0] - radii[rows][:, None]
+            assert gap.min() >= f.inlet_gap_m - 1e-12 and gap.max() <= f.inlet_gap_m + f.inlet_height_m + 1e-12
+            u, v = rel @ radial, rel @ np.cross(axes[0], radial)
+            assert np.abs(u).max() <= f.feed_spread_m and np.abs(v).max() <= f.feed_spread_m
         assert np.std(u) == pytest.approx(f.feed_spread_m / math.sqrt(3), rel=0.1)
+        assert np.std(gap) == pytest.approx(f.inlet_height_m / math.sqrt(12), rel=0.1)
+        # the -x disc's inlet velocity is the +x disc's mirrored through x = 0
+        vx, vy, vz = f.inlet_velocity_mps
+        np.testing.assert_array_equal(plan.vel_mps[rows], np.tile([side * vx, vy, vz], (rows.sum(), 1)))
+
+
+def test_a_plane_patch_moving_along_its_normal_is_the_old_patch():
+    # inlet_height_m = 0 and a velocity along −x′ of the +x disc: every release point lies
+    # inlet_gap_m off the face and moves toward it, on both discs (the mirror image of −x′ is
+    # the −x disc's −x′).
+    a = math.radians(75)
+    config = Config().replace(run={"scene": "dual"}, feed={"inlet_height_m": 0.0,
+                                                          "inlet_velocity_mps": (2.5 * math.sin(a), 0.0, -2.5 * math.cos(a))})
+    plan = plan_feed(config, duration_s=0.1, seed=1)
+    radii = np.asarray(config.material.size_classes_mm)[plan.size_class] / 2000
+    for side in (1, -1):
+        rows = plan.disc == side
+        x1 = frames.disc_axes(side=side, tilt_rad=a)[0]
+        centre = frames.disc_centre(side=side, spacing_m=config.geometry.disc_spacing_m)
+        np.testing.assert_allclose((plan.pos_m[rows] - centre) @ x1 - radii[rows], 0.03, atol=1e-12)
+        np.testing.assert_allclose(plan.vel_mps[rows], np.tile(-2.5 * x1, (rows.sum(), 1)), atol=1e-12)
+
+
+PEER_INLET = {"size_classes_mm": (5.0,), "mass_fractions": (1.0,)}
+"""The LIGGGHTS peer's feed: mono 5 mm spheres."""
+
+
+def _overlaps(plan, radii) -> int:
+    """Pairs of parcels that overlap at a later one's release, moving on at their release velocity."""
+    bad = 0
+    for i in range(1, plan.size):
+        j = slice(max(0, i - 200), i)
+        later = plan.pos_m[j] + plan.vel_mps[j] * (plan.time_s[i] - plan.time_s[j])[:, None]
+        bad += int(np.sum(np.linalg.norm(later - plan.pos_m[i], axis=1) < radii[j] + radii[i]))
+    return bad
+
+
+def test_a_falling_stream_through_the_peers_inlet_box_delivers_the_set_rate_without_overlaps():
+    # 1000 parcels/s of 5 mm spheres falling straight down at 2.5 m/s through a box of
+    # half-width 7.5 mm and 15 mm high: all 1000 fed in the second, none overlapping.
+    config = Config().replace(run={"scene": "single"}, material=PEER_INLET,
+                              feed={"parcels_per_second": 1000.0, "feed_spread_m": 0.0075, "inlet_height_m": 0.015,
+                                    "inlet_velocity_mps": (0.0, 0.0, -2.5)})
+    plan = plan_feed(config, duration_s=1.0, seed=4)
+    assert plan.size == 1000 and plan.time_s.max() < 1.0
+    assert np.all(np.diff(plan.time_s) > 0)
+    np.testing.assert_array_equal(plan.vel_mps, np.tile([0.0, 0.0, -2.5], (1000, 1)))
+    assert _overlaps(plan, np.full(plan.size, 0.0025)) == 0
+    # the box is 3-D: releases spread over its height, not one plane
+    x1 = frames.disc_axes(side=1, tilt_rad=math.radians(75))[0]
+    heights = (plan.pos_m - frames.disc_centre(side=1, spacing_m=config.geometry.disc_spacing_m)) @ x1
+    assert np.ptp(heights) > 0.013
+
+
+def test_an_inlet_too_slow_or_too_thin_for_its_feed_is_refused_naming_its_parameters():
+    # The same falling stream through the plane patch (height 0) or at 0.3 m/s would fill
+    # more of the box than random releases can clear.
+    for feed in ({"inlet_height_m": 0.0}, {"inlet_velocity_mps": (0.0, 0.0, -0.3)}):
+        config = Config().replace(run={"scene": "single"}, material=PEER_INLET,
+                                  feed={"feed_spread_m": 0.0075, "inlet_height_m": 0.015,
+                                        "inlet_velocity_mps": (0.0, 0.0, -2.5), **feed})
+        with pytest.raises(ParameterError, match=r"feed\.inlet_velocity_mps = .*feed\.inlet_height_m = .*allowed: at most"):
+            plan_feed(config, duration_s=0.5, seed=1)
 
 
 def test_nothing_is_fed_at_inlets_in_the_full_scene():

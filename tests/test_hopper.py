@@ -14,6 +14,7 @@ import pytest
 
 from spreader_mj.sim import events as ev
 from spreader_mj.cli import main
+from spreader_mj.machine import frames
 from spreader_mj.machine.hopper import build_hopper_model, check_hopper, hopper_layout
 from spreader_mj.sim.hopper import HopperRun, baffle_schedule, feed_settings, landing_stats
 from spreader_mj.config.landings import read_landings
@@ -213,7 +214,9 @@ def test_feed_command_writes_inlet_settings(full_run, tmp_path, capsys):
     assert config.feed.feed_phi_deg == pytest.approx(both["phi_deg_mean"], abs=1e-3)
     assert config.feed.feed_radius_m == pytest.approx(both["radius_m_mean"], abs=1e-5)
     assert 0 < config.feed.feed_spread_m <= 0.25 - both["radius_m_mean"]
-    assert config.feed.inlet_speed_mps == pytest.approx(both["normal_speed_mps_mean"], abs=1e-3)
+    tilt = math.radians(config.geometry.disc_tilt_deg)
+    assert config.feed.inlet_velocity_mps @ frames.disc_axes(side=1, tilt_rad=tilt)[0] == pytest.approx(
+        -both["normal_speed_mps_mean"], abs=1e-3)
     parcel = config.feed.feed_rate_kgps / 2 / config.feed.parcels_per_second
     assert parcel == pytest.approx(measured["layout"]["unit_parcel_mass_kg"], rel=1e-3)
     assert main(["feed", str(full_run), "--out", str(out), "--inlet", "patch"]) == 2  # no silent overwrite
@@ -240,7 +243,11 @@ def test_landing_statistics_of_a_known_arc():
     # A square patch with the same second moments: half-width √3 σ (rms of the two directions).
     assert f["feed_spread_m"] == pytest.approx(
         math.sqrt(3 * (s["spread_radial_m_std"] ** 2 + s["spread_tangential_m_std"] ** 2) / 2), rel=1e-3)
-    assert f["inlet_speed_mps"] == pytest.approx(0.65) and f["parcels_per_second"] == pytest.approx(4.0 / 2 / 0.003)
+    # 0.65 m/s toward the +x disc's face (−x′) and 2.4 m/s down it (−z′), in world axes
+    a = math.radians(75)
+    assert f["inlet_velocity_mps"] == pytest.approx([0.65 * math.sin(a) - 2.4 * math.cos(a), 0.0,
+                                                     -0.65 * math.cos(a) - 2.4 * math.sin(a)], abs=1e-4)
+    assert f["inlet_height_m"] == 0.0 and f["parcels_per_second"] == pytest.approx(4.0 / 2 / 0.003)
 
 
 @pytest.mark.slow

@@ -169,7 +169,7 @@ def exit_speed_figures(result) -> dict[str, float]:
     omega_r = config.operation.omega_radps * config.geometry.disc_radius_m
     g = config.material.gravity_mps2
     bound = (2.5 * omega_r + math.sqrt(2 * g * (config.geometry.disc_height_m + 2.0)) + 5.0
-             + config.feed.inlet_speed_mps)
+             + float(np.linalg.norm(config.feed.inlet_velocity_mps)))
     v = result.events.exit_vel_mps
     ok = np.all(np.isfinite(v), axis=1)
     peak = float(np.linalg.norm(v[ok], axis=1).max()) if ok.any() else math.nan

@@ -21,7 +21,8 @@ def register(subparsers) -> None:
                     "feed. --inlet landings (default): the inlets draw from the measured arrival states "
                     "(feed.landings_file; with --out they are written beside it as STEM_landings.npz) at the "
                     "measured rate (feed_rate_kgps, parcels_per_second). --inlet patch: the square patch's "
-                    "summary of them (feed_phi_deg, feed_radius_m, feed_spread_m, inlet_gap_m, inlet_speed_mps, "
+                    "summary of them (feed_phi_deg, feed_radius_m, feed_spread_m, inlet_gap_m, inlet_height_m = 0, "
+                    "inlet_velocity_mps, "
                     "feed_rate_kgps, parcels_per_second). Use it with `spreader-mj run --scene dual --config FEED.toml`.")
     p.add_argument("run_dir", metavar="RUN_DIR", help="run directory of a full-scene run")
     p.add_argument("--out", help="TOML file to write (default: print it)")

@@ -33,3 +33,13 @@ def sphere_mass_kg(diameter_m, density_kgpm3: float):
     # the last bit between machines, and the golden run compares bits.
     d = np.asarray(diameter_m, float)
     return density_kgpm3 * math.pi / 6.0 * (d * d * d)
+
+
+def inlet_velocity_mps(config: Config, *, side: int) -> np.ndarray:
+    """Release velocity of disc ``side``'s patch inlet in world axes, shape (3,).
+
+    ``feed.inlet_velocity_mps`` is the +x disc's; the -x disc's inlet is its
+    mirror image through x = 0 (as the two discs' axes are), so x changes sign.
+    """
+    vx, vy, vz = config.feed.inlet_velocity_mps
+    return np.array([side * vx, vy, vz], float)

@@ -26,7 +26,7 @@ import tomli_w
 from spreader_mj.config.landings import read_landings
 from spreader_mj.config.shipped import resolve_config_path, shipped_names
 from spreader_mj.config.rules import (NONNEGATIVE, POSITIVE, UNIT, Bounds, ParameterError, bounded, check_fields,
-                                      one_of, out_of_range)
+                                      components, one_of, out_of_range)
 
 SCENES = ("particle", "single", "dual", "full")
 INTEGRATORS = ("Euler", "implicitfast", "implicit", "RK4")
@@ -222,19 +222,40 @@ class Feed:
     feed_radius_m: float = bounded(0.08, NONNEGATIVE)
     """Assumption: radius r_f on the face where the feed lands."""
     feed_spread_m: float = bounded(0.03, NONNEGATIVE)
-    """Half-width of the square inlet patch around the feed point."""
+    """Half-width of the square inlet patch around the feed point (along the face's radial and
+    tangential directions)."""
     inlet_gap_m: float = bounded(0.03, NONNEGATIVE)
-    """Gap between a released sphere and the face (along x′)."""
-    inlet_speed_mps: float = bounded(2.5, NONNEGATIVE)
-    """Speed of released parcels toward the face (≈ a fall of 0.3 m from the hopper)."""
+    """Gap between a released sphere and the face (along x′) at the release box's near side."""
+    inlet_height_m: float = bounded(0.03, NONNEGATIVE)
+    """Height of the release box above the face, along x′ (the face normal, "height above the
+    face" as in the landing sets): releases are spread uniformly over the patch and over heights
+    inlet_gap_m … inlet_gap_m + inlet_height_m, so a falling stream, which moves mostly along the
+    nearly upright face, crosses the box through a cross-section of 2·feed_spread_m by about
+    inlet_height_m instead of the patch's thin edge. 0: the square patch (one plane)."""
+    inlet_velocity_mps: tuple[float, float, float] = components((0.17, -0.28, -2.50), -20.0, 20.0)
+    """Velocity (x, y, z) of released parcels in world axes, as fed to the +x disc (disc_px);
+    the -x disc's inlet is its mirror image through x = 0, so it gets (-x, y, z), just as the
+    disc axes x′, y′, z′ of the two discs mirror each other (landing sets are mirrored the same
+    way). Default: the free fall from the hopper outlet measured on the ``full`` scene, the
+    mass-weighted mean arrival velocity of its steady window (default hopper, fill 0.6 s, opening
+    at 0.4 s, 398 arrivals: (0.17, −0.28, −2.50) m/s, standard deviations (0.23, 0.26, 0.43);
+    docs/parameters.md): 2.5 m/s down, i.e. a fall of about 0.32 m, slightly outward (+x on
+    disc_px) and toward the far side (−y). The old patch's release along −x′ at 2.5 m/s is
+    (2.415, 0, −0.647)."""
     pulsed: bool = False
     """Release in step with the blades instead of continuously."""
+    pulse_blade_phase_deg: float = bounded(45.0, 0.0, 360.0, hi_inclusive=False)
+    """With pulsed: how far (deg) the last blade has turned past the feed point φ_f when a pulse
+    starts, taken modulo the blade spacing 360/blades_per_disc (45: the blades midway, at 4 blades)."""
+    pulse_duty: float = bounded(0.2, UNIT)
+    """With pulsed: the share of each blade-passing period over which a pulse's parcels are
+    released (0: all at once, an instantaneous pulse)."""
     landings_file: str = ""
     """A measured landing set (``feed_landings.npz`` of a ``full`` run, :mod:`spreader_mj.config.landings`)
     the inlets draw from instead of the square patch: each parcel's size, release position and
     velocity are one measured arrival state of its disc, in that disc's axes, so a set measured
-    on one disc feeds the other mirrored. Empty: the patch (feed_phi_deg, feed_radius_m,
-    feed_spread_m, inlet_gap_m, inlet_speed_mps). A relative path in a TOML file is relative to
+    on one disc feeds the other mirrored. Empty: the patch's release box (feed_phi_deg,
+    feed_radius_m, feed_spread_m, inlet_gap_m, inlet_height_m, inlet_velocity_mps). A relative path in a TOML file is relative to
     that file's directory."""
     landings_timing: str = one_of("steady", LANDINGS_TIMINGS)
     """With landings_file: "steady" releases at parcels_per_second (continuous or pulsed) states

@@ -1,7 +1,8 @@
 """Allowed values of a parameter, kept on the dataclass field that holds it.
 
-A field declares its rule with :func:`bounded` (an interval) or :func:`one_of`
-(a set of names); the rule lives in the field's metadata under :data:`RULE`.
+A field declares its rule with :func:`bounded` (an interval), :func:`components`
+(a fixed-length vector whose every component lies in an interval) or
+:func:`one_of` (a set of names); the rule lives in the field's metadata under :data:`RULE`.
 Every check reads it from there: :func:`check_fields` for a whole dataclass
 (``params.validate``, ``reference.BladeProblem``), :func:`field_bounds` for
 the command line's value lists, and :func:`allowed` for the text that every
@@ -73,6 +74,29 @@ NONNEGATIVE = Bounds(0.0, math.inf, True, False)
 UNIT = Bounds(0.0, 1.0)
 
 
+@dataclass(frozen=True)
+class Components:
+    """A vector of exactly ``length`` components, each inside ``each`` (a velocity in world axes)."""
+
+    length: int
+    each: Bounds
+
+    def contains(self, value: Any) -> bool:
+        """True for a tuple or list of ``length`` numbers, each inside ``each``."""
+        return (isinstance(value, (tuple, list)) and len(value) == self.length
+                and all(self.each.contains(v) for v in value))
+
+    def text(self) -> str:
+        """``3 components, each in [-20, 20]``."""
+        return f"{self.length} components, each in {self.each.text()}"
+
+
+def components(default: tuple[float, ...], lo: float | Bounds, hi: float = math.inf) -> Any:
+    """A dataclass field with the vector ``default`` whose length is fixed and components bounded."""
+    each = lo if isinstance(lo, Bounds) else Bounds(lo, hi)
+    return field(default=tuple(default), metadata={RULE: Components(len(default), each)})
+
+
 def bounded(default: Any, lo: float | Bounds, hi: float = math.inf, *, lo_inclusive: bool = True,
             hi_inclusive: bool = True) -> Any:
     """A dataclass field with ``default`` whose values must lie in an interval.
@@ -96,7 +120,7 @@ def _field(owner: Any, name: str) -> dataclasses.Field:
     raise KeyError(f"{getattr(owner, '__name__', type(owner).__name__)} has no field {name!r}")
 
 
-def rule_of(owner: Any, name: str) -> Bounds | tuple[str, ...] | None:
+def rule_of(owner: Any, name: str) -> Bounds | Components | tuple[str, ...] | None:
     """The rule of field ``name`` of dataclass ``owner`` (class or instance); None if it has none."""
     return _field(owner, name).metadata.get(RULE)
 
@@ -112,7 +136,7 @@ def field_bounds(owner: Any, name: str) -> Bounds:
 def allowed(owner: Any, name: str) -> str:
     """Text of the values field ``name`` of ``owner`` allows: ``(0, 180)`` or ``one of a, b``."""
     rule = rule_of(owner, name)
-    if isinstance(rule, Bounds):
+    if isinstance(rule, (Bounds, Components)):
         return rule.text()
     if rule is None:
         raise KeyError(f"field {name!r} has no rule")
@@ -121,7 +145,12 @@ def allowed(owner: Any, name: str) -> str:
 
 def out_of_range(label: str, value: Any, allowed_text: str) -> ParameterError:
     """The error of every range check: names the parameter, its value and what is allowed."""
-    shown = _number(value) if isinstance(value, numbers.Real) and not isinstance(value, bool) else repr(value)
+    if isinstance(value, numbers.Real) and not isinstance(value, bool):
+        shown = _number(value)
+    elif isinstance(value, (tuple, list)) and all(isinstance(v, numbers.Real) for v in value):
+        shown = "(" + ", ".join(_number(v) for v in value) + ")"
+    else:
+        shown = repr(value)
     return ParameterError(f"{label} = {shown} is out of range; allowed: {allowed_text}")
 
 
@@ -136,6 +165,6 @@ def check_fields(obj: Any, *, prefix: str = "") -> None:
         value = getattr(obj, f.name)
         if rule is None or value is None:
             continue
-        ok = rule.contains(value) if isinstance(rule, Bounds) else value in rule
+        ok = rule.contains(value) if isinstance(rule, (Bounds, Components)) else value in rule
         if not ok:
             raise out_of_range(prefix + f.name, value, allowed(obj, f.name))

@@ -50,6 +50,7 @@ import numpy as np
 
 from spreader_mj.machine import frames
 from spreader_mj.config.files import write_atomic
+from spreader_mj.config.derived import inlet_velocity_mps
 from spreader_mj.config.params import SCENES, Config, Run
 from spreader_mj.config.rules import allowed, out_of_range
 from spreader_mj.machine.hopper import add_hopper, unit_pool_demand
@@ -103,7 +104,8 @@ def unit_residence_s(config: Config) -> float:
     """How long a fed parcel holds its pool body before its hand-off to the flight model.
 
     ``RESIDENCE_SAFETY`` times the sum of: the fall from the inlet to the face
-    (``inlet_gap_m`` at ``inlet_speed_mps``, at least 0.5 m/s), half a
+    (``inlet_gap_m`` plus ``inlet_height_m`` at the inlet velocity's
+    component toward the face, at least 0.5 m/s), half a
     blade-passing period waiting for a blade, the slide out along it
     (acosh(R / r_f) / ω, a frictionless radial blade from the feed radius, at
     least R/10), and the flight out to the hand-off distance at ωR. At 700 rpm
@@ -111,7 +113,8 @@ def unit_residence_s(config: Config) -> float:
     """
     g, f = config.geometry, config.feed
     omega = config.operation.omega_radps
-    fall = f.inlet_gap_m / max(f.inlet_speed_mps, 0.5)
+    face_normal = frames.disc_axes(side=1, tilt_rad=math.radians(g.disc_tilt_deg))[0]
+    fall = (f.inlet_gap_m + f.inlet_height_m) / max(-float(inlet_velocity_mps(config, side=1) @ face_normal), 0.5)
     wait = math.pi / (g.blades_per_disc * omega)
     slide = math.acosh(g.disc_radius_m / max(min(f.feed_radius_m, g.disc_radius_m), 0.1 * g.disc_radius_m)) / omega
     out = config.flight.handoff_clearance_m / (omega * g.disc_radius_m)

@@ -24,7 +24,7 @@ import numpy as np
 from spreader_mj.machine import frames
 from spreader_mj.config.landings import LandingSet, read_landings
 from spreader_mj.machine.model import scene_sides
-from spreader_mj.config.derived import class_probabilities, parcel_mass_kg, sphere_mass_kg
+from spreader_mj.config.derived import class_probabilities, inlet_velocity_mps, parcel_mass_kg, sphere_mass_kg
 from spreader_mj.config.params import Config, ParameterError
 from spreader_mj.sim import events as ev
 
@@ -163,16 +163,25 @@ def release_times(config: Config, *, duration_s: float, rng: np.random.Generator
     """Release times on one inlet over ``[0, duration_s)``.
 
     Continuous feed: one parcel every 1/rate, each jittered uniformly within its
-    interval (no clumping, no gaps). Pulsed feed: the same number of parcels,
-    released in the first 20 % of each blade-passing period, so every blade
-    receives a pulse.
+    interval (no clumping, no gaps). Pulsed feed: the same parcels gathered
+    into one pulse per blade passing, released over the first ``pulse_duty``
+    of the period from the moment the last blade has turned
+    ``pulse_blade_phase_deg`` past the feed point φ_f (blade k stands at
+    φ = 2πk/B at t = 0, and φ decreases at ω), so every blade receives a pulse
+    at the same phase; parcels a pulse would push past ``duration_s`` are not fed.
     """
-    rate = config.feed.parcels_per_second
+    f = config.feed
+    rate = f.parcels_per_second
     n = int(math.floor(duration_s * rate))
     t = (np.arange(n) + rng.random(n)) / rate
-    if config.feed.pulsed:
-        period = 2 * math.pi / (config.geometry.blades_per_disc * config.operation.omega_radps)
-        t = np.floor(t / period) * period + (t % period) * 0.2
+    if f.pulsed:
+        blades, omega = config.geometry.blades_per_disc, config.operation.omega_radps
+        period = 2 * math.pi / (blades * omega)
+        spacing = 2 * math.pi / blades
+        # last blade δ past φ_f: 2πk/B − ωt ≡ φ_f − δ (mod 2π/B)
+        start = ((math.radians(f.pulse_blade_phase_deg) - math.radians(f.feed_phi_deg)) % spacing) / omega
+        t = start + np.floor(t / period) * period + (t % period) * f.pulse_duty
+        t = t[t < duration_s]
     return t
 
 
@@ -216,43 +225,121 @@ def plan_feed(config: Config, *, duration_s: float, seed: int) -> FeedPlan:
     return FeedPlan(t[order], disc[order].astype(int), cls[order].astype(int), pos[order], vel[order], alt[order])
 
 
-def _patch_inlet(config: Config, *, side: int, t: np.ndarray, rng, alt_rng) -> tuple:
-    """One disc's releases from the square patch: (t, disc, size class, pos, vel, alt_pos), length n.
+MAX_STREAM_FILL = 0.12
+"""Largest share of the release box that the released spheres may fill (:func:`_stream_fill`)
+for random release points to clear each other: above it the inlet is refused before any
+placement. Measured with mono 5 mm spheres at 1000 parcels/s falling vertically through a
+box of half-width 7.5 mm, 2 s of feed, speeds 0.3-2.4 m/s: placement succeeded at fills up to
+0.18 in boxes 15 and 30 mm high and failed from 0.196; in the plane patch (height 0) it
+succeeded at 0.131 and failed from 0.157 (docs/parameters.md)."""
 
-    Release points are spread uniformly over a square patch of half-width
-    ``feed_spread_m`` in the disc plane around the feed point (φ_f, r_f),
-    with a gap of ``inlet_gap_m`` between each sphere and the face; parcels
-    move toward the face at ``inlet_speed_mps``; size classes are drawn by
-    mass fraction. Each parcel also gets ``RELEASE_ALTERNATIVES`` other uniform
-    points of its patch at its height (``alt_pos_m``): the patch's point is
-    random anyway, and drawing again keeps material flowing when a blade or
-    earlier parcels sit on the planned one.
+
+def _patch_inlet(config: Config, *, side: int, t: np.ndarray, rng, alt_rng) -> tuple:
+    """One disc's releases from the patch's release box: (t, disc, size class, pos, vel, alt_pos), length n.
+
+    Release points are spread uniformly over a box around the feed point
+    (φ_f, r_f): a square of half-width ``feed_spread_m`` in the disc plane,
+    at heights above the face from ``inlet_gap_m`` (gap between sphere and
+    face) to ``inlet_gap_m + inlet_height_m`` (height 0: the plane patch).
+    Parcels move at ``inlet_velocity_mps`` (world, mirrored on the −x disc:
+    :func:`~spreader_mj.config.derived.inlet_velocity_mps`); size classes are
+    drawn by mass fraction. Each parcel also gets ``RELEASE_ALTERNATIVES``
+    other uniform points of its box (``alt_pos_m``): the box's point is random
+    anyway, and drawing again keeps material flowing when a blade or earlier
+    parcels sit on the planned one.
     """
     g, f = config.geometry, config.feed
     tilt = math.radians(g.disc_tilt_deg)
     probs = class_probabilities(config)
     n = len(t)
+    box = _release_box(config, side=side)
+    vel = inlet_velocity_mps(config, side=side)
+    classes = rng.choice(len(probs), size=n, p=probs)
+    radii = np.asarray(config.material.size_classes_mm)[classes] / 2000
+    axes = frames.disc_axes(side=side, tilt_rad=tilt)
+    fill = _stream_fill(config, box, vel, mean_volume_m3=float(np.mean(4 / 3 * math.pi * radii ** 3))) if n else 0.0
+    speed = float(np.linalg.norm(vel))
+    failure = (f"feed.inlet_velocity_mps = ({', '.join(f'{v:g}' for v in f.inlet_velocity_mps)}) "
+               f"(|v| = {speed:.3g} m/s) through the release box of feed.feed_spread_m = {f.feed_spread_m:g}, "
+               f"feed.inlet_height_m = {f.inlet_height_m:g} cannot release {f.parcels_per_second:g} parcels/s "
+               f"without overlap: the stream would fill {fill:.2f} of the box's cross-section; allowed: at most "
+               f"{MAX_STREAM_FILL:g}, i.e. |feed.inlet_velocity_mps| >= {speed * fill / MAX_STREAM_FILL:.3g} m/s "
+               f"in this box, or a wider box (feed.feed_spread_m, feed.inlet_height_m)")
+    if fill > MAX_STREAM_FILL:
+        raise ParameterError(failure)
+
+    def candidate(i):
+        return box.draw(rng, 1)[0] + radii[i] * axes[0], vel, radii[i]
+
+    # a parcel has left every release point once it has crossed the box and its own diameter along vel
+    horizon = (box.extent_along(vel) + 2 * float(radii.max()) + 0.002) / max(speed, 1e-3) if n else 0.0
+    pos, vels, _ = _place_without_overlap(t, candidate, horizon_s=horizon, failure=failure)
+    alt = box.draw(alt_rng, n * RELEASE_ALTERNATIVES).reshape(n, RELEASE_ALTERNATIVES, 3) \
+        + (radii[:, None] * axes[0][None, :])[:, None, :]
+    return t, np.full(n, side), classes, pos, vels, alt
+
+
+@dataclasses.dataclass(frozen=True)
+class _Box:
+    """The release box of one disc's patch (world, m): ``corner`` (3,), unit edge directions
+    ``axes`` (3, 3) as rows (orthogonal), edge ``lengths`` (3,) (one may be 0: the plane patch)."""
+
+    corner: np.ndarray
+    axes: np.ndarray
+    lengths: np.ndarray
+
+    def draw(self, rng, n: int) -> np.ndarray:
+        """``n`` uniform points of the box, (n, 3)."""
+        return self.corner + (rng.random((n, 3)) * self.lengths) @ self.axes
+
+    def extent_along(self, vel: np.ndarray) -> float:
+        """Length of the box's shadow along ``vel`` (m)."""
+        speed = float(np.linalg.norm(vel))
+        return float(self.lengths @ np.abs(self.axes @ vel) / speed) if speed > 0 else 0.0
+
+    def cross_section_m2(self, direction: np.ndarray, *, margin_m: float) -> float:
+        """Area of the box, grown by ``margin_m`` on every side, seen along unit vector ``direction``."""
+        grown = self.lengths + 2 * margin_m
+        # a box's shadow: each pair of faces' area times its normal's component along the direction
+        return float(sum(grown[(k + 1) % 3] * grown[(k + 2) % 3] * abs(self.axes[k] @ direction) for k in range(3)))
+
+
+def _release_box(config: Config, *, side: int) -> _Box:
+    """Disc ``side``'s release box for sphere surfaces (a sphere's centre lies its radius further out along x′)."""
+    g, f = config.geometry, config.feed
+    tilt = math.radians(g.disc_tilt_deg)
     axes = frames.disc_axes(side=side, tilt_rad=tilt)
     radial = frames.face_direction(side=side, tilt_rad=tilt, phi_rad=math.radians(f.feed_phi_deg))
     tangent = np.cross(axes[0], radial)
     centre = (frames.disc_centre(side=side, spacing_m=g.disc_spacing_m)
               + radial * f.feed_radius_m + axes[0] * f.inlet_gap_m)
-    vel = -axes[0] * f.inlet_speed_mps
-    classes = rng.choice(len(probs), size=n, p=probs)
-    radii = np.asarray(config.material.size_classes_mm)[classes] / 2000
+    return _Box(centre - f.feed_spread_m * (radial + tangent), np.array([radial, tangent, axes[0]]),
+                np.array([2 * f.feed_spread_m, 2 * f.feed_spread_m, f.inlet_height_m]))
 
-    def candidate(i):
-        du, dv = rng.uniform(-f.feed_spread_m, f.feed_spread_m, 2)
-        return centre + du * radial + dv * tangent + radii[i] * axes[0], vel, radii[i]
 
-    failure = (f"feed.feed_spread_m = {f.feed_spread_m} is too small to release {f.parcels_per_second:g} "
-               f"parcels/s without overlap at feed.inlet_speed_mps = {f.inlet_speed_mps}; widen it or release faster")
-    # every release point lies in one plane, which parcels leave at inlet_speed_mps
-    horizon = (2 * float(radii.max()) + 0.002) / max(f.inlet_speed_mps, 1e-3) if n else 0.0
-    pos, vels, _ = _place_without_overlap(t, candidate, horizon_s=horizon, failure=failure)
-    du, dv = alt_rng.uniform(-f.feed_spread_m, f.feed_spread_m, (2, n, RELEASE_ALTERNATIVES, 1))
-    alt = (centre + radii[:, None] * axes[0])[:, None, :] + du * radial + dv * tangent
-    return t, np.full(n, side), classes, pos, vels, alt
+def _stream_fill(config: Config, box: _Box, vel: np.ndarray, *, mean_volume_m3: float) -> float:
+    """Share of the release box that the released spheres fill.
+
+    At ``parcels_per_second`` spheres of mean volume V crossing the box at
+    |v|, the stream's solids fraction is rate·V / (A·|v|), A the box's
+    cross-section seen along the velocity, grown by a sphere radius on every
+    side (a sphere's centre anywhere in the box occupies its radius around
+    it). A pulse releases at rate/pulse_duty while it lasts, but holds no more
+    than one pulse's parcels, whose volume against the grown box's bounds the
+    fill too (the only bound of an instantaneous pulse). Infinite for a
+    standing inlet.
+    """
+    f = config.feed
+    speed = float(np.linalg.norm(vel))
+    radius = (3 * mean_volume_m3 / (4 * math.pi)) ** (1 / 3)
+    duty = f.pulse_duty if f.pulsed else 1.0
+    stream = (f.parcels_per_second * mean_volume_m3 / (duty * box.cross_section_m2(vel / speed, margin_m=radius)
+                                                        * speed)
+              if speed > 0 and duty > 0 else math.inf)
+    if not f.pulsed:
+        return stream
+    per_pulse = f.parcels_per_second * 2 * math.pi / (config.geometry.blades_per_disc * config.operation.omega_radps)
+    return min(stream, per_pulse * mean_volume_m3 / float(np.prod(box.lengths + 2 * radius)))
 
 
 def _resampled_inlet(config: Config, landings: LandingSet, *, side: int, t: np.ndarray, rng, alt_rng) -> tuple:

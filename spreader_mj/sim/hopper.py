@@ -909,12 +909,12 @@ def feed_settings(measured: dict, config: Config | None = None, *, disc: str = "
     standard deviations (the inlet's square patch of that half-width has the
     same spread; it cannot take the landings' arc shape), at most what keeps
     the patch on the face (inside the rim less the largest sphere's radius,
-    not across the centre); ``inlet_gap_m`` = median gap between sphere and face at landing;
-    ``inlet_speed_mps`` = mean speed toward the face; ``feed_rate_kgps`` = the
-    mass reaching the unit per second (both discs); ``parcels_per_second`` such
-    that a parcel carries the full run's parcel mass. The inlet releases along
-    −x′ only: the in-plane part of the landing velocity (``vel_disc_mps_mean``)
-    is not reproduced.
+    not across the centre); ``inlet_gap_m`` = median gap between sphere and face at landing,
+    ``inlet_height_m`` = 0 (the plane at that gap, which the statistics describe);
+    ``inlet_velocity_mps`` = the mean landing velocity (``vel_disc_mps_mean``)
+    in world axes as on the +x disc (the inlet mirrors it onto the −x disc);
+    ``feed_rate_kgps`` = the mass reaching the unit per second (both discs);
+    ``parcels_per_second`` such that a parcel carries the full run's parcel mass.
     """
     stats = (measured.get("landing") or {}).get(disc)
     if not stats:
@@ -927,6 +927,9 @@ def feed_settings(measured: dict, config: Config | None = None, *, disc: str = "
     spread = math.sqrt(3.0) * math.sqrt((stats["spread_radial_m_std"] ** 2 + stats["spread_tangential_m_std"] ** 2) / 2)
     blade = config.geometry.blade_height_m if config is not None else 0.06
     rim = config.geometry.disc_radius_m if config is not None else 0.25
+    tilt = math.radians(config.geometry.disc_tilt_deg if config is not None else 75.0)
+    # rows of the axes are x′, y′, z′ in world: local @ axes is the world vector (+x disc)
+    velocity = np.asarray(stats["vel_disc_mps_mean"], float) @ frames.disc_axes(side=1, tilt_rad=tilt)
     largest = max(config.material.size_classes_mm) / 2000 if config is not None else 0.0125
     # keep the square patch on the face: no release beyond the rim or across the centre
     spread = min(spread, rim - stats["radius_m_mean"] - largest, stats["radius_m_mean"])
@@ -935,7 +938,8 @@ def feed_settings(measured: dict, config: Config | None = None, *, disc: str = "
         "feed_radius_m": round(stats["radius_m_mean"], 5),
         "feed_spread_m": round(spread, 5),
         "inlet_gap_m": round(float(np.clip(stats["gap_to_face_m_median"], 0.001, blade)), 5),
-        "inlet_speed_mps": round(max(stats["normal_speed_mps_mean"], 0.05), 4),
+        "inlet_height_m": 0.0,
+        "inlet_velocity_mps": [round(float(v), 4) for v in velocity],
     }
     if rate > 0:
         out["feed_rate_kgps"] = round(rate, 5)

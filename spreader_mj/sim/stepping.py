@@ -178,7 +178,7 @@ class Stepper:
 
         self._v_machine = (2.5 * self.omega * self.R
                            + math.sqrt(2 * config.material.gravity_mps2 * (g.disc_height_m + 2.0)) + 5.0)
-        self.v_max = self._v_machine + config.feed.inlet_speed_mps
+        self.v_max = self._v_machine + float(np.linalg.norm(config.feed.inlet_velocity_mps))
         """The energy guard's bound (m/s): 2.5·ω·R (a rebound off the blade tip at e = 1 gives
         2ωR), plus free fall from the hopper, plus the fastest release or placed speed."""
         self.max_release_delay_allowed_s = FEED_BLOCK_PERIODS * 2 * math.pi / (g.blades_per_disc * self.omega) + 0.01
