@@ -292,3 +292,52 @@ def test_dual_fed_from_the_measurement_reproduces_the_full_run(tmp_path):
             for key in ("inner_edge", "outer_edge"):
                 spread = math.hypot(f[f"{key}_se_deg"], d[f"{key}_se_deg"])
                 assert abs(f[f"{key}_deg"] - d[f"{key}_deg"]) < 3 * spread, (disc, key, f, d)
+
+
+def _thrown_elevation_deg(run_dir) -> tuple[float, float]:
+    """Mean exit elevation (deg above the horizontal) of the thrown parcels (equal masses) and its standard error."""
+    from spreader_mj.sim.events import load_events
+
+    e = load_events(run_dir / "events.npz")
+    v = e.exit_vel_mps[np.all(np.isfinite(e.exit_vel_mps), axis=1)]
+    elevation = np.degrees(np.arcsin(v[:, 2] / np.linalg.norm(v, axis=1)))
+    return float(elevation.mean()), float(elevation.std() / math.sqrt(len(elevation)))
+
+
+@pytest.mark.slow
+def test_the_default_inlet_at_the_full_runs_feed_point_reproduces_the_full_run(tmp_path):
+    """A dual run fed by the default inlet (the measured free fall, feed.inlet_velocity_mps, through
+    the release box, feed.inlet_height_m) at the full run's landing point and rate gives the full
+    run's exit speed, exit elevation and fan edges.
+
+    The feed point, patch, gap and rate come from the full run's landing statistics
+    (``feed_settings``); velocity and box height are the defaults. The default feed point
+    itself (SPEC's φ_f = 95°, r_f = 0.08 m) is not where the full machine's hopper drops the
+    material (78.9°, 0.146 m in the study run), so the default Config alone is not compared.
+    Tolerances, as in the landing-set test above: exit speed 3 combined standard errors of the
+    means plus 0.5 m/s; elevation 3 combined standard errors of the mean plus 2° (parcels of
+    one blade pass are not independent); fan edges 3 combined bootstrap standard errors.
+    """
+    from spreader_mj.study.jobs import run_job
+
+    base = Config().replace(camera={"snapshot_after_s": 0.6})
+    full_cfg = base.replace(run={"scene": "full", "duration_s": 1.5},
+                            hopper={"fill_time_s": 0.8, "baffle_open_time_s": 0.5, "depth_m": 0.12,
+                                    "parcel_diameter_m": 0.025})
+    full = run_job(full_cfg, tmp_path / "full")
+    measured = json.loads((tmp_path / "full" / "feed_measured.json").read_text())
+    feed = {k: v for k, v in feed_settings(measured, full_cfg).items()
+            if k not in ("inlet_velocity_mps", "inlet_height_m")}
+    dual = run_job(base.replace(run={"scene": "dual", "duration_s": 1.0}, feed=feed), tmp_path / "dual")
+    a, b = full["exit_speed_mps"], dual["exit_speed_mps"]
+    se = math.hypot((a["p95"] - a["p5"]) / 3.3 / math.sqrt(a["parcels"]),
+                    (b["p95"] - b["p5"]) / 3.3 / math.sqrt(b["parcels"]))
+    assert abs(a["mean"] - b["mean"]) < 3 * se + 0.5, (a, b)
+    (ea, sa), (eb, sb) = _thrown_elevation_deg(tmp_path / "full"), _thrown_elevation_deg(tmp_path / "dual")
+    assert abs(ea - eb) < 3 * math.hypot(sa, sb) + 2.0, (ea, eb)
+    for disc in ("px", "nx"):
+        f = full["fan_particles"] if disc == "px" else full["fan_particles"]["nx"]
+        d = dual["fan_particles"] if disc == "px" else dual["fan_particles"]["nx"]
+        for key in ("inner_edge", "outer_edge"):
+            spread = math.hypot(f[f"{key}_se_deg"], d[f"{key}_se_deg"])
+            assert abs(f[f"{key}_deg"] - d[f"{key}_deg"]) < 3 * spread, (disc, key, f, d)

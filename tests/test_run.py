@@ -128,6 +128,21 @@ def test_run_refuses_bad_input_and_writes_nothing(tmp_path, capsys):
     assert not out.exists() and not list(tmp_path.iterdir())
 
 
+def test_run_refuses_an_inlet_that_cannot_deliver_its_feed_and_writes_nothing(tmp_path, capsys):
+    # A stream falling at 0.3 m/s cannot carry 1000 parcels/s of 5 mm spheres out of a
+    # 15 mm box; a velocity component beyond 20 m/s is out of its range.
+    out = tmp_path / "slow_inlet"
+    assert main(["run", "--duration", "0.2", "--out", str(out), "--set", "material.size_classes_mm=5",
+                 "--set", "material.mass_fractions=1", "--set", "feed.feed_spread_m=0.0075",
+                 "--set", "feed.inlet_height_m=0.015", "--set", "feed.inlet_velocity_mps=0,0,-0.3"]) == 2
+    err = capsys.readouterr().err
+    assert "feed.inlet_velocity_mps = (0, 0, -0.3)" in err and "allowed: at most 0.12" in err
+    assert main(["run", "--out", str(out), "--set", "feed.inlet_velocity_mps=0,0,-25"]) == 2
+    assert "allowed: 3 components, each in [-20, 20]" in capsys.readouterr().err
+    assert main(["run", "--out", str(out), "--set", "feed.inlet_velocity_mps=0,-2"]) == 2
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
 def test_run_stopped_by_a_guard_leaves_no_complete_directory(tmp_path, capsys):
     out = tmp_path / "tight"
     code = main(["run", "--duration", "0.1", "--out", str(out), "--set", "solver.max_penetration_ratio=0.02"])
