@@ -9,7 +9,8 @@ import sys
 from spreader_mj.config.params import SCENES, ParameterError
 from spreader_mj.config.rules import Bounds, out_of_range
 from spreader_mj.study.sweep import PRESET_NOTES, PRESETS, RPM, TAU, Sweep, base_config, parse_vary, run_sweep
-from spreader_mj.cli.common import add_config_arguments, overrides_from_sets, parse_field_values
+from spreader_mj.cli.common import (add_config_arguments, check_feeds_in_time, check_output_location,
+                                    overrides_from_sets, parse_field_values)
 
 
 def register(subparsers) -> None:
@@ -20,7 +21,8 @@ def register(subparsers) -> None:
                     "and write summary.csv (one row per run), curves.csv (mean, std, n and numerical error "
                     "per grid point), failures.json, sweep.json and plots/*.png. Running the same command "
                     "again skips complete runs and redoes the rest. Exit code 0 if every run succeeded, "
-                    "1 if any failed, 2 for bad parameters.",
+                    "1 if any failed or did not finish, 2 for bad parameters, 130 when interrupted (Ctrl-C: no new run "
+                    "starts, the CSVs are written as they stand).",
         epilog="Presets: " + "; ".join(f"{k}: {v}" for k, v in PRESET_NOTES.items())
                + ". Precedence: preset < --config < --set < flags < the grid.")
     p.add_argument("--tau", metavar="VALUES", help="blade–disc angles τ in degrees: a list 65,80 or a range "
@@ -42,7 +44,7 @@ def register(subparsers) -> None:
     p.add_argument("--executor", choices=("local", "dask"), default="local",
                    help="local process pool (default) or a Dask distributed cluster")
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="the Dask scheduler (with --executor dask); "
-                   "its workers must see --out at the same path")
+                   "workers that do not see --out return each run directory packed and checksummed")
     p.add_argument("--render", action="store_true", help="render each run's snapshot and measure angles from it")
     p.add_argument("--rerun", action="store_true", help="write a Rerun recording per run")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
@@ -69,12 +71,15 @@ def run_sweep_command(args: argparse.Namespace) -> int:
         raise out_of_range("--jobs", args.jobs, jobs.text())
     if args.scheduler and args.executor != "dask":
         raise ParameterError("--scheduler is for --executor dask")
+    check_output_location(args.out)
     overrides = overrides_from_sets(args.set)
     for section, values in {"run": {"scene": args.scene, "duration_s": args.duration, "seed": args.seed}}.items():
         overrides.setdefault(section, {}).update({k: v for k, v in values.items() if v is not None})
     base = base_config(args.preset, args.config, overrides)
     sweep = Sweep.plan(args.out, base, axes_from_args(args), repeats=args.repeats, preset=args.preset,
                        render=args.render, rerun=args.rerun)
+    for config in sweep.configs.values():
+        check_feeds_in_time(config)
     results = run_sweep(sweep, executor=args.executor, jobs=args.jobs, scheduler=args.scheduler,
                         plots=not args.no_plots,
                         arguments={k: v for k, v in vars(args).items() if k != "func"})
@@ -85,4 +90,4 @@ def run_sweep_command(args: argparse.Namespace) -> int:
     if counts["failed"]:
         for f in results.failures():
             print(f"  failed: {f['run']}: {f.get('reason')}: {f.get('message')}", file=sys.stderr)
-    return 0 if counts["failed"] == 0 and counts["pending"] == 0 else 1
+    return 0 if counts["failed"] == counts["interrupted"] == counts["pending"] == 0 else 1

@@ -3,11 +3,12 @@
 Layout of ``sweeps/NAME/``:
 
 =================  ==========================================================
-``sweep.json``     the grid, the preset, the base configuration, the run names
+``sweep.json``     the grid, the preset and what it simulates, the base configuration, the run names,
+                   complete runs of an earlier grid left in ``runs/`` (``runs_outside_grid``)
 ``runs/RUN/``      one ordinary run directory per run (:mod:`spreader_mj.study.jobs`),
                    named ``tau80_rpm700_r0`` (grid values, then the repeat)
 ``summary.csv``    one row per run: the varied parameters, every numeric
-                   figure of its summary.json (dotted names), status and reason,
+                   figure of its summary.json (dotted names), status (ok, failed, interrupted, pending) and reason,
                    and the worker's wall and CPU time for runs made this time
 ``curves.csv``     one row per grid point: ``METRIC.mean``, ``.std``, ``.n``
                    over the repeats and ``.numerical_error`` when measured
@@ -24,8 +25,9 @@ finished run and at the end. A lock file keeps two sweeps out of one directory.
 
 Runs execute in worker processes (:func:`execute_run`, a plain top-level
 function): locally in a :class:`concurrent.futures.ProcessPoolExecutor`
-(forkserver, else spawn), or on a Dask distributed cluster whose workers see
-the same file system.
+(forkserver, else spawn), or on a Dask distributed cluster, whose workers
+write in place where they see the client's disk and otherwise return each run
+directory packed (:mod:`spreader_mj.study.transfer`).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ import math
 import os
 import re
 import shutil
+import signal
 import statistics
 import sys
 import time
@@ -206,6 +209,16 @@ def base_config(preset: str, config_path: str | Path | None,
     return config
 
 
+def conditions_note(config: Config) -> str:
+    """What a sweep on ``config`` simulates, in the words of :data:`PRESET_NOTES`, from the
+    configuration itself: a flag or ``--set`` may have changed what the preset chose."""
+    parts = ["drag on" if config.flight.drag else "no drag",
+             "both discs simulated together (two-disc angles direct)" if config.run.scene in ("dual", "full")
+             else "one disc, mirrored in x = 0 for the two-disc angles",
+             f"snapshot {config.camera.snapshot_after_s:g} s after spreading starts"]
+    return "; ".join(parts)
+
+
 def _diff(a: Config, b: Config) -> str:
     da, db = to_dict(a), to_dict(b)
     for section in da:
@@ -255,7 +268,7 @@ class Sweep:
         return self.runs_dir / spec.name
 
     def description(self) -> dict:
-        return {"preset": self.preset, "preset_note": PRESET_NOTES.get(self.preset, ""),
+        return {"preset": self.preset, "preset_note": conditions_note(self.base),
                 "axes": self.axes, "repeats": self.repeats, "base_seed": self.base.run.seed,
                 "seeds": "seed = base_seed + repeat", "render": self.render, "rerun": self.rerun,
                 "runs": [s.name for s in self.runs], "config": to_dict(self.base)}
@@ -269,22 +282,50 @@ def stale_staging_dirs(runs_dir: Path, name: str) -> list[Path]:
     return [p for p in runs_dir.iterdir() if pattern.match(p.name) and p.is_dir()]
 
 
+_STOP = None
+"""In a local worker process: the pool's stop event, set by the client when the sweep is interrupted."""
+
+
+def _init_worker(stop) -> None:
+    """Local worker set-up: Ctrl-C reaches the client alone, which stops the workers through ``stop``.
+
+    Were the workers to take SIGINT themselves, an idle one would die and a busy
+    one would go on to the next queued run; through the event a busy worker stops
+    its run (``interrupted``) and starts no other.
+    """
+    global _STOP
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _STOP = stop
+
+
+def _stop_check(_t: float) -> None:
+    if _STOP is not None and _STOP.is_set():
+        raise KeyboardInterrupt
+
+
 def execute_run(task: Mapping[str, Any]) -> dict:
     """Worker entry point: run one job, never raise; returns a small status record.
 
     ``task``: ``{"name", "out", "config": to_dict(config), "render", "rerun"}``.
+    Status ``ok``, ``failed``, ``interrupted`` (stopped by an interrupt of the
+    sweep; its ``.failed`` directory says where) or ``pending`` (not started
+    because the sweep was interrupted first).
     """
     t0, c0 = time.perf_counter(), time.process_time()
     record: dict[str, Any] = {"name": task["name"], "status": "ok", "reason": "", "message": ""}
+    if _STOP is not None and _STOP.is_set():
+        return dict(record, status="pending", message="not started: the sweep was interrupted")
     try:
         from spreader_mj.study.jobs import RunFailed, run_job
 
         config = validate(from_dict(task["config"]))
         try:
-            run_job(config, task["out"], render=bool(task.get("render")), rerun=bool(task.get("rerun")))
+            run_job(config, task["out"], render=bool(task.get("render")), rerun=bool(task.get("rerun")),
+                    progress=_stop_check if _STOP is not None else None)
         except RunFailed as exc:
             info = exc.info
-            record.update(status="failed", reason=f"{info.get('reason', 'stopped')}:{info.get('guard') or ''}".rstrip(":"),
+            record.update(status="interrupted" if info.get("reason") == "interrupted" else "failed",
+                          reason=f"{info.get('reason', 'stopped')}:{info.get('guard') or ''}".rstrip(":"),
                           message=str(info.get("message", exc)), guard=info.get("guard"),
                           time_s=info.get("time_s"), failed_dir=str(exc.path))
     except Exception as exc:  # any error in the worker is this run's failure, not the sweep's
@@ -296,30 +337,51 @@ def execute_run(task: Mapping[str, Any]) -> dict:
 
 
 class SweepProgress:
-    """Overall progress on stderr: runs done/failed/total, elapsed and ETA, a line per finished run."""
+    """Overall progress on stderr: a line per finished run (done/failed/total, elapsed, ETA) and,
+    on a terminal, a ``tqdm`` bar of the runs below the lines."""
 
     def __init__(self, total: int, skipped: int, *, stream=None):
         self.total, self.skipped, self.stream = total, skipped, stream or sys.stderr
         self.done = self.failed = 0
         self.start = time.perf_counter()
+        self.bar = None
 
     def begin(self, to_run: int, workers: str) -> None:
+        from tqdm import tqdm
+
         self.stream.write(f"sweep: {self.total} runs, {self.skipped} already complete (skipped), "
                           f"{to_run} to run on {workers}\n")
         self.stream.flush()
+        isatty = getattr(self.stream, "isatty", lambda: False)
+        self.bar = tqdm(total=self.total, initial=self.skipped, unit="run", file=self.stream,
+                        disable=not to_run or not isatty(), leave=False, dynamic_ncols=True)
 
     def __call__(self, record: Mapping[str, Any]) -> None:
-        self.done += 1
-        self.failed += record["status"] != "ok"
+        status = {"ok": "ok", "interrupted": "interrupted", "pending": "not started"}.get(
+            record["status"], f"FAILED ({record['reason']})")
+        stopped = record["status"] in ("interrupted", "pending")  # the sweep is stopping: not done, no ETA
+        if not stopped:
+            self.done += 1
+            self.failed += record["status"] == "failed"
         finished = self.skipped + self.done
-        elapsed = time.perf_counter() - self.start
-        left = self.total - finished
-        eta = elapsed / self.done * left
-        status = "ok" if record["status"] == "ok" else f"FAILED ({record['reason']})"
-        self.stream.write(f"[{finished:>{len(str(self.total))}}/{self.total} done, {self.failed} failed] "
-                          f"{record['name']} {status} in {record.get('wall_time_s', 0.0):.1f} s; "
-                          f"elapsed {_duration(elapsed)}, eta {_duration(eta)}\n")
-        self.stream.flush()
+        line = f"[{finished:>{len(str(self.total))}}/{self.total} done, {self.failed} failed] {record['name']} {status}"
+        if not stopped:
+            elapsed = time.perf_counter() - self.start
+            eta = elapsed / self.done * (self.total - finished)
+            line += (f" in {record.get('wall_time_s', 0.0):.1f} s; "
+                     f"elapsed {_duration(elapsed)}, eta {_duration(eta)}")
+        if self.bar is None:
+            self.stream.write(line + "\n")
+            self.stream.flush()
+            return
+        self.bar.write(line, file=self.stream)
+        if not stopped:
+            self.bar.update(1)
+            self.bar.set_postfix(failed=self.failed, refresh=False)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _duration(s: float) -> str:
@@ -343,6 +405,11 @@ def run_local(tasks: list[dict], on_result: Callable[[dict], None], *, jobs: int
     A worker that dies (a crash, out of memory) breaks the pool and every run in
     flight or queued: those runs are retried once, one at a time in a fresh
     single-worker pool, so only the culprit is recorded as failed.
+
+    On Ctrl-C (KeyboardInterrupt here; the workers ignore SIGINT) no run starts
+    any more: the runs in flight stop as ``interrupted``, the queued ones come
+    back ``pending``, each is passed to ``on_result``, and KeyboardInterrupt is
+    raised again. A second Ctrl-C abandons the workers at once.
     """
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
@@ -351,19 +418,37 @@ def run_local(tasks: list[dict], on_result: Callable[[dict], None], *, jobs: int
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     context = _mp_context()
+    stop = context.Event()
+    new_pool = lambda n: ProcessPoolExecutor(max_workers=n, mp_context=context,  # noqa: E731
+                                             initializer=_init_worker, initargs=(stop,))
     broken: list[dict] = []
-    pool = ProcessPoolExecutor(max_workers=max(1, min(jobs, len(tasks))), mp_context=context)
+    pool = new_pool(max(1, min(jobs, len(tasks))))
+    futures = {}
+
+    def collect(fut) -> None:
+        try:
+            record = fut.result()
+        except BrokenProcessPool:
+            broken.append(futures[fut])
+            return
+        except Exception as exc:  # e.g. the task could not be sent to the worker
+            record = _executor_failure(futures[fut], exc)
+        on_result(record)
+
     try:
         futures = {pool.submit(fn, t): t for t in tasks}
-        for fut in as_completed(futures):
-            try:
-                record = fut.result()
-            except BrokenProcessPool:
-                broken.append(futures[fut])
-                continue
-            except Exception as exc:  # e.g. the task could not be sent to the worker
-                record = _executor_failure(futures[fut], exc)
-            on_result(record)
+        left = set(futures)
+        try:
+            for fut in as_completed(futures):
+                left.discard(fut)
+                collect(fut)
+        except KeyboardInterrupt:
+            stop.set()
+            for fut in left:  # those never handed to a worker stay pending, with nothing to report
+                fut.cancel()
+            for fut in as_completed([f for f in left if not f.cancelled()]):
+                collect(fut)
+            raise
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
         raise
@@ -372,7 +457,7 @@ def run_local(tasks: list[dict], on_result: Callable[[dict], None], *, jobs: int
     pool = None
     try:
         for task in sorted(broken, key=lambda t: tasks.index(t)):
-            pool = pool or ProcessPoolExecutor(max_workers=1, mp_context=context)
+            pool = pool or new_pool(1)
             try:
                 record = pool.submit(fn, task).result()
             except BrokenProcessPool:
@@ -393,27 +478,58 @@ def _executor_failure(task: Mapping[str, Any], exc: BaseException) -> dict:
             "message": str(exc)}
 
 
-def run_dask(tasks: list[dict], on_result: Callable[[dict], None], *, scheduler: str) -> None:
-    """Run ``tasks`` on the Dask cluster at ``scheduler``; workers write to the same paths."""
+def dask_client(scheduler: str):
+    """A ``dask.distributed.Client`` of the scheduler at ``tcp://HOST:PORT``.
+
+    A refused or unreachable address fails within seconds (a plain TCP
+    connection is tried first; the Client alone would retry for its 20 s).
+
+    Raises:
+      ParameterError: dask is not installed or no scheduler answers there.
+    """
+    import socket
+    from urllib.parse import urlsplit
+
     try:
-        from dask.distributed import Client, as_completed
+        from dask.distributed import Client
     except ImportError:
         raise ParameterError("--executor dask needs dask[distributed]: pip install 'spreader-mj[dask]'") from None
+    where = urlsplit(scheduler if "://" in scheduler else f"tcp://{scheduler}")
     try:
-        client = Client(scheduler, timeout="20s")
-    except (OSError, TimeoutError) as exc:
+        if where.scheme == "tcp" and where.hostname and where.port:
+            socket.create_connection((where.hostname, where.port), timeout=5).close()
+        return Client(scheduler, timeout="20s")
+    except (OSError, TimeoutError, ValueError) as exc:
         raise ParameterError(f"--scheduler {scheduler}: cannot connect to a Dask scheduler ({exc})") from None
+
+
+def run_dask(tasks: list[dict], on_result: Callable[[dict], None], *, client, runs_dir: Path) -> None:
+    """Run ``tasks`` on the Dask cluster of ``client`` (:func:`dask_client`; the caller closes it).
+
+    A worker that sees ``runs_dir`` writes there; one that does not (no shared
+    disk) returns each run directory packed, which is checked and unpacked
+    into ``runs_dir`` here (:mod:`spreader_mj.study.transfer`).
+    """
+    from dask.distributed import as_completed
+
+    from spreader_mj.study.transfer import execute_anywhere, unpack_run, visibility_marker
+
+    marker, token = visibility_marker(runs_dir)
     futures = []
     try:
         tag = f"{os.getpid()}-{time.time_ns()}"
-        futures = [client.submit(execute_run, t, key=f"spreader-mj-{t['name']}-{tag}", pure=False)
+        futures = [client.submit(execute_anywhere, {**t, "marker": str(marker.resolve()), "token": token},
+                                 execute_run=execute_run, key=f"spreader-mj-{t['name']}-{tag}", pure=False)
                    for t in tasks]
         by_key = {f.key: t for f, t in zip(futures, tasks)}
         for fut in as_completed(futures):
             task = by_key[fut.key]
             try:
                 record = fut.result()
-            except Exception as exc:  # KilledWorker, lost connection...
+                packed = record.pop("packed", None)
+                if packed is not None:
+                    unpack_run(packed, runs_dir)
+            except Exception as exc:  # KilledWorker, lost connection, a damaged transfer...
                 record = _executor_failure(task, exc)
             on_result(record)
     except BaseException:
@@ -421,7 +537,7 @@ def run_dask(tasks: list[dict], on_result: Callable[[dict], None], *, scheduler:
             client.cancel(futures)
         raise
     finally:
-        client.close()
+        marker.unlink(missing_ok=True)
 
 
 # ------------------------------------------------------------------ results
@@ -464,7 +580,8 @@ def _cell(value: Any) -> str:
     return str(value)
 
 
-def _csv_text(header: list[str], rows: list[Mapping[str, Any]]) -> str:
+def csv_text(header: list[str], rows: list[Mapping[str, Any]]) -> str:
+    """CSV of ``rows`` in ``header``'s column order; null and non-finite numbers as empty cells."""
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(header)
@@ -567,13 +684,13 @@ class Results:
 
     def counts(self) -> dict[str, int]:
         states = [self.records.get(s.name, {}).get("status", "pending") for s in self.sweep.runs]
-        return {k: states.count(k) for k in ("ok", "failed", "pending")}
+        return {k: states.count(k) for k in ("ok", "failed", "interrupted", "pending")}
 
     def write(self) -> None:
         """Replace summary.csv, curves.csv and failures.json atomically."""
         out = self.sweep.out
-        write_atomic(out / SUMMARY_CSV, _csv_text(*self.summary_rows()))
-        write_atomic(out / CURVES_CSV, _csv_text(*self.curve_rows()))
+        write_atomic(out / SUMMARY_CSV, csv_text(*self.summary_rows()))
+        write_atomic(out / CURVES_CSV, csv_text(*self.curve_rows()))
         write_json(out / FAILURES_JSON, self.failures())
 
 
@@ -756,12 +873,25 @@ def run_sweep(sweep: Sweep, *, executor: str = "local", jobs: int | None = None,
     Raises:
       ParameterError: a complete run in ``sweep.out`` was made with other
         parameters, another sweep holds the directory, or the executor is unusable.
+      KeyboardInterrupt: after Ctrl-C, once the runs in flight have stopped and
+        the CSV and JSON files say what became of every run (plots are skipped).
     """
     stream = stream or sys.stderr
     if executor not in ("local", "dask"):
         raise ParameterError(f"--executor {executor!r}; allowed: local, dask")
     if executor == "dask" and not scheduler:
         raise ParameterError("--executor dask needs --scheduler tcp://HOST:PORT")
+    client = dask_client(scheduler) if executor == "dask" else None  # before anything is written
+    try:
+        return _run_sweep(sweep, executor=executor, client=client, jobs=jobs, scheduler=scheduler,
+                          plots=plots, stream=stream, arguments=arguments)
+    finally:
+        if client is not None:
+            client.close()
+
+
+def _run_sweep(sweep: Sweep, *, executor: str, client, jobs: int | None, scheduler: str | None,
+               plots: bool, stream, arguments: Mapping[str, Any] | None) -> Results:
     sweep.out.mkdir(parents=True, exist_ok=True)
     sweep.runs_dir.mkdir(exist_ok=True)
     with _Lock(sweep.out):
@@ -786,9 +916,16 @@ def run_sweep(sweep: Sweep, *, executor: str = "local", jobs: int | None = None,
                 shutil.rmtree(stale, ignore_errors=True)
             if sweep.run_dir(spec).exists():  # a directory without its summary is not a run
                 shutil.rmtree(sweep.run_dir(spec))
+        names = {s.name for s in sweep.runs}
+        outside = sorted(p.name for p in sweep.runs_dir.iterdir() if p.name not in names and is_complete(p))
+        if outside:  # an earlier grid's runs stay on disk but are no rows of this grid's CSVs
+            stream.write(f"sweep: {len(outside)} complete run(s) in {sweep.runs_dir} are not in this grid and "
+                         f"not in {SUMMARY_CSV} (listed in {SWEEP_JSON} as runs_outside_grid): "
+                         f"{', '.join(outside[:5])}{', …' if len(outside) > 5 else ''}\n")
         description = sweep.description()
         description.update(executor=executor, scheduler=scheduler, arguments=dict(arguments or {}),
-                           started=time.strftime("%Y-%m-%dT%H:%M:%S%z"), finished=None)
+                           started=time.strftime("%Y-%m-%dT%H:%M:%S%z"), finished=None,
+                           runs_outside_grid=outside)
         write_json(sweep.out / SWEEP_JSON, description)
         results.write()
 
@@ -809,12 +946,19 @@ def run_sweep(sweep: Sweep, *, executor: str = "local", jobs: int | None = None,
                          else f"{min(jobs, len(tasks))} local worker process(es)")
                 progress.begin(len(tasks), where)
                 if executor == "dask":
-                    run_dask(tasks, on_result, scheduler=scheduler)
+                    run_dask(tasks, on_result, client=client, runs_dir=sweep.runs_dir)
                 else:
                     run_local(tasks, on_result, jobs=jobs)
             else:
                 progress.begin(0, "no workers")
+        except KeyboardInterrupt:
+            counts = results.counts()
+            stream.write(f"sweep interrupted: no new run started; {counts['ok']} ok, {counts['failed']} failed, "
+                         f"{counts['interrupted']} interrupted, {counts['pending']} not started; "
+                         f"{SUMMARY_CSV} and {CURVES_CSV} list them; the same command finishes the grid\n")
+            raise
         finally:
+            progress.close()
             results.write()
             counts = results.counts()
             description.update(finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"), counts=counts,
