@@ -68,8 +68,12 @@ def test_release_points_lie_on_the_far_side_and_do_not_overlap():
         assert np.all(np.linalg.norm(later - plan.pos_m[i], axis=1) >= radii[j] + radii[i]), i
 
 
+FREE_FALL = {"inlet_velocity_mps": (0.17, -0.28, -2.50), "inlet_height_m": 0.03}
+"""The full scene's measured free fall through a 3 cm box (docs/parameters.md)."""
+
+
 def test_release_and_alternative_points_fill_the_release_box():
-    config = Config().replace(run={"scene": "dual"})
+    config = Config().replace(run={"scene": "dual"}, feed=FREE_FALL)
     f, g = config.feed, config.geometry
     plan = plan_feed(config, duration_s=0.2, seed=2)
     assert plan.alt_pos_m.shape == (plan.size, RELEASE_ALTERNATIVES, 3)

@@ -305,13 +305,13 @@ def _thrown_elevation_deg(run_dir) -> tuple[float, float]:
 
 
 @pytest.mark.slow
-def test_the_default_inlet_at_the_full_runs_feed_point_reproduces_the_full_run(tmp_path):
-    """A dual run fed by the default inlet (the measured free fall, feed.inlet_velocity_mps, through
-    the release box, feed.inlet_height_m) at the full run's landing point and rate gives the full
-    run's exit speed, exit elevation and fan edges.
+def test_the_free_fall_inlet_at_the_full_runs_feed_point_reproduces_the_full_run(tmp_path):
+    """A dual run fed by the measured free fall (feed.inlet_velocity_mps = (0.17, −0.28, −2.50) m/s)
+    through a 3 cm release box (feed.inlet_height_m) at the full run's landing point and rate gives
+    the full run's exit speed, exit elevation and fan edges.
 
     The feed point, patch, gap and rate come from the full run's landing statistics
-    (``feed_settings``); velocity and box height are the defaults. The default feed point
+    (``feed_settings``). The default feed point
     itself (SPEC's φ_f = 95°, r_f = 0.08 m) is not where the full machine's hopper drops the
     material (78.9°, 0.146 m in the study run), so the default Config alone is not compared.
     Tolerances, as in the landing-set test above: exit speed 3 combined standard errors of the
@@ -326,8 +326,7 @@ def test_the_default_inlet_at_the_full_runs_feed_point_reproduces_the_full_run(t
                                     "parcel_diameter_m": 0.025})
     full = run_job(full_cfg, tmp_path / "full")
     measured = json.loads((tmp_path / "full" / "feed_measured.json").read_text())
-    feed = {k: v for k, v in feed_settings(measured, full_cfg).items()
-            if k not in ("inlet_velocity_mps", "inlet_height_m")}
+    feed = {**feed_settings(measured, full_cfg), "inlet_velocity_mps": (0.17, -0.28, -2.50), "inlet_height_m": 0.03}
     dual = run_job(base.replace(run={"scene": "dual", "duration_s": 1.0}, feed=feed), tmp_path / "dual")
     a, b = full["exit_speed_mps"], dual["exit_speed_mps"]
     se = math.hypot((a["p95"] - a["p5"]) / 3.3 / math.sqrt(a["parcels"]),

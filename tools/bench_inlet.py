@@ -1,12 +1,11 @@
-"""Cost of the default feed (falling stream through the release box) against the old patch: interleaved A/B.
+"""Cost of the measured free-fall feed (falling stream through the release box) against the patch: interleaved A/B.
 
     PYTHONPATH=. python tools/bench_inlet.py [--scene single] [--duration 1.0] [--rounds 3]
 
-A is the old patch: the plane (``feed.inlet_height_m = 0``) releasing along
-−x′ at 2.5 m/s (``feed.inlet_velocity_mps`` = (2.415, 0, −0.647), the
-previous default). B is the default feed: the full scene's measured free fall
-(0.17, −0.28, −2.50) m/s through a box 0.03 m high. Everything else is the
-default run. Each round simulates A then B
+A is the default patch: the plane (``feed.inlet_height_m = 0``) releasing
+along −x′ at 2.5 m/s (``feed.inlet_velocity_mps`` = (2.415, 0, −0.647)). B is
+the full scene's measured free fall (0.17, −0.28, −2.50) m/s through a box
+0.03 m high. Everything else is the default run. Each round simulates A then B
 (``spreader_mj.sim.simulation.simulate``: feed planning and stepping), so slow
 spells of a shared machine fall on both. Timed in CPU time of the calling
 thread and in wall time; printed: the medians over rounds of each, and of the
@@ -16,16 +15,13 @@ rounds' paired ratios B / A with their range.
 from __future__ import annotations
 
 import argparse
-import math
 import statistics
 import time
 
 from spreader_mj.config.params import Config
 from spreader_mj.sim.simulation import simulate
 
-TILT_RAD = math.radians(75.0)
-OLD_PATCH = {"inlet_height_m": 0.0,
-             "inlet_velocity_mps": (2.5 * math.sin(TILT_RAD), 0.0, -2.5 * math.cos(TILT_RAD))}
+FREE_FALL = {"inlet_height_m": 0.03, "inlet_velocity_mps": (0.17, -0.28, -2.50)}
 
 
 def _timed(config: Config) -> tuple[float, float]:
@@ -41,7 +37,7 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=3)
     args = p.parse_args()
     run = {"scene": args.scene, "duration_s": args.duration}
-    a, b = Config().replace(run=run, feed=OLD_PATCH), Config().replace(run=run)
+    a, b = Config().replace(run=run), Config().replace(run=run, feed=FREE_FALL)
     cpu = {"A": [], "B": []}
     wall = {"A": [], "B": []}
     for k in range(args.rounds):
@@ -53,7 +49,7 @@ def main() -> None:
               f"B {cpu['B'][-1]:.2f} s CPU ({wall['B'][-1]:.2f} s wall), B/A x{cpu['B'][-1] / cpu['A'][-1]:.3f}")
     for label, t in (("CPU", cpu), ("wall", wall)):
         ratios = [y / x for x, y in zip(t["A"], t["B"])]
-        print(f"{label}: A (old patch) median {statistics.median(t['A']):.2f} s, B (default feed) median "
+        print(f"{label}: A (patch) median {statistics.median(t['A']):.2f} s, B (free fall) median "
               f"{statistics.median(t['B']):.2f} s; B/A median x{statistics.median(ratios):.3f} "
               f"({min(ratios):.3f}-{max(ratios):.3f}, {args.rounds} rounds, {args.scene}, {args.duration:g} s)")
 

@@ -226,22 +226,26 @@ class Feed:
     tangential directions)."""
     inlet_gap_m: float = bounded(0.03, NONNEGATIVE)
     """Gap between a released sphere and the face (along x′) at the release box's near side."""
-    inlet_height_m: float = bounded(0.03, NONNEGATIVE)
+    inlet_height_m: float = bounded(0.0, NONNEGATIVE)
     """Height of the release box above the face, along x′ (the face normal, "height above the
     face" as in the landing sets): releases are spread uniformly over the patch and over heights
     inlet_gap_m … inlet_gap_m + inlet_height_m, so a falling stream, which moves mostly along the
     nearly upright face, crosses the box through a cross-section of 2·feed_spread_m by about
-    inlet_height_m instead of the patch's thin edge. 0: the square patch (one plane)."""
-    inlet_velocity_mps: tuple[float, float, float] = components((0.17, -0.28, -2.50), -20.0, 20.0)
+    inlet_height_m instead of the patch's thin edge. 0 (default): the square patch (one plane);
+    0.03 with the measured free fall of inlet_velocity_mps's docstring."""
+    inlet_velocity_mps: tuple[float, float, float] = components((2.4148145657226707, 0.0, -0.6470476127563018),
+                                                                -20.0, 20.0)
     """Velocity (x, y, z) of released parcels in world axes, as fed to the +x disc (disc_px);
     the -x disc's inlet is its mirror image through x = 0, so it gets (-x, y, z), just as the
     disc axes x′, y′, z′ of the two discs mirror each other (landing sets are mirrored the same
-    way). Default: the free fall from the hopper outlet measured on the ``full`` scene, the
-    mass-weighted mean arrival velocity of its steady window (default hopper, fill 0.6 s, opening
-    at 0.4 s, 398 arrivals: (0.17, −0.28, −2.50) m/s, standard deviations (0.23, 0.26, 0.43);
-    docs/parameters.md): 2.5 m/s down, i.e. a fall of about 0.32 m, slightly outward (+x on
-    disc_px) and toward the far side (−y). The old patch's release along −x′ at 2.5 m/s is
-    (2.415, 0, −0.647)."""
+    way). Default: 2.5 m/s along −x′ (toward the face, 2.5·(sin α, 0, −cos α) at the default
+    tilt α = 75°), the patch's release before this vector existed. The free fall from the
+    hopper outlet measured on the ``full`` scene is (0.17, −0.28, −2.50) m/s: the mass-weighted
+    mean arrival velocity of its steady window (default hopper, fill 0.6 s, opening at 0.4 s,
+    398 arrivals, standard deviations (0.23, 0.26, 0.43); docs/parameters.md), 2.5 m/s down,
+    a fall of about 0.32 m, slightly outward (+x on disc_px) and toward the far side (−y). It
+    is not yet the default: with it five tests of the default run's physics fail
+    (docs/parameters.md)."""
     pulsed: bool = False
     """Release in step with the blades instead of continuously."""
     pulse_blade_phase_deg: float = bounded(45.0, 0.0, 360.0, hi_inclusive=False)

@@ -248,15 +248,13 @@ def _patch_inlet(config: Config, *, side: int, t: np.ndarray, rng, alt_rng) -> t
     anyway, and drawing again keeps material flowing when a blade or earlier
     parcels sit on the planned one.
     """
-    g, f = config.geometry, config.feed
-    tilt = math.radians(g.disc_tilt_deg)
+    f = config.feed
     probs = class_probabilities(config)
     n = len(t)
     box = _release_box(config, side=side)
     vel = inlet_velocity_mps(config, side=side)
     classes = rng.choice(len(probs), size=n, p=probs)
     radii = np.asarray(config.material.size_classes_mm)[classes] / 2000
-    axes = frames.disc_axes(side=side, tilt_rad=tilt)
     fill = _stream_fill(config, box, vel, mean_volume_m3=float(np.mean(4 / 3 * math.pi * radii ** 3))) if n else 0.0
     speed = float(np.linalg.norm(vel))
     failure = (f"feed.inlet_velocity_mps = ({', '.join(f'{v:g}' for v in f.inlet_velocity_mps)}) "
@@ -269,28 +267,51 @@ def _patch_inlet(config: Config, *, side: int, t: np.ndarray, rng, alt_rng) -> t
         raise ParameterError(failure)
 
     def candidate(i):
-        return box.draw(rng, 1)[0] + radii[i] * axes[0], vel, radii[i]
+        return box.draw(rng, radii[i]), vel, radii[i]
 
     # a parcel has left every release point once it has crossed the box and its own diameter along vel
     horizon = (box.extent_along(vel) + 2 * float(radii.max()) + 0.002) / max(speed, 1e-3) if n else 0.0
     pos, vels, _ = _place_without_overlap(t, candidate, horizon_s=horizon, failure=failure)
-    alt = box.draw(alt_rng, n * RELEASE_ALTERNATIVES).reshape(n, RELEASE_ALTERNATIVES, 3) \
-        + (radii[:, None] * axes[0][None, :])[:, None, :]
+    alt = box.draw(alt_rng, radii[:, None], (n, RELEASE_ALTERNATIVES))
     return t, np.full(n, side), classes, pos, vels, alt
 
 
 @dataclasses.dataclass(frozen=True)
 class _Box:
-    """The release box of one disc's patch (world, m): ``corner`` (3,), unit edge directions
-    ``axes`` (3, 3) as rows (orthogonal), edge ``lengths`` (3,) (one may be 0: the plane patch)."""
+    """The release box of one disc's patch (world, m): a square of half-width ``half_width``
+    around ``centre`` (3,) spanned by the unit vectors ``radial`` and ``tangent`` (3,) in the disc
+    plane, ``inlet_gap_m`` off the face, extended ``height`` along the face normal ``normal``
+    (x′, 3,); height 0 is the plane patch. Points are sphere surfaces nearest the face."""
 
-    corner: np.ndarray
-    axes: np.ndarray
-    lengths: np.ndarray
+    centre: np.ndarray
+    radial: np.ndarray
+    tangent: np.ndarray
+    normal: np.ndarray
+    half_width: float
+    height: float
 
-    def draw(self, rng, n: int) -> np.ndarray:
-        """``n`` uniform points of the box, (n, 3)."""
-        return self.corner + (rng.random((n, 3)) * self.lengths) @ self.axes
+    @property
+    def axes(self) -> np.ndarray:
+        return np.array([self.radial, self.tangent, self.normal])
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return np.array([2 * self.half_width, 2 * self.half_width, self.height])
+
+    def draw(self, rng, radius, shape: tuple = ()) -> np.ndarray:
+        """Uniform centres of spheres of ``radius`` (broadcast against ``shape``) in the box, (*shape, 3).
+
+        The plane patch (height 0) draws no height: its points are those the patch drew before
+        the box had a height, from the same random numbers.
+        """
+        du, dv = rng.uniform(-self.half_width, self.half_width, (2, *shape, 1))
+        lift = np.asarray(radius)[..., None] * self.normal
+        # summed in the order the plane patch used, so that height 0 repeats its runs bit for bit
+        points = (self.centre + du * self.radial + dv * self.tangent + lift if not shape
+                  else self.centre + lift + du * self.radial + dv * self.tangent)
+        if self.height > 0:
+            points = points + rng.uniform(0.0, self.height, (*shape, 1)) * self.normal
+        return points
 
     def extent_along(self, vel: np.ndarray) -> float:
         """Length of the box's shadow along ``vel`` (m)."""
@@ -313,8 +334,7 @@ def _release_box(config: Config, *, side: int) -> _Box:
     tangent = np.cross(axes[0], radial)
     centre = (frames.disc_centre(side=side, spacing_m=g.disc_spacing_m)
               + radial * f.feed_radius_m + axes[0] * f.inlet_gap_m)
-    return _Box(centre - f.feed_spread_m * (radial + tangent), np.array([radial, tangent, axes[0]]),
-                np.array([2 * f.feed_spread_m, 2 * f.feed_spread_m, f.inlet_height_m]))
+    return _Box(centre, radial, tangent, axes[0], f.feed_spread_m, f.inlet_height_m)
 
 
 def _stream_fill(config: Config, box: _Box, vel: np.ndarray, *, mean_volume_m3: float) -> float:
