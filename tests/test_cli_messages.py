@@ -245,9 +245,8 @@ def test_feed_on_a_run_that_fed_nothing_names_the_cause(empty_full_run, tmp_path
 def test_console_says_why_a_short_run_has_no_fan_and_no_parcel(tmp_path, capsys):
     assert main(["run", "--duration", "0.2", "--render", "--out", str(tmp_path / "r"), *TINY_RUN[2:]]) == 0
     err = capsys.readouterr().err
-    assert ("no fan angles: the snapshot is at t = 1 s (camera.snapshot_after_s after spreading starts) "
-            "and the run ended at 0.2 s" in err)
-    assert "fan (image) not measured: no snapshot: the run ended before t = 1 s" in err
+    assert "no fan angles: the steady window 0.2–-0.05 s is empty" in err and "run longer" in err
+    assert "fan (image) not measured: no parcel fed in the steady window 0.2--0.05 s was seen" in err
     assert main(["run", "--duration", "0.002", "--out", str(tmp_path / "none")]) == 0
     assert "warning: no parcel was fed in 0.002 s, so every figure is n/a" in capsys.readouterr().err
 
@@ -483,6 +482,8 @@ def test_dask_worker_without_the_clients_disk_returns_each_run_packed(tmp_path):
             assert client.submit(os.listdir, str(client_disk), pure=False).result() == []
             code = main(["sweep", "--preset", "study", "--tau", "80", "--duration", "0.2",
                          "--set", "feed.parcels_per_second=200",
+                         # a steady window that fits 0.2 s, so the good run has stream metrics
+                         "--set", "measure.steady_start_s=0.02", "--set", "measure.steady_end_margin_s=0.05",
                          "--vary", "solver.max_penetration_ratio=0.001,0.9", "--no-plots",
                          "--executor", "dask", "--scheduler", cluster.scheduler_address, "--out", str(out)])
         finally:

@@ -43,3 +43,10 @@ def inlet_velocity_mps(config: Config, *, side: int) -> np.ndarray:
     """
     vx, vy, vz = config.feed.inlet_velocity_mps
     return np.array([side * vx, vy, vz], float)
+
+
+def spreading_start_s(config: Config) -> float:
+    """When material starts reaching the discs (s): at once, or, in scene ``full``, when the
+    hopper's baffle opens. The feeders' ``spreading_start_s`` read it from here; the steady
+    window and the long exposure, which are fixed before any feeder exists, too."""
+    return config.hopper.baffle_open_time_s if config.run.scene == "full" else 0.0

@@ -412,6 +412,27 @@ class Run:
 
 
 @dataclass(frozen=True)
+class Measure:
+    """What the stream metrics rest on: a steady window of the feed, seen at many instants.
+
+    Every stream metric counts the parcels fed in the window
+    [spreading start + steady_start_s, run end - steady_end_margin_s]
+    (``spreader_mj.measure.metrics.steady_window_s``).
+    """
+
+    steady_start_s: float = bounded(0.2, NONNEGATIVE)
+    """Start-up left out, after spreading starts: at 700 rpm the first parcels leave the unit
+    0.02-0.06 s after they are fed and cross the fan's band within 0.2 s, so by 0.2 s the
+    blades carry their steady load."""
+    steady_end_margin_s: float = bounded(0.25, NONNEGATIVE)
+    """Parcels fed in the last steady_end_margin_s are left out: they may not yet have been thrown
+    (residence on the unit <= 0.06 s at 700 rpm) or crossed the fan's band (2 m at >= 10 m/s)."""
+    exposure_rate_hz: float = bounded(100.0, 1.0, 10000.0)
+    """Rate of the instants the long-exposure fan composites (over the window, to the run's end):
+    a parcel crosses the band in about 0.08 s, so each is seen about 8 times."""
+
+
+@dataclass(frozen=True)
 class Config:
     """All parameters of one run."""
 
@@ -424,6 +445,7 @@ class Config:
     flight: Flight = field(default_factory=Flight)
     hopper: Hopper = field(default_factory=Hopper)
     camera: Camera = field(default_factory=Camera)
+    measure: Measure = field(default_factory=Measure)
     pattern: Pattern = field(default_factory=Pattern)
     run: Run = field(default_factory=Run)
 

@@ -9,8 +9,12 @@ Layout of ``runs/NAME/`` (it appears only when complete):
 ``landings.npz``  with ``feed.landings_file``: the landing set the inlets
                   resampled (config.toml names this copy)
 ``model.xml``     the compiled scene's MJCF
-``snapshot.png``  with ``--render``: the study's view at the snapshot, and
-                  ``snapshot_angles.png`` with the detected edges
+``composite.png`` with ``--render``: the long exposure of the steady window
+                  (the measured image, summary.json's ``fan_image``), and
+                  ``composite_angles.png`` with the measured edges;
+                  ``photo.png``: a picture of the machine (shaded discs,
+                  blades, hopper) with the stream; ``snapshot.png``: the
+                  study's one instant
 ``recording.rrd`` with ``--rerun``: the Rerun recording
 ================  ==========================================================
 
@@ -28,7 +32,6 @@ A run stopped by a guard or interrupted leaves ``runs/NAME.failed/`` with
 from __future__ import annotations
 
 import dataclasses
-import os
 import shutil
 import time
 from pathlib import Path
@@ -37,7 +40,7 @@ from typing import Callable
 from spreader_mj.sim.events import save_events
 from spreader_mj.config.landings import RUN_COPY, landing_record, write_landings
 from spreader_mj.config.params import Config, to_toml
-from spreader_mj.config.files import write_json
+from spreader_mj.config.files import current_umask, write_json
 from spreader_mj.study.rundir import staged_directory
 from spreader_mj.sim.simulation import simulate
 from spreader_mj.study.summary import build_summary
@@ -75,9 +78,8 @@ def run_job(config: Config, out: str | Path, *, render: bool = False, rerun: boo
 
 def _permissions_by_umask(directory: Path) -> None:
     """Give ``directory`` and its files the modes a plain mkdir/open would (0777/0666 less the
-    umask): the staging directory is made 0700 and atomic writes make their files 0600."""
-    umask = os.umask(0)
-    os.umask(umask)
+    umask): the staging directory is made 0700 (``mkdtemp``)."""
+    umask = current_umask()
     directory.chmod(0o777 & ~umask)
     for path in directory.rglob("*"):
         if path.is_file():
