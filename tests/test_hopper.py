@@ -250,6 +250,18 @@ def test_landing_statistics_of_a_known_arc():
     assert f["inlet_height_m"] == 0.0 and f["parcels_per_second"] == pytest.approx(4.0 / 2 / 0.003)
 
 
+def _short_full_run(out):
+    """A 1.5 s full run with a small, quick fill: (base config, its config, summary, feed_measured.json)."""
+    from spreader_mj.study.jobs import run_job
+
+    base = Config().replace(camera={"snapshot_after_s": 0.6})
+    full_cfg = base.replace(run={"scene": "full", "duration_s": 1.5},
+                            hopper={"fill_time_s": 0.8, "baffle_open_time_s": 0.5, "depth_m": 0.12,
+                                    "parcel_diameter_m": 0.025})
+    full = run_job(full_cfg, out)
+    return base, full_cfg, full, json.loads((out / "feed_measured.json").read_text())
+
+
 @pytest.mark.slow
 def test_dual_fed_from_the_measurement_reproduces_the_full_run(tmp_path):
     """A dual run fed from a full run's measured arrival states gives the full run's exit speed and fan.
@@ -270,12 +282,7 @@ def test_dual_fed_from_the_measurement_reproduces_the_full_run(tmp_path):
     from spreader_mj.sim.hopper import resampled_feed_settings
     from spreader_mj.study.jobs import run_job
 
-    base = Config().replace(camera={"snapshot_after_s": 0.6})
-    full_cfg = base.replace(run={"scene": "full", "duration_s": 1.5},
-                            hopper={"fill_time_s": 0.8, "baffle_open_time_s": 0.5, "depth_m": 0.12,
-                                    "parcel_diameter_m": 0.025})
-    full = run_job(full_cfg, tmp_path / "full")
-    measured = json.loads((tmp_path / "full" / "feed_measured.json").read_text())
+    base, full_cfg, full, measured = _short_full_run(tmp_path / "full")
     landings = str(tmp_path / "full" / "feed_landings.npz")
     for timing in ("measured", "steady"):
         feed = resampled_feed_settings(measured, landings, timing=timing)
@@ -320,12 +327,7 @@ def test_the_free_fall_inlet_at_the_full_runs_feed_point_reproduces_the_full_run
     """
     from spreader_mj.study.jobs import run_job
 
-    base = Config().replace(camera={"snapshot_after_s": 0.6})
-    full_cfg = base.replace(run={"scene": "full", "duration_s": 1.5},
-                            hopper={"fill_time_s": 0.8, "baffle_open_time_s": 0.5, "depth_m": 0.12,
-                                    "parcel_diameter_m": 0.025})
-    full = run_job(full_cfg, tmp_path / "full")
-    measured = json.loads((tmp_path / "full" / "feed_measured.json").read_text())
+    base, full_cfg, full, measured = _short_full_run(tmp_path / "full")
     feed = {**feed_settings(measured, full_cfg), "inlet_velocity_mps": (0.17, -0.28, -2.50), "inlet_height_m": 0.03}
     dual = run_job(base.replace(run={"scene": "dual", "duration_s": 1.0}, feed=feed), tmp_path / "dual")
     a, b = full["exit_speed_mps"], dual["exit_speed_mps"]
