@@ -217,13 +217,14 @@ def test_composite_fan_is_the_long_exposure_fan_particles(result, tmp_path):
 
 
 def test_edge_fit_finds_the_composite_fan(result, tmp_path):
-    """The study's edge-line method finds a fan on the composite. Only that is asserted: its edges are
-    an outline of the lit pixels, not half-peak ones, and on composites they were measured 4-9 deg
-    from the particles' either way (docs/measurements.md), so they are reported, not compared."""
+    """The study's edge-line method finds a fan on the composite and reports it with its confidence.
+    Only that is asserted: the long exposure's inner edge turns by ~15 deg across the band
+    (docs/measurements.md), so its straight-line edges are reported, not compared."""
     fan, _ = R.render_run(result, tmp_path)
     fit = fan["edge_fit"]
     assert "error" not in fit, fit.get("error")
     assert fit["inner_edge_deg"] < fit["outer_edge_deg"]
+    assert 0.0 <= fit["confidence"] <= 1.0
 
 
 def test_photo_shows_the_shaded_machine_and_the_stream(result, tmp_path):

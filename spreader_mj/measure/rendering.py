@@ -867,16 +867,21 @@ def image_combined_fan(image_bgr, config: Config, apex_world, *, band_m=metrics.
 
 
 def _edge_fit(bgr, sides, apex_uv):
-    """The study's method (:func:`image_analysis.measure_fan` / ``measure_dual``): (dict, measurement or None)."""
+    """The study's method (:func:`image_analysis.measure_fan` / ``measure_dual``): (dict, measurement or None).
+
+    Not gated by ``angle``'s confidence refusal (``min_confidence=0``): this is a report of what the
+    study's method makes of the composite, given with its ``confidence``, never a figure compared
+    or printed as the run's angle. On a long exposure the stream's inner edge turns by ~15 deg
+    across the band (docs/measurements.md), which the gate rightly refuses as one straight edge."""
     try:
         if len(sides) == 1:
             if apex_uv[sides[0]] is None:
                 raise ia.ImageAnalysisError("no outlet point in view to measure the fan about")
             m = ia.measure_fan(bgr, disc=_DISC[sides[0]], apex=apex_uv[sides[0]],
-                               radial_range=RADIAL_RANGE, edge_quantile=EDGE_QUANTILE)
+                               radial_range=RADIAL_RANGE, edge_quantile=EDGE_QUANTILE, min_confidence=0.0)
         else:
             m = ia.measure_dual(bgr, apex_px=apex_uv.get(1), apex_nx=apex_uv.get(-1),
-                                radial_range=RADIAL_RANGE, edge_quantile=EDGE_QUANTILE)
+                                radial_range=RADIAL_RANGE, edge_quantile=EDGE_QUANTILE, min_confidence=0.0)
         return m.to_dict(), m
     except ia.ImageAnalysisError as exc:
         return {"error": str(exc)}, None
