@@ -158,7 +158,7 @@ def test_full_run_accounts_for_every_kilogram(full_run):
     measured = json.loads((full_run / "feed_measured.json").read_text())
     summary = json.loads((full_run / "summary.json").read_text())
     b = measured["mass_balance_kg"]
-    parts = ("in_hopper", "falling", "on_unit", "thrown", "missed_unit", "dropped_off_unit", "lost")
+    parts = ("in_hopper", "falling", "on_unit", "thrown", "missed_unit", "dropped_off_unit", "removed", "lost")
     assert b["generated"] == pytest.approx(0.15 * 6.0, abs=0.003)
     assert sum(b[k] for k in parts) == pytest.approx(b["generated"], abs=1e-9)
     assert b["lost"] == 0 and b["thrown"] > 0.1 and b["in_hopper"] > 0

@@ -10,7 +10,7 @@ from spreader_mj.sim import events as ev
 from spreader_mj.sim.events import Events, load_events, mirror_events, save_events
 from spreader_mj.sim.flight import FlightModel, fly_to_ground
 from spreader_mj.measure.metrics import (DEFINITIONS, density_edges, dual_fan_angles, exit_speed_stats,
-                                 fan_angles, fan_edge_spread, mass_balance, mirrored_fan_angles, outlet_point,
+                                 fan_angles, fan_edge_spread, mass_balance, mirrored_fan_angles, outlet_point, removals,
                                  stream_fan_angles, throw_distance, weighted_percentile)
 
 # ---------------------------------------------------------------- event table
@@ -47,8 +47,8 @@ def test_allocate_empty_and_concatenate():
 
 
 def test_state_codes_are_distinct():
-    codes = [ev.PENDING, ev.ON_UNIT, ev.AIRBORNE, ev.LANDED, ev.LOST]
-    assert codes == [0, 1, 2, 3, 4] and set(ev.STATE_NAMES) == set(codes)
+    codes = [ev.PENDING, ev.ON_UNIT, ev.AIRBORNE, ev.LANDED, ev.LOST, ev.REMOVED]
+    assert codes == [0, 1, 2, 3, 4, 5] and set(ev.STATE_NAMES) == set(codes)
 
 
 def test_save_load_roundtrip_is_atomic(tmp_path):
@@ -319,16 +319,29 @@ def test_outlet_point_median_per_disc():
 
 
 def test_mass_balance_sums():
-    e = Events.allocate(6)
-    e.mass_kg[:] = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
-    e.state[:] = [ev.LANDED, ev.LANDED, ev.AIRBORNE, ev.ON_UNIT, ev.PENDING, ev.LOST]
+    e = Events.allocate(7)
+    e.mass_kg[:] = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0]
+    e.state[:] = [ev.LANDED, ev.LANDED, ev.AIRBORNE, ev.ON_UNIT, ev.PENDING, ev.LOST, ev.REMOVED]
     mb = mass_balance(e)
-    assert mb == {"fed": 21.0, "pending": 5.0, "on_unit": 4.0, "airborne": 3.0, "landed": 3.0, "lost": 6.0}
-    mb = mass_balance(e, fed_mass=25.0)  # 4 kg fed that the table does not hold
+    assert mb == {"fed": 28.0, "pending": 5.0, "on_unit": 4.0, "airborne": 3.0, "landed": 3.0, "removed": 7.0,
+                  "lost": 6.0}
+    mb = mass_balance(e, fed_mass=32.0)  # 4 kg fed that the table does not hold
     assert mb["lost"] == pytest.approx(10.0)
-    assert math.isclose(sum(mb[k] for k in ("pending", "on_unit", "airborne", "landed", "lost")), mb["fed"])
+    assert math.isclose(sum(mb[k] for k in ("pending", "on_unit", "airborne", "landed", "removed", "lost")),
+                        mb["fed"])
     assert mass_balance(Events.empty()) == {"fed": 0.0, "pending": 0.0, "on_unit": 0.0,
-                                            "airborne": 0.0, "landed": 0.0, "lost": 0.0}
+                                            "airborne": 0.0, "landed": 0.0, "removed": 0.0, "lost": 0.0}
+
+
+def test_removals_count_the_removed_parcels_by_reason():
+    e = Events.allocate(5)
+    e.mass_kg[:] = [1.0, 2.0, 3.0, 4.0, 10.0]
+    e.state[:] = [ev.REMOVED, ev.REMOVED, ev.LANDED, ev.REMOVED, ev.PENDING]
+    e.removal_reason[:] = [ev.REMOVAL_REASONS.index("squeeze"), ev.REMOVAL_REASONS.index("tunnelling"), 0,
+                           ev.REMOVAL_REASONS.index("squeeze"), 0]
+    assert removals(e) == {"count": 3, "mass_kg": 7.0, "fraction_of_fed_mass": 0.7,  # of 10 kg released
+                           "by_reason": {"squeeze": 2, "penetration": 0, "energy": 0, "tunnelling": 1}}
+    assert removals(Events.empty())["fraction_of_fed_mass"] is None
 
 
 def test_definitions_cover_reported_metrics():

@@ -60,7 +60,10 @@ def test_tunnelling_guard_fires_for_a_thin_blade_without_speculative_contacts(in
     with pytest.raises(GuardError) as info:
         stepper.run_until(0.01)
     assert info.value.guard == "tunnelling" and "disc_px_blade0" in str(info.value)
-    assert info.value.time_s == pytest.approx(4e-4)  # 2 cm at 60 m/s: through in the first step
+    assert "turn on contact.speculative" in str(info.value)  # it is off
+    # The lone parcel is the whole feed: its removal passes the limit. 2 cm at 60 m/s: the
+    # crossing's time, within the first step.
+    assert info.value.time_s == pytest.approx(0.02 / 60.0, rel=1e-3)
 
 
 @pytest.mark.parametrize("plate, x, y, through", [
@@ -79,15 +82,20 @@ def test_the_chord_test_tells_a_crossing_through_a_plate_from_one_beside_it(plat
     local = np.array([[x * half[0], y * half[1], 0.001], [x * half[0], y * half[1], -0.001]])
     ends = data.geom_xpos[g] + local @ data.geom_xmat[g].reshape(3, 3).T
     looks = np.column_stack([np.full(2, 1.0), ends])  # (2 looks, disc angle + one centre)
-    check = lambda: stepper.tunnelling.check_looks(looks, np.array([0]), clock=(0.0, 1, 1),
-                                                   slot_parcel=np.array([7]), m=model)
+    slot_parcel = np.full(len(stepper.slot_parcel), -1)
+    slot_parcel[0] = 7
+    failure = stepper.tunnelling.check_looks(looks, np.array([0]), clock=(0.0, 1, 1), slot_parcel=slot_parcel,
+                                             m=model)
     if through:
-        with pytest.raises(GuardError) as info:
-            check()
-        assert info.value.guard == "tunnelling" and plate in str(info.value) and "particle 7" in str(info.value)
-        assert info.value.time_s == pytest.approx(stepper.dt)  # the crossing's step
+        assert failure.guard == "tunnelling" and plate in failure.detail and "particle 7" in failure.detail
+        assert failure.slots.tolist() == [0]
+        assert failure.time_s == pytest.approx([stepper.dt / 2])  # halfway between the looks: the crossing
+        assert failure.pos_m == pytest.approx(ends.mean(axis=0)[None])
     else:
-        check()
+        assert failure is None
+    slot_parcel[0] = -1  # parked during the round (removed by another guard): not checked
+    assert stepper.tunnelling.check_looks(looks, np.array([0]), clock=(0.0, 1, 1), slot_parcel=slot_parcel,
+                                          m=model) is None
 
 
 def test_same_shot_with_speculative_contacts_bounces():
@@ -109,9 +117,10 @@ def test_energy_guard_fires_on_a_particle_faster_than_the_machine_can_make_it():
     slot = stepper.adopt(0, pos=[0.16, 0.0, 0.6], vel=[0.0, 0.0, 1.0], size_class=0, feed_time_s=0.0)
     dof = model.jnt_dofadr[model.body_jntadr[model.body(f"particle_{slot}").id]]
     data.qvel[dof + 2] = 200.0  # energy from nowhere
-    with pytest.raises(GuardError) as info:
+    with pytest.raises(GuardError) as info:  # the lone parcel: its removal passes the limit
         stepper.run_until(0.005)
     assert info.value.guard == "energy" and "m/s" in str(info.value)
+    assert stepper.events.state[0] == ev.REMOVED
 
 
 def test_non_finite_guard_fires():
@@ -131,6 +140,9 @@ def test_penetration_guard_fires_when_set_tight(limit, other):
     assert result.stopped["guard"] == "penetration"
     message = result.stopped["message"]
     assert "of its radius" in message and f"solver.{limit} = 0.02" in message and f"into {other}" in message
+    # one parcel of the 0.3 s feed is more than 0.1 % of it: the first removal stops the run
+    assert "solver.max_removed_mass_fraction = 0.001" in message
+    assert np.count_nonzero(result.events.state == ev.REMOVED) == 1
 
 
 def test_pool_guard_fires_when_the_pool_is_too_small():

@@ -12,15 +12,17 @@ with some parameters pushed: disc speed 300–1500 rpm, the time step up to
 45° to 135°. For each it reports
 
 * the outcome: ``completed`` or ``stopped`` by a named guard (with its message);
-* the deepest penetration over the particle radius (``stats``), and the
-  tunnelling count (the tunnelling guard stops the first crossing, so 0 or 1);
+* the deepest penetration over the particle radius (``stats``, removed
+  particles' included), and the tunnelling count (crossings, each removed);
+* the removals: parcels a guard found at fault alone and removed
+  (``solver.max_removed_mass_fraction``), their reasons and share of the fed mass;
 * energy: the peak exit speed over ωR (a slide gives ≤ √2; impacts and
   collisions with heavier particles more; the energy guard stops at 2.5 ωR plus
   release and fall speeds), and the drift of the Jacobi integral of a single
   frictionless particle sliding out along the blade with gravity off, at the
   case's step, speed, τ, contact constants and smallest and largest size
   (:func:`energy_drift`; positive = energy made by the integration);
-* the invariants: mass balance (lost mass exactly 0), disc speed within 0.5 %
+* the invariants: mass balance (lost mass exactly 0, removed mass booked apart), disc speed within 0.5 %
   of the set speed, every event either NaN (not happened) or finite, and every
   parcel that left the unit with a finite exit record;
 * thread CPU time and wall time.
@@ -233,6 +235,7 @@ def run_case(case: Case, base: Config | None = None, *, duration_s: float | None
     e = result.events
     stopped = result.stopped
     balance = metrics.mass_balance(e.subset(np.flatnonzero(e.state != ev.PENDING)))
+    removals = metrics.removals(e)
     finite, why = _finite_events(e)
     disc = float(result.stats["disc_speed_max_rel_error"])
     row: dict[str, Any] = {
@@ -241,7 +244,9 @@ def run_case(case: Case, base: Config | None = None, *, duration_s: float | None
         "stop_time_s": (stopped or {}).get("time_s"), "message": (stopped or {}).get("message", ""),
         "max_penetration_ratio": float(result.stats["max_penetration_ratio"]),
         "max_squeeze_ratio": float(result.stats["max_squeeze_ratio"]),
-        "tunnelling": int(bool(stopped and stopped.get("guard") == "tunnelling")),
+        "tunnelling": removals["by_reason"]["tunnelling"],
+        "removed": removals["count"], "removed_fraction": removals["fraction_of_fed_mass"],
+        "removed_by_reason": {k: n for k, n in removals["by_reason"].items() if n},
         "disc_speed_max_rel_error": disc, "mass_lost_kg": balance["lost"], "mass_fed_kg": balance["fed"],
         "finite": finite, "finite_note": why, "released": int(np.count_nonzero(e.state != ev.PENDING)),
         "exited": int(np.count_nonzero(np.all(np.isfinite(e.exit_vel_mps), axis=1))),
@@ -274,19 +279,23 @@ def _drift(row: dict, label: str) -> str:
 
 
 def markdown(rows: list[dict]) -> str:
-    head = ("| case | what | sim s | verdict | guard (t) | max pen / r | max squeeze / r | tunnel | disc speed err % | "
+    head = ("| case | what | sim s | verdict | guard (t) | max pen / r | max squeeze / r | tunnel | removed (% fed) | "
+            "disc speed err % | "
             "lost kg | finite | peak exit v / ωR | J drift % small / large | exited | CPU s | wall s |")
     lines = [head, "|" + "|".join("---" for _ in range(head.count("|") - 1)) + "|"]
     for r in rows:
         if r.get("outcome") == "exception":
             lines.append(f"| {r['case']} | {r['what']} | {r['duration_s']:g} | **FAIL** | {r['message'][:80]} |"
-                         + " |" * 11)
+                         + " |" * 12)
             continue
         guard = f"{r['guard']} ({r['stop_time_s']:.3f} s)" if r["guard"] else ""
         verdict = r["verdict"] if r["verdict"] != "FAIL" else f"**FAIL** ({r['broken']})"
+        removed = "0" if not r["removed"] else (
+            f"{r['removed']} ({', '.join(f'{k} {n}' for k, n in r['removed_by_reason'].items())}; "
+            f"{_f(100 * r['removed_fraction'], 3)} %)")
         lines.append(
             f"| {r['case']} | {r['what']} | {r['duration_s']:g} | {verdict} | {guard} | "
-            f"{_f(r['max_penetration_ratio'])} | {_f(r['max_squeeze_ratio'])} | {r['tunnelling']} | {_f(100 * r['disc_speed_max_rel_error'], 3)} | "
+            f"{_f(r['max_penetration_ratio'])} | {_f(r['max_squeeze_ratio'])} | {r['tunnelling']} | {removed} | {_f(100 * r['disc_speed_max_rel_error'], 3)} | "
             f"{r['mass_lost_kg']:g} | {'yes' if r['finite'] else 'NO ' + r['finite_note']} | "
             f"{_f(r['exit_speed_peak_over_omega_r'])} | {_drift(r, 'small')} / {_drift(r, 'large')} | {r['exited']} | {_f(r['cpu_s'], 1)} | {_f(r['wall_s'], 1)} |")
     return "\n".join(lines) + "\n"

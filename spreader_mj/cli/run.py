@@ -120,7 +120,12 @@ def _print_summary(s: dict, out: Path) -> None:
         print(f"  fan (image): inner {_fmt(fi.get('inner_edge_deg'), '°')}, outer {_fmt(fi.get('outer_edge_deg'), '°')}, "
               f"scattering {_fmt(fi.get('scattering_angle_deg'), '°')}")
     print(f"  mass (kg): fed {m['fed']:.3f} = landed {m['landed']:.3f} + airborne {m['airborne']:.3f} "
-          f"+ on unit {m['on_unit']:.3f} + lost {m['lost']:.3f}")
+          f"+ on unit {m['on_unit']:.3f} + removed {m['removed']:.3f} + lost {m['lost']:.3f}")
+    r = s["removals"]
+    if r["count"]:
+        why = ", ".join(f"{reason} {n}" for reason, n in r["by_reason"].items() if n)
+        print(f"  removed {r['count']} parcel(s) a guard found at fault ({why}): {r['mass_kg']:.3g} kg, "
+              f"{100 * r['fraction_of_fed_mass']:.3g} % of the fed mass (events.npz removal_*)")
     sp = s.get("spread_pattern") or {}
     if "racetrack" in sp:
         widths = "; ".join(

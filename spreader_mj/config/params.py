@@ -203,6 +203,11 @@ class Solver:
     """Guard: stop when two particles overlap by more than this fraction of the smaller one's
     radius; at 2 the smaller sphere is wholly inside the larger (``contact.particle_impedance``
     sets how far they are squeezed, ``docs/parameters.md#solver``)."""
+    max_removed_mass_fraction: float = bounded(0.001, 0.0, 1.0)
+    """Guard: a particle the tunnelling, penetration or energy guard finds at fault alone is
+    removed (booked in the events and ``mass_balance_kg.removed``) and the run goes on, until
+    the removed mass exceeds this fraction of the run's feed; then that guard stops the run.
+    0: stop on the first (``docs/parameters.md#solver``)."""
     guard_interval_steps: int = bounded(80, 1, 10000)
     """Steps between bookkeeping rounds (feed, events, hand-off, drag, the guards of lasting
     states: non_finite, energy): 4 ms at the default step. The tunnelling and penetration

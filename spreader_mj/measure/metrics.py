@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from spreader_mj.sim.events import AIRBORNE, LANDED, ON_UNIT, PENDING, Events
+from spreader_mj.sim.events import AIRBORNE, LANDED, ON_UNIT, PENDING, REMOVAL_REASONS, REMOVED, Events
 
 FAN_BAND_M = (0.5, 2.0)
 """Near-outlet band of the fan: x-z distance from the apex (m) of the particles whose angles count.
@@ -102,9 +102,19 @@ DEFINITIONS: dict[str, str] = {
     "mass_on_unit_kg": "Mass of parcels on or about the throwing unit (state on_unit).",
     "mass_airborne_kg": "Mass of parcels in flight (state airborne).",
     "mass_landed_kg": "Mass of parcels on the ground (state landed).",
+    "mass_removed_kg": (
+        "Mass of parcels a guard removed because the failure was theirs alone (state removed: squeezed "
+        "into another particle, sunk into steel or the ground, faster than the machine can make them, or "
+        "through a blade); see 'removals'."),
     "mass_lost_kg": (
-        "Fed mass not accounted for: fed - (pending + on_unit + airborne + landed); includes parcels "
-        "flagged lost and any fed mass missing from the table."),
+        "Fed mass not accounted for: fed - (pending + on_unit + airborne + landed + removed); includes "
+        "parcels flagged lost and any fed mass missing from the table."),
+    "removals": (
+        "Parcels removed by a guard (state removed): count, mass_kg, fraction_of_fed_mass (of the mass "
+        "released by the end of the run) and by_reason, the count per reason (squeeze, penetration, "
+        "energy, tunnelling). The run stops once the removed mass exceeds "
+        "solver.max_removed_mass_fraction of the run's feed. Each removal's reason, time, place and "
+        "speed are in events.npz (removal_*)."),
 }
 
 
@@ -400,10 +410,10 @@ def mirrored_fan_angles(single: dict) -> dict:
 def mass_balance(events: Events, *, fed_mass: float | None = None) -> dict:
     """Where the fed mass is, in kg, from the state codes (``DEFINITIONS``).
 
-    Returns ``{"fed", "pending", "on_unit", "airborne", "landed", "lost"}``:
+    Returns ``{"fed", "pending", "on_unit", "airborne", "landed", "removed", "lost"}``:
     per-state sums of ``mass_kg``; ``fed`` is ``fed_mass`` if given, else the
-    sum over all rows; ``lost`` = fed − (pending + on_unit + airborne + landed),
-    which covers parcels in state LOST and fed mass the table lacks.
+    sum over all rows; ``lost`` = fed − (pending + on_unit + airborne + landed
+    + removed), which covers parcels in state LOST and fed mass the table lacks.
     """
     m = np.asarray(events.mass_kg, dtype=float)
     st = np.asarray(events.state)
@@ -414,8 +424,25 @@ def mass_balance(events: Events, *, fed_mass: float | None = None) -> dict:
 
     out = {"fed": float(mm.sum()) if fed_mass is None else float(fed_mass),
            "pending": total(PENDING), "on_unit": total(ON_UNIT),
-           "airborne": total(AIRBORNE), "landed": total(LANDED)}
-    out["lost"] = out["fed"] - (out["pending"] + out["on_unit"] + out["airborne"] + out["landed"])
+           "airborne": total(AIRBORNE), "landed": total(LANDED), "removed": total(REMOVED)}
+    out["lost"] = out["fed"] - (out["pending"] + out["on_unit"] + out["airborne"] + out["landed"] + out["removed"])
     if math.isclose(out["lost"], 0.0, abs_tol=1e-12 * max(1.0, abs(out["fed"]))):
         out["lost"] = 0.0
     return out
+
+
+def removals(events: Events) -> dict:
+    """The parcels a guard removed (``DEFINITIONS["removals"]``), of the parcels in ``events``.
+
+    Returns ``{"count", "mass_kg", "fraction_of_fed_mass", "by_reason": {reason: count}}``, every
+    reason of :data:`~spreader_mj.sim.events.REMOVAL_REASONS` listed; the fraction is of the mass
+    of the rows not pending (None when nothing was released).
+    """
+    removed = events.state == REMOVED
+    mass = np.where(np.isfinite(events.mass_kg), events.mass_kg, 0.0)
+    fed = float(mass[events.state != PENDING].sum())
+    removed_kg = float(mass[removed].sum())
+    codes = np.bincount(events.removal_reason[removed], minlength=len(REMOVAL_REASONS))
+    return {"count": int(removed.sum()), "mass_kg": removed_kg,
+            "fraction_of_fed_mass": removed_kg / fed if fed > 0 else None,
+            "by_reason": {name: int(codes[k]) for k, name in enumerate(REMOVAL_REASONS) if name}}

@@ -13,7 +13,10 @@ of the slots in the scene and books, into the run's
 * the **landing** inside MuJoCo, extrapolated to the ground (:func:`landing_times`);
 * the **hand-off** of a particle that can no longer touch the unit to the
   flight model (:class:`Handoff`);
-* the **frames** recorded for recordings and renders (:class:`FrameRecorder`).
+* the **frames** recorded for recordings and renders (:class:`FrameRecorder`);
+* the **removals** of parcels a guard found at fault alone
+  (:class:`~spreader_mj.sim.guards.LocalFailure`), and the stop once they pass
+  their share of the feed (:class:`Removals`).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import math
 import numpy as np
 
 from spreader_mj.sim import events as ev
+from spreader_mj.sim.guards import GuardError, LocalFailure
 from spreader_mj.sim.vectors import dots
 
 KICK_MPS = 0.5
@@ -165,6 +169,46 @@ class Exits:
         E.exit_vel_mps[ids] = v
         E.exit_angvel_radps[ids] = w
         E.exit_vel_blade_mps[ids] = unit.blade_frame_velocity(which, p_exit, v, dt_back, spin_angle, spin_rate)
+
+
+class Removals:
+    """Parcels removed by a guard whose failure was theirs alone, and the limit on them.
+
+    A removal is booked in the events (state ``REMOVED``, ``removal_reason``,
+    ``removal_time_s``, ``removal_pos_m``, ``removal_speed_mps``) before the
+    limit is checked, so a run that stops on it still shows every removal.
+
+    Args:
+      events: the run's event table; the limit is ``max_fraction`` of the mass of all
+        its rows, the feed the whole run is to release (known from the start, so an early
+        removal is weighed against the run, not against the few parcels fed by then).
+      max_fraction: ``solver.max_removed_mass_fraction``.
+    """
+
+    def __init__(self, events: ev.Events, *, max_fraction: float):
+        self.max_fraction = max_fraction
+        self.feed_kg = float(np.nansum(events.mass_kg))
+        self.count = 0
+        self.mass_kg = 0.0
+
+    def book(self, events: ev.Events, parcels: np.ndarray, failure: LocalFailure, pos: np.ndarray,
+             speed: np.ndarray) -> None:
+        """Book the removal of ``parcels`` (n,), the parcels of ``failure.slots``, at ``pos``
+        (n, 3) m and ``speed`` (n,) m/s, into ``events``; raise :class:`GuardError` with the
+        guard's diagnosis once the removed mass exceeds the limit (an unknown mass counts as
+        exceeding it)."""
+        events.state[parcels] = ev.REMOVED
+        events.removal_reason[parcels] = failure.reason
+        events.removal_time_s[parcels] = failure.time_s
+        events.removal_pos_m[parcels] = pos
+        events.removal_speed_mps[parcels] = speed
+        self.count += len(parcels)
+        self.mass_kg += float(events.mass_kg[parcels].sum())
+        if not self.mass_kg <= self.max_fraction * self.feed_kg:
+            raise GuardError(failure.guard, float(np.min(failure.time_s)),
+                             f"{failure.detail}; {self.count} parcel(s) removed ({self.mass_kg:.3g} kg) exceed "
+                             f"solver.max_removed_mass_fraction = {self.max_fraction:g} of the run's feed "
+                             f"({self.feed_kg:.3g} kg)")
 
 
 def touching_slots(contact_geoms: list, slot_of: list, unit_geom: list) -> list:

@@ -15,8 +15,17 @@ PENDING       0    fed but not yet released (in the pool / hopper)
 ON_UNIT       1    released, on or about the throwing unit
 AIRBORNE      2    left the unit, in flight
 LANDED        3    on the ground; ``land_*`` set
-LOST          4    gone without landing (left the domain, guard tripped)
+LOST          4    gone without landing (left the domain)
+REMOVED       5    taken out by a guard whose failure was its own (a squeezed,
+                   sunk, too fast or tunnelled parcel); ``removal_*`` set
 ==========  =====  =================================================
+
+Removal reasons (``removal_reason``, int8; :data:`REMOVAL_REASONS`): 0 none,
+1 ``squeeze`` (deeper into another particle than ``solver.max_squeeze_ratio``),
+2 ``penetration`` (deeper into steel or the ground than
+``solver.max_penetration_ratio``), 3 ``energy`` (faster than the machine can
+make it), 4 ``tunnelling`` (its centre crossed a blade or disc plate; the
+removal's time and place are the crossing's).
 """
 
 from __future__ import annotations
@@ -34,8 +43,11 @@ ON_UNIT = 1
 AIRBORNE = 2
 LANDED = 3
 LOST = 4
+REMOVED = 5
 STATE_NAMES = {PENDING: "pending", ON_UNIT: "on_unit", AIRBORNE: "airborne",
-               LANDED: "landed", LOST: "lost"}
+               LANDED: "landed", LOST: "lost", REMOVED: "removed"}
+REMOVAL_REASONS = ("", "squeeze", "penetration", "energy", "tunnelling")
+"""Names of the ``removal_reason`` codes (index = code; 0: not removed)."""
 
 FORMAT_VERSION = 1
 
@@ -55,10 +67,14 @@ _FIELDS: dict[str, tuple[type, tuple[int, ...]]] = {
     "land_time_s": (np.float64, ()),
     "land_pos_m": (np.float64, (3,)),
     "state": (np.int8, ()),
+    "removal_reason": (np.int8, ()),
+    "removal_time_s": (np.float64, ()),
+    "removal_pos_m": (np.float64, (3,)),
+    "removal_speed_mps": (np.float64, ()),
 }
 # Fields a file written before they existed may lack; load_events fills them
 # with their "not happened" value.
-_OPTIONAL = ("exit_angvel_radps",)
+_OPTIONAL = ("exit_angvel_radps", "removal_reason", "removal_time_s", "removal_pos_m", "removal_speed_mps")
 
 
 @dataclass
@@ -81,6 +97,9 @@ class Events:
       optional, NaN when not recorded.
     - ``land_time_s``, ``land_pos_m`` (N,3): when and where it hit the ground.
     - ``state`` int8: one of the module's state codes.
+    - ``removal_reason`` int8, ``removal_time_s``, ``removal_pos_m`` (N,3),
+      ``removal_speed_mps``: why (a :data:`REMOVAL_REASONS` code, 0 none), when,
+      where and at what speed a guard removed the parcel (state REMOVED); optional.
     """
 
     disc: np.ndarray
@@ -97,6 +116,10 @@ class Events:
     land_time_s: np.ndarray
     land_pos_m: np.ndarray
     state: np.ndarray
+    removal_reason: np.ndarray
+    removal_time_s: np.ndarray
+    removal_pos_m: np.ndarray
+    removal_speed_mps: np.ndarray
 
     def __post_init__(self) -> None:
         n = None
@@ -190,7 +213,8 @@ def save_events(path: str | Path, events: Events) -> Path:
 def load_events(path: str | Path) -> Events:
     """Read a table written by :func:`save_events`.
 
-    Optional columns missing from older files are filled with NaN; a missing
+    Optional columns missing from older files are filled with their "not happened"
+    value (NaN, reason 0); a missing
     required column or a newer format version raises ``ValueError``.
     """
     with np.load(Path(path), allow_pickle=False) as data:
@@ -203,7 +227,7 @@ def load_events(path: str | Path) -> Events:
             if name in data.files:
                 cols[name] = np.array(data[name], dtype=dtype)
             elif name in _OPTIONAL and n is not None:
-                cols[name] = np.full((n, *tail), np.nan, dtype=dtype)
+                cols[name] = np.full((n, *tail), 0 if np.issubdtype(dtype, np.integer) else np.nan, dtype=dtype)
             else:
                 raise ValueError(f"{path}: event table lacks column {name!r}")
     return Events(**cols)
@@ -221,7 +245,7 @@ def mirror_events(events: Events) -> Events:
     masses, counts and states are copied.
     """
     out = events.copy()
-    for name in ("exit_pos_m", "exit_vel_mps", "land_pos_m"):
+    for name in ("exit_pos_m", "exit_vel_mps", "land_pos_m", "removal_pos_m"):
         getattr(out, name)[:, 0] *= -1.0
     out.exit_angvel_radps = mirror_angular_velocity(out.exit_angvel_radps)
     out.disc = (-out.disc).astype(np.int8)

@@ -1,4 +1,4 @@
-"""The guards that stop a run rather than let it produce garbage (see :mod:`spreader_mj.sim.stepping`).
+"""The guards that keep a run from producing garbage (see :mod:`spreader_mj.sim.stepping`).
 
 =================  =========================================================
 ``non_finite``     NaN or inf anywhere in the state (:func:`check_stable`)
@@ -17,18 +17,26 @@
                    (:func:`check_feed_wait`)
 =================  =========================================================
 
-A violated guard raises :class:`GuardError` naming the guard, the time and what
-tripped it.
+A failure that is not local (``non_finite``, ``pool``, ``feed``) raises
+:class:`GuardError` naming the guard, the time and what tripped it. The
+failures of ``tunnelling``, ``penetration`` and ``energy`` are local to the
+particles that tripped them: those guards return a :class:`LocalFailure`, and
+the stepper removes just those parcels (state ``REMOVED``, with the reason,
+time, place and speed in the events) and goes on, until the removed mass passes
+``solver.max_removed_mass_fraction`` of the run's feed; then the guard's
+diagnosis stops the run (:class:`~spreader_mj.sim.bookkeeping.Removals`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import mujoco
 import numpy as np
 
 from spreader_mj.machine.model import side_name
+from spreader_mj.sim.events import REMOVAL_REASONS
 from spreader_mj.sim.vectors import in_axes
 
 _UNSTABLE = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
@@ -57,6 +65,34 @@ class GuardError(RuntimeError):
         self.guard, self.time_s, self.detail = guard, time_s, detail
 
 
+SQUEEZE, PENETRATION, ENERGY, TUNNELLING = (REMOVAL_REASONS.index(r) for r in
+                                            ("squeeze", "penetration", "energy", "tunnelling"))
+"""Removal reason codes (``events.removal_reason``) of the local failures."""
+
+
+@dataclasses.dataclass(frozen=True)
+class LocalFailure:
+    """Particles that tripped a guard whose failure is theirs alone: the stepper removes them.
+
+    Attributes:
+      guard: the guard's name (``penetration``, ``energy``, ``tunnelling``).
+      slots: (n,) pool slots of the offending particles, each once.
+      reason: (n,) removal reason codes (:data:`~spreader_mj.sim.events.REMOVAL_REASONS`).
+      time_s: when (s): the removal's time, or (n,) the crossings' for tunnelling.
+      detail: the guard's diagnosis of the worst of them (what its stop would say).
+      pos_m, speed_mps: (n, 3) m and (n,) m/s where and how fast they were, or None: the
+        particles' state now (tunnelling gives the crossing's place and speed).
+    """
+
+    guard: str
+    slots: np.ndarray
+    reason: np.ndarray
+    time_s: float | np.ndarray
+    detail: str
+    pos_m: np.ndarray | None = None
+    speed_mps: np.ndarray | None = None
+
+
 def check_stable(t: float, data: mujoco.MjData, warnings: np.ndarray, dt: float) -> None:
     """Guard ``non_finite``: MuJoCo checks qpos, qvel and qacc every step; when it meets a
     non-finite or huge value it resets the whole state and says so only in a warning
@@ -70,15 +106,20 @@ def check_stable(t: float, data: mujoco.MjData, warnings: np.ndarray, dt: float)
                          f"{dt:g} s is too large for these contacts, or a state was not finite")
 
 
-def check_speeds(t: float, speed2: np.ndarray, slots: np.ndarray, slot_parcel: np.ndarray, v_max: float) -> None:
+def check_speeds(t: float, speed2: np.ndarray, slots: np.ndarray, slot_parcel: np.ndarray,
+                 v_max: float) -> LocalFailure | None:
     """Guard ``energy``: squared speeds ``speed2`` (n,) (m²/s²) of slots ``slots`` (n,) against
-    ``v_max`` (m/s); ``slot_parcel`` (P,) names the parcel of each slot."""
+    ``v_max`` (m/s); ``slot_parcel`` (P,) names the parcel of each slot. Returns the particles
+    beyond the bound, or None."""
     if len(slots):
         worst = int(speed2.argmax())
         if speed2[worst] > v_max ** 2:
-            raise GuardError("energy", t, f"particle {slot_parcel[slots[worst]]} at "
-                             f"{math.sqrt(speed2[worst]):.1f} m/s exceeds the {v_max:.1f} m/s "
-                             f"the machine can give")
+            fast = (speed2 > v_max ** 2).nonzero()[0]
+            return LocalFailure("energy", slots[fast], np.full(len(fast), ENERGY), t,
+                                f"particle {slot_parcel[slots[worst]]} at {math.sqrt(speed2[worst]):.1f} m/s "
+                                f"exceeds the {v_max:.1f} m/s the machine can give",
+                                speed_mps=np.sqrt(speed2[fast]))
+    return None
 
 
 def check_feed_wait(t: float, parcel: int, wait_s: float, limit_s: float) -> None:
@@ -122,16 +163,17 @@ class PenetrationGuard:
         self.max_penetration_ratio = 0.0
         self.max_squeeze_ratio = 0.0
 
-    def check(self, t: float, slot_parcel: np.ndarray) -> None:
-        """Raise the records from MuJoCo's current contacts and stop the run on one beyond its
-        limit; ``slot_parcel`` (P,) names the parcel of each slot."""
+    def check(self, t: float, slot_parcel: np.ndarray) -> LocalFailure | None:
+        """Raise the records from MuJoCo's current contacts; return the particles of the contacts
+        beyond their limits (of two particles the smaller), or None. ``slot_parcel`` (P,) names
+        the parcel of each slot."""
         # Few contacts at a time and fewer deep: plain Python over them (docs/performance_notes.md)
         contact = self.d.contact  # arrays of the ncon contacts
         trigger = self.trigger
         dist = contact.dist.tolist()
         rows = [k for k, d in enumerate(dist) if d < trigger]
         if not rows:
-            return
+            return None
         geom = contact.geom.tolist()
         radius, slot_of = self._geom_radius_list, self._geom_slot_list
         rec_sq, rec_pen = self.max_squeeze_ratio, self.max_penetration_ratio
@@ -142,7 +184,7 @@ class PenetrationGuard:
                 pairs.append((g0, g1))
                 squeezes.append(squeeze)
         if not pairs:
-            return
+            return None
         squeeze = np.array(squeezes)
         depth, ratio, part, other = self.overlaps(np.array(pairs))
         if squeeze.any():
@@ -152,12 +194,18 @@ class PenetrationGuard:
         self.trigger = -min(self.max_penetration_ratio, self.max_squeeze_ratio) * self.r_min
         limit = np.where(squeeze, self.limits[1], self.limits[0])
         k = int(np.argmax(ratio - limit))
-        if ratio[k] > limit[k]:
-            slot = self.geom_to_slot[part[k]]
-            name = "solver.max_squeeze_ratio" if squeeze[k] else "solver.max_penetration_ratio"
-            raise GuardError("penetration", t, f"particle {slot_parcel[slot]} sank {ratio[k]:.2f} of its "
-                             f"radius ({1e3 * depth[k]:.2f} mm) into {self.m.geom(int(other[k])).name} "
-                             f"(limit {name} = {limit[k]:g})")
+        if ratio[k] <= limit[k]:
+            return None
+        slot = self.geom_to_slot[part[k]]
+        name = "solver.max_squeeze_ratio" if squeeze[k] else "solver.max_penetration_ratio"
+        # Each offending particle once; squeezed, if it is both squeezed and sunk
+        over = (ratio > limit).nonzero()[0]
+        over = over[np.lexsort((~squeeze[over], self.geom_to_slot[part[over]]))]
+        slots, first = np.unique(self.geom_to_slot[part[over]], return_index=True)
+        return LocalFailure("penetration", slots, np.where(squeeze[over[first]], SQUEEZE, PENETRATION), t,
+                            f"particle {slot_parcel[slot]} sank {ratio[k]:.2f} of its radius "
+                            f"({1e3 * depth[k]:.2f} mm) into {self.m.geom(int(other[k])).name} "
+                            f"(limit {name} = {limit[k]:g})")
 
     def overlaps(self, pairs: np.ndarray):
         """True overlap of each contact pair ``pairs`` (n, 2) geom ids (at least one a particle),
@@ -299,8 +347,11 @@ class TunnellingGuard:
     """
 
     def __init__(self, plates: PlateFrames, *, spin_qpos: np.ndarray, qpos_xyz: np.ndarray,
-                 park_pos_m: np.ndarray | None, radius: np.ndarray, dt: float, max_looks: int):
+                 park_pos_m: np.ndarray | None, radius: np.ndarray, dt: float, max_looks: int,
+                 speculative: bool):
         self.plates = plates
+        # advise only what is not already on
+        self.advice = "lower solver.timestep_s" + ("" if speculative else " or turn on contact.speculative")
         self.spin_qpos, self.qpos_xyz, self.park_pos_m = spin_qpos, qpos_xyz, park_pos_m
         self.radius, self.dt = radius, dt
         self._buffer = np.zeros((max_looks, len(spin_qpos) + 3 * len(radius)))
@@ -318,16 +369,20 @@ class TunnellingGuard:
         qpos.take(self.look_index, out=self.look_rows[0])
         self.looks = 1
 
-    def check(self, slot_parcel: np.ndarray, m: mujoco.MjModel) -> None:
-        """Check the round's looks (``slot_parcel`` (P,) and ``m`` name the culprit)."""
+    def check(self, slot_parcel: np.ndarray, m: mujoco.MjModel) -> LocalFailure | None:
+        """Check the round's looks (``slot_parcel`` (P,) and ``m`` name the culprit). Slots parked
+        during the round (``slot_parcel`` -1: removed by another guard) are left out: their
+        last looks are at the park."""
         n = self.looks
         if len(self.watch) and n > 1:
-            self.check_looks(self.look_rows[:n], self.watch, clock=self.clock, slot_parcel=slot_parcel, m=m)
+            return self.check_looks(self.look_rows[:n], self.watch, clock=self.clock, slot_parcel=slot_parcel, m=m)
+        return None
 
     def check_looks(self, looks: np.ndarray, watch: np.ndarray, *, clock: tuple, slot_parcel: np.ndarray,
-                    m: mujoco.MjModel) -> None:
+                    m: mujoco.MjModel) -> LocalFailure | None:
         """A centre that changed sides of a steel plate's mid-plane between two looks, along a
-        chord that meets the plate inside its outline, tunnelled: raise :class:`GuardError`.
+        chord that meets the plate inside its outline, tunnelled: return those particles, each
+        with its first crossing's time, place and speed, or None.
 
         ``looks`` (S, sides + 3 W): per look the disc angles (rad), then the centres
         (qpos, m) of slots ``watch`` (W,); ``clock`` (round start s, steps between looks,
@@ -344,9 +399,10 @@ class TunnellingGuard:
         flipped = (side[1:] != side[:-1]).ravel().nonzero()[0]
         if len(flipped):
             s, a, g = np.unravel_index(flipped, (n - 1,) + side.shape[1:])
-            self._check_crossings(s, a, g, pos, disc, watch, clock, slot_parcel, m)
+            return self._check_crossings(s, a, g, pos, disc, watch, clock, slot_parcel, m)
+        return None
 
-    def _check_crossings(self, s, a, g, pos, disc, watch, clock, slot_parcel, m) -> None:
+    def _check_crossings(self, s, a, g, pos, disc, watch, clock, slot_parcel, m) -> LocalFailure | None:
         """Side changes (K,) between looks ``s`` and ``s + 1`` of watched row ``a`` and plate ``g``;
         ``pos`` (S, N, 3) the watched centres at each look, ``disc`` (S, N, sides, 3) fixed in the discs."""
         K = len(g)
@@ -357,13 +413,24 @@ class TunnellingGuard:
         before, after = ends[0], ends[1]
         frac = before[:, 2] / (before[:, 2] - after[:, 2])
         cross = np.abs(before[:, :2] + frac[:, None] * (after[:, :2] - before[:, :2])) * plates.inv_half[g]
-        through = (np.where(plates.is_box[g], cross.max(axis=1), (cross * cross).sum(axis=1)) < 1.0).nonzero()[0]
-        if len(through):
-            k = int(through[0])
-            slot = watch[a[k]]
-            t0, every, steps = clock
-            raise GuardError("tunnelling", t0 + self.dt * min((int(s[k]) + 1) * every, steps),
-                             f"particle {slot_parcel[slot]} (d = {2e3 * self.radius[slot]:.2f} mm) passed "
-                             f"through {m.geom(plates.steel[g[k]]).name} near "
-                             f"{np.round(pos[s[k] + 1, a[k]], 4).tolist()} m; "
-                             f"lower solver.timestep_s or turn on contact.speculative")
+        through = (np.where(plates.is_box[g], cross.max(axis=1), (cross * cross).sum(axis=1)) < 1.0)
+        through = (through & (slot_parcel[watch[a]] >= 0)).nonzero()[0]
+        if not len(through):
+            return None
+        # each particle's first crossing (flipped, and so through, runs look by look)
+        _, first = np.unique(a[through], return_index=True)
+        rows = through[first]
+        k = int(through[0])
+        slot = watch[a[k]]
+        t0, every, steps = clock
+        look_t = lambda i: t0 + self.dt * np.minimum(i * every, steps)  # noqa: E731  when look i was taken
+        sr, ar = s[rows], a[rows]
+        start, end = pos[sr, ar], pos[sr + 1, ar]
+        t_start, t_end = look_t(sr), look_t(sr + 1)
+        f = frac[rows, None]
+        return LocalFailure("tunnelling", watch[ar], np.full(len(rows), TUNNELLING), t_start + frac[rows] * (t_end - t_start),
+                            f"particle {slot_parcel[slot]} (d = {2e3 * self.radius[slot]:.2f} mm) passed "
+                            f"through {m.geom(plates.steel[g[k]]).name} near "
+                            f"{np.round(pos[s[k] + 1, a[k]], 4).tolist()} m; {self.advice}",
+                            pos_m=start + f * (end - start),
+                            speed_mps=np.linalg.norm(end - start, axis=1) / (t_end - t_start))

@@ -711,9 +711,10 @@ class HopperRun:
             "in_hopper": generated_rows & (st == ev.PENDING),
             "falling": (st == ev.ON_UNIT) & ~touched,
             "on_unit": (st == ev.ON_UNIT) & touched & ~thrown,
-            "thrown": thrown & (st != ev.LOST),
+            "thrown": thrown & (st != ev.LOST) & (st != ev.REMOVED),
             "missed_unit": ~touched & ((st == ev.AIRBORNE) | (st == ev.LANDED)),
             "dropped_off_unit": touched & ~thrown & ((st == ev.AIRBORNE) | (st == ev.LANDED)),
+            "removed": st == ev.REMOVED,
             "lost": st == ev.LOST,
         }
         out = {"generated": float(generated_rows.sum() * m)}
@@ -891,8 +892,8 @@ DEFINITIONS = {
                 "holds >= 20 landings, else all."),
     "mass_balance_kg": ("generated = in_hopper + falling (left the hopper, not yet touched the unit) + on_unit "
                         "(touched, not yet exited) + thrown (exited the rim) + missed_unit (never exited: fell "
-                        "past or off the discs) + lost (left the hopper other than through the outlet, or "
-                        "guard)."),
+                        "past or off the discs) + removed (taken out by a guard: summary.json's "
+                        "removals) + lost (left the hopper other than through the outlet)."),
     "settle": ("left_while_closed counts hopper parcels that crossed the conversion plane or escaped before the "
                "baffle opened; kinetic energy is translational + rotational of all hopper parcels."),
 }

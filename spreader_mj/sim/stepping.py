@@ -6,7 +6,10 @@ parcel's events (first contact, exit, hand-off, landing) into the run's
 :class:`~spreader_mj.sim.events.Events` table (:mod:`spreader_mj.sim.bookkeeping`),
 parks finished bodies back in the pool, and runs the guards that refuse to
 produce garbage (:mod:`spreader_mj.sim.guards`: ``non_finite``, ``tunnelling``,
-``penetration``, ``energy``, ``pool``, ``feed``).
+``penetration``, ``energy``, ``pool``, ``feed``). A particle the ``tunnelling``,
+``penetration`` or ``energy`` guard finds at fault alone is removed (its body
+parked, its parcel booked ``REMOVED``: :class:`~spreader_mj.sim.bookkeeping.Removals`)
+and the run goes on; the others stop it.
 
 Terms
 -----
@@ -58,10 +61,11 @@ from spreader_mj.sim import events as ev
 from spreader_mj.sim import guards
 from spreader_mj.machine import frames
 from spreader_mj.sim.bookkeeping import (LOST_DISTANCE_M, MIN_HANDOFF_SPEED_MPS, Exits, FrameRecorder, Handoff,
-                                         Unit, struck, time_to_ground, touching_slots)
+                                         Removals, Unit, struck, time_to_ground, touching_slots)
 from spreader_mj.sim.feeding import FeedPlan
 from spreader_mj.sim.flight import FlightModel, air_acceleration_from_factors
-from spreader_mj.sim.guards import FEED_BLOCK_PERIODS, TUNNEL_CHECK_S, PenetrationGuard, PlateFrames, TunnellingGuard
+from spreader_mj.sim.guards import (FEED_BLOCK_PERIODS, TUNNEL_CHECK_S, LocalFailure, PenetrationGuard, PlateFrames,
+                                    TunnellingGuard)
 from spreader_mj.sim.pool import PoolBodies, PoolExhausted
 from spreader_mj.sim.vectors import dots, in_axes
 from spreader_mj.machine.model import DEEPEST_CONTACT_SENSOR, Pool, scene_sides, side_name
@@ -110,7 +114,8 @@ class Stepper:
       ``penetration``, ``tunnelling``; the discs as the bookkeeping sees them, ``unit``;
     - ``handoff``, ``frames``, and the run's figures ``disc_speed_error``,
       ``max_release_delay_s`` (of ``max_release_delay_allowed_s``), ``max_penetration_ratio``,
-      ``max_squeeze_ratio``, ``steps``, ``wall_mujoco_s``.
+      ``max_squeeze_ratio``, ``steps``, ``wall_mujoco_s``; ``removals``
+      (:class:`~spreader_mj.sim.bookkeeping.Removals`).
     """
 
     def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, pool: Pool, config: Config,
@@ -164,7 +169,9 @@ class Stepper:
         self.tunnelling = TunnellingGuard(self.plates, spin_qpos=self.spin_qpos, qpos_xyz=self.bodies.qpos_xyz,
                                           park_pos_m=None if self.bodies.free else pool.park_pos_m,
                                           radius=self.radius, dt=self.dt,
-                                          max_looks=self.interval + 1)  # a look per step, plus the round's first
+                                          max_looks=self.interval + 1,  # a look per step, plus the round's first
+                                          speculative=config.contact.speculative)
+        self.removals = Removals(events, max_fraction=config.solver.max_removed_mass_fraction)
 
         # Per slot: been inside the unit; velocity, held air acceleration and time at the last round
         self.was_inside = np.zeros(pool.size, bool)
@@ -326,7 +333,9 @@ class Stepper:
                     wall += clock() - w0
                     take(index, out=row)
                     if sensor[deepest] < penetration.trigger:
-                        penetration.check(d.time, self.slot_parcel)
+                        failure = penetration.check(d.time, self.slot_parcel)
+                        if failure is not None:
+                            self._remove(failure)
                     if hooks:
                         for hook in hooks:
                             hook(self, d.time)
@@ -334,7 +343,9 @@ class Stepper:
                 tunnelling.clock = (t, every, steps)
                 self.wall_mujoco_s += wall
                 self.steps += steps
-                tunnelling.check(self.slot_parcel, m)
+                failure = tunnelling.check(self.slot_parcel, m)
+                if failure is not None:
+                    self._remove(failure)
                 self._bookkeeping(d.time)
                 if progress is not None:
                     progress(d.time)
@@ -360,6 +371,19 @@ class Stepper:
         self.round_air[slots] = 0.0
         self.round_time[slots] = self.d.time
         self.bodies.place(slots, pos, vel, angvel)
+
+    def _remove(self, failure: LocalFailure) -> None:
+        """Take the particles of ``failure`` out of the scene and book their removal; raises
+        :class:`~spreader_mj.sim.guards.GuardError` once removals pass their limit."""
+        slots = failure.slots
+        pos = self.bodies.positions(slots) if failure.pos_m is None else failure.pos_m
+        speed = failure.speed_mps
+        if speed is None:
+            vel = self.bodies.velocities(slots)
+            speed = np.sqrt(dots(vel, vel))
+        parcels = self.slot_parcel[slots]
+        self._park(slots)
+        self.removals.book(self.events, parcels, failure, pos, speed)
 
     def _park(self, slots: np.ndarray) -> None:
         self.bodies.park(slots)
@@ -467,7 +491,13 @@ class Stepper:
         vel = self.bodies.velocities(slots)
         speed2 = dots(vel, vel)
         guards.check_stable(t, self.d, self._warnings, self.dt)
-        guards.check_speeds(t, speed2, slots, self.slot_parcel, self.v_max)
+        failure = guards.check_speeds(t, speed2, slots, self.slot_parcel, self.v_max)
+        if failure is not None:
+            self._remove(failure)
+            slots = self.active_slots()
+            pos = self.bodies.positions(slots)
+            vel = self.bodies.velocities(slots)
+            speed2 = dots(vel, vel)
         E = self.events
         if self.d.ncon:
             first = E.first_contact_time_s

@@ -7,12 +7,15 @@ Layout of ``sweeps/NAME/``:
 ``runs/RUN/``      one ordinary run directory per run (:mod:`spreader_mj.study.jobs`),
                    named ``tau80_rpm700_r0`` (grid values, then the repeat)
 ``summary.csv``    one row per run: the varied parameters, every numeric
-                   figure of its summary.json (dotted names), status and reason,
+                   figure of its summary.json (dotted names: ``removals.count``,
+                   ``removals.fraction_of_fed_mass``, ``removals.by_reason.*``
+                   count the parcels a guard removed), status and reason,
                    and the worker's wall and CPU time for runs made this time
 ``curves.csv``     one row per grid point: ``METRIC.mean``, ``.std``, ``.n``
                    over the repeats and ``.numerical_error`` when measured
 ``failures.json``  every failed run with its reason (an empty list if none)
-``plots/*.png``    the study's figures against τ
+``plots/*.png``    the study's figures against τ; points whose runs had removals
+                   are ringed in red
 =================  ==========================================================
 
 Safety: each run directory appears only when complete (``summary.json`` last,
@@ -281,7 +284,10 @@ def execute_run(task: Mapping[str, Any]) -> dict:
 
         config = validate(from_dict(task["config"]))
         try:
-            run_job(config, task["out"], render=bool(task.get("render")), rerun=bool(task.get("rerun")))
+            summary = run_job(config, task["out"], render=bool(task.get("render")), rerun=bool(task.get("rerun")))
+            removals = summary.get("removals") or {}
+            record["removed"] = {"count": removals.get("count", 0),
+                                 **{k: n for k, n in (removals.get("by_reason") or {}).items() if n}}
         except RunFailed as exc:
             info = exc.info
             record.update(status="failed", reason=f"{info.get('reason', 'stopped')}:{info.get('guard') or ''}".rstrip(":"),
@@ -316,6 +322,10 @@ class SweepProgress:
         left = self.total - finished
         eta = elapsed / self.done * left
         status = "ok" if record["status"] == "ok" else f"FAILED ({record['reason']})"
+        removed = dict(record.get("removed") or {})
+        if removed.get("count"):
+            n = removed.pop("count")
+            status += f", {n} parcel(s) removed ({', '.join(f'{k} {v}' for k, v in removed.items())})"
         self.stream.write(f"[{finished:>{len(str(self.total))}}/{self.total} done, {self.failed} failed] "
                           f"{record['name']} {status} in {record.get('wall_time_s', 0.0):.1f} s; "
                           f"elapsed {_duration(elapsed)}, eta {_duration(eta)}\n")
@@ -615,14 +625,19 @@ PLOT_FILES = {"single": "single_disc_angles.png", "dual": "two_disc_angles.png",
 ERRORBAR_NOTE = "error bars: √(std over repeats² + numerical error²)"
 
 
+REMOVALS_COLUMN = "removals.count.mean"
+"""curves.csv column that says a grid point's runs had parcels removed by a guard (marked on the plots)."""
+
+
 def _series(header: list[str], rows: list[dict], sweep: Sweep, metric: str):
-    """Curves against τ: one per combination of the other axes → (label, τ, mean, error, n)."""
+    """Curves against τ: one per combination of the other axes → (label, τ, mean, error, n,
+    whether the point's runs had removals)."""
     others = [k for k in sweep.axes if k != TAU]
     key = lambda r: tuple(r[axis_column(k)] for k in others)  # noqa: E731
     out = []
     for combo, group in itertools.groupby(sorted(rows, key=lambda r: (key(r), r["tau_deg"])), key=key):
         group = list(group)
-        xs, ys, es = [], [], []
+        xs, ys, es, removed = [], [], [], []
         for r in group:
             mean = r.get(f"{metric}.mean")
             if mean is None:
@@ -630,12 +645,13 @@ def _series(header: list[str], rows: list[dict], sweep: Sweep, metric: str):
             std = r.get(f"{metric}.std") or 0.0
             num = r.get(f"{metric}.numerical_error") or 0.0
             xs.append(r["tau_deg"]), ys.append(mean), es.append(math.hypot(std, num))
+            removed.append(bool(r.get(REMOVALS_COLUMN)))
         parts = []
         for k, v in zip(others, combo):
             parts.append(f"{format_value(v)} rpm" if k == RPM else f"{axis_label(k)} = {format_value(v)}")
         ns = [r.get(f"{metric}.n", 0) for r in group if r.get(f"{metric}.n")]
         n = "" if not ns else f"n = {min(ns)}" if min(ns) == max(ns) else f"n = {min(ns)}–{max(ns)}"
-        out.append((", ".join(parts), xs, ys, es, n))
+        out.append((", ".join(parts), xs, ys, es, n, removed))
     return out
 
 
@@ -696,14 +712,20 @@ def write_plots(results: Results) -> list[Path]:
         fig, ax = plt.subplots(figsize=(7.5, 5.0))
         drawn = 0
         colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+        marked = False
         for mi, (metric, what, style) in enumerate(metrics):
-            for si, (label, xs, ys, es, n) in enumerate(_series(header, rows, sweep, metric)):
+            for si, (label, xs, ys, es, n, removed) in enumerate(_series(header, rows, sweep, metric)):
                 if not xs:
                     continue
                 name = f"{what}, {label}" if len(metrics) > 1 else label
                 name += f" ({n} per point)" if n else ""
                 ax.errorbar(xs, ys, yerr=es, fmt=style, marker="o", capsize=3,
                             color=colours[si % len(colours)], label=name)
+                if any(removed):
+                    ax.scatter([x for x, r in zip(xs, removed) if r], [y for y, r in zip(ys, removed) if r],
+                               s=160, facecolors="none", edgecolors="red", linewidths=1.5, zorder=5,
+                               label=None if marked else "runs with parcels removed by a guard (summary.csv removals.*)")
+                    marked = True
                 drawn += 1
         if drawn == 0:
             ax.text(0.5, 0.5, "no data (no run produced this metric)", ha="center", va="center",
