@@ -5,13 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 from spreader_mj.study.jobs import RunFailed, run_job
 from spreader_mj.config.params import SCENES, ParameterError
-from spreader_mj.study.rundir import is_complete
-from spreader_mj.cli.common import add_config_arguments, config_from_args, parse_field_values
+from spreader_mj.study.rundir import FAILED_SUFFIX, is_complete
+from spreader_mj.cli.common import (add_config_arguments, check_feeds_in_time, check_output_location, config_from_args,
+                                    parse_field_values)
 
 
 def register(subparsers) -> None:
@@ -29,7 +29,7 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=None, help="random seed of the feed (default 1)")
     p.add_argument("--out", required=True, help="run directory to create, e.g. runs/NAME")
     p.add_argument("--no-drag", action="store_true", help="flight in vacuum, as the study's EDEM model")
-    p.add_argument("--render", action="store_true", help="render the snapshot and measure angles from it")
+    p.add_argument("--render", action="store_true", help="render the long exposure (composite.png, measured), photo.png and snapshot.png")
     p.add_argument("--rerun", action="store_true", help="write a Rerun recording (recording.rrd)")
     p.add_argument("--force", action="store_true", help="replace an existing run directory")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -38,32 +38,22 @@ def register(subparsers) -> None:
 
 
 class Progress:
-    """A one-line progress bar on stderr (a line per 10 % when stderr is not a terminal)."""
+    """The simulated time as a ``tqdm`` bar on stderr (none when stderr is not a terminal)."""
 
     def __init__(self, total_s: float, *, stream=None):
-        self.total, self.stream = total_s, stream if stream is not None else sys.stderr
-        self.tty = self.stream.isatty()
-        self.start = time.perf_counter()
-        self.last_print = 0.0
-        self.last_decile = -1
+        from tqdm import tqdm
+
+        stream = stream if stream is not None else sys.stderr
+        self.bar = tqdm(total=total_s, file=stream, disable=not stream.isatty(), mininterval=0.2,
+                        bar_format="{l_bar}{bar}| t = {n:.2f}/{total:.2f} s [{elapsed}<{remaining}]")
 
     def __call__(self, t: float) -> None:
-        frac = min(t / self.total, 1.0) if self.total > 0 else 1.0
-        now = time.perf_counter()
-        decile = int(frac * 10)
-        if self.tty and now - self.last_print < 0.2 and frac < 1.0:
-            return
-        if not self.tty and decile == self.last_decile:
-            return
-        self.last_print, self.last_decile = now, decile
-        elapsed = now - self.start
-        eta = elapsed / frac - elapsed if frac > 0 else float("nan")
-        bar = "#" * int(frac * 30)
-        line = f"[{bar:<30}] {100 * frac:5.1f}%  t = {t:.2f}/{self.total:.2f} s  {elapsed:.0f} s, eta {eta:.0f} s"
-        self.stream.write(("\r" + line) if self.tty else line + "\n")
-        if self.tty and frac >= 1.0:
-            self.stream.write("\n")
-        self.stream.flush()
+        self.bar.update(min(t, self.bar.total) - self.bar.n)
+        if self.bar.n >= self.bar.total:
+            self.bar.close()
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 def run_run(args: argparse.Namespace) -> int:
@@ -76,10 +66,13 @@ def run_run(args: argparse.Namespace) -> int:
     if configs[0].run.scene == "particle":
         raise ParameterError("run.scene = 'particle' is for `spreader-mj reference`/accuracy; "
                              f"allowed here: {', '.join(SCENES[1:])}")
+    for config in configs:
+        check_feeds_in_time(config)
     base = Path(args.out)
     outs = ([base] if len(configs) == 1 else
             [base / f"tau{c.geometry.tau_deg:g}_rpm{c.operation.speed_rpm:g}" for c in configs])
     for out in outs:
+        check_output_location(out)
         if out.exists() and not args.force:
             state = "a complete run" if is_complete(out) else "something"
             raise ParameterError(f"--out {out} already holds {state}; pass --force to replace it")
@@ -87,13 +80,22 @@ def run_run(args: argparse.Namespace) -> int:
     for config, out in zip(configs, outs):
         if len(configs) > 1:
             print(f"τ = {config.geometry.tau_deg:g}°, {config.operation.speed_rpm:g} rpm → {out}", file=sys.stderr)
+        failed = out.with_name(out.name + FAILED_SUFFIX)
+        if failed.exists():
+            held = " (its recording included)" if (failed / "recording.rrd").exists() else ""
+            print(f"note: {failed}/ of an earlier attempt{held} is replaced by this run", file=sys.stderr)
+        progress = Progress(config.run.duration_s)
         try:
-            summary = run_job(config, out, render=args.render, rerun=args.rerun,
-                              progress=Progress(config.run.duration_s))
+            summary = run_job(config, out, render=args.render, rerun=args.rerun, progress=progress)
         except RunFailed as exc:
+            if exc.info.get("reason") == "interrupted":
+                print(f"spreader-mj run: interrupted: {exc}", file=sys.stderr)
+                return 130
             print(f"spreader-mj run: stopped: {exc}", file=sys.stderr)
             code = 3
             continue
+        finally:
+            progress.close()
         if args.json:
             print(json.dumps(summary, indent=2))
         else:
@@ -105,22 +107,47 @@ def _fmt(value, unit="") -> str:
     return "n/a" if value is None else f"{value:.2f}{unit}"
 
 
+def _se(value, se, unit="") -> str:
+    return _fmt(value, unit) if value is None or se is None else f"{value:.2f} ± {se:.2f}{unit}"
+
+
 def _print_summary(s: dict, out: Path) -> None:
     t, v, f, m = s["throw_distance_m"], s["exit_speed_mps"], s["fan_particles"], s["mass_balance_kg"]
+    w = s["steady_window_s"]
     print(f"run written to {out}/ ({s['particles_simulated']} parcels, {s['wall_time_s']:.1f} s wall "
-          f"for {s['sim_time_s']:.2f} s simulated)")
-    print(f"  throw distance p50/p90/p95: {_fmt(t['p50'])} / {_fmt(t['p90'])} / {_fmt(t['p95'], ' m')}"
-          f"  (mass-weighted landing y, {t.get('parcels', 0)} landed parcels)")
-    print(f"  exit speed mean (p5–p95): {_fmt(v['mean'])} ({_fmt(v['p5'])}–{_fmt(v['p95'], ' m/s')})")
-    print(f"  fan (particles): inner {_fmt(f['inner_edge_deg'], '°')}, outer {_fmt(f['outer_edge_deg'], '°')}, "
-          f"scattering {_fmt(f['scattering_angle_deg'], '°')}; two discs: overall "
-          f"{_fmt(f['overall_scattering_angle_deg'], '°')}, overlap/separation {_fmt(f['overlap_separation_deg'], '°')}")
+          f"for {s['sim_time_s']:.2f} s simulated); stream metrics over parcels fed in "
+          f"{w['start']:.2f}–{w['end']:.2f} s")
+    if not s["particles_simulated"]:
+        why = (" (scene full: the hopper's baffle opens at hopper.baffle_open_time_s and the parcels then "
+               "fall to the discs)" if s.get("scene") == "full" else "")
+        print(f"  warning: no parcel was fed in {s['sim_time_s']:g} s{why}, so every figure is n/a; "
+              f"run longer", file=sys.stderr)
+    print(f"  throw distance p50/p90/p95: {_se(t['p50'], t.get('p50_se'))} / {_se(t['p90'], t.get('p90_se'))} / "
+          f"{_se(t['p95'], t.get('p95_se'), ' m')}  (mass-weighted landing y, {t.get('parcels', 0)} thrown parcels)")
+    print(f"  exit speed mean (p5–p95): {_se(v['mean'], v.get('mean_se'))} ({_fmt(v['p5'])}–{_fmt(v['p95'], ' m/s')})")
+    print(f"  fan (particles, long exposure): inner {_se(f['inner_edge_deg'], f.get('inner_edge_se_deg'), '°')}, "
+          f"outer {_se(f['outer_edge_deg'], f.get('outer_edge_se_deg'), '°')}, "
+          f"scattering {_se(f['scattering_angle_deg'], f.get('scattering_angle_se_deg'), '°')}")
+    if f.get("nx"):
+        n = f["nx"]
+        print(f"  fan nx (particles): inner {_se(n['inner_edge_deg'], n.get('inner_edge_se_deg'), '°')}, "
+              f"outer {_se(n['outer_edge_deg'], n.get('outer_edge_se_deg'), '°')}")
+    two = "two discs (one disc mirrored in x = 0)" if s.get("scene") == "single" else "two discs"
+    print(f"  {two}: overall (combined fan) "
+          f"{_se(f.get('overall_scattering_angle_deg'), f.get('overall_scattering_angle_se_deg'), '°')}; "
+          f"study's outer+outer {_fmt(f.get('outer_px_plus_outer_nx_deg'), '°')}, "
+          f"overlap/separation {_fmt(f.get('overlap_separation_deg'), '°')}")
+    if w["end"] <= w["start"]:
+        print(f"  no fan angles: the steady window {w['start']:g}–{w['end']:g} s is empty "
+              f"(measure.steady_start_s after spreading starts to measure.steady_end_margin_s before the "
+              f"run's end, {s['sim_time_s']:g} s); run longer", file=sys.stderr)
+    elif f.get("note") and f["scattering_angle_deg"] is None:
+        print(f"  fan (particles): {f['note']}", file=sys.stderr)
     if "fan_image" in s and s["fan_image"]:
-        fi = s["fan_image"]
-        print(f"  fan (image): inner {_fmt(fi.get('inner_edge_deg'), '°')}, outer {_fmt(fi.get('outer_edge_deg'), '°')}, "
-              f"scattering {_fmt(fi.get('scattering_angle_deg'), '°')}")
-    print(f"  mass (kg): fed {m['fed']:.3f} = landed {m['landed']:.3f} + airborne {m['airborne']:.3f} "
-          f"+ on unit {m['on_unit']:.3f} + removed {m['removed']:.3f} + lost {m['lost']:.3f}")
+        _print_image_fan(s["fan_image"])
+    print(f"  mass (kg): fed {m['fed']:.3f} = landed by the end {m['landed_by_end']:.3f} + in the air at the end "
+          f"(flown on) {m['airborne_at_end_flown_on']:.3f} + on unit {m['on_unit']:.3f} + removed {m['removed']:.3f} "
+          f"+ lost {m['lost']:.3f}")
     r = s["removals"]
     if r["count"]:
         why = ", ".join(f"{reason} {n}" for reason, n in r["by_reason"].items() if n)
@@ -135,3 +162,22 @@ def _print_summary(s: dict, out: Path) -> None:
         print(f"  spread pattern ({sp['parcels']} parcels): working width at CV limit: {widths}")
     if sp.get("note"):
         print(f"  spread pattern: {sp['note']}")
+
+
+def _print_image_fan(fi: dict) -> None:
+    """The image's fan: per disc for two discs, as summary.json's fan_image holds it."""
+    for name, part in ((("px", fi.get("px")), ("nx", fi.get("nx"))) if "px" in fi else (("", fi),)):
+        if not part:
+            continue
+        label = f"fan (image{', ' + name if name else ''})"
+        if "error" in part:
+            print(f"  {label}: n/a")
+            print(f"  {label} not measured: {part['error']}", file=sys.stderr)
+            continue
+        print(f"  {label}: inner {_fmt(part.get('inner_edge_deg'), '°')}, outer {_fmt(part.get('outer_edge_deg'), '°')}, "
+              f"scattering {_fmt(part.get('scattering_angle_deg'), '°')}"
+              + ("  (image split at x = 0)" if name else ""))
+    c = fi.get("combined_fan")
+    if c:
+        print(f"  fan (image, both discs): overall (combined fan) "
+              + (f"n/a ({c['error']})" if "error" in c else _fmt(c["overall_scattering_angle_deg"], "°")))

@@ -3,13 +3,15 @@
 Layout of ``sweeps/NAME/``:
 
 =================  ==========================================================
-``sweep.json``     the grid, the preset, the base configuration, the run names
+``sweep.json``     the grid, the preset and what it simulates, the base configuration, the run names,
+                   complete runs of an earlier grid left in ``runs/`` (``runs_outside_grid``)
 ``runs/RUN/``      one ordinary run directory per run (:mod:`spreader_mj.study.jobs`),
                    named ``tau80_rpm700_r0`` (grid values, then the repeat)
 ``summary.csv``    one row per run: the varied parameters, every numeric
                    figure of its summary.json (dotted names: ``removals.count``,
                    ``removals.fraction_of_fed_mass``, ``removals.by_reason.*``
-                   count the parcels a guard removed), status and reason,
+                   count the parcels a guard removed), status (ok, failed, interrupted,
+                   pending) and reason,
                    and the worker's wall and CPU time for runs made this time
 ``curves.csv``     one row per grid point: ``METRIC.mean``, ``.std``, ``.n``
                    over the repeats and ``.numerical_error`` when measured
@@ -27,8 +29,9 @@ finished run and at the end. A lock file keeps two sweeps out of one directory.
 
 Runs execute in worker processes (:func:`execute_run`, a plain top-level
 function): locally in a :class:`concurrent.futures.ProcessPoolExecutor`
-(forkserver, else spawn), or on a Dask distributed cluster whose workers see
-the same file system.
+(forkserver, else spawn), or on a Dask distributed cluster, whose workers
+write in place where they see the client's disk and otherwise return each run
+directory packed (:mod:`spreader_mj.study.transfer`).
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ import math
 import os
 import re
 import shutil
+import signal
 import statistics
 import sys
 import time
@@ -209,6 +213,16 @@ def base_config(preset: str, config_path: str | Path | None,
     return config
 
 
+def conditions_note(config: Config) -> str:
+    """What a sweep on ``config`` simulates, in the words of :data:`PRESET_NOTES`, from the
+    configuration itself: a flag or ``--set`` may have changed what the preset chose."""
+    parts = ["drag on" if config.flight.drag else "no drag",
+             "both discs simulated together (two-disc angles direct)" if config.run.scene in ("dual", "full")
+             else "one disc, mirrored in x = 0 for the two-disc angles",
+             f"snapshot {config.camera.snapshot_after_s:g} s after spreading starts"]
+    return "; ".join(parts)
+
+
 def _diff(a: Config, b: Config) -> str:
     da, db = to_dict(a), to_dict(b)
     for section in da:
@@ -258,7 +272,7 @@ class Sweep:
         return self.runs_dir / spec.name
 
     def description(self) -> dict:
-        return {"preset": self.preset, "preset_note": PRESET_NOTES.get(self.preset, ""),
+        return {"preset": self.preset, "preset_note": conditions_note(self.base),
                 "axes": self.axes, "repeats": self.repeats, "base_seed": self.base.run.seed,
                 "seeds": "seed = base_seed + repeat", "render": self.render, "rerun": self.rerun,
                 "runs": [s.name for s in self.runs], "config": to_dict(self.base)}
@@ -272,25 +286,53 @@ def stale_staging_dirs(runs_dir: Path, name: str) -> list[Path]:
     return [p for p in runs_dir.iterdir() if pattern.match(p.name) and p.is_dir()]
 
 
+_STOP = None
+"""In a local worker process: the pool's stop event, set by the client when the sweep is interrupted."""
+
+
+def _init_worker(stop) -> None:
+    """Local worker set-up: Ctrl-C reaches the client alone, which stops the workers through ``stop``.
+
+    Were the workers to take SIGINT themselves, an idle one would die and a busy
+    one would go on to the next queued run; through the event a busy worker stops
+    its run (``interrupted``) and starts no other.
+    """
+    global _STOP
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _STOP = stop
+
+
+def _stop_check(_t: float) -> None:
+    if _STOP is not None and _STOP.is_set():
+        raise KeyboardInterrupt
+
+
 def execute_run(task: Mapping[str, Any]) -> dict:
     """Worker entry point: run one job, never raise; returns a small status record.
 
     ``task``: ``{"name", "out", "config": to_dict(config), "render", "rerun"}``.
+    Status ``ok``, ``failed``, ``interrupted`` (stopped by an interrupt of the
+    sweep; its ``.failed`` directory says where) or ``pending`` (not started
+    because the sweep was interrupted first).
     """
     t0, c0 = time.perf_counter(), time.process_time()
     record: dict[str, Any] = {"name": task["name"], "status": "ok", "reason": "", "message": ""}
+    if _STOP is not None and _STOP.is_set():
+        return dict(record, status="pending", message="not started: the sweep was interrupted")
     try:
         from spreader_mj.study.jobs import RunFailed, run_job
 
         config = validate(from_dict(task["config"]))
         try:
-            summary = run_job(config, task["out"], render=bool(task.get("render")), rerun=bool(task.get("rerun")))
+            summary = run_job(config, task["out"], render=bool(task.get("render")), rerun=bool(task.get("rerun")),
+                              progress=_stop_check if _STOP is not None else None)
             removals = summary.get("removals") or {}
             record["removed"] = {"count": removals.get("count", 0),
                                  **{k: n for k, n in (removals.get("by_reason") or {}).items() if n}}
         except RunFailed as exc:
             info = exc.info
-            record.update(status="failed", reason=f"{info.get('reason', 'stopped')}:{info.get('guard') or ''}".rstrip(":"),
+            record.update(status="interrupted" if info.get("reason") == "interrupted" else "failed",
+                          reason=f"{info.get('reason', 'stopped')}:{info.get('guard') or ''}".rstrip(":"),
                           message=str(info.get("message", exc)), guard=info.get("guard"),
                           time_s=info.get("time_s"), failed_dir=str(exc.path))
     except Exception as exc:  # any error in the worker is this run's failure, not the sweep's
@@ -302,34 +344,55 @@ def execute_run(task: Mapping[str, Any]) -> dict:
 
 
 class SweepProgress:
-    """Overall progress on stderr: runs done/failed/total, elapsed and ETA, a line per finished run."""
+    """Overall progress on stderr: a line per finished run (done/failed/total, elapsed, ETA) and,
+    on a terminal, a ``tqdm`` bar of the runs below the lines."""
 
     def __init__(self, total: int, skipped: int, *, stream=None):
         self.total, self.skipped, self.stream = total, skipped, stream or sys.stderr
         self.done = self.failed = 0
         self.start = time.perf_counter()
+        self.bar = None
 
     def begin(self, to_run: int, workers: str) -> None:
+        from tqdm import tqdm
+
         self.stream.write(f"sweep: {self.total} runs, {self.skipped} already complete (skipped), "
                           f"{to_run} to run on {workers}\n")
         self.stream.flush()
+        isatty = getattr(self.stream, "isatty", lambda: False)
+        self.bar = tqdm(total=self.total, initial=self.skipped, unit="run", file=self.stream,
+                        disable=not to_run or not isatty(), leave=False, dynamic_ncols=True)
 
     def __call__(self, record: Mapping[str, Any]) -> None:
-        self.done += 1
-        self.failed += record["status"] != "ok"
+        status = {"ok": "ok", "interrupted": "interrupted", "pending": "not started"}.get(
+            record["status"], f"FAILED ({record['reason']})")
+        stopped = record["status"] in ("interrupted", "pending")  # the sweep is stopping: not done, no ETA
+        if not stopped:
+            self.done += 1
+            self.failed += record["status"] == "failed"
         finished = self.skipped + self.done
-        elapsed = time.perf_counter() - self.start
-        left = self.total - finished
-        eta = elapsed / self.done * left
-        status = "ok" if record["status"] == "ok" else f"FAILED ({record['reason']})"
         removed = dict(record.get("removed") or {})
         if removed.get("count"):
             n = removed.pop("count")
             status += f", {n} parcel(s) removed ({', '.join(f'{k} {v}' for k, v in removed.items())})"
-        self.stream.write(f"[{finished:>{len(str(self.total))}}/{self.total} done, {self.failed} failed] "
-                          f"{record['name']} {status} in {record.get('wall_time_s', 0.0):.1f} s; "
-                          f"elapsed {_duration(elapsed)}, eta {_duration(eta)}\n")
-        self.stream.flush()
+        line = f"[{finished:>{len(str(self.total))}}/{self.total} done, {self.failed} failed] {record['name']} {status}"
+        if not stopped:
+            elapsed = time.perf_counter() - self.start
+            eta = elapsed / self.done * (self.total - finished)
+            line += (f" in {record.get('wall_time_s', 0.0):.1f} s; "
+                     f"elapsed {_duration(elapsed)}, eta {_duration(eta)}")
+        if self.bar is None:
+            self.stream.write(line + "\n")
+            self.stream.flush()
+            return
+        self.bar.write(line, file=self.stream)
+        if not stopped:
+            self.bar.update(1)
+            self.bar.set_postfix(failed=self.failed, refresh=False)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _duration(s: float) -> str:
@@ -353,6 +416,11 @@ def run_local(tasks: list[dict], on_result: Callable[[dict], None], *, jobs: int
     A worker that dies (a crash, out of memory) breaks the pool and every run in
     flight or queued: those runs are retried once, one at a time in a fresh
     single-worker pool, so only the culprit is recorded as failed.
+
+    On Ctrl-C (KeyboardInterrupt here; the workers ignore SIGINT) no run starts
+    any more: the runs in flight stop as ``interrupted``, the queued ones come
+    back ``pending``, each is passed to ``on_result``, and KeyboardInterrupt is
+    raised again. A second Ctrl-C abandons the workers at once.
     """
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
@@ -361,19 +429,37 @@ def run_local(tasks: list[dict], on_result: Callable[[dict], None], *, jobs: int
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     context = _mp_context()
+    stop = context.Event()
+    new_pool = lambda n: ProcessPoolExecutor(max_workers=n, mp_context=context,  # noqa: E731
+                                             initializer=_init_worker, initargs=(stop,))
     broken: list[dict] = []
-    pool = ProcessPoolExecutor(max_workers=max(1, min(jobs, len(tasks))), mp_context=context)
+    pool = new_pool(max(1, min(jobs, len(tasks))))
+    futures = {}
+
+    def collect(fut) -> None:
+        try:
+            record = fut.result()
+        except BrokenProcessPool:
+            broken.append(futures[fut])
+            return
+        except Exception as exc:  # e.g. the task could not be sent to the worker
+            record = _executor_failure(futures[fut], exc)
+        on_result(record)
+
     try:
         futures = {pool.submit(fn, t): t for t in tasks}
-        for fut in as_completed(futures):
-            try:
-                record = fut.result()
-            except BrokenProcessPool:
-                broken.append(futures[fut])
-                continue
-            except Exception as exc:  # e.g. the task could not be sent to the worker
-                record = _executor_failure(futures[fut], exc)
-            on_result(record)
+        left = set(futures)
+        try:
+            for fut in as_completed(futures):
+                left.discard(fut)
+                collect(fut)
+        except KeyboardInterrupt:
+            stop.set()
+            for fut in left:  # those never handed to a worker stay pending, with nothing to report
+                fut.cancel()
+            for fut in as_completed([f for f in left if not f.cancelled()]):
+                collect(fut)
+            raise
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
         raise
@@ -382,7 +468,7 @@ def run_local(tasks: list[dict], on_result: Callable[[dict], None], *, jobs: int
     pool = None
     try:
         for task in sorted(broken, key=lambda t: tasks.index(t)):
-            pool = pool or ProcessPoolExecutor(max_workers=1, mp_context=context)
+            pool = pool or new_pool(1)
             try:
                 record = pool.submit(fn, task).result()
             except BrokenProcessPool:
@@ -403,27 +489,58 @@ def _executor_failure(task: Mapping[str, Any], exc: BaseException) -> dict:
             "message": str(exc)}
 
 
-def run_dask(tasks: list[dict], on_result: Callable[[dict], None], *, scheduler: str) -> None:
-    """Run ``tasks`` on the Dask cluster at ``scheduler``; workers write to the same paths."""
+def dask_client(scheduler: str):
+    """A ``dask.distributed.Client`` of the scheduler at ``tcp://HOST:PORT``.
+
+    A refused or unreachable address fails within seconds (a plain TCP
+    connection is tried first; the Client alone would retry for its 20 s).
+
+    Raises:
+      ParameterError: dask is not installed or no scheduler answers there.
+    """
+    import socket
+    from urllib.parse import urlsplit
+
     try:
-        from dask.distributed import Client, as_completed
+        from dask.distributed import Client
     except ImportError:
         raise ParameterError("--executor dask needs dask[distributed]: pip install 'spreader-mj[dask]'") from None
+    where = urlsplit(scheduler if "://" in scheduler else f"tcp://{scheduler}")
     try:
-        client = Client(scheduler, timeout="20s")
-    except (OSError, TimeoutError) as exc:
+        if where.scheme == "tcp" and where.hostname and where.port:
+            socket.create_connection((where.hostname, where.port), timeout=5).close()
+        return Client(scheduler, timeout="20s")
+    except (OSError, TimeoutError, ValueError) as exc:
         raise ParameterError(f"--scheduler {scheduler}: cannot connect to a Dask scheduler ({exc})") from None
+
+
+def run_dask(tasks: list[dict], on_result: Callable[[dict], None], *, client, runs_dir: Path) -> None:
+    """Run ``tasks`` on the Dask cluster of ``client`` (:func:`dask_client`; the caller closes it).
+
+    A worker that sees ``runs_dir`` writes there; one that does not (no shared
+    disk) returns each run directory packed, which is checked and unpacked
+    into ``runs_dir`` here (:mod:`spreader_mj.study.transfer`).
+    """
+    from dask.distributed import as_completed
+
+    from spreader_mj.study.transfer import execute_anywhere, unpack_run, visibility_marker
+
+    marker, token = visibility_marker(runs_dir)
     futures = []
     try:
         tag = f"{os.getpid()}-{time.time_ns()}"
-        futures = [client.submit(execute_run, t, key=f"spreader-mj-{t['name']}-{tag}", pure=False)
+        futures = [client.submit(execute_anywhere, {**t, "marker": str(marker.resolve()), "token": token},
+                                 execute_run=execute_run, key=f"spreader-mj-{t['name']}-{tag}", pure=False)
                    for t in tasks]
         by_key = {f.key: t for f, t in zip(futures, tasks)}
         for fut in as_completed(futures):
             task = by_key[fut.key]
             try:
                 record = fut.result()
-            except Exception as exc:  # KilledWorker, lost connection...
+                packed = record.pop("packed", None)
+                if packed is not None:
+                    unpack_run(packed, runs_dir)
+            except Exception as exc:  # KilledWorker, lost connection, a damaged transfer...
                 record = _executor_failure(task, exc)
             on_result(record)
     except BaseException:
@@ -431,7 +548,7 @@ def run_dask(tasks: list[dict], on_result: Callable[[dict], None], *, scheduler:
             client.cancel(futures)
         raise
     finally:
-        client.close()
+        marker.unlink(missing_ok=True)
 
 
 # ------------------------------------------------------------------ results
@@ -474,7 +591,8 @@ def _cell(value: Any) -> str:
     return str(value)
 
 
-def _csv_text(header: list[str], rows: list[Mapping[str, Any]]) -> str:
+def csv_text(header: list[str], rows: list[Mapping[str, Any]]) -> str:
+    """CSV of ``rows`` in ``header``'s column order; null and non-finite numbers as empty cells."""
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(header)
@@ -541,12 +659,16 @@ class Results:
         return header, rows
 
     def curve_rows(self) -> tuple[list[str], list[dict]]:
-        """Per grid point: mean, sample std (n >= 2), n, and the numerical error of every metric."""
-        metrics = self.metric_names()
+        """Per grid point and metric: mean, sample std over repeats (n >= 2), n, the runs' own
+        standard error (root mean square of their ``*_se``, where they state one), the numerical
+        error, and the error bar of the mean (:func:`error_bar`) with the source it came from."""
+        metrics = [m for m in self.metric_names() if not is_se_name(m)]
+        names = set(self.metric_names())
         params = [axis_column(k) for k in self.sweep.axes]
         header = params + ["runs", "ok", "failed"]
         for m in metrics:
-            header += [f"{m}.mean", f"{m}.std", f"{m}.n", f"{m}.numerical_error"]
+            header += [f"{m}.mean", f"{m}.std", f"{m}.n", f"{m}.se", f"{m}.numerical_error", f"{m}.error_bar",
+                       f"{m}.error_bar_source"]
         rows = []
         for point, group in itertools.groupby(self.sweep.runs, key=lambda s: s.point):
             group = list(group)
@@ -558,10 +680,15 @@ class Results:
             errors = numerical_errors(ok[0].get("numerical_error")) if ok else {}
             for m in metrics:
                 values = [float(f[m]) for f in flat if f.get(m) is not None]
+                se_key = se_name(m)
+                ses = [float(f[se_key]) for f in flat if se_key in names and f.get(se_key) is not None]
                 row[f"{m}.n"] = len(values)
                 row[f"{m}.mean"] = math.fsum(values) / len(values) if values else None
                 row[f"{m}.std"] = statistics.stdev(values) if len(values) >= 2 else None
+                row[f"{m}.se"] = math.sqrt(math.fsum(v * v for v in ses) / len(ses)) if ses else None
                 row[f"{m}.numerical_error"] = _lookup_error(errors, m)
+                row[f"{m}.error_bar"], row[f"{m}.error_bar_source"] = error_bar(
+                    std=row[f"{m}.std"], se=row[f"{m}.se"], n=len(values), numerical=row[f"{m}.numerical_error"])
             rows.append(row)
         return header, rows
 
@@ -577,13 +704,13 @@ class Results:
 
     def counts(self) -> dict[str, int]:
         states = [self.records.get(s.name, {}).get("status", "pending") for s in self.sweep.runs]
-        return {k: states.count(k) for k in ("ok", "failed", "pending")}
+        return {k: states.count(k) for k in ("ok", "failed", "interrupted", "pending")}
 
     def write(self) -> None:
         """Replace summary.csv, curves.csv and failures.json atomically."""
         out = self.sweep.out
-        write_atomic(out / SUMMARY_CSV, _csv_text(*self.summary_rows()))
-        write_atomic(out / CURVES_CSV, _csv_text(*self.curve_rows()))
+        write_atomic(out / SUMMARY_CSV, csv_text(*self.summary_rows()))
+        write_atomic(out / CURVES_CSV, csv_text(*self.curve_rows()))
         write_json(out / FAILURES_JSON, self.failures())
 
 
@@ -608,6 +735,37 @@ def numerical_errors(entry: Any) -> dict[str, float]:
 _ERROR_SUFFIXES = ("", ".abs", ".error", ".abs_error")
 
 
+def se_name(metric: str) -> str:
+    """The dotted name under which a run states ``metric``'s standard error: ``…_deg`` →
+    ``…_se_deg`` (``fan_particles.inner_edge_se_deg``), else ``…_se`` (``throw_distance_m.p95_se``)."""
+    return metric[:-len("_deg")] + "_se_deg" if metric.endswith("_deg") else metric + "_se"
+
+
+def is_se_name(metric: str) -> bool:
+    return metric.endswith(("_se", "_se_deg"))
+
+
+def error_bar(*, std: float | None, se: float | None, n: int, numerical: float | None) -> tuple[float | None, str]:
+    """Error bar of a grid point's mean over ``n`` repeats, and where it came from.
+
+    The spread of one run's value is the larger of the repeats' sample
+    standard deviation ``std`` and the runs' own standard error ``se`` (a few
+    repeats can agree by chance; one run's SE says how far it could be
+    off); the mean's is that over √n, combined in quadrature with the
+    measured ``numerical`` error (which repeats do not average away).
+    Returns (error bar or None when nothing is known, "repeats" | "run_se",
+    with "+numerical" when the numerical error is included, or "").
+    """
+    spread = [(v, name) for v, name in ((std, "repeats"), (se, "run_se")) if v is not None]
+    if not spread or n < 1:
+        return (numerical, "numerical") if numerical is not None else (None, "")
+    value, source = max(spread)
+    bar = value / math.sqrt(n)
+    if numerical is not None:
+        return math.hypot(bar, numerical), source + "+numerical"
+    return bar, source
+
+
 def _lookup_error(errors: Mapping[str, float], metric: str) -> float | None:
     """The error of ``metric``: keyed by its dotted or underscored name, bare or as ``.abs``/``.error``."""
     for name in (metric, metric.replace(".", "_")):
@@ -622,16 +780,23 @@ def _lookup_error(errors: Mapping[str, float], metric: str) -> float | None:
 PLOT_FILES = {"single": "single_disc_angles.png", "dual": "two_disc_angles.png",
               "throw": "throw_distance.png", "speed": "exit_speed.png",
               "width": "working_width.png", "cv": "spread_cv.png"}
-ERRORBAR_NOTE = "error bars: √(std over repeats² + numerical error²)"
+ERRORBAR_NOTE = ("error bars: max(std over repeats, runs' own SE)/√n ⊕ numerical error "
+                 "(curves.csv error_bar_source says which)")
 
 
 REMOVALS_COLUMN = "removals.count.mean"
-"""curves.csv column that says a grid point's runs had parcels removed by a guard (marked on the plots)."""
+"""curves.csv column that says a grid point's runs had parcels removed by a guard (ringed on the plots)."""
 
 
-def _series(header: list[str], rows: list[dict], sweep: Sweep, metric: str):
-    """Curves against τ: one per combination of the other axes → (label, τ, mean, error, n,
-    whether the point's runs had removals)."""
+def converged(row: Mapping[str, Any]) -> bool:
+    """A grid point's throwing distance is converged: every repeat counted every parcel of its
+    steady window (``throw_distance_m.unconverged_parcels`` zero)."""
+    return row.get("throw_distance_m.unconverged_parcels.mean") == 0
+
+
+def _series(header: list[str], rows: list[dict], sweep: Sweep, metric: str, keep=lambda row: True):
+    """Curves against τ: one per combination of the other axes → (label, τ, mean, error bar, n,
+    whether the point's runs had removals), over the grid points ``keep`` accepts."""
     others = [k for k in sweep.axes if k != TAU]
     key = lambda r: tuple(r[axis_column(k)] for k in others)  # noqa: E731
     out = []
@@ -640,11 +805,9 @@ def _series(header: list[str], rows: list[dict], sweep: Sweep, metric: str):
         xs, ys, es, removed = [], [], [], []
         for r in group:
             mean = r.get(f"{metric}.mean")
-            if mean is None:
+            if mean is None or not keep(r):
                 continue
-            std = r.get(f"{metric}.std") or 0.0
-            num = r.get(f"{metric}.numerical_error") or 0.0
-            xs.append(r["tau_deg"]), ys.append(mean), es.append(math.hypot(std, num))
+            xs.append(r["tau_deg"]), ys.append(mean), es.append(r.get(f"{metric}.error_bar") or 0.0)
             removed.append(bool(r.get(REMOVALS_COLUMN)))
         parts = []
         for k, v in zip(others, combo):
@@ -690,20 +853,24 @@ def write_plots(results: Results) -> list[Path]:
     two_disc = ("direct two-disc simulation" if scene in ("dual", "full")
                 else "one disc mirrored in x = 0 (as the study)")
     figures = [
-        ("single", "Single disc: fan angles at the snapshot", "angle (deg)",
-         [("fan_particles.scattering_angle_deg", "scattering angle", "-"),
-          ("fan_particles.inner_edge_deg", "inner-edge angle", "--")], ""),
+        ("single", "Single disc: fan angles over the steady window (long exposure)", "angle (deg)",
+         [("fan_particles.scattering_angle_deg", "scattering angle", "o-"),
+          ("fan_particles.inner_edge_deg", "inner-edge angle", "o--")], ""),
         ("dual", f"Two discs ({two_disc})", "angle (deg)",
-         [("fan_particles.overall_scattering_angle_deg", "overall scattering angle", "-"),
-          ("fan_particles.overlap_separation_deg", "overlap (<0) / separation (>0)", "--")]
-         + ([("fan_particles.mirrored.overall_scattering_angle_deg", "overall, mirrored disc_px", ":"),
-             ("fan_particles.mirrored.overlap_separation_deg", "overlap/separation, mirrored", "-.")]
+         [("fan_particles.overall_scattering_angle_deg", "overall scattering angle (combined fan)", "o-"),
+          ("fan_particles.outer_px_plus_outer_nx_deg", "study's outer + outer", "s:"),
+          ("fan_particles.overlap_separation_deg", "overlap (<0) / separation (>0)", "o--")]
+         + ([("fan_particles.mirrored.study_2x_outer_edge_deg", "study's 2 x outer, mirrored disc_px", "^-."),
+             ("fan_particles.mirrored.study_2x_inner_edge_deg", "study's 2 x inner, mirrored disc_px", "v:")]
             if scene in ("dual", "full") else []), ""),
-        ("throw", "Effective throwing distance", "p95 of landing y (m)",
-         [("throw_distance_m.p95", "p95", "-")],
-         "effective throwing distance = mass-weighted 95th percentile of the landing y of landed parcels"),
+        ("throw", "Effective throwing distance" if all(converged(r) for r in rows) else
+         "Throwing distance p95 (open markers: not converged, not an effective throwing distance)",
+         "p95 of landing y (m)",
+         [("throw_distance_m.p95", "p95", "o-")],
+         "effective throwing distance = mass-weighted 95th percentile of the landing y of the thrown parcels of "
+         "the steady window, where every one of them was thrown and landed"),
         ("speed", "Exit speed from the throwing unit", "speed (m/s)",
-         [("exit_speed_mps.mean", "mean", "-")],
+         [("exit_speed_mps.mean", "mean", "o-")],
          "mean over parcels of the world-frame speed on leaving the unit"),
         *_pattern_figures(sweep.base.pattern.cv_limits_pct),
     ]
@@ -714,19 +881,23 @@ def write_plots(results: Results) -> list[Path]:
         colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
         marked = False
         for mi, (metric, what, style) in enumerate(metrics):
-            for si, (label, xs, ys, es, n, removed) in enumerate(_series(header, rows, sweep, metric)):
-                if not xs:
-                    continue
-                name = f"{what}, {label}" if len(metrics) > 1 else label
-                name += f" ({n} per point)" if n else ""
-                ax.errorbar(xs, ys, yerr=es, fmt=style, marker="o", capsize=3,
-                            color=colours[si % len(colours)], label=name)
-                if any(removed):
-                    ax.scatter([x for x, r in zip(xs, removed) if r], [y for y, r in zip(ys, removed) if r],
-                               s=160, facecolors="none", edgecolors="red", linewidths=1.5, zorder=5,
-                               label=None if marked else "runs with parcels removed by a guard (summary.csv removals.*)")
-                    marked = True
-                drawn += 1
+            # Throwing distance: converged points as the curve, the others as open markers only.
+            parts = ([(converged, style, ""), (lambda r: not converged(r), "o", "not converged, ")]
+                     if tag == "throw" else [(lambda r: True, style, "")])
+            for keep, fmt, prefix in parts:
+                for si, (label, xs, ys, es, n, removed) in enumerate(_series(header, rows, sweep, metric, keep)):
+                    if not xs:
+                        continue
+                    name = f"{what}, {label}" if len(metrics) > 1 else label
+                    name = prefix + name + (f" ({n} per point)" if n else "")
+                    ax.errorbar(xs, ys, yerr=es, fmt=fmt, capsize=3, color=colours[si % len(colours)],
+                                label=name, mfc="none" if prefix else None)
+                    if any(removed):
+                        ax.scatter([x for x, r in zip(xs, removed) if r], [y for y, r in zip(ys, removed) if r],
+                                   s=160, facecolors="none", edgecolors="red", linewidths=1.5, zorder=5,
+                                   label=None if marked else "runs with parcels removed by a guard (removals.*)")
+                        marked = True
+                    drawn += 1
         if drawn == 0:
             ax.text(0.5, 0.5, "no data (no run produced this metric)", ha="center", va="center",
                     transform=ax.transAxes)
@@ -778,12 +949,25 @@ def run_sweep(sweep: Sweep, *, executor: str = "local", jobs: int | None = None,
     Raises:
       ParameterError: a complete run in ``sweep.out`` was made with other
         parameters, another sweep holds the directory, or the executor is unusable.
+      KeyboardInterrupt: after Ctrl-C, once the runs in flight have stopped and
+        the CSV and JSON files say what became of every run (plots are skipped).
     """
     stream = stream or sys.stderr
     if executor not in ("local", "dask"):
         raise ParameterError(f"--executor {executor!r}; allowed: local, dask")
     if executor == "dask" and not scheduler:
         raise ParameterError("--executor dask needs --scheduler tcp://HOST:PORT")
+    client = dask_client(scheduler) if executor == "dask" else None  # before anything is written
+    try:
+        return _run_sweep(sweep, executor=executor, client=client, jobs=jobs, scheduler=scheduler,
+                          plots=plots, stream=stream, arguments=arguments)
+    finally:
+        if client is not None:
+            client.close()
+
+
+def _run_sweep(sweep: Sweep, *, executor: str, client, jobs: int | None, scheduler: str | None,
+               plots: bool, stream, arguments: Mapping[str, Any] | None) -> Results:
     sweep.out.mkdir(parents=True, exist_ok=True)
     sweep.runs_dir.mkdir(exist_ok=True)
     with _Lock(sweep.out):
@@ -808,9 +992,16 @@ def run_sweep(sweep: Sweep, *, executor: str = "local", jobs: int | None = None,
                 shutil.rmtree(stale, ignore_errors=True)
             if sweep.run_dir(spec).exists():  # a directory without its summary is not a run
                 shutil.rmtree(sweep.run_dir(spec))
+        names = {s.name for s in sweep.runs}
+        outside = sorted(p.name for p in sweep.runs_dir.iterdir() if p.name not in names and is_complete(p))
+        if outside:  # an earlier grid's runs stay on disk but are no rows of this grid's CSVs
+            stream.write(f"sweep: {len(outside)} complete run(s) in {sweep.runs_dir} are not in this grid and "
+                         f"not in {SUMMARY_CSV} (listed in {SWEEP_JSON} as runs_outside_grid): "
+                         f"{', '.join(outside[:5])}{', …' if len(outside) > 5 else ''}\n")
         description = sweep.description()
         description.update(executor=executor, scheduler=scheduler, arguments=dict(arguments or {}),
-                           started=time.strftime("%Y-%m-%dT%H:%M:%S%z"), finished=None)
+                           started=time.strftime("%Y-%m-%dT%H:%M:%S%z"), finished=None,
+                           runs_outside_grid=outside)
         write_json(sweep.out / SWEEP_JSON, description)
         results.write()
 
@@ -831,12 +1022,19 @@ def run_sweep(sweep: Sweep, *, executor: str = "local", jobs: int | None = None,
                          else f"{min(jobs, len(tasks))} local worker process(es)")
                 progress.begin(len(tasks), where)
                 if executor == "dask":
-                    run_dask(tasks, on_result, scheduler=scheduler)
+                    run_dask(tasks, on_result, client=client, runs_dir=sweep.runs_dir)
                 else:
                     run_local(tasks, on_result, jobs=jobs)
             else:
                 progress.begin(0, "no workers")
+        except KeyboardInterrupt:
+            counts = results.counts()
+            stream.write(f"sweep interrupted: no new run started; {counts['ok']} ok, {counts['failed']} failed, "
+                         f"{counts['interrupted']} interrupted, {counts['pending']} not started; "
+                         f"{SUMMARY_CSV} and {CURVES_CSV} list them; the same command finishes the grid\n")
+            raise
         finally:
+            progress.close()
             results.write()
             counts = results.counts()
             description.update(finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"), counts=counts,
