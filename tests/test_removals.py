@@ -57,7 +57,7 @@ def _assert_only_parcel_0_removed(stepper, reason):
     assert np.all(np.isnan(e.removal_time_s[1:]))
     assert stepper.slot_parcel.tolist().count(0) == 0  # its body is back in the pool
     assert sorted(stepper.slot_parcel[stepper.active_slots()].tolist()) == [1, 2]
-    balance = metrics.mass_balance(e)
+    balance = metrics.mass_balance(e, end_time_s=stepper.d.time)
     assert balance["removed"] == pytest.approx(PARCEL_KG) and balance["on_unit"] == pytest.approx(2 * PARCEL_KG)
     assert balance["lost"] == 0.0
     r = metrics.removals(e)
@@ -175,7 +175,7 @@ def test_a_run_with_removals_goes_on_and_books_them_in_its_summary():
     assert r["count"] >= 1 and r["by_reason"]["squeeze"] >= 1
     assert r["count"] == int(np.count_nonzero(result.events.state == ev.REMOVED))
     assert m["removed"] == pytest.approx(r["mass_kg"]) and m["lost"] == 0.0
-    assert m["fed"] == pytest.approx(m["landed"] + m["airborne"] + m["on_unit"] + m["removed"])
+    assert m["fed"] == pytest.approx(sum(v for k, v in m.items() if k != "fed"))
     e = result.events
     gone = e.state == ev.REMOVED
     assert np.all(np.isfinite(e.removal_time_s[gone])) and np.all(np.isfinite(e.removal_pos_m[gone]))

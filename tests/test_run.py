@@ -147,7 +147,8 @@ def test_run_command_writes_a_complete_directory(tmp_path):
     assert summary["steady_window_s"]["start"] == 0.2 and summary["steady_window_s"]["end"] < 0.2
     assert summary["throw_distance_m"]["p95"] is None and summary["fan_particles"]["inner_edge_deg"] is None
     assert set(summary["mass_balance_kg"]) == {"fed", "landed_by_end", "airborne_at_end_flown_on", "airborne",
-                                               "on_unit", "lost"}
+                                               "on_unit", "removed", "lost"}
+    assert summary["removals"]["count"] == 0 and summary["mass_balance_kg"]["removed"] == 0.0
     assert summary["mass_balance_kg"]["lost"] == 0.0
     events = load_events(out / "events.npz")
     assert (events.state != ev.PENDING).sum() == summary["particles_simulated"]

@@ -77,6 +77,12 @@ def main(argv=None) -> int:
     ok = sum(r["status"] == "ok" for r in rows)
     failed = [r for r in rows if r["status"] == "failed"]
     runs = len(rows)
+    # Parcels the guards removed (summary.csv removals.*), per run that had any
+    removed = {r["run"]: {"count": int(float(r["removals.count"])),
+                          "fraction_of_fed_mass": float(r["removals.fraction_of_fed_mass"] or 0.0),
+                          **{k.rpartition(".")[2]: int(float(v)) for k, v in r.items()
+                             if k.startswith("removals.by_reason.") and v and float(v)}}
+               for r in rows if r.get("removals.count") and float(r["removals.count"])}
     busy = sum(walls)
     cpus = [float(r["worker_cpu_s"]) for r in rows if r.get("worker_cpu_s")]
     ok_cpus = [float(r["worker_cpu_s"]) for r in rows if r.get("worker_cpu_s") and r["status"] == "ok"]
@@ -84,7 +90,9 @@ def main(argv=None) -> int:
         "machine": {"cpus": os.cpu_count(), "jobs": args.jobs, "load_avg_1min_after": os.getloadavg()[0]},
         "sweep": {"tau": args.tau, "rpm": args.rpm, "repeats": args.repeats, "duration_s": args.duration,
                   "runs": runs, "ok": ok, "failed": len(failed), "exit_code": rc,
-                  "failure_reasons": sorted({r["reason"] for r in failed})},
+                  "failure_reasons": sorted({r["reason"] for r in failed}),
+                  "runs_with_removals": removed,
+                  "max_removed_fraction": max((v["fraction_of_fed_mass"] for v in removed.values()), default=0.0)},
         "total_wall_s": total,
         "sweep_wall_s": meta.get("wall_time_s"),
         "per_run_wall_s": {"mean": statistics.fmean(walls) if walls else None,
@@ -128,6 +136,10 @@ def main(argv=None) -> int:
     print(f"study sweep on {os.cpu_count()} CPUs, {args.jobs} workers: {runs} runs "
           f"({ok} ok, {len(failed)} failed{': ' + ', '.join(figures['sweep']['failure_reasons']) if failed else ''}) "
           f"of {args.duration:g} s simulated")
+    print(f"  removals: {len(removed)} of {ok} ok runs removed parcels; most removed "
+          f"{100 * figures['sweep']['max_removed_fraction']:.3f} % of the fed mass"
+          + "".join(f"\n    {name}: {v['count']} ({', '.join(f'{k} {n}' for k, n in v.items() if k not in ('count', 'fraction_of_fed_mass'))}; "
+                    f"{100 * v['fraction_of_fed_mass']:.3f} %)" for name, v in removed.items()))
     print(f"  total wall {total:.1f} s (sweep itself {figures['sweep_wall_s'] or float('nan'):.1f} s); per run "
           f"mean {pr['mean'] or float('nan'):.2f} s, median {pr['median'] or float('nan'):.2f} s, max {pr['max'] or float('nan'):.2f} s")
     if figures["sim_s_per_wall_s_per_worker"]:
