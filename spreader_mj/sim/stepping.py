@@ -516,7 +516,8 @@ class Stepper:
             first = E.first_contact_time_s
             for slot in touching_slots(self.d.contact.geom.tolist(), self._geom_slot_list, self._unit_geom_list):
                 parcel = self.slot_parcel[slot]
-                if first[parcel] != first[parcel]:  # NaN: none yet
+                # NaN: none yet; -1: removed since MuJoCo found the contact
+                if parcel >= 0 and first[parcel] != first[parcel]:
                     first[parcel] = t
         for dof, sign in self._spin_dof_sign:
             self.disc_speed_error = max(self.disc_speed_error, abs(self._qvel[dof] * sign / self.omega - 1))
