@@ -35,6 +35,16 @@ def sphere_mass_kg(diameter_m, density_kgpm3: float):
     return density_kgpm3 * math.pi / 6.0 * (d * d * d)
 
 
+def inlet_velocity_mps(config: Config, *, side: int) -> np.ndarray:
+    """Release velocity of disc ``side``'s patch inlet in world axes, shape (3,).
+
+    ``feed.inlet_velocity_mps`` is the +x disc's; the -x disc's inlet is its
+    mirror image through x = 0 (as the two discs' axes are), so x changes sign.
+    """
+    vx, vy, vz = config.feed.inlet_velocity_mps
+    return np.array([side * vx, vy, vz], float)
+
+
 def spreading_start_s(config: Config) -> float:
     """When material starts reaching the discs (s): at once, or, in scene ``full``, when the
     hopper's baffle opens. The feeders' ``spreading_start_s`` read it from here; the steady
