@@ -146,7 +146,13 @@ def _print_summary(s: dict, out: Path) -> None:
     if "fan_image" in s and s["fan_image"]:
         _print_image_fan(s["fan_image"])
     print(f"  mass (kg): fed {m['fed']:.3f} = landed by the end {m['landed_by_end']:.3f} + in the air at the end "
-          f"(flown on) {m['airborne_at_end_flown_on']:.3f} + on unit {m['on_unit']:.3f} + lost {m['lost']:.3f}")
+          f"(flown on) {m['airborne_at_end_flown_on']:.3f} + on unit {m['on_unit']:.3f} + removed {m['removed']:.3f} "
+          f"+ lost {m['lost']:.3f}")
+    r = s["removals"]
+    if r["count"]:
+        why = ", ".join(f"{reason} {n}" for reason, n in r["by_reason"].items() if n)
+        print(f"  removed {r['count']} parcel(s) a guard found at fault ({why}): {r['mass_kg']:.3g} kg, "
+              f"{100 * r['fraction_of_fed_mass']:.3g} % of the fed mass (events.npz removal_*)")
     sp = s.get("spread_pattern") or {}
     if "racetrack" in sp:
         widths = "; ".join(

@@ -16,7 +16,7 @@ import math
 import numpy as np
 
 from spreader_mj.config.params import Config
-from spreader_mj.sim.events import AIRBORNE, LANDED, ON_UNIT, PENDING, Events
+from spreader_mj.sim.events import AIRBORNE, LANDED, ON_UNIT, PENDING, REMOVAL_REASONS, REMOVED, Events
 from spreader_mj.config.derived import spreading_start_s
 
 FAN_BAND_M = (0.5, 2.0)
@@ -148,9 +148,19 @@ DEFINITIONS: dict[str, str] = {
         "Mass of parcels in the air when the simulated time ended, flown on to the ground afterwards by "
         "the flight model (they have a landing point)."),
     "mass_airborne_kg": "Mass of parcels left in flight that never reached the ground (state airborne).",
+    "mass_removed_kg": (
+        "Mass of parcels a guard removed because the failure was theirs alone (state removed: squeezed "
+        "into another particle, sunk into steel or the ground, faster than the machine can make them, or "
+        "through a blade); see 'removals'."),
     "mass_lost_kg": (
         "Fed mass not accounted for: fed - (pending + on_unit + landed_by_end + airborne_at_end_flown_on + "
-        "airborne); includes parcels flagged lost and any fed mass missing from the table."),
+        "airborne + removed); includes parcels flagged lost and any fed mass missing from the table."),
+    "removals": (
+        "Parcels removed by a guard (state removed): count, mass_kg, fraction_of_fed_mass (of the mass "
+        "released by the end of the run) and by_reason, the count per reason (squeeze, penetration, "
+        "energy, tunnelling). The run stops once the removed mass exceeds "
+        "solver.max_removed_mass_fraction of the run's feed. Each removal's reason, time, place and "
+        "speed are in events.npz (removal_*)."),
 }
 
 
@@ -698,12 +708,12 @@ def mass_balance(events: Events, *, end_time_s: float, fed_mass: float | None = 
     """Where the fed mass is, in kg, from the state codes and landing times (``DEFINITIONS``).
 
     Returns ``{"fed", "pending", "on_unit", "landed_by_end",
-    "airborne_at_end_flown_on", "airborne", "lost"}``: per-state sums of
+    "airborne_at_end_flown_on", "airborne", "removed", "lost"}``: per-state sums of
     ``mass_kg``, the landed ones split at ``end_time_s`` (s) into those on the
     ground when the simulated time ended and those still in the air then and
-    flown on to the ground; ``fed`` is ``fed_mass`` if given, else the sum over
-    all rows; ``lost`` = fed − the rest, which covers parcels in state LOST and
-    fed mass the table lacks.
+    flown on to the ground; ``removed`` those a guard removed (state REMOVED);
+    ``fed`` is ``fed_mass`` if given, else the sum over all rows; ``lost`` =
+    fed − the rest, which covers parcels in state LOST and fed mass the table lacks.
     """
     m = np.asarray(events.mass_kg, dtype=float)
     st = np.asarray(events.state)
@@ -714,8 +724,25 @@ def mass_balance(events: Events, *, end_time_s: float, fed_mass: float | None = 
            "pending": float(mm[st == PENDING].sum()), "on_unit": float(mm[st == ON_UNIT].sum()),
            "landed_by_end": float(mm[by_end].sum()),
            "airborne_at_end_flown_on": float(mm[landed & ~by_end].sum()),
-           "airborne": float(mm[st == AIRBORNE].sum())}
+           "airborne": float(mm[st == AIRBORNE].sum()), "removed": float(mm[st == REMOVED].sum())}
     out["lost"] = out["fed"] - sum(v for k, v in out.items() if k != "fed")
     if math.isclose(out["lost"], 0.0, abs_tol=1e-12 * max(1.0, abs(out["fed"]))):
         out["lost"] = 0.0
     return out
+
+
+def removals(events: Events) -> dict:
+    """The parcels a guard removed (``DEFINITIONS["removals"]``), of the parcels in ``events``.
+
+    Returns ``{"count", "mass_kg", "fraction_of_fed_mass", "by_reason": {reason: count}}``, every
+    reason of :data:`~spreader_mj.sim.events.REMOVAL_REASONS` listed; the fraction is of the mass
+    of the rows not pending (None when nothing was released).
+    """
+    removed = events.state == REMOVED
+    mass = np.where(np.isfinite(events.mass_kg), events.mass_kg, 0.0)
+    fed = float(mass[events.state != PENDING].sum())
+    removed_kg = float(mass[removed].sum())
+    codes = np.bincount(events.removal_reason[removed], minlength=len(REMOVAL_REASONS))
+    return {"count": int(removed.sum()), "mass_kg": removed_kg,
+            "fraction_of_fed_mass": removed_kg / fed if fed > 0 else None,
+            "by_reason": {name: int(codes[k]) for k, name in enumerate(REMOVAL_REASONS) if name}}

@@ -11,7 +11,7 @@ import numpy as np
 
 from spreader_mj.measure import metrics
 from spreader_mj.measure import pattern
-from spreader_mj.sim.events import ON_UNIT, PENDING
+from spreader_mj.sim.events import ON_UNIT, PENDING, REMOVED
 from spreader_mj.machine.model import scene_sides
 from spreader_mj.config.files import json_clean
 from spreader_mj.config.params import ParameterError, to_dict
@@ -236,8 +236,10 @@ def build_summary(result: SimulationResult, *, wall_time_s: float) -> dict:
     e = result.events
     released = e.state != PENDING
     window = metrics.steady_window_s(result.config)
-    # Thrown: left the unit after touching it (a parcel that only falls past is not thrown).
-    thrown = np.all(np.isfinite(e.exit_vel_mps), axis=1) & np.isfinite(e.first_contact_time_s)
+    # Thrown: left the unit after touching it (a parcel that only falls past is not thrown), and
+    # not removed by a guard afterwards (those are counted under 'removals', never landed).
+    thrown = (np.all(np.isfinite(e.exit_vel_mps), axis=1) & np.isfinite(e.first_contact_time_s)
+              & (e.state != REMOVED))
     steady = thrown & metrics.in_window(e.feed_time_s, window)
     try:
         throw = metrics.throw_distance(e.land_pos_m[steady, 1], e.mass_kg[steady], feed_time_s=e.feed_time_s[steady])
@@ -262,7 +264,8 @@ def build_summary(result: SimulationResult, *, wall_time_s: float) -> dict:
         "fan_particles": fan_particles(result, window),
         "fan_snapshot": fan_snapshot(result),
         "mass_balance_kg": {k: balance[k] for k in ("fed", "landed_by_end", "airborne_at_end_flown_on",
-                                                    "airborne", "on_unit", "lost")},
+                                                    "airborne", "on_unit", "removed", "lost")},
+        "removals": metrics.removals(e),
         "on_unit_at_end": on_unit_at_end(result),
         "particles_simulated": int(released.sum()),
         "parcel_mass_kg": float(e.mass_kg[0]) if len(e) else None,
@@ -285,6 +288,7 @@ def build_summary(result: SimulationResult, *, wall_time_s: float) -> dict:
             on_unit_at_end=("Parcels released but still on or about the unit when the simulated time ended "
                             "(not thrown: in no stream metric); in_steady_window counts those fed in the window."),
             exit_speed_population=("Exit speeds are over thrown parcels fed in the steady window: those that "
-                                   "left the rim's sphere after touching the unit at a bookkeeping round.")),
+                                   "left the rim's sphere after touching the unit at a bookkeeping round, less any a guard "
+                                   "removed later ('removals').")),
     }
     return json_clean(summary)

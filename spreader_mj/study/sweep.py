@@ -8,12 +8,16 @@ Layout of ``sweeps/NAME/``:
 ``runs/RUN/``      one ordinary run directory per run (:mod:`spreader_mj.study.jobs`),
                    named ``tau80_rpm700_r0`` (grid values, then the repeat)
 ``summary.csv``    one row per run: the varied parameters, every numeric
-                   figure of its summary.json (dotted names), status (ok, failed, interrupted, pending) and reason,
+                   figure of its summary.json (dotted names: ``removals.count``,
+                   ``removals.fraction_of_fed_mass``, ``removals.by_reason.*``
+                   count the parcels a guard removed), status (ok, failed, interrupted,
+                   pending) and reason,
                    and the worker's wall and CPU time for runs made this time
 ``curves.csv``     one row per grid point: ``METRIC.mean``, ``.std``, ``.n``
                    over the repeats and ``.numerical_error`` when measured
 ``failures.json``  every failed run with its reason (an empty list if none)
-``plots/*.png``    the study's figures against τ
+``plots/*.png``    the study's figures against τ; points whose runs had removals
+                   are ringed in red
 =================  ==========================================================
 
 Safety: each run directory appears only when complete (``summary.json`` last,
@@ -320,8 +324,11 @@ def execute_run(task: Mapping[str, Any]) -> dict:
 
         config = validate(from_dict(task["config"]))
         try:
-            run_job(config, task["out"], render=bool(task.get("render")), rerun=bool(task.get("rerun")),
-                    progress=_stop_check if _STOP is not None else None)
+            summary = run_job(config, task["out"], render=bool(task.get("render")), rerun=bool(task.get("rerun")),
+                              progress=_stop_check if _STOP is not None else None)
+            removals = summary.get("removals") or {}
+            record["removed"] = {"count": removals.get("count", 0),
+                                 **{k: n for k, n in (removals.get("by_reason") or {}).items() if n}}
         except RunFailed as exc:
             info = exc.info
             record.update(status="interrupted" if info.get("reason") == "interrupted" else "failed",
@@ -364,6 +371,10 @@ class SweepProgress:
             self.done += 1
             self.failed += record["status"] == "failed"
         finished = self.skipped + self.done
+        removed = dict(record.get("removed") or {})
+        if removed.get("count"):
+            n = removed.pop("count")
+            status += f", {n} parcel(s) removed ({', '.join(f'{k} {v}' for k, v in removed.items())})"
         line = f"[{finished:>{len(str(self.total))}}/{self.total} done, {self.failed} failed] {record['name']} {status}"
         if not stopped:
             elapsed = time.perf_counter() - self.start
@@ -773,6 +784,10 @@ ERRORBAR_NOTE = ("error bars: max(std over repeats, runs' own SE)/√n ⊕ numer
                  "(curves.csv error_bar_source says which)")
 
 
+REMOVALS_COLUMN = "removals.count.mean"
+"""curves.csv column that says a grid point's runs had parcels removed by a guard (ringed on the plots)."""
+
+
 def converged(row: Mapping[str, Any]) -> bool:
     """A grid point's throwing distance is converged: every repeat counted every parcel of its
     steady window (``throw_distance_m.unconverged_parcels`` zero)."""
@@ -780,25 +795,26 @@ def converged(row: Mapping[str, Any]) -> bool:
 
 
 def _series(header: list[str], rows: list[dict], sweep: Sweep, metric: str, keep=lambda row: True):
-    """Curves against τ: one per combination of the other axes → (label, τ, mean, error bar, n),
-    over the grid points ``keep`` accepts."""
+    """Curves against τ: one per combination of the other axes → (label, τ, mean, error bar, n,
+    whether the point's runs had removals), over the grid points ``keep`` accepts."""
     others = [k for k in sweep.axes if k != TAU]
     key = lambda r: tuple(r[axis_column(k)] for k in others)  # noqa: E731
     out = []
     for combo, group in itertools.groupby(sorted(rows, key=lambda r: (key(r), r["tau_deg"])), key=key):
         group = list(group)
-        xs, ys, es = [], [], []
+        xs, ys, es, removed = [], [], [], []
         for r in group:
             mean = r.get(f"{metric}.mean")
             if mean is None or not keep(r):
                 continue
             xs.append(r["tau_deg"]), ys.append(mean), es.append(r.get(f"{metric}.error_bar") or 0.0)
+            removed.append(bool(r.get(REMOVALS_COLUMN)))
         parts = []
         for k, v in zip(others, combo):
             parts.append(f"{format_value(v)} rpm" if k == RPM else f"{axis_label(k)} = {format_value(v)}")
         ns = [r.get(f"{metric}.n", 0) for r in group if r.get(f"{metric}.n")]
         n = "" if not ns else f"n = {min(ns)}" if min(ns) == max(ns) else f"n = {min(ns)}–{max(ns)}"
-        out.append((", ".join(parts), xs, ys, es, n))
+        out.append((", ".join(parts), xs, ys, es, n, removed))
     return out
 
 
@@ -863,18 +879,24 @@ def write_plots(results: Results) -> list[Path]:
         fig, ax = plt.subplots(figsize=(7.5, 5.0))
         drawn = 0
         colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+        marked = False
         for mi, (metric, what, style) in enumerate(metrics):
             # Throwing distance: converged points as the curve, the others as open markers only.
             parts = ([(converged, style, ""), (lambda r: not converged(r), "o", "not converged, ")]
                      if tag == "throw" else [(lambda r: True, style, "")])
             for keep, fmt, prefix in parts:
-                for si, (label, xs, ys, es, n) in enumerate(_series(header, rows, sweep, metric, keep)):
+                for si, (label, xs, ys, es, n, removed) in enumerate(_series(header, rows, sweep, metric, keep)):
                     if not xs:
                         continue
                     name = f"{what}, {label}" if len(metrics) > 1 else label
                     name = prefix + name + (f" ({n} per point)" if n else "")
                     ax.errorbar(xs, ys, yerr=es, fmt=fmt, capsize=3, color=colours[si % len(colours)],
                                 label=name, mfc="none" if prefix else None)
+                    if any(removed):
+                        ax.scatter([x for x, r in zip(xs, removed) if r], [y for y, r in zip(ys, removed) if r],
+                                   s=160, facecolors="none", edgecolors="red", linewidths=1.5, zorder=5,
+                                   label=None if marked else "runs with parcels removed by a guard (removals.*)")
+                        marked = True
                     drawn += 1
         if drawn == 0:
             ax.text(0.5, 0.5, "no data (no run produced this metric)", ha="center", va="center",
