@@ -78,6 +78,9 @@ DEFINITIONS: dict[str, str] = {
         "Unweighted 5th percentile over parcels of the exit speed (numpy linear interpolation)."),
     "exit_speed_p95_mps": (
         "Unweighted 95th percentile over parcels of the exit speed (numpy linear interpolation)."),
+    "exit_elevation_deg": (
+        "Angle of each thrown parcel's exit velocity above the horizontal, asin(v_z / |v|), in degrees, over "
+        "the thrown parcels fed in the steady window: unweighted mean, 5th and 95th percentiles."),
     "outlet_point_m": (
         "Apex of one disc's stream: the component-wise median of the exit positions of that disc's "
         "parcels that have left the unit."),
@@ -268,6 +271,32 @@ def throw_distance(land_y, mass, *, feed_time_s=None, resamples: int = SE_RESAMP
     return out
 
 
+def _mean_p5_p95(values, feed_time_s, resamples: int) -> dict:
+    """Unweighted mean, 5th and 95th percentiles of ``values`` (N,), with block-bootstrap SEs
+    over ``feed_time_s`` (N,; None: none)."""
+
+    def stats(x):
+        p5, p95 = np.percentile(x, [5.0, 95.0])
+        return float(x.mean()), float(p5), float(p95)
+
+    mean, p5, p95 = stats(values)
+    out = {"mean": mean, "p5": p5, "p95": p95, "parcels": len(values)}
+    if feed_time_s is not None:
+        t = np.asarray(feed_time_s, dtype=float).reshape(-1)
+        se = _spread([stats(np.repeat(values, k)) for k in block_multiplicities(t, resamples=resamples)])
+        out.update(mean_se=float(se[0]), p5_se=float(se[1]), p95_se=float(se[2]))
+    return out
+
+
+def _exited(exit_vel) -> tuple[np.ndarray, np.ndarray]:
+    """(exit velocities of the parcels that left the unit (M, 3), their row mask (N,))."""
+    v = np.asarray(exit_vel, dtype=float).reshape(-1, 3)
+    ok = np.all(np.isfinite(v), axis=1)
+    if not np.any(ok):
+        raise ValueError("no parcel has left the unit")
+    return v[ok], ok
+
+
 def exit_speed_stats(exit_vel, *, feed_time_s=None, resamples: int = SE_RESAMPLES) -> dict:
     """Exit speed |v| per parcel: unweighted mean, 5th and 95th percentiles, with SEs.
 
@@ -278,23 +307,17 @@ def exit_speed_stats(exit_vel, *, feed_time_s=None, resamples: int = SE_RESAMPLE
     "p95", "parcels"}`` (m/s) and, with ``feed_time_s``, ``"mean_se",
     "p5_se", "p95_se"``. Raises ``ValueError`` when no parcel has exited.
     """
-    v = np.asarray(exit_vel, dtype=float).reshape(-1, 3)
-    ok = np.all(np.isfinite(v), axis=1)
-    if not np.any(ok):
-        raise ValueError("no parcel has left the unit")
-    s = np.linalg.norm(v[ok], axis=1)
+    v, ok = _exited(exit_vel)
+    t = None if feed_time_s is None else np.asarray(feed_time_s, dtype=float).reshape(-1)[ok]
+    return _mean_p5_p95(np.linalg.norm(v, axis=1), t, resamples)
 
-    def stats(x):
-        p5, p95 = np.percentile(x, [5.0, 95.0])
-        return float(x.mean()), float(p5), float(p95)
 
-    mean, p5, p95 = stats(s)
-    out = {"mean": mean, "p5": p5, "p95": p95, "parcels": int(ok.sum())}
-    if feed_time_s is not None:
-        t = np.asarray(feed_time_s, dtype=float).reshape(-1)[ok]
-        se = _spread([stats(np.repeat(s, k)) for k in block_multiplicities(t, resamples=resamples)])
-        out.update(mean_se=float(se[0]), p5_se=float(se[1]), p95_se=float(se[2]))
-    return out
+def exit_elevation_stats(exit_vel, *, feed_time_s=None, resamples: int = SE_RESAMPLES) -> dict:
+    """Exit elevation per parcel, degrees above the horizontal (asin(v_z / |v|)), as
+    :func:`exit_speed_stats` gives the speed: ``{"mean", "p5", "p95", "parcels"}`` and SEs."""
+    v, ok = _exited(exit_vel)
+    t = None if feed_time_s is None else np.asarray(feed_time_s, dtype=float).reshape(-1)[ok]
+    return _mean_p5_p95(np.degrees(np.arcsin(v[:, 2] / np.linalg.norm(v, axis=1))), t, resamples)
 
 
 def _side(disc) -> int:

@@ -249,8 +249,9 @@ def build_summary(result: SimulationResult, *, wall_time_s: float) -> dict:
         throw = {"p50": None, "p90": None, "p95": None, "parcels": 0}
     try:
         speed = metrics.exit_speed_stats(e.exit_vel_mps[steady], feed_time_s=e.feed_time_s[steady])
+        elevation = metrics.exit_elevation_stats(e.exit_vel_mps[steady], feed_time_s=e.feed_time_s[steady])
     except ValueError:
-        speed = {"mean": None, "p5": None, "p95": None, "parcels": 0}
+        speed = elevation = {"mean": None, "p5": None, "p95": None, "parcels": 0}
     balance = metrics.mass_balance(e.subset(np.flatnonzero(released)), end_time_s=result.end_time_s)
     summary = {
         "scene": result.config.run.scene,
@@ -261,6 +262,7 @@ def build_summary(result: SimulationResult, *, wall_time_s: float) -> dict:
                             "definition": metrics.DEFINITIONS["steady_window"]},
         "throw_distance_m": throw,
         "exit_speed_mps": speed,
+        "exit_elevation_deg": elevation,
         "fan_particles": fan_particles(result, window),
         "fan_snapshot": fan_snapshot(result),
         "mass_balance_kg": {k: balance[k] for k in ("fed", "landed_by_end", "airborne_at_end_flown_on",
