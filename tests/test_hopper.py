@@ -20,6 +20,7 @@ from spreader_mj.sim.hopper import HopperRun, baffle_schedule, feed_settings, la
 from spreader_mj.config.landings import read_landings
 from spreader_mj.machine.model import build_model
 from spreader_mj.config.params import Config, ParameterError, load_config
+from stream_checks import assert_same_elevation, assert_same_exit_speed, assert_same_fan_edges
 
 SETTLED_KE_J = 1e-3
 """A settled pile: kinetic energy below this (the fill brings ~2 J of falling parcels)."""
@@ -270,14 +271,7 @@ def test_dual_fed_from_the_measurement_reproduces_the_full_run(tmp_path):
     measured time (the hopper's feed, rise and fall included), ``steady`` resamples the steady
     window's states at its rate. Both must give the full run's mean exit speed; only the
     replayed one is held to its fan edges, because the steady stream does not rise and fall
-    like the full run's (docs/full_machine.md, "Reproduction").
-
-    Tolerances are the runs' stated statistical spreads, so that two estimates of the same
-    stream fail with a probability of ~0.3 %. Exit speed: 3 combined standard errors of the
-    two means, each from the parcels' p5..p95 span (≈ 3.3 standard deviations) over the square
-    root of their count, plus 0.5 m/s because parcels thrown by one blade pass are not
-    independent. Fan edges: 3 combined bootstrap standard errors of the edge
-    (``inner_edge_se_deg`` / ``outer_edge_se_deg`` in summary.json).
+    like the full run's (docs/full_machine.md, "Reproduction"). Tolerances: ``stream_checks``.
     """
     from spreader_mj.sim.hopper import resampled_feed_settings
     from spreader_mj.study.jobs import run_job
@@ -287,28 +281,9 @@ def test_dual_fed_from_the_measurement_reproduces_the_full_run(tmp_path):
     for timing in ("measured", "steady"):
         feed = resampled_feed_settings(measured, landings, timing=timing)
         dual = run_job(base.replace(run={"scene": "dual", "duration_s": 1.0}, feed=feed), tmp_path / timing)
-        a, b = full["exit_speed_mps"], dual["exit_speed_mps"]
-        se = math.hypot((a["p95"] - a["p5"]) / 3.3 / math.sqrt(a["parcels"]),
-                        (b["p95"] - b["p5"]) / 3.3 / math.sqrt(b["parcels"]))
-        assert abs(a["mean"] - b["mean"]) < 3 * se + 0.5, (timing, a, b)
-        if timing != "measured":
-            continue
-        for disc in ("px", "nx"):
-            f = full["fan_particles"] if disc == "px" else full["fan_particles"]["nx"]
-            d = dual["fan_particles"] if disc == "px" else dual["fan_particles"]["nx"]
-            for key in ("inner_edge", "outer_edge"):
-                spread = math.hypot(f[f"{key}_se_deg"], d[f"{key}_se_deg"])
-                assert abs(f[f"{key}_deg"] - d[f"{key}_deg"]) < 3 * spread, (disc, key, f, d)
-
-
-def _thrown_elevation_deg(run_dir) -> tuple[float, float]:
-    """Mean exit elevation (deg above the horizontal) of the thrown parcels (equal masses) and its standard error."""
-    from spreader_mj.sim.events import load_events
-
-    e = load_events(run_dir / "events.npz")
-    v = e.exit_vel_mps[np.all(np.isfinite(e.exit_vel_mps), axis=1)]
-    elevation = np.degrees(np.arcsin(v[:, 2] / np.linalg.norm(v, axis=1)))
-    return float(elevation.mean()), float(elevation.std() / math.sqrt(len(elevation)))
+        assert_same_exit_speed(full, dual)
+        if timing == "measured":
+            assert_same_fan_edges(full, dual)
 
 
 @pytest.mark.slow
@@ -321,24 +296,13 @@ def test_the_free_fall_inlet_at_the_full_runs_feed_point_reproduces_the_full_run
     (``feed_settings``). The default feed point
     itself (SPEC's φ_f = 95°, r_f = 0.08 m) is not where the full machine's hopper drops the
     material (78.9°, 0.146 m in the study run), so the default Config alone is not compared.
-    Tolerances, as in the landing-set test above: exit speed 3 combined standard errors of the
-    means plus 0.5 m/s; elevation 3 combined standard errors of the mean plus 2° (parcels of
-    one blade pass are not independent); fan edges 3 combined bootstrap standard errors.
+    Tolerances: ``stream_checks``.
     """
     from spreader_mj.study.jobs import run_job
 
     base, full_cfg, full, measured = _short_full_run(tmp_path / "full")
     feed = {**feed_settings(measured, full_cfg), "inlet_velocity_mps": (0.17, -0.28, -2.50), "inlet_height_m": 0.03}
     dual = run_job(base.replace(run={"scene": "dual", "duration_s": 1.0}, feed=feed), tmp_path / "dual")
-    a, b = full["exit_speed_mps"], dual["exit_speed_mps"]
-    se = math.hypot((a["p95"] - a["p5"]) / 3.3 / math.sqrt(a["parcels"]),
-                    (b["p95"] - b["p5"]) / 3.3 / math.sqrt(b["parcels"]))
-    assert abs(a["mean"] - b["mean"]) < 3 * se + 0.5, (a, b)
-    (ea, sa), (eb, sb) = _thrown_elevation_deg(tmp_path / "full"), _thrown_elevation_deg(tmp_path / "dual")
-    assert abs(ea - eb) < 3 * math.hypot(sa, sb) + 2.0, (ea, eb)
-    for disc in ("px", "nx"):
-        f = full["fan_particles"] if disc == "px" else full["fan_particles"]["nx"]
-        d = dual["fan_particles"] if disc == "px" else dual["fan_particles"]["nx"]
-        for key in ("inner_edge", "outer_edge"):
-            spread = math.hypot(f[f"{key}_se_deg"], d[f"{key}_se_deg"])
-            assert abs(f[f"{key}_deg"] - d[f"{key}_deg"]) < 3 * spread, (disc, key, f, d)
+    assert_same_exit_speed(full, dual)
+    assert_same_elevation(full, dual)
+    assert_same_fan_edges(full, dual)
