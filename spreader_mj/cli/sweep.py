@@ -37,9 +37,7 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=None, help="seed of repeat 0 (default: run.seed = 1)")
     p.add_argument("--out", required=True, help="sweep directory, e.g. sweeps/NAME")
     p.add_argument("--preset", choices=tuple(PRESETS), default="default",
-                   help="study: no drag, one disc mirrored, snapshot 1 s after spreading starts; "
-                        "default: drag on, two discs simulated together; study-dem: default with the "
-                        "study's DEM contact table (configs/study_dem.toml)")
+                   help="; ".join(f"{name}: {note}" for name, note in PRESET_NOTES.items()))
     p.add_argument("--jobs", type=int, default=None, help="local worker processes (default: os.cpu_count())")
     p.add_argument("--executor", choices=("local", "dask"), default="local",
                    help="local process pool (default) or a Dask distributed cluster")

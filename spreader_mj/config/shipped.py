@@ -17,6 +17,10 @@ SHIPPED_DIR = Path(__file__).resolve().parents[1] / "configs"
 
 STUDY_DEM = "study_dem.toml"
 """The study's DEM contact table (sweep preset ``study-dem``)."""
+FULL_FEED = "full_feed.toml"
+"""The single/dual scenes' ``[feed]`` measured once on the ``full`` scene (sweep preset ``full-feed``):
+the inlets draw from its landing set, ``full_feed_landings.npz`` beside it; how and
+what it reproduces: ``full_feed_measured.json`` beside it and docs/full_machine.md."""
 
 
 def shipped_names() -> list[str]:
@@ -35,5 +39,13 @@ def resolve_config_path(path: str | Path) -> Path:
 
 
 def shipped_tables(name: str) -> dict[str, Any]:
-    """The ``{section: {field: value}}`` tables of shipped file ``name`` (not validated)."""
-    return tomllib.loads((SHIPPED_DIR / name).read_text())
+    """The ``{section: {field: value}}`` tables of shipped file ``name`` (not validated).
+
+    A relative ``feed.landings_file`` names a file beside it, as :func:`~spreader_mj.config.params.load_config`
+    reads it.
+    """
+    tables = tomllib.loads((SHIPPED_DIR / name).read_text())
+    feed = tables.get("feed", {})
+    if feed.get("landings_file"):
+        feed["landings_file"] = str(SHIPPED_DIR / feed["landings_file"])
+    return tables

@@ -58,7 +58,7 @@ from spreader_mj.config.params import (SCENES, Config, ParameterError, Run, from
                                        validate)
 from spreader_mj.config.rules import Bounds, field_bounds, out_of_range
 from spreader_mj.config.files import TEMP_SUFFIX, atomic_path, write_atomic, write_json
-from spreader_mj.config.shipped import STUDY_DEM, shipped_tables
+from spreader_mj.config.shipped import FULL_FEED, STUDY_DEM, shipped_tables
 from spreader_mj.measure.pattern import DRIVINGS, driving_key, limit_key
 from spreader_mj.study.rundir import COMPLETE_MARKER, is_complete
 
@@ -74,6 +74,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "default": _DEFAULT_PRESET,
     "study": {"run": {"scene": "single"}, "flight": {"drag": False}, "camera": {"snapshot_after_s": 1.0}},
     "study-dem": merge_tables(merge_tables({}, _DEFAULT_PRESET), shipped_tables(STUDY_DEM)),
+    "full-feed": merge_tables(merge_tables({}, _DEFAULT_PRESET), shipped_tables(FULL_FEED)),
 }
 """Sweep presets, applied under the config file, ``--set`` and the flags.
 
@@ -82,7 +83,10 @@ together. ``study``: the study's conditions, no drag, one disc mirrored in
 x = 0 for the two-disc angles, the snapshot 1 s after spreading starts.
 ``study-dem``: ``default`` with the study's DEM contact table, the shipped
 ``configs/study_dem.toml`` (for the study's conditions with it: ``--preset
-study --config configs/study_dem.toml``).
+study --config configs/study_dem.toml``). ``full-feed``: ``default`` fed as the
+full machine feeds its discs, from the landing set of the shipped
+``configs/full_feed.toml`` (its feed point, spread and rate are the hopper's,
+so ``feed.feed_phi_deg``, ``feed_radius_m`` and ``feed_spread_m`` do nothing there).
 """
 
 PRESET_NOTES = {
@@ -90,6 +94,8 @@ PRESET_NOTES = {
     "study": "no drag; one disc, mirrored in x = 0 for the two-disc angles; snapshot 1 s after spreading starts",
     "study-dem": "as default, with the study's DEM contact table (configs/study_dem.toml: steel friction 0.70, "
                  "rolling friction 0.11 / 0.10 / 0.18 with steel / particles / soil)",
+    "full-feed": "as default, fed from the landing set measured once on the full machine "
+                 "(configs/full_feed.toml; the hopper sets the feed point and rate)",
 }
 
 SUMMARY_CSV, CURVES_CSV, SWEEP_JSON, FAILURES_JSON = "summary.csv", "curves.csv", "sweep.json", "failures.json"

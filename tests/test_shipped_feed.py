@@ -1,0 +1,93 @@
+"""The feed the cheap scenes ship with: a landing set measured once on the ``full`` scene.
+
+``configs/full_feed.toml`` (sweep preset ``full-feed``) feeds the ``single`` and
+``dual`` scenes from ``full_feed_landings.npz``, the arrival states of the full
+run that ``tools/ship_full_feed.py`` ran; ``full_feed_measured.json`` holds what
+that run threw. The tests check that the shipped files are one consistent
+measurement, that a broken copy is refused before anything runs, and (slow)
+that a dual run fed from the set throws what the full machine threw.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from spreader_mj.cli import main
+from spreader_mj.config.landings import read_landings
+from spreader_mj.config.params import load_config
+from spreader_mj.config.shipped import FULL_FEED, SHIPPED_DIR
+from spreader_mj.study.sweep import PRESETS, base_config
+from stream_checks import assert_same_elevation, assert_same_exit_speed, assert_same_fan_edges
+
+LANDINGS = SHIPPED_DIR / "full_feed_landings.npz"
+MEASURED = json.loads((SHIPPED_DIR / "full_feed_measured.json").read_text())
+
+
+def test_the_shipped_feed_is_the_full_runs_measurement(tmp_path):
+    config = load_config(f"configs/{FULL_FEED}")
+    assert Path(config.feed.landings_file).resolve() == LANDINGS.resolve()
+    assert config.feed.landings_timing == "steady"
+    landings = read_landings(LANDINGS)
+    arrivals = MEASURED["arrivals"]
+    assert landings.size == arrivals["states"]
+    window = landings.steady()
+    assert window.size == arrivals["window_states"]
+    assert {int(s) for s in np.unique(window.disc)} == {1, -1}  # each disc fed from its own arrivals
+    # the inlets release the steady window's states at the rate they arrived at
+    assert config.feed.feed_rate_kgps == pytest.approx(arrivals["window_kgps"], rel=1e-9)
+    span = float(np.diff(landings.window_s)[0])
+    assert config.feed.feed_rate_kgps == pytest.approx(window.mass_kg.sum() / span, rel=1e-3)
+    # measured on the full machine with the study's phase times, as the tool says
+    (tmp_path / "full.toml").write_text(MEASURED["config_toml"])
+    full = load_config(tmp_path / "full.toml")
+    assert full.run.scene == "full" and full.run.duration_s == 6.5
+    assert MEASURED["full_run"]["exit_speed_mps"]["parcels"] > 1000
+
+
+def test_the_full_feed_preset_is_the_default_preset_fed_from_the_shipped_set():
+    config = base_config("full-feed", None, {})
+    default = base_config("default", None, {})
+    assert config.feed.landings_file == str(LANDINGS)
+    assert config.replace(feed=dataclasses.asdict(default.feed)) == default
+    assert PRESETS["full-feed"]["run"] == {"scene": "dual"}
+
+
+@pytest.mark.parametrize("damage", ["missing", "truncated", "wrong_sizes"])
+def test_a_broken_copy_of_the_shipped_feed_is_refused_and_nothing_is_written(tmp_path, capsys, damage):
+    shutil.copy(SHIPPED_DIR / FULL_FEED, tmp_path / FULL_FEED)
+    copy = tmp_path / LANDINGS.name
+    if damage == "truncated":
+        copy.write_bytes(LANDINGS.read_bytes()[:200])
+    elif damage == "wrong_sizes":
+        with np.load(LANDINGS) as z:
+            arrays = {k: z[k] for k in z.files}
+        arrays["diameter_m"] = np.full_like(arrays["diameter_m"], 0.0042)
+        np.savez_compressed(copy, **arrays)
+    out = tmp_path / "run"
+    code = main(["run", "--scene", "dual", "--duration", "0.1", "--config", str(tmp_path / FULL_FEED),
+                 "--out", str(out)])
+    assert code == 2
+    assert "feed.landings_file" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_a_dual_run_fed_from_the_shipped_set_throws_what_the_full_machine_threw(tmp_path):
+    """The shipped feed's purpose: a ``dual`` run of the full run's throw phase (4.5 s after the
+    opening), fed from the shipped set, gives the full run's exit speed, exit elevation and fan
+    edges (``full_feed_measured.json``), within the spreads of ``stream_checks``."""
+    from spreader_mj.study.jobs import run_job
+
+    full = MEASURED["full_run"]
+    config = base_config("full-feed", None, {"run": {"duration_s": 4.5}})
+    dual = run_job(config, tmp_path / "dual")
+    assert dual["removals"]["fraction_of_fed_mass"] <= 0.001
+    assert_same_exit_speed(full, dual)
+    assert_same_elevation(full, dual)
+    assert_same_fan_edges(full, dual)
