@@ -87,6 +87,7 @@ import numpy as np
 import tomli_w
 
 from spreader_mj.sim import events as ev
+from spreader_mj.sim import fill_cache
 from spreader_mj.machine import frames
 from spreader_mj.config.derived import class_probabilities, sphere_mass_kg, spreading_start_s
 from spreader_mj.sim.flight import FlightModel, step as flight_step
@@ -212,7 +213,7 @@ class HopperRun:
     instance serves one run; :meth:`run_alone` runs the hopper without the unit.
     """
 
-    def __init__(self, config: Config):
+    def __init__(self, config: Config, *, cache_dir=None):
         if config.run.scene != "full":
             raise ParameterError(f"the hopper drives scene 'full', not {config.run.scene!r}")
         self.config = config
@@ -281,6 +282,9 @@ class HopperRun:
         self.stepper = None
         self._skipped = False
         self.skipped_s = 0.0
+        self.cache_dir = fill_cache.cache_dir(cache_dir)
+        self.fill: dict | None = None
+        """summary.json's ``fill``: whether the fill came from the cache, and its key (None: no cache)."""
 
     # -- wiring ----------------------------------------------------------------
 
@@ -316,10 +320,14 @@ class HopperRun:
 
     def outputs(self) -> FeedOutputs:
         """``feed_measured.json`` (:meth:`measurement`), ``feed_landings.npz`` (:meth:`arrivals`)
-        and summary.json's ``feed_measured`` entry (:func:`feed_summary`)."""
+        and summary.json's ``feed_measured`` entry (:func:`feed_summary`) and ``fill`` entry
+        (:attr:`fill`; absent when the cache is off)."""
         measured = self.measurement()
+        summary = {"feed_measured": feed_summary(measured)}
+        if self.fill is not None:
+            summary["fill"] = self.fill
         return FeedOutputs(json_files={"feed_measured.json": measured}, landing_files={ARRIVALS_FILE: self.arrivals()},
-                           summary={"feed_measured": feed_summary(measured)})
+                           summary=summary)
 
     def _marks(self) -> dict:
         s = self.stepper
@@ -369,9 +377,31 @@ class HopperRun:
         if rounds <= 0:
             return t
         t_new = t + rounds * s.interval * s.dt
+        if self.cache_dir is None:
+            self._fill_until(t, t_new, s.interval * s.dt)
+        else:
+            key, _ = fill_cache.fill_key(self.config, start_s=t, round_s=s.interval * s.dt, end_s=t_new)
+            state = fill_cache.load(self.cache_dir, key)
+            cached = state is not None
+            if not cached:
+                with fill_cache.locked(self.cache_dir, key):
+                    state = fill_cache.load(self.cache_dir, key)  # another worker may have just made it
+                    cached = state is not None
+                    if not cached:
+                        self._fill_until(t, t_new, s.interval * s.dt)
+                        fill_cache.store(self.cache_dir, key, self._fill_state())
+            if cached:
+                self._restore_fill(state)
+            self.fill = {"cached": cached, "key": key, "dir": str(self.cache_dir)}
+        self.skipped_s = t_new - s.d.time
+        s.skip_to(t_new)
+        return t_new
+
+    def _fill_until(self, t: float, t_new: float, round_s: float) -> None:
+        """Step the hopper alone from ``t`` to ``t_new`` in rounds of ``round_s`` (s), baffle closed."""
         next_record = t
         while self.data.time < t_new - 0.5 * self.model.opt.timestep:
-            t_h = min(self.data.time + max(s.interval * s.dt, self.model.opt.timestep), t_new)
+            t_h = min(self.data.time + max(round_s, self.model.opt.timestep), t_new)
             w0 = time.perf_counter()
             self._advance_hopper(t_h)
             self.wall["hopper_step_s"] += time.perf_counter() - w0
@@ -383,9 +413,25 @@ class HopperRun:
                 self._record(t_h)
                 next_record += RECORD_INTERVAL_S
         self._next_record = next_record
-        self.skipped_s = t_new - s.d.time
-        s.skip_to(t_new)
-        return t_new
+
+    # Everything the fill changes: the hopper's MjData whole (with its contacts and sleep
+    # state, which the next step and the belt read), the gravity compensation of parked
+    # parcels, the draws' state and the bookkeeping.
+    _FILL_FIELDS = ("n_generated", "in_hopper", "conversion_time", "escaped", "left_while_closed",
+                    "records", "_next_record", "wall", "hopper_steps")
+
+    def _fill_state(self) -> dict:
+        """The filled hopper's state, for :mod:`spreader_mj.sim.fill_cache`."""
+        return {"data": self.data, "body_gravcomp": self.model.body_gravcomp.copy(),
+                "rng": self.rng.bit_generator.state, **{k: getattr(self, k) for k in self._FILL_FIELDS}}
+
+    def _restore_fill(self, state: dict) -> None:
+        """Continue from a cached :meth:`_fill_state` (the model is rebuilt from the same key)."""
+        self.data = state["data"]
+        self.model.body_gravcomp[:] = state["body_gravcomp"]
+        self.rng.bit_generator.state = state["rng"]
+        for k in self._FILL_FIELDS:
+            setattr(self, k, state[k])
 
     def _advance_hopper(self, t: float) -> None:
         m, d, h = self.model, self.data, self.config.hopper
