@@ -38,17 +38,41 @@ def _entries(cache: Path) -> list[Path]:
 
 
 def test_a_cached_fill_continues_bit_for_bit_like_a_fresh_one(tmp_path, monkeypatch):
-    """0.3 s of throw after the fill, so that parcels reach the discs and leave them."""
-    config = _config(run={"duration_s": 0.4})
+    """Opened at 0.3 s, when the pile lies in contact (the belt reads the contacts), then 0.3 s
+    of throw, so that parcels reach the discs and leave them."""
+    config = _config(run={"duration_s": 0.6}, hopper={"baffle_open_time_s": 0.3})
     fresh = _run(tmp_path / "fresh", tmp_path / "cache", config, monkeypatch=monkeypatch)
     cached = _run(tmp_path / "cached", tmp_path / "cache", config, monkeypatch=monkeypatch)
     assert fresh["fill"]["cached"] is False and cached["fill"]["cached"] is True
     assert fresh["fill"]["key"] == cached["fill"]["key"]
     assert len(_entries(tmp_path / "cache")) == 1
     assert _events(tmp_path / "fresh") == _events(tmp_path / "cached")
-    assert fresh["exit_speed_mps"] == cached["exit_speed_mps"]
-    # something was thrown: the comparison covers the throw, not only an empty table
-    assert json.loads((tmp_path / "cached" / "feed_measured.json").read_text())["mass_balance_kg"]["thrown"] > 0
+    measured = json.loads((tmp_path / "cached" / "feed_measured.json").read_text())
+    # the comparison covers the throw, not only an empty table
+    assert measured["mass_balance_kg"]["thrown"] > 0
+    assert measured["hopper_records"]["contacts"][-1] > 0
+    # a run's cost is what it spent: the cached run stepped the hopper only after the opening
+    fresh_measured = json.loads((tmp_path / "fresh" / "feed_measured.json").read_text())
+    assert fresh_measured["cost"]["phases"]["fill"]["hopper_steps"] > 0
+    assert measured["cost"]["phases"]["fill"]["hopper_steps"] == 0
+    assert measured["cost"]["hopper_steps"] == measured["cost"]["phases"]["throw"]["hopper_steps"]
+
+
+def test_the_hoppers_mjdata_comes_back_whole_with_its_sleeping_state_and_contacts():
+    """MuJoCo 4.0.1's pickle of an MjData loses the awake counts: a filled pile that came back
+    so never woke when the baffle opened (measured: nothing left the hopper)."""
+    import pickle
+    from spreader_mj.sim.hopper import HopperRun
+    hopper = HopperRun(_config(run={"duration_s": 0.6}, hopper={"baffle_open_time_s": 0.3}))
+    hopper.run_alone(0.3)
+    d = hopper.data
+    assert d.ntree_awake > 1 and d.ncon > 0  # sleeping is on, the pile is awake and in contact
+    back = fill_cache.thaw_data(pickle.loads(pickle.dumps(fill_cache.freeze_data(d))))
+    have, got = fill_cache._public_values(d), fill_cache._public_values(back)
+    # signature is the model's checksum, read-only and not the data's state
+    assert [k for k in have if not fill_cache._same(have[k], got.get(k))] == ["signature"]
+    for field in ("geom", "pos", "frame", "dist", "efc_address", "dim", "friction", "solref", "solimp"):
+        assert np.array_equal(getattr(back.contact, field), getattr(d.contact, field)), field
 
 
 def test_the_cache_directory_and_off(tmp_path, monkeypatch):

@@ -34,12 +34,13 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import mujoco
+import numpy as np
 
 import spreader_mj
 from spreader_mj.config.files import atomic_path
 from spreader_mj.config.params import Config
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 """Bump when the cached state's content or meaning changes: older entries then miss."""
 ENV_VAR = "SPREADER_MJ_CACHE"
 """Environment variable naming the cache root (``off``: no cache)."""
@@ -120,6 +121,66 @@ def store(directory: Path, key: str, state: Any) -> Path:
             f.write(json.dumps(header).encode("utf-8") + b"\n")
             f.write(payload)
     return path
+
+
+def _public_values(d: mujoco.MjData) -> dict[str, Any]:
+    """Every public array and number of ``d`` (copies)."""
+    out = {}
+    for name in dir(d):
+        if name.startswith("_"):
+            continue
+        value = getattr(d, name)
+        if isinstance(value, np.ndarray):
+            out[name] = value.copy()
+        elif isinstance(value, (int, float)):  # bool too: the flg_* flags
+            out[name] = value
+    return out
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and a.shape == b.shape and a.tobytes() == b.tobytes()
+    return a == b
+
+
+def freeze_data(d: mujoco.MjData) -> dict:
+    """``d`` as picklable values that :func:`thaw_data` turns back into an identical MjData.
+
+    MuJoCo's own pickle of an MjData drops some numbers (4.0.1: the awake counts
+    ``ntree_awake``, ``nbody_awake``, ``nv_awake`` of sleeping); a pile that
+    sleeps then never wakes when the baffle opens. Whatever public array or
+    number the pickle does not bring back is kept beside it ("extras", found by
+    comparing a trial unpickle), so a later MuJoCo that drops other numbers is
+    covered too. The contact, solver, timer and warning lists are not arrays:
+    they ride in the pickle (checked by the tests for the contacts).
+    """
+    blob = pickle.dumps(d, protocol=pickle.HIGHEST_PROTOCOL)
+    trial = pickle.loads(blob)
+    have, back = _public_values(d), _public_values(trial)
+    extras = {}
+    for name, value in have.items():
+        if not _same(value, back.get(name)):
+            try:
+                _put(trial, name, value)
+            except AttributeError:  # read-only: not state (``signature``, the model's checksum)
+                continue
+            extras[name] = value
+    return {"mjdata": blob, "extras": extras}
+
+
+def _put(d: mujoco.MjData, name: str, value: Any) -> None:
+    if isinstance(value, np.ndarray):
+        getattr(d, name)[...] = value
+    else:
+        setattr(d, name, value)
+
+
+def thaw_data(frozen: dict) -> mujoco.MjData:
+    """The MjData of :func:`freeze_data`."""
+    d = pickle.loads(frozen["mjdata"])
+    for name, value in frozen["extras"].items():
+        _put(d, name, value)
+    return d
 
 
 @contextlib.contextmanager

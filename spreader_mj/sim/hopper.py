@@ -416,18 +416,20 @@ class HopperRun:
 
     # Everything the fill changes: the hopper's MjData whole (with its contacts and sleep
     # state, which the next step and the belt read), the gravity compensation of parked
-    # parcels, the draws' state and the bookkeeping.
+    # parcels, the draws' state and the bookkeeping. Not ``wall`` and ``hopper_steps``: a
+    # run's cost is what it spent, so a cached fill's phase costs ~0 (its hopper_records'
+    # rows keep the wall times of the run that computed it).
     _FILL_FIELDS = ("n_generated", "in_hopper", "conversion_time", "escaped", "left_while_closed",
-                    "records", "_next_record", "wall", "hopper_steps")
+                    "records", "_next_record")
 
     def _fill_state(self) -> dict:
         """The filled hopper's state, for :mod:`spreader_mj.sim.fill_cache`."""
-        return {"data": self.data, "body_gravcomp": self.model.body_gravcomp.copy(),
+        return {"data": fill_cache.freeze_data(self.data), "body_gravcomp": self.model.body_gravcomp.copy(),
                 "rng": self.rng.bit_generator.state, **{k: getattr(self, k) for k in self._FILL_FIELDS}}
 
     def _restore_fill(self, state: dict) -> None:
         """Continue from a cached :meth:`_fill_state` (the model is rebuilt from the same key)."""
-        self.data = state["data"]
+        self.data = fill_cache.thaw_data(state["data"])
         self.model.body_gravcomp[:] = state["body_gravcomp"]
         self.rng.bit_generator.state = state["rng"]
         for k in self._FILL_FIELDS:
