@@ -99,6 +99,14 @@ def test_the_key_holds_what_the_fill_depends_on_and_nothing_else():
     assert fill_cache.fill_key(_config(), start_s=0.0, round_s=4e-3, end_s=0.096)[0] != base
 
 
+def test_an_entry_made_by_other_code_is_stale(monkeypatch):
+    """The package's version is not bumped with every change: its sources are in the key."""
+    base = fill_cache.fill_key(_config(), start_s=0.0, round_s=8e-3, end_s=0.096)[0]
+    assert fill_cache.code_digest() == fill_cache.code_digest.__wrapped__()  # read from the files
+    monkeypatch.setattr(fill_cache, "code_digest", lambda: "0" * 64)
+    assert fill_cache.fill_key(_config(), start_s=0.0, round_s=8e-3, end_s=0.096)[0] != base
+
+
 @pytest.mark.parametrize("damage", ["flip_payload_byte", "truncate", "stale_format", "other_key", "garbage"])
 def test_a_corrupt_or_stale_entry_is_rebuilt(tmp_path, monkeypatch, damage):
     cache = tmp_path / "cache"

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -64,6 +65,21 @@ def cache_dir(cache_dir: str | Path | None = None) -> Path | None:
     return base / "fills"
 
 
+@functools.lru_cache(maxsize=1)
+def code_digest() -> str:
+    """SHA-256 of this package's Python sources (hex).
+
+    The package's version is not bumped with every change, so an entry made by
+    other code would otherwise be trusted: any change to a ``.py`` file of the
+    package makes every entry stale.
+    """
+    root = Path(spreader_mj.__file__).parent
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode("utf-8") + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
 def fill_key(config: Config, *, start_s: float, round_s: float, end_s: float) -> tuple[str, dict]:
     """Content address of the fill of ``config`` from ``start_s`` to ``end_s`` in rounds of ``round_s`` (s).
 
@@ -72,13 +88,15 @@ def fill_key(config: Config, *, start_s: float, round_s: float, end_s: float) ->
     feed's rate and parcel count per second (the parcels' mass, via the
     layout), the seed (the generation's and the size classes' draws), the
     duration as far as it cuts the fill short, the unit's round (the fill's
-    outlet checks and records fall on round boundaries) and the versions of
-    this package, of the entry's format and of MuJoCo. Not τ, the disc speed,
+    outlet checks and records fall on round boundaries), the package's version
+    and sources (:func:`code_digest`), the entry's format and MuJoCo's
+    version. Not τ, the disc speed,
     the flight model, camera, pattern or measurement. Returns (hex SHA-256,
     the keyed values).
     """
     parts = {
-        "format": FORMAT_VERSION, "package": spreader_mj.__version__, "mujoco": mujoco.__version__,
+        "format": FORMAT_VERSION, "package": spreader_mj.__version__, "code": code_digest(),
+        "mujoco": mujoco.__version__,
         "hopper": dataclasses.asdict(config.hopper), "material": dataclasses.asdict(config.material),
         "contact": dataclasses.asdict(config.contact),
         "feed": {"feed_rate_kgps": config.feed.feed_rate_kgps, "parcels_per_second": config.feed.parcels_per_second},
