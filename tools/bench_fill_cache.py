@@ -1,15 +1,18 @@
 """Wall time and peak memory of a ``full`` run with its fill computed against the same run with the fill from the cache.
 
-    PYTHONPATH=. python tools/bench_fill_cache.py [--fill 2.0] [--open 2.0] [--end 3.0] [--out DIR]
+    PYTHONPATH=. python tools/bench_fill_cache.py [--fill 2.0] [--open 2.0] [--end 3.0] [--set S.F=V ...] [--out DIR]
 
 Runs the same ``full`` configuration twice through :func:`spreader_mj.study.jobs.run_job`,
 each in a fresh process (so that each peak RSS is its own), with a fresh, empty
 cache directory (``SPREADER_MJ_CACHE``, so the user's cache is untouched): the
 first computes and stores the fill, the second continues from the stored entry.
-Prints for each the wall time, its fill and throw phases (loop wall, hopper and
+Prints for each the wall and CPU time (the process's own, which the
+neighbours' load does not inflate as it does the wall), its fill and throw phases (loop wall, hopper and
 unit MuJoCo wall, hopper steps: where the time goes) and the peak RSS, and whether
 the two runs' ``events.npz`` are identical. The defaults are the study's fill
-(0–2 s) with 1 s of the throw; the study throws to 6.5 s (``--end 6.5``). The
+(0–2 s) with 1 s of the throw; the study throws to 6.5 s (``--end 6.5``);
+``--set`` changes any other parameter (the coarse hopper of docs/full_machine.md:
+``--set hopper.parcel_diameter_m=0.025 --set hopper.timestep_s=1e-3``). The
 figures depend on the machine and its load (``os.getloadavg`` is printed).
 """
 
@@ -27,7 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from spreader_mj.config.params import Config
+from spreader_mj.cli.common import overrides_from_sets
+from spreader_mj.config.params import Config, from_dict, merge_tables, validate
 from spreader_mj.sim.fill_cache import ENV_VAR
 from spreader_mj.study.jobs import run_job
 
@@ -35,12 +39,12 @@ from spreader_mj.study.jobs import run_job
 def _timed_run(config: Config, out: Path, cache: Path) -> dict:
     """One run in this (fresh) process: wall time (s), the summary's ``fill``, the cost phases, peak RSS (MiB)."""
     os.environ[ENV_VAR] = str(cache)
-    w0 = time.perf_counter()
+    w0, c0 = time.perf_counter(), time.process_time()
     summary = run_job(config, out)
-    wall = time.perf_counter() - w0
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     measured = json.loads((out / "feed_measured.json").read_text())
     # Linux reports ru_maxrss in KiB
-    return {"wall_s": wall, "fill": summary["fill"], "phases": measured["cost"]["phases"],
+    return {"wall_s": wall, "cpu_s": cpu, "fill": summary["fill"], "phases": measured["cost"]["phases"],
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
@@ -66,17 +70,19 @@ def main() -> int:
     p.add_argument("--fill", type=float, default=2.0, help="hopper.fill_time_s (s)")
     p.add_argument("--open", type=float, default=2.0, help="hopper.baffle_open_time_s (s)")
     p.add_argument("--end", type=float, default=3.0, help="run.duration_s (s)")
+    p.add_argument("--set", action="append", default=[], metavar="S.F=V", help="any other parameter (repeatable)")
     p.add_argument("--out", default=None, help="directory for the runs and the cache (default: a temporary one)")
     args = p.parse_args()
     out = Path(args.out or tempfile.mkdtemp(prefix="bench_fill_cache_"))
-    config = Config().replace(run={"scene": "full", "duration_s": args.end},
-                              hopper={"fill_time_s": args.fill, "baffle_open_time_s": args.open})
-    print(f"full run, fill 0-{args.fill} s, open at {args.open} s, end {args.end} s; "
+    config = validate(from_dict({}, overrides=merge_tables(overrides_from_sets(args.set), {
+        "run": {"scene": "full", "duration_s": args.end},
+        "hopper": {"fill_time_s": args.fill, "baffle_open_time_s": args.open}})))
+    print(f"full run, fill 0-{args.fill} s, open at {args.open} s, end {args.end} s {' '.join(args.set)}; "
           f"load {os.getloadavg()[0]:.1f}", flush=True)
     runs = {}
     for label in ("fresh", "cached"):
         r = runs[label] = _in_fresh_process(config, out / label, out / "cache")
-        print(f"  {label:6s} (fill cached: {r['fill']['cached']}): {r['wall_s']:.1f} s wall, "
+        print(f"  {label:6s} (fill cached: {r['fill']['cached']}): {r['wall_s']:.1f} s wall, {r['cpu_s']:.1f} s CPU, "
               f"peak RSS {r['peak_rss_mib']:.0f} MiB; load {os.getloadavg()[0]:.1f}", flush=True)
         print(f"         fill  {_phase(r['phases'].get('fill'))}", flush=True)
         print(f"         throw {_phase(r['phases'].get('throw'))}", flush=True)
