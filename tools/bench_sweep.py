@@ -1,14 +1,17 @@
 #!/usr/bin/env python
-"""Benchmark the study sweep: ``spreader-mj sweep --preset study`` over τ = 65…90 × 500/700/900 rpm.
+"""Benchmark a sweep grid over τ = 65…90 × 500/700/900 rpm: the study's (``--preset study``) or the two-disc one.
 
 Runs the sweep as the command line does (a fresh directory, the local process
 pool, plots included) and prints the total wall time, the per-run time and, if
 the run was shrunk with ``--duration`` or ``--repeats``, a linear extrapolation
-to the whole study (6 τ × 3 speeds × 3 repeats × 2.0 s). The project's goal is
-the whole study in under 10 minutes on a 2-core machine.
+to the whole grid (6 τ × 3 speeds × 3 repeats × 2.0 s). The project's goals:
+the whole study grid, and the whole two-disc grid (``--dual``: ``sweep --scene
+dual`` with the default preset, drag on, both discs simulated), each in under
+10 minutes on a 2-core machine.
 
     python tools/bench_sweep.py                      # the whole study
     python tools/bench_sweep.py --duration 0.5 --repeats 1
+    python tools/bench_sweep.py --dual --duration 0.5 --repeats 1
 """
 
 from __future__ import annotations
@@ -37,6 +40,8 @@ def main(argv=None) -> int:
     p.add_argument("--tau", default="65:90:5")
     p.add_argument("--rpm", default="500,700,900")
     p.add_argument("--jobs", type=int, default=os.cpu_count())
+    p.add_argument("--dual", action="store_true",
+                   help="the two-disc grid: --preset default --scene dual (else --preset study)")
     p.add_argument("--set", action="append", default=[], help="extra --set for the sweep")
     p.add_argument("--out", help="keep the sweep here (default: a temporary directory, deleted)")
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
@@ -50,7 +55,8 @@ def main(argv=None) -> int:
     else:
         tmp = tempfile.mkdtemp(prefix="bench_sweep_")
         out = Path(tmp) / "sweep"
-    cmd = [sys.executable, "-m", "spreader_mj.cli", "sweep", "--preset", "study", "--tau", args.tau,
+    grid = ["--preset", "default", "--scene", "dual"] if args.dual else ["--preset", "study"]
+    cmd = [sys.executable, "-m", "spreader_mj.cli", "sweep", *grid, "--tau", args.tau,
            "--rpm", args.rpm, "--repeats", str(args.repeats), "--duration", str(args.duration),
            "--jobs", str(args.jobs), "--out", str(out)]
     for s in args.set:
@@ -88,7 +94,8 @@ def main(argv=None) -> int:
     ok_cpus = [float(r["worker_cpu_s"]) for r in rows if r.get("worker_cpu_s") and r["status"] == "ok"]
     figures = {
         "machine": {"cpus": os.cpu_count(), "jobs": args.jobs, "load_avg_1min_after": os.getloadavg()[0]},
-        "sweep": {"tau": args.tau, "rpm": args.rpm, "repeats": args.repeats, "duration_s": args.duration,
+        "sweep": {"grid": "dual" if args.dual else "study",
+                  "tau": args.tau, "rpm": args.rpm, "repeats": args.repeats, "duration_s": args.duration,
                   "runs": runs, "ok": ok, "failed": len(failed), "exit_code": rc,
                   "failure_reasons": sorted({r["reason"] for r in failed}),
                   "runs_with_removals": removed,
@@ -133,7 +140,7 @@ def main(argv=None) -> int:
         print(json.dumps(figures, indent=2))
         return 0
     pr = figures["per_run_wall_s"]
-    print(f"study sweep on {os.cpu_count()} CPUs, {args.jobs} workers: {runs} runs "
+    print(f"{'two-disc' if args.dual else 'study'} sweep on {os.cpu_count()} CPUs, {args.jobs} workers: {runs} runs "
           f"({ok} ok, {len(failed)} failed{': ' + ', '.join(figures['sweep']['failure_reasons']) if failed else ''}) "
           f"of {args.duration:g} s simulated")
     print(f"  removals: {len(removed)} of {ok} ok runs removed parcels; most removed "
@@ -146,22 +153,22 @@ def main(argv=None) -> int:
         print(f"  {figures['sim_s_per_wall_s_per_worker']:.3f} simulated s per wall s per worker; "
               f"parallel efficiency {figures['parallel_efficiency']:.0%}")
     if "extrapolated_study_wall_s" in figures:
-        print(f"  whole study (54 runs x 2.0 s) extrapolated: {figures['extrapolated_study_wall_s']:.0f} s "
+        print(f"  whole grid (54 runs x 2.0 s) extrapolated: {figures['extrapolated_study_wall_s']:.0f} s "
               f"({figures['extrapolation']})")
     if figures["per_run_cpu_s"]:
         print(f"  worker CPU per run: mean {figures['per_run_cpu_s']:.2f} s (ok runs {figures['per_ok_run_cpu_s'] or float('nan'):.2f} s); "
               f"CPU-bound sweep time {figures['cpu_bound_sweep_s']:.1f} s on {min(args.jobs, runs)} workers")
     if "study_wall_s_if_all_complete" in figures:
-        print(f"  whole study had every run gone to the end (mean ok run {figures['per_ok_run_wall_s']:.2f} s, "
+        print(f"  whole grid had every run gone to the end (mean ok run {figures['per_ok_run_wall_s']:.2f} s, "
               f"scaled to 2.0 s): {figures['study_wall_s_if_all_complete']:.0f} s")
     if "study_wall_s_idle_machine_estimate" in figures:
-        print(f"  whole study on an otherwise idle machine (workers' CPU time of ok runs, scaled, over "
+        print(f"  whole grid on an otherwise idle machine (workers' CPU time of ok runs, scaled, over "
               f"{min(args.jobs, os.cpu_count() or 1)} cores): {figures['study_wall_s_idle_machine_estimate']:.0f} s")
     print(f"  load average (1 min) after the sweep: {figures['machine']['load_avg_1min_after']:.2f} "
           f"on {os.cpu_count()} CPUs (other work on the machine slows the figures)")
     verdict = "met" if figures["goal"]["met"] else "NOT met"
     note = f"; {figures['goal']['note']}" if figures["goal"]["note"] else ""
-    print(f"  goal: the whole study < {GOAL_S:.0f} s: {verdict} ({study:.0f} s{note})")
+    print(f"  goal: the whole grid < {GOAL_S:.0f} s: {verdict} ({study:.0f} s{note})")
     return 0
 
 
