@@ -1,7 +1,7 @@
 """Where ``mj_step`` spends its time, by MuJoCo's own timers, and what cheap cuts to it buy.
 
-    python tools/profile_step.py [--scene single dual] [--duration 2.0] [--variant SETTINGS ...]
-                                 [--rss] [--full-duration 1.5] [--parked-probe]
+    python tools/profile_step.py [--scene [single dual]] [--duration 2.0] [--variant SETTINGS ...]
+                                 [--rss] [--full-duration 1.5] [--parked-probe] [--probe-scene single|dual]
 
 Every run is a fresh subprocess running ``simulate`` (what ``spreader-mj run``
 does before the metrics), so each figure, the peak RSS included, is that run's
@@ -37,14 +37,16 @@ build (e.g. ``opt.tolerance=1e-6``, ``opt.ls_iterations=10``), and
 ``SECTION.FIELD=VALUE`` overrides a parameter (e.g. ``solver.timestep_s=1e-4``;
 the contacts are rebuilt for it).
 
-``--parked-probe`` loads the default single unit for 2 ms (nearly empty: the
+``--parked-probe`` loads the default unit (``--probe-scene``) for 2 ms (nearly empty: the
 floor of a step) and for 1 s (the jet running), then steps copies of that
 model and state in a bare ``mj_step`` loop, interleaved: as the core leaves
 them, with the parked pool geoms' contype/conaffinity set to 0 (what excluding
 parked bodies from the broad-phase would save), and with each ``--variant``
 that edits only the model (``disable=``, ``enable=``, ``noenable=``,
-``opt.``). Same state, alternating cases: the precise A/B of a model edit on
-a shared machine, where whole runs differ by more than a small cut.
+``opt.``); with ``--probe-scene dual`` also with each live body's pairs with
+the other disc's steel pointed at a parked body. Same state, alternating
+cases: the precise A/B of a model edit on a shared machine, where whole runs
+differ by more than a small cut.
 
 The figures measured and what they mean: docs/performance.md.
 """
@@ -236,16 +238,18 @@ def _speed(r: dict) -> str:
 _PROBE_TIMERS = ("STEP", "POS_KINEMATICS", "COL_BROAD", "COL_NARROW", "CONSTRAINT", "ADVANCE")
 
 
-def parked_probe(*, variants: list[str], loads_s: tuple[float, ...] = (0.002, 1.0), steps: int = 80,
+def parked_probe(*, scene: str, variants: list[str], loads_s: tuple[float, ...] = (0.002, 1.0), steps: int = 80,
                  rounds: int = 5) -> None:
     """Bare ``mj_step`` loops on copies of one loaded unit's model and state: as the core leaves them,
-    with the parked pool geoms' contype/conaffinity 0, and with each model-only variant's edits.
+    with the parked pool geoms' contype/conaffinity 0, with each model-only variant's edits, and in
+    the dual scene with each live body's pairs with the other disc's steel pointed at a parked body.
 
     The cases alternate, ``rounds`` times each, from the same state: the
     figures are medians of CPU time per step, not disturbed by the run's own
     path diverging. ``loads_s``: simulated seconds of the default single run
     before the probe, the first nearly empty (what the scene costs with no
     particles: the floor of a step), the second with the jet running.
+    ``scene``: the default run's scene, single or dual.
     """
     from spreader_mj.config.params import Config
     from spreader_mj.sim import simulation
@@ -255,24 +259,27 @@ def parked_probe(*, variants: list[str], loads_s: tuple[float, ...] = (0.002, 1.
     for load_s in loads_s:
         captured: list = []
         simulation.mujoco = _capturing_mujoco(captured=captured, edits=[])
-        simulation.simulate(Config().replace(run={"duration_s": load_s}))
+        simulation.simulate(Config().replace(run={"scene": scene, "duration_s": load_s}))
         data = captured[-1]
         model = data.model
         pool_body = np.array([b for b in range(model.nbody) if model.body(b).name.startswith("particle_")])
         parked_body = pool_body[model.body_gravcomp[pool_body] > 0]
         parked_geom = np.flatnonzero(np.isin(model.geom_bodyid, parked_body))
-        print(f"\nprobe: single unit loaded for {load_s:g} s, {len(pool_body) - len(parked_body)} live and "
+        print(f"\nprobe: {scene} unit loaded for {load_s:g} s, {len(pool_body) - len(parked_body)} live and "
               f"{len(parked_body)} parked pool bodies, {data.nbody_awake} of {model.nbody} bodies awake, "
               f"{steps} bare steps a case, medians of {rounds} (µs per step; timers are wall time)")
-        rows = {label: [] for label in [*cases, "parked geoms contype=conaffinity=0"]}
+        parked_out, own_disc = "parked geoms contype=conaffinity=0", "live bodies paired with their own disc only"
+        rows = {label: [] for label in [*cases, parked_out] + ([own_disc] if scene == "dual" else [])}
         for _ in range(rounds):
             for label in rows:
                 m, d = copy.deepcopy(model), copy.deepcopy(data)
                 if label in cases:
                     _edit_model(m, cases[label])
-                else:
+                elif label == parked_out:
                     m.geom_contype[parked_geom] = 0
                     m.geom_conaffinity[parked_geom] = 0
+                else:
+                    _pair_own_disc_only(m, d, live_body=np.setdiff1d(pool_body, parked_body), far_geom=parked_geom[0])
                 for k in range(len(d.timer)):
                     d.timer[k].duration, d.timer[k].number = 0.0, 0
                 c0 = time.process_time()
@@ -285,6 +292,20 @@ def parked_probe(*, variants: list[str], loads_s: tuple[float, ...] = (0.002, 1.
             cpu, *timers = np.median(values, axis=0)
             print(f"  {label:<37} CPU {cpu:6.1f} (x{base_cpu / cpu:.3f}), "
                   + ", ".join(f"{_LABEL.get(n, n).split(' (')[0]} {t:5.1f}" for n, t in zip(_PROBE_TIMERS, timers)))
+
+
+def _pair_own_disc_only(model: mujoco.MjModel, data: mujoco.MjData, *, live_body: np.ndarray, far_geom: int) -> None:
+    """Point each live body's pairs with the other disc's steel (its disc: the side of x it is on) at ``far_geom``.
+
+    What pairing a body only with the disc it was placed on would save; the
+    pairs are still evaluated (the body is awake) but end at a bounding test."""
+    disc_of_geom = {side: np.flatnonzero(model.geom_bodyid == model.body(f"disc_{side}").id) for side in ("px", "nx")}
+    for body in live_body:
+        other = disc_of_geom["nx" if data.xpos[body, 0] > 0 else "px"]
+        geom = np.flatnonzero(model.geom_bodyid == body)
+        for a, b in ((model.pair_geom1, model.pair_geom2), (model.pair_geom2, model.pair_geom1)):
+            rows = np.isin(a, geom) & np.isin(b, other)
+            b[rows] = far_geom
 
 
 def main() -> None:
@@ -300,6 +321,7 @@ def main() -> None:
                    help="simulated seconds of the --rss full run (fill the first third, throw after)")
     p.add_argument("--parked-probe", action="store_true",
                    help="bare-loop A/B on one loaded state: parked geoms out of the broad-phase, model-only variants")
+    p.add_argument("--probe-scene", default="single", choices=["single", "dual"], help="the --parked-probe's scene")
     p.add_argument("--worker", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.worker:
@@ -329,7 +351,7 @@ def main() -> None:
             print(f"  {scene} {duration:g} s{' (' + ', '.join(sets) + ')' if sets else ''}: peak RSS {rss:.0f} MiB, "
                   f"CPU {cpu:.1f} s, wall {wall:.1f} s")
     if args.parked_probe:
-        parked_probe(variants=args.variant)
+        parked_probe(scene=args.probe_scene, variants=args.variant)
     print(f"\nload at the end {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
 
 
