@@ -25,6 +25,8 @@ alone. Per run it prints:
   of ``--duration`` s and a ``full`` of ``--full-duration`` s (fill for its
   first third, the baffle open after): peak RSS, CPU and wall time of that
   child alone (``os.wait4``);
+* per disc and size class, the pool's bodies against the most parcels live at
+  once (fed, not yet handed off or removed): how much of the pool the run used;
 * for each ``--variant`` whether its events are bit-identical to the
   unchanged run of the same scene, and else how far the mean exit speed and the
   number of exits moved.
@@ -173,7 +175,33 @@ def worker(*, scene: str, duration_s: float, variant: str) -> dict:
             "stepping_wall_s": t["stepping_s"], "mj_step_wall_s": t["mujoco_s"], "build_wall_s": t["build_s"],
             "flight_wall_s": t["flight_s"], "cpu_s": cpu, "peak_rss_mib": resource.getrusage(
                 resource.RUSAGE_SELF).ru_maxrss / 1024, "events_sha256": digest, **figures,
-            "stopped": result.stopped}
+            "stopped": result.stopped, "pool_vs_peak_live": _pool_vs_peak_live(result)}
+
+
+def _pool_vs_peak_live(result) -> dict:
+    """{disc: [(pool bodies, most live at once) per size class]}: how much of the pool a run used.
+
+    A parcel holds its body from its feed until its hand-off or removal (or
+    the run's end); counted on a 1 ms grid."""
+    ev, pool = result.events, result.pool
+    end = np.full(len(ev), result.end_time_s)
+    end[result.handoff[0]] = result.handoff[1]
+    removed = np.isfinite(ev.removal_time_s)
+    end[removed] = np.minimum(end[removed], ev.removal_time_s[removed])
+    fed = np.isfinite(ev.feed_time_s)
+    size_class = dict(zip(np.round(pool.diameter_m, 9).tolist(), pool.size_class.tolist()))
+    parcel_class = np.array([size_class.get(d, -1) for d in np.round(ev.diameter_m, 9).tolist()])
+    grid = np.arange(0.0, result.end_time_s, 1e-3)
+    out = {}
+    for disc in np.unique(pool.disc).tolist():
+        rows = []
+        for k in range(int(pool.size_class.max()) + 1):
+            mine = fed & (parcel_class == k) & ((ev.disc == disc) | (disc == 0))
+            live = (np.searchsorted(np.sort(ev.feed_time_s[mine]), grid, side="right")
+                    - np.searchsorted(np.sort(end[mine]), grid, side="right"))
+            rows.append((int(((pool.disc == disc) & (pool.size_class == k)).sum()), int(live.max(initial=0))))
+        out[str(disc)] = rows
+    return out
 
 
 def _run_fresh(*, scene: str, duration_s: float, variant: str) -> dict:
@@ -219,6 +247,9 @@ def _print_run(r: dict, *, base: dict | None) -> None:
     for key in TIMERS:
         print(f"  {'  ' * _INDENT.get(key, 0)}{_LABEL.get(key, key):<{34 - 2 * _INDENT.get(key, 0)}} "
               f"{tm[key]:8.1f} µs {100 * tm[key] / step:6.1f} %")
+    for disc, rows in r["pool_vs_peak_live"].items():
+        print(f"  pool disc {disc}: bodies / most live at once per size class "
+              + ", ".join(f"{n}/{live}" for n, live in rows))
     if r["stopped"]:
         print(f"  STOPPED: {r['stopped']['message']}")
     if base is not None and r is not base:
