@@ -50,8 +50,8 @@ def test_pulsed_feed_releases_at_the_set_blade_phase():
         lag = (past - phase_deg + 1e-6) % 90.0 - 1e-6  # blade turn since the pulse started (rounding at 0)
         assert np.all(lag <= 90.0 * duty + 1e-6), (phase_deg, duty, lag.max())
         assert len(np.unique(np.floor((t - t.min()) / period + 1e-9))) >= 20  # a pulse every blade passing
-        # the same parcels, less at most one pulse cut by the run's end
-        assert 1000 - 1000 * period - 1 <= len(t) <= 1000 and t.max() < 1.0
+        # the rate's parcels, give or take the one pulse the run's end cuts
+        assert abs(len(t) - 1000) <= 1000 * period + 1 and t.max() < 1.0
 
 
 def test_release_points_lie_on_the_far_side_and_do_not_overlap():

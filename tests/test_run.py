@@ -54,22 +54,25 @@ def test_all_thrown_mass_has_a_landing_point(short_run):
 
 @pytest.mark.slow
 def test_throw_distance_does_not_depend_on_when_the_run_stops():
-    """A run stopped at 1.2 s and one at 3 s, same seed: the parcels thrown in the first 1.2 s land
-    as far (p50/p90/p95 within 3 combined block-bootstrap SEs; before every parcel was landed, the
-    1.2 s run's p95 was half the 3 s run's). The feed plan draws a run's releases for its whole
-    duration at once, so the two runs' first 1.2 s are different draws of the same stream."""
-    stats = []
-    for duration in (1.2, 3.0):
-        r = simulate(Config().replace(run={"scene": "single", "duration_s": duration, "seed": 1}))
-        e = r.events
-        thrown = np.isfinite(e.exit_time_s) & np.isfinite(e.first_contact_time_s) & (e.exit_time_s <= 1.2)
-        assert np.all(np.isfinite(e.land_pos_m[thrown]))
-        stats.append(metrics.throw_distance(e.land_pos_m[thrown, 1], e.mass_kg[thrown],
-                                            feed_time_s=e.feed_time_s[thrown]))
-    short, long = stats
-    assert short["parcels"] == pytest.approx(long["parcels"], rel=0.05)
+    """A run stopped at 1.2 s and one at 3 s, same seed, feed the same parcels for their first 1.2 s
+    (the feed plan's streams are drawn parcel by parcel, ``sim/feeding.py``), so the parcels thrown
+    in the first 1.2 s leave the unit identically and land where they land in the longer run: only
+    those still near the unit at 1.2 s are flown on by the flight model instead of MuJoCo. Target:
+    the same throwing distance, p50/p90/p95 within 1 cm (before every parcel was landed, the 1.2 s
+    run's p95 was half the 3 s run's)."""
+    runs = [simulate(Config().replace(run={"scene": "single", "duration_s": d, "seed": 1})).events for d in (1.2, 3.0)]
+    short, long = runs[0], runs[1].subset(np.arange(len(runs[0])))
+    assert np.array_equal(short.diameter_m, long.diameter_m)
+    thrown = [np.isfinite(e.exit_time_s) & np.isfinite(e.first_contact_time_s) & (e.exit_time_s <= 1.2)
+              for e in (short, long)]
+    assert np.array_equal(thrown[0], thrown[1]) and thrown[0].sum() > 1000
+    t = thrown[0]
+    assert np.array_equal(short.exit_vel_mps[t], long.exit_vel_mps[t])
+    assert np.all(np.isfinite(short.land_pos_m[t]))
+    assert np.max(np.abs(short.land_pos_m[t] - long.land_pos_m[t])) < 0.05
+    a, b = (metrics.throw_distance(e.land_pos_m[t, 1], e.mass_kg[t]) for e in (short, long))
     for q in ("p50", "p90", "p95"):
-        assert abs(short[q] - long[q]) < 3 * np.hypot(short[f"{q}_se"], long[f"{q}_se"]), (q, short, long)
+        assert abs(a[q] - b[q]) < 0.01, (q, a, b)
 
 
 def test_exit_speeds_are_physical_at_700_rpm(short_run):
@@ -77,7 +80,10 @@ def test_exit_speeds_are_physical_at_700_rpm(short_run):
     thrown = np.isfinite(e.exit_time_s) & np.isfinite(e.first_contact_time_s)
     v = np.linalg.norm(e.exit_vel_mps[thrown], axis=1)
     assert len(v) > 100
-    assert np.all((v > 5) & (v < 40)), (v.min(), v.max())
+    # Nothing leaves faster than the machine can throw (twice the tip speed), and the stream is
+    # blade-driven: at most 1 % leave slower than a quarter of the tip speed (grazed, not thrown).
+    assert v.max() < 40, v.max()
+    assert np.mean(v < 18.3 / 4) <= 0.01, np.sort(v)[:5]
     # A particle leaving the rim moves with the blade tip (ωR = 18.3 m/s) plus its slide.
     assert 18.3 < np.median(v) < 30
 

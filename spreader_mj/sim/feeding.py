@@ -11,6 +11,13 @@ A *feeder* (:class:`Feeder`) is whatever feeds a run's unit: the inlets' plan
 (:class:`~spreader_mj.sim.hopper.HopperRun`). It gives the event table, the
 parcels the stepper releases itself, hooks itself into the stepper, and says
 what it adds to a run directory (:class:`FeedOutputs`).
+
+The plan's random numbers come from one *stream* per disc and purpose
+(:func:`feed_streams`: release times, size classes, release points, other
+release points), each drawn parcel by parcel in release order. A run's first
+seconds therefore do not depend on how long it runs: a 2 s and a 4 s run of
+one seed feed the same parcels for their first 2 s, and the ``single`` scene's
+disc is fed as the ``dual`` scene's ``disc_px``.
 """
 
 from __future__ import annotations
@@ -169,14 +176,23 @@ def release_times(config: Config, *, duration_s: float, rng: np.random.Generator
     ``pulse_blade_phase_deg`` past the feed point φ_f (blade k stands at
     φ = 2πk/B at t = 0, and φ decreases at ω), so every blade receives a pulse
     at the same phase; parcels a pulse would push past ``duration_s`` are not fed.
+    A pulse gathers the parcels of a whole period, so a pulsed run feeds
+    rate × ``duration_s`` parcels give or take the one pulse its end cuts.
+    Returns the times (n,), increasing for a continuous feed; a run of ``d``
+    seconds gets the first releases of any longer run of the same stream.
     """
     f = config.feed
     rate = f.parcels_per_second
-    n = int(math.floor(duration_s * rate))
+    blades, omega = config.geometry.blades_per_disc, config.operation.omega_radps
+    period = 2 * math.pi / (blades * omega)
+    # A pulse gathers parcels from up to a period later, so the continuous times are drawn a period
+    # past the end. Every interval that starts before that horizon is drawn and the times cut at it:
+    # a longer run's first releases are then this run's, the last partial interval included.
+    horizon = duration_s + (period if f.pulsed else 0.0)
+    n = int(math.ceil(horizon * rate))
     t = (np.arange(n) + rng.random(n)) / rate
+    t = t[t < horizon]
     if f.pulsed:
-        blades, omega = config.geometry.blades_per_disc, config.operation.omega_radps
-        period = 2 * math.pi / (blades * omega)
         spacing = 2 * math.pi / blades
         # last blade δ past φ_f: 2πk/B − ωt ≡ φ_f − δ (mod 2π/B)
         start = ((math.radians(f.pulse_blade_phase_deg) - math.radians(f.feed_phi_deg)) % spacing) / omega
@@ -187,6 +203,19 @@ def release_times(config: Config, *, duration_s: float, rng: np.random.Generator
 
 RELEASE_ALTERNATIVES = 12
 """Other release points planned per parcel, for releases that find their point blocked."""
+
+STREAMS = ("times", "classes", "points", "alternatives")
+"""The purposes of a disc's random streams (:func:`feed_streams`)."""
+
+
+def feed_streams(seed: int, *, side: int) -> dict[str, np.random.Generator]:
+    """Disc ``side``'s independent random streams, one per purpose in :data:`STREAMS`.
+
+    Each is seeded by (``seed``, purpose, disc), so what one purpose draws, or
+    how many parcels a longer run adds, never shifts another's numbers.
+    """
+    disc = 0 if side == 1 else 1
+    return {name: np.random.default_rng([seed, k, disc]) for k, name in enumerate(STREAMS)}
 
 
 def plan_feed(config: Config, *, duration_s: float, seed: int) -> FeedPlan:
@@ -201,23 +230,22 @@ def plan_feed(config: Config, *, duration_s: float, seed: int) -> FeedPlan:
     measured parcel arrived: the material's fall from the hopper delays the
     stream, and the fan at the snapshot depends on how long it has run.
     """
-    rng = np.random.default_rng(seed)
-    alt_rng = np.random.default_rng(seed + 7919)
     f = config.feed
     landings = read_landings(f.landings_file) if f.landings_file else None
     parts = []
     for side in fed_discs(config):
+        streams = feed_streams(seed, side=side)
         if landings is not None and f.landings_timing == "measured":
             parts.append(_replayed_inlet(config, landings.for_disc(side), side=side, duration_s=duration_s,
-                                         alt_rng=alt_rng))
+                                         streams=streams))
             continue
         onset = float(max(landings.time_s.min(), 0.0)) if landings is not None else 0.0
-        t = onset + release_times(config, duration_s=max(duration_s - onset, 0.0), rng=rng)
+        t = onset + release_times(config, duration_s=max(duration_s - onset, 0.0), rng=streams["times"])
         if landings is None:
-            parts.append(_patch_inlet(config, side=side, t=t, rng=rng, alt_rng=alt_rng))
+            parts.append(_patch_inlet(config, side=side, t=t, streams=streams))
         else:
-            parts.append(_resampled_inlet(config, landings.steady().for_disc(side), side=side, t=t, rng=rng,
-                                          alt_rng=alt_rng))
+            parts.append(_resampled_inlet(config, landings.steady().for_disc(side), side=side, t=t,
+                                          streams=streams))
     if not parts:
         return FeedPlan.empty()
     t, disc, cls, pos, vel, alt = (np.concatenate(x) for x in zip(*parts))
@@ -234,7 +262,7 @@ box of half-width 7.5 mm, 2 s of feed, speeds 0.3-2.4 m/s: placement succeeded a
 succeeded at 0.131 and failed from 0.157 (docs/parameters.md)."""
 
 
-def _patch_inlet(config: Config, *, side: int, t: np.ndarray, rng, alt_rng) -> tuple:
+def _patch_inlet(config: Config, *, side: int, t: np.ndarray, streams: dict) -> tuple:
     """One disc's releases from the patch's release box: (t, disc, size class, pos, vel, alt_pos), length n.
 
     Release points are spread uniformly over a box around the feed point
@@ -253,7 +281,7 @@ def _patch_inlet(config: Config, *, side: int, t: np.ndarray, rng, alt_rng) -> t
     n = len(t)
     box = _release_box(config, side=side)
     vel = inlet_velocity_mps(config, side=side)
-    classes = rng.choice(len(probs), size=n, p=probs)
+    classes = streams["classes"].choice(len(probs), size=n, p=probs)
     radii = np.asarray(config.material.size_classes_mm)[classes] / 2000
     fill = _stream_fill(config, box, vel, mean_volume_m3=float(np.mean(4 / 3 * math.pi * radii ** 3))) if n else 0.0
     speed = float(np.linalg.norm(vel))
@@ -267,12 +295,14 @@ def _patch_inlet(config: Config, *, side: int, t: np.ndarray, rng, alt_rng) -> t
         raise ParameterError(failure)
 
     def candidate(i):
-        return box.draw(rng, radii[i]), vel, radii[i]
+        return box.draw(streams["points"], radii[i]), vel, radii[i]
 
-    # a parcel has left every release point once it has crossed the box and its own diameter along vel
-    horizon = (box.extent_along(vel) + 2 * float(radii.max()) + 0.002) / max(speed, 1e-3) if n else 0.0
+    # a parcel has left every release point once it has crossed the box and the largest diameter along
+    # vel (the largest class, not the largest drawn: a longer run must not widen its first parcels' checks)
+    largest_radius = max(config.material.size_classes_mm) / 2000
+    horizon = (box.extent_along(vel) + 2 * largest_radius + 0.002) / max(speed, 1e-3)
     pos, vels, _ = _place_without_overlap(t, candidate, horizon_s=horizon, failure=failure)
-    alt = box.draw(alt_rng, radii[:, None], (n, RELEASE_ALTERNATIVES))
+    alt = box.draw(streams["alternatives"], radii[:, None], (n, RELEASE_ALTERNATIVES))
     return t, np.full(n, side), classes, pos, vels, alt
 
 
@@ -301,16 +331,14 @@ class _Box:
     def draw(self, rng, radius, shape: tuple = ()) -> np.ndarray:
         """Uniform centres of spheres of ``radius`` (broadcast against ``shape``) in the box, (*shape, 3).
 
-        The plane patch (height 0) draws no height: its points are those the patch drew before
-        the box had a height, from the same random numbers.
+        Each point takes its own three numbers from ``rng`` (the plane patch uses two), point
+        after point, so the first points of a larger draw are those of a smaller one.
         """
-        du, dv = rng.uniform(-self.half_width, self.half_width, (2, *shape, 1))
-        lift = np.asarray(radius)[..., None] * self.normal
-        # summed in the order the plane patch used, so that height 0 repeats its runs bit for bit
-        points = (self.centre + du * self.radial + dv * self.tangent + lift if not shape
-                  else self.centre + lift + du * self.radial + dv * self.tangent)
+        u = rng.random((*shape, 3 if self.height > 0 else 2))
+        du, dv = (2 * u[..., 0:1] - 1) * self.half_width, (2 * u[..., 1:2] - 1) * self.half_width
+        points = self.centre + np.asarray(radius)[..., None] * self.normal + du * self.radial + dv * self.tangent
         if self.height > 0:
-            points = points + rng.uniform(0.0, self.height, (*shape, 1)) * self.normal
+            points = points + u[..., 2:3] * self.height * self.normal
         return points
 
     def extent_along(self, vel: np.ndarray) -> float:
@@ -362,7 +390,7 @@ def _stream_fill(config: Config, box: _Box, vel: np.ndarray, *, mean_volume_m3: 
     return min(stream, per_pulse * mean_volume_m3 / float(np.prod(box.lengths + 2 * radius)))
 
 
-def _resampled_inlet(config: Config, landings: LandingSet, *, side: int, t: np.ndarray, rng, alt_rng) -> tuple:
+def _resampled_inlet(config: Config, landings: LandingSet, *, side: int, t: np.ndarray, streams: dict) -> tuple:
     """One disc's releases resampled from a measured landing set: (t, disc, size class, pos, vel, alt_pos).
 
     Each parcel is one of the set's states (``landings``, this disc's or the
@@ -378,18 +406,18 @@ def _resampled_inlet(config: Config, landings: LandingSet, *, side: int, t: np.n
     chosen = np.zeros(len(t), int)
 
     def candidate(i):
-        j = int(draw(rng.random()))
+        j = int(draw(streams["points"].random()))
         chosen[i] = j
         return world_pos[j], world_vel[j], landings.diameter_m[j] / 2
 
     failure = (f"feed.landings_file = {f.landings_file!r}: cannot release {f.parcels_per_second:g} parcels/s from "
                f"its states without overlap; lower feed.parcels_per_second")
     pos, vel, _ = _place_without_overlap(t, candidate, horizon_s=_clearing_time_s(landings), failure=failure)
-    alt = world_pos[draw(alt_rng.random((len(t), RELEASE_ALTERNATIVES)))]
+    alt = world_pos[draw(streams["alternatives"].random((len(t), RELEASE_ALTERNATIVES)))]
     return t, np.full(len(t), side), state_class[chosen], pos, vel, alt
 
 
-def _replayed_inlet(config: Config, landings: LandingSet, *, side: int, duration_s: float, alt_rng) -> tuple:
+def _replayed_inlet(config: Config, landings: LandingSet, *, side: int, duration_s: float, streams: dict) -> tuple:
     """One disc's releases replaying a landing set: every state at its measured time (< ``duration_s``).
 
     ``landings`` holds this disc's states (or the other disc's, mirrored);
@@ -401,7 +429,7 @@ def _replayed_inlet(config: Config, landings: LandingSet, *, side: int, duration
     world_pos, world_vel, state_class = _world_states(config, landings, side=side)
     rows = np.flatnonzero((landings.time_s >= 0) & (landings.time_s < duration_s))
     draw = _resampler(landings)
-    alt = world_pos[draw(alt_rng.random((len(rows), RELEASE_ALTERNATIVES)))]
+    alt = world_pos[draw(streams["alternatives"].random((len(rows), RELEASE_ALTERNATIVES)))]
     return (landings.time_s[rows], np.full(len(rows), side), state_class[rows], world_pos[rows], world_vel[rows],
             alt)
 
