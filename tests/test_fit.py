@@ -201,7 +201,9 @@ def test_simulator_recovers_feed_point_from_its_own_measurements(tmp_path):
 
     The seeds differ, so the "machine" and the model disagree by the simulator's own noise, as a real
     machine would; each value must lie within 2σ of its stated uncertainty (95 %), and the uncertainty
-    must say something (1σ under a quarter of the range). About 2 minutes on 2 shared cores.
+    must say something (1σ under a quarter of the range). The steady window, 0.2-0.45 s, spans the
+    block bootstrap's fewest blocks for a standard error (the default one, 0.2-0.25 s, has none).
+    About 2 minutes on 2 shared cores.
     """
     from spreader_mj.study.jobs import run_job
 
@@ -209,7 +211,8 @@ def test_simulator_recovers_feed_point_from_its_own_measurements(tmp_path):
     rows = []
     for tau, rpm in [(70.0, 700.0), (85.0, 700.0), (70.0, 900.0), (85.0, 900.0)]:
         config = Config().replace(run={"duration_s": 0.5, "seed": 7}, camera={"snapshot_after_s": 0.4},
-                                  geometry={"tau_deg": tau}, operation={"speed_rpm": rpm}, feed=hidden)
+                                  geometry={"tau_deg": tau}, operation={"speed_rpm": rpm}, feed=hidden,
+                                  measure={"steady_end_margin_s": 0.05})
         s = run_job(config, tmp_path / f"machine_tau{tau:g}_rpm{rpm:g}")
         fan = s["fan_particles"]
         rows += [(tau, rpm, "fan_particles.inner_edge_deg", fan["inner_edge_deg"], fan["inner_edge_se_deg"]),
@@ -221,7 +224,8 @@ def test_simulator_recovers_feed_point_from_its_own_measurements(tmp_path):
     out = tmp_path / "fit"
     assert main(["fit", "--measured", str(measured), "--vary", "feed.feed_phi_deg=80:120",
                  "--vary", "feed.feed_radius_m=0.05:0.12", "--budget", "68", "--duration", "0.5",
-                 "--set", "camera.snapshot_after_s=0.4", "--jobs", "2", "--out", str(out)]) == 0
+                 "--set", "camera.snapshot_after_s=0.4", "--set", "measure.steady_end_margin_s=0.05",
+                 "--jobs", "2", "--out", str(out)]) == 0
     result = json.loads((out / "fit.json").read_text())
     for key, width in ((PHI, 40.0), (RADIUS, 0.07)):
         p = result["parameters"][key]

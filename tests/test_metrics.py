@@ -376,3 +376,17 @@ def test_fan_edge_spread_is_the_sampling_error_of_the_edges():
     edges = [stream_fan_angles(*fan(400, seed), side=1)["outer_edge_deg"] for seed in range(2, 32)]
     stated = fan_edge_spread(*fan(400, 2), side=1)["outer_edge_se_deg"]
     assert np.std(edges, ddof=1) == pytest.approx(stated, rel=0.5)
+
+
+def test_a_window_of_one_block_has_no_standard_error():
+    """One 0.05 s block: every block-bootstrap resample is the sample, so the SE would read 0 (a
+    false certainty); it is NaN (null in summary.json). Two blocks give a finite, positive SE."""
+    rng = np.random.default_rng(3)
+    vel = rng.normal(size=(60, 3)) + [0.0, 20.0, 5.0]
+    one_block = np.linspace(0.20, 0.249, 60)
+    s = exit_speed_stats(vel, feed_time_s=one_block)
+    assert np.isnan(s["mean_se"]) and np.isnan(s["p95_se"]) and np.isfinite(s["mean"])
+    d = throw_distance(rng.uniform(5, 20, 60), 0.003, feed_time_s=one_block)
+    assert np.isnan(d["p95_se"])
+    two_blocks = np.linspace(0.20, 0.299, 60)
+    assert exit_speed_stats(vel, feed_time_s=two_blocks)["mean_se"] > 0

@@ -70,6 +70,12 @@ def study(out: Path, *, budget: int, duration: float, jobs: int) -> dict:
             "info": json.loads((out / "sensitivity.json").read_text())}
 
 
+FIT_END_MARGIN_S = 0.05
+"""measure.steady_end_margin_s of the fit's short runs: their window 0.2 s .. end - 0.05 s spans
+the block bootstrap's blocks that the fan SEs, the measured uncertainties, need (the default
+margin leaves a 0.5 s run one block, and no SE)."""
+
+
 def fit(out: Path, *, budget: int, duration: float, snapshot: float, jobs: int) -> dict:
     from spreader_mj.config.params import Config
     from spreader_mj.study.jobs import run_job
@@ -79,7 +85,8 @@ def fit(out: Path, *, budget: int, duration: float, snapshot: float, jobs: int) 
     feed = {k.partition(".")[2]: v for k, v in HIDDEN.items()}
     for tau, rpm in FIT_CONDITIONS:
         config = Config().replace(run={"duration_s": duration, "seed": 7}, camera={"snapshot_after_s": snapshot},
-                                  geometry={"tau_deg": tau}, operation={"speed_rpm": rpm}, feed=feed)
+                                  geometry={"tau_deg": tau}, operation={"speed_rpm": rpm}, feed=feed,
+                                  measure={"steady_end_margin_s": FIT_END_MARGIN_S})
         s = run_job(config, out / "machine" / f"tau{tau:g}_rpm{rpm:g}")
         fan = s["fan_particles"]
         rows += [(tau, rpm, "fan_particles.inner_edge_deg", fan["inner_edge_deg"], fan["inner_edge_se_deg"]),
@@ -91,7 +98,8 @@ def fit(out: Path, *, budget: int, duration: float, snapshot: float, jobs: int) 
         csv.writer(f).writerows([["tau_deg", "speed_rpm", "metric", "value", "uncertainty"], *rows])
     cmd = [sys.executable, "-m", "spreader_mj.cli", "fit", "--measured", str(measured), "--budget", str(budget),
            "--vary", "feed.feed_phi_deg=80:120", "--vary", "feed.feed_radius_m=0.05:0.12",
-           "--duration", str(duration), "--set", f"camera.snapshot_after_s={snapshot}", "--jobs", str(jobs),
+           "--duration", str(duration), "--set", f"camera.snapshot_after_s={snapshot}",
+           "--set", f"measure.steady_end_margin_s={FIT_END_MARGIN_S}", "--jobs", str(jobs),
            "--out", str(out / "fit")]
     wall = _run(cmd)
     result = json.loads((out / "fit" / "fit.json").read_text())

@@ -47,6 +47,11 @@ SE_BLOCK_S = 0.05
 """Feed-time block of the block bootstrap (s): parcels fed within one block are drawn together, so
 that what they share (the blade that took them, each other's company on it: the residence on the
 unit is 0.02-0.06 s at 700 rpm, a blade passes every 0.02 s) is not counted as independent."""
+SE_MIN_BLOCKS = 2
+"""Fewest feed-time blocks a window must span for a block-bootstrap SE. With one block every
+resample is the sample and the SE would read 0, a false certainty: the metric is then reported
+without an SE (null). With few blocks the SE is itself rough (an estimate from a handful of
+block draws); the default 2 s run's window spans 31."""
 
 DEFINITIONS: dict[str, str] = {
     "weighted_percentile": (
@@ -62,7 +67,8 @@ DEFINITIONS: dict[str, str] = {
         "Standard error of a stream metric (*_se keys): the standard deviation of the metric over 200 "
         "resamples (seed 0) that draw, with replacement, the window's 0.05 s blocks of feed time, each "
         "block with all its parcels (and, for fans, every instant each parcel was seen at), so that "
-        "correlated parcels and instants are not counted as independent."),
+        "correlated parcels and instants are not counted as independent. Null where the window's parcels "
+        "span a single block: one block gives no standard error."),
     "throw_distance_p50_m": (
         "Mass-weighted 50th percentile of the landing y (metres along the throw side from the "
         "central point between the discs) over the thrown parcels fed in the steady window, all of them "
@@ -223,7 +229,8 @@ def block_multiplicities(feed_time_s, *, block_s: float = SE_BLOCK_S, resamples:
     The parcels' feed times ``feed_time_s`` (N,) are cut into blocks of
     ``block_s``; each resample draws as many blocks as there are, with
     replacement. Yields, per resample, the (N,) integer number of times each
-    parcel was drawn, which a statistic takes as weights.
+    parcel was drawn, which a statistic takes as weights; nothing when the
+    parcels span fewer than :data:`SE_MIN_BLOCKS` blocks (the SEs are then NaN).
     """
     t = np.asarray(feed_time_s, dtype=float).reshape(-1)
     if not block_s > 0:
@@ -232,17 +239,19 @@ def block_multiplicities(feed_time_s, *, block_s: float = SE_BLOCK_S, resamples:
         return
     _, block = np.unique(np.floor((t - t.min()) / block_s).astype(np.int64), return_inverse=True)
     n_blocks = int(block.max()) + 1
+    if n_blocks < SE_MIN_BLOCKS:
+        return
     rng = np.random.default_rng(seed)
     for _ in range(resamples):
         yield np.bincount(rng.integers(0, n_blocks, n_blocks), minlength=n_blocks)[block]
 
 
-def _spread(values) -> np.ndarray:
-    """Standard deviation (ddof 1) of each column of resampled statistics; NaN with fewer than 2."""
-    v = np.asarray(values, dtype=float)
-    v = v.reshape(len(v), -1)
+def _spread(values, *, columns: int) -> np.ndarray:
+    """Standard deviation (ddof 1) of each of the ``columns`` columns of resampled statistics
+    (a list of rows, possibly empty); NaN with fewer than 2 finite rows."""
+    v = np.asarray(values, dtype=float).reshape(-1, columns)
     v = v[np.all(np.isfinite(v), axis=1)]
-    return v.std(axis=0, ddof=1) if len(v) > 1 else np.full(v.shape[1], np.nan)
+    return v.std(axis=0, ddof=1) if len(v) > 1 else np.full(columns, np.nan)
 
 
 def throw_distance(land_y, mass, *, feed_time_s=None, resamples: int = SE_RESAMPLES) -> dict:
@@ -265,8 +274,8 @@ def throw_distance(land_y, mass, *, feed_time_s=None, resamples: int = SE_RESAMP
            "parcels": int(ok.sum()), "mass_kg": float(m[ok].sum())}
     if feed_time_s is not None:
         t = np.asarray(feed_time_s, dtype=float).reshape(-1)[ok]
-        se = _spread([weighted_percentile(y[ok], m[ok] * k, qs)
-                      for k in block_multiplicities(t, resamples=resamples)])
+        se = _spread([weighted_percentile(y[ok], m[ok] * k, qs) for k in block_multiplicities(t, resamples=resamples)],
+                     columns=3)
         out.update(p50_se=float(se[0]), p90_se=float(se[1]), p95_se=float(se[2]))
     return out
 
@@ -283,7 +292,7 @@ def _mean_p5_p95(values, feed_time_s, resamples: int) -> dict:
     out = {"mean": mean, "p5": p5, "p95": p95, "parcels": len(values)}
     if feed_time_s is not None:
         t = np.asarray(feed_time_s, dtype=float).reshape(-1)
-        se = _spread([stats(np.repeat(values, k)) for k in block_multiplicities(t, resamples=resamples)])
+        se = _spread([stats(np.repeat(values, k)) for k in block_multiplicities(t, resamples=resamples)], columns=3)
         out.update(mean_se=float(se[0]), p5_se=float(se[1]), p95_se=float(se[2]))
     return out
 
@@ -578,8 +587,8 @@ def long_exposure_fan(parcel, pos_m, feed_time_s, *, side, apex, band_m=FAN_BAND
     for h in _bootstrap_hists(bins, wb, parcel[rows], feed_time_s, resamples=resamples, seed=seed):
         e = _edges_about_peak(_smooth(h, bandwidth_deg), edge_fraction) if h.any() else None
         again.append((e["inner_edge_deg"], e["outer_edge_deg"]) if e else (np.nan, np.nan))
-    se = _spread(again) if again else np.full(2, np.nan)
-    scatter_se = _spread(np.diff(np.asarray(again).reshape(-1, 2), axis=1)) if again else [np.nan]
+    se = _spread(again, columns=2)
+    scatter_se = _spread(np.diff(np.asarray(again, dtype=float).reshape(-1, 2), axis=1), columns=1)
     return {"inner_edge_deg": edges["inner_edge_deg"], "outer_edge_deg": edges["outer_edge_deg"],
             "scattering_angle_deg": edges["outer_edge_deg"] - edges["inner_edge_deg"],
             "axis_deg": edges["axis_deg"], "inner_edge_se_deg": float(se[0]), "outer_edge_se_deg": float(se[1]),
@@ -648,7 +657,7 @@ def combined_fan(parcel, pos_m, feed_time_s, *, apex, band_m=FAN_BAND_M, bandwid
     used, inverse = np.unique(parcel[rows], return_inverse=True)
     again = [combined_fan_edges(theta, wb * k[inverse], **kw)
              for k in block_multiplicities(np.asarray(feed_time_s, float)[used], resamples=resamples, seed=seed)]
-    se = _spread(again)
+    se = _spread(again, columns=3)
     return {"overall_scattering_angle_deg": overall, "overall_scattering_angle_se_deg": float(se[0]),
             "px_outer_edge_deg": px, "px_outer_edge_se_deg": float(se[1]),
             "nx_outer_edge_deg": nx, "nx_outer_edge_se_deg": float(se[2]),
