@@ -287,6 +287,10 @@ def test_dual_fed_from_the_measurement_reproduces_the_full_run(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "measured: the free fall through one box throws faster than the full machine (mean exit speed "
+    "16.9 against 14.5 m/s): the hopper spreads its stream over an arc a box cannot hold; the shipped "
+    "landing set reproduces it (test_shipped_feed.py, docs/full_machine.md 'The shipped feed')"))
 def test_the_free_fall_inlet_at_the_full_runs_feed_point_reproduces_the_full_run(tmp_path):
     """A dual run fed by the measured free fall (feed.inlet_velocity_mps = (0.17, −0.28, −2.50) m/s)
     through a 3 cm release box (feed.inlet_height_m) at the full run's landing point and rate gives
