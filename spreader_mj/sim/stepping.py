@@ -507,10 +507,8 @@ class Stepper:
         failure = guards.check_speeds(t, speed2, slots, self.slot_parcel, self.v_max)
         if failure is not None:
             self._remove(failure)
-            slots = self.active_slots()
-            pos = self.bodies.positions(slots)
-            vel = self.bodies.velocities(slots)
-            speed2 = dots(vel, vel)
+            kept = self.slot_parcel[slots] >= 0  # the removed slots are parked now
+            slots, pos, vel, speed2 = slots[kept], pos[kept], vel[kept], speed2[kept]
         E = self.events
         if self.d.ncon:
             first = E.first_contact_time_s
