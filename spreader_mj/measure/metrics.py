@@ -297,13 +297,13 @@ def _mean_p5_p95(values, feed_time_s, resamples: int) -> dict:
     return out
 
 
-def _exited(exit_vel) -> tuple[np.ndarray, np.ndarray]:
-    """(exit velocities of the parcels that left the unit (M, 3), their row mask (N,))."""
+def _exited(exit_vel, feed_time_s) -> tuple[np.ndarray, np.ndarray | None]:
+    """(exit velocities (M, 3) of the parcels that left the unit, their feed times (M,) or None)."""
     v = np.asarray(exit_vel, dtype=float).reshape(-1, 3)
     ok = np.all(np.isfinite(v), axis=1)
     if not np.any(ok):
         raise ValueError("no parcel has left the unit")
-    return v[ok], ok
+    return v[ok], None if feed_time_s is None else np.asarray(feed_time_s, dtype=float).reshape(-1)[ok]
 
 
 def exit_speed_stats(exit_vel, *, feed_time_s=None, resamples: int = SE_RESAMPLES) -> dict:
@@ -316,16 +316,14 @@ def exit_speed_stats(exit_vel, *, feed_time_s=None, resamples: int = SE_RESAMPLE
     "p95", "parcels"}`` (m/s) and, with ``feed_time_s``, ``"mean_se",
     "p5_se", "p95_se"``. Raises ``ValueError`` when no parcel has exited.
     """
-    v, ok = _exited(exit_vel)
-    t = None if feed_time_s is None else np.asarray(feed_time_s, dtype=float).reshape(-1)[ok]
+    v, t = _exited(exit_vel, feed_time_s)
     return _mean_p5_p95(np.linalg.norm(v, axis=1), t, resamples)
 
 
 def exit_elevation_stats(exit_vel, *, feed_time_s=None, resamples: int = SE_RESAMPLES) -> dict:
     """Exit elevation per parcel, degrees above the horizontal (asin(v_z / |v|)), as
     :func:`exit_speed_stats` gives the speed: ``{"mean", "p5", "p95", "parcels"}`` and SEs."""
-    v, ok = _exited(exit_vel)
-    t = None if feed_time_s is None else np.asarray(feed_time_s, dtype=float).reshape(-1)[ok]
+    v, t = _exited(exit_vel, feed_time_s)
     return _mean_p5_p95(np.degrees(np.arcsin(v[:, 2] / np.linalg.norm(v, axis=1))), t, resamples)
 
 
