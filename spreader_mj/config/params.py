@@ -24,7 +24,7 @@ import numpy as np
 import tomli_w
 
 from spreader_mj.config.landings import read_landings
-from spreader_mj.config.shipped import resolve_config_path, shipped_names
+from spreader_mj.config.shipped import landings_beside, resolve_config_path, shipped_names
 from spreader_mj.config.rules import (NONNEGATIVE, POSITIVE, UNIT, Bounds, ParameterError, bounded, check_fields,
                                       components, one_of, out_of_range)
 
@@ -643,11 +643,7 @@ def load_config(path: str | Path | None = None, *, preset: Mapping[str, Mapping[
                                  f"{', '.join('configs/' + n for n in shipped_names())})") from None
         except tomllib.TOMLDecodeError as exc:
             raise ParameterError(f"config file {p} is not valid TOML: {exc}") from None
-        # A file a config names lives beside it (a run directory's config.toml and its landing set).
-        feed = text.get("feed")
-        if isinstance(feed, dict) and isinstance(feed.get("landings_file"), str) and feed["landings_file"]:
-            feed["landings_file"] = str(p.parent / feed["landings_file"])
-        merge_tables(data, text)
+        merge_tables(data, landings_beside(text, p.parent))
     return validate(from_dict(data, overrides=overrides))
 
 

@@ -44,8 +44,14 @@ def shipped_tables(name: str) -> dict[str, Any]:
     A relative ``feed.landings_file`` names a file beside it, as :func:`~spreader_mj.config.params.load_config`
     reads it.
     """
-    tables = tomllib.loads((SHIPPED_DIR / name).read_text())
-    feed = tables.get("feed", {})
-    if feed.get("landings_file"):
-        feed["landings_file"] = str(SHIPPED_DIR / feed["landings_file"])
+    return landings_beside(tomllib.loads((SHIPPED_DIR / name).read_text()), SHIPPED_DIR)
+
+
+def landings_beside(tables: dict[str, Any], directory: Path) -> dict[str, Any]:
+    """``tables`` read from a file in ``directory``, with its ``feed.landings_file`` (if any) taken
+    relative to that directory: a file a config names lives beside it (a run directory's
+    config.toml and its landing set, a shipped feed and its set). Changes ``tables`` in place."""
+    feed = tables.get("feed")
+    if isinstance(feed, dict) and isinstance(feed.get("landings_file"), str) and feed["landings_file"]:
+        feed["landings_file"] = str(directory / feed["landings_file"])
     return tables
