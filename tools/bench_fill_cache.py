@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from spreader_mj.cli.common import overrides_from_sets
-from spreader_mj.config.params import Config, from_dict, merge_tables, validate
+from spreader_mj.cli.common import config_from_args
+from spreader_mj.config.params import Config
 from spreader_mj.sim.fill_cache import ENV_VAR
 from spreader_mj.study.jobs import run_job
 
@@ -74,9 +74,8 @@ def main() -> int:
     p.add_argument("--out", default=None, help="directory for the runs and the cache (default: a temporary one)")
     args = p.parse_args()
     out = Path(args.out or tempfile.mkdtemp(prefix="bench_fill_cache_"))
-    config = validate(from_dict({}, overrides=merge_tables(overrides_from_sets(args.set), {
-        "run": {"scene": "full", "duration_s": args.end},
-        "hopper": {"fill_time_s": args.fill, "baffle_open_time_s": args.open}})))
+    config = config_from_args(args, run={"scene": "full", "duration_s": args.end},
+                              hopper={"fill_time_s": args.fill, "baffle_open_time_s": args.open})
     print(f"full run, fill 0-{args.fill} s, open at {args.open} s, end {args.end} s {' '.join(args.set)}; "
           f"load {os.getloadavg()[0]:.1f}", flush=True)
     runs = {}
