@@ -63,7 +63,8 @@ def main(argv=None) -> int:
         cmd += ["--set", s]
     print("running:", " ".join(cmd[1:]), file=sys.stderr)
     t0 = time.perf_counter()
-    rc = subprocess.call(cmd, cwd=ROOT)
+    # with --json, stdout is the figures alone: the sweep's own report goes to stderr
+    rc = subprocess.call(cmd, cwd=ROOT, stdout=sys.stderr if args.json else None)
     total = time.perf_counter() - t0
     if not (out / "summary.csv").is_file():
         print(f"the sweep wrote no summary.csv (exit code {rc}); nothing to report", file=sys.stderr)
