@@ -48,6 +48,7 @@ import shutil
 import signal
 import statistics
 import sys
+import textwrap
 import time
 import traceback
 from pathlib import Path
@@ -855,7 +856,8 @@ def write_plots(results: Results) -> list[Path]:
     scene = sweep.base.run.scene
     drag = "drag on" if sweep.base.flight.drag else "no drag"
     reps = f"{sweep.repeats} repeat{'s' if sweep.repeats != 1 else ''}"
-    subtitle = f"preset {sweep.preset}, scene {scene}, {drag}, {reps}; {ERRORBAR_NOTE}"
+    # wrapped to the figure's width: one line of it ran off both sides
+    subtitle = textwrap.fill(f"preset {sweep.preset}, scene {scene}, {drag}, {reps}; {ERRORBAR_NOTE}", 130)
     two_disc = ("direct two-disc simulation" if scene in ("dual", "full")
                 else "one disc mirrored in x = 0 (as the study)")
     figures = [
@@ -882,7 +884,7 @@ def write_plots(results: Results) -> list[Path]:
     ]
     written = []
     for tag, title, ylabel, metrics, caption in figures:
-        fig, ax = plt.subplots(figsize=(7.5, 5.0))
+        fig, ax = plt.subplots(figsize=(10.0, 6.5))
         drawn = 0
         colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
         marked = False
@@ -908,15 +910,16 @@ def write_plots(results: Results) -> list[Path]:
             ax.text(0.5, 0.5, "no data (no run produced this metric)", ha="center", va="center",
                     transform=ax.transAxes)
         else:
+            # below the axes: inside, with six or more curves, it covered some of them
             ax.legend(fontsize=8, title="no error bar: a single run and no numerical error",
-                      title_fontsize=7)
+                      title_fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2)
         ax.set_xlabel("blade–disc angle τ (deg)")
         ax.set_ylabel(ylabel)
         ax.set_title(f"{title}\n{subtitle}", fontsize=9)
         ax.grid(alpha=0.3)
         if caption:
-            fig.text(0.01, 0.01, caption, fontsize=7, ha="left", va="bottom")
-        fig.tight_layout(rect=(0, 0.03, 1, 1))
+            fig.text(0.01, 0.01, textwrap.fill(caption, 190), fontsize=7, ha="left", va="bottom")
+        fig.tight_layout(rect=(0, 0.05, 1, 1))
         path = directory / PLOT_FILES[tag]
         with atomic_path(path) as tmp:
             fig.savefig(tmp, format="png", dpi=110)
