@@ -922,6 +922,21 @@ def fan_caption(fan_image: dict, particles: dict, sides) -> str:
     return text
 
 
+def _put_caption(image: np.ndarray, text: str, colour) -> None:
+    """``text`` at the bottom left of ``image`` (H, W, 3), wrapped at spaces to its width: a caption
+    cut at the edge (as a dual run's was, mid-number) would misquote the figures it reports."""
+    font, scale, room = cv2.FONT_HERSHEY_SIMPLEX, 0.5, image.shape[1] - 20
+    lines = [""]
+    for word in text.split(" "):
+        trial = f"{lines[-1]} {word}".strip()
+        if lines[-1] and cv2.getTextSize(trial, font, scale, 1)[0][0] > room:
+            lines.append(word)
+        else:
+            lines[-1] = trial
+    for k, line in enumerate(reversed(lines)):
+        cv2.putText(image, line, (10, image.shape[0] - 12 - 18 * k), font, scale, colour, 1, cv2.LINE_AA)
+
+
 def render_run(result, out_dir) -> tuple[dict, np.ndarray | None]:
     """Render the long exposure and the snapshot, measure the fan on the long exposure.
 
@@ -995,8 +1010,7 @@ def render_run(result, out_dir) -> tuple[dict, np.ndarray | None]:
     errors = [f.get("error") for f in ([fan_image] if len(sides) == 1 else [fan_image["px"], fan_image["nx"]])]
     note = next((e for e in errors if e), None)
     text = f"not measured: {note}" if note else fan_caption(fan_image, pp, sides)
-    cv2.putText(overlay, text[:120], (10, overlay.shape[0] - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
-                (0, 0, 255) if note else (255, 255, 0), 1, cv2.LINE_AA)
+    _put_caption(overlay, text, (0, 0, 255) if note else (255, 255, 0))
     cv2.imwrite(str(out_dir / "composite_angles.png"), overlay)
     fan_image["particle_projected"] = pp
     fan_image["edge_fit"] = edge_fit
