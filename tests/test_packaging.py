@@ -57,3 +57,19 @@ def test_wheel_ships_the_study_dem_table_for_run_config_and_the_preset(wheel, tm
     env = {"PYTHONPATH": str(site), "PATH": "/usr/bin:/bin"}
     subprocess.run([sys.executable, "-c", code, str(site)], check=True, cwd=tmp_path, env=env,
                    capture_output=True, text=True)
+
+
+def test_wheel_ships_the_full_machine_feed_with_its_landing_set(wheel, tmp_path):
+    names, site = wheel
+    for name in ("full_feed.toml", "full_feed_landings.npz", "full_feed_measured.json"):
+        assert f"spreader_mj/configs/{name}" in names
+    # From a directory without configs/: the config and the preset name the wheel's landing set, which reads.
+    code = ("import sys, spreader_mj; assert spreader_mj.__file__.startswith(sys.argv[1]), spreader_mj.__file__;"
+            "from spreader_mj.config.params import load_config; from spreader_mj.study.sweep import base_config;"
+            "from spreader_mj.config.landings import read_landings;"
+            "c = load_config('configs/full_feed.toml'); assert c.feed.landings_file.startswith(sys.argv[1]), c.feed;"
+            "assert read_landings(c.feed.landings_file).size > 1000;"
+            "assert base_config('full-feed', None, {}).feed == c.feed")
+    env = {"PYTHONPATH": str(site), "PATH": "/usr/bin:/bin"}
+    subprocess.run([sys.executable, "-c", code, str(site)], check=True, cwd=tmp_path, env=env,
+                   capture_output=True, text=True)
