@@ -29,6 +29,14 @@ def wheel(tmp_path_factory):
         return zf.namelist(), site
 
 
+def _in_wheel(site: Path, code: str, *, cwd: Path) -> None:
+    """Run Python ``code`` with the unpacked wheel ``site`` alone on the path (sys.argv[1] is ``site``)
+    from ``cwd``, a directory without the checkout's configs/; fails the test if it fails."""
+    env = {"PYTHONPATH": str(site), "PATH": "/usr/bin:/bin"}
+    subprocess.run([sys.executable, "-c", code, str(site)], check=True, cwd=cwd, env=env,
+                   capture_output=True, text=True)
+
+
 def test_wheel_holds_the_numerical_error_table_and_its_summaries_use_it(wheel, tmp_path):
     names, site = wheel
     assert TABLE in names
@@ -54,9 +62,7 @@ def test_wheel_ships_the_study_dem_table_for_run_config_and_the_preset(wheel, tm
             "from spreader_mj.config.params import load_config; from spreader_mj.study.sweep import base_config;"
             "c = load_config('configs/study_dem.toml'); assert c.contact.steel_rolling_friction == 0.11, c;"
             "assert base_config('study-dem', None, {}).contact == c.contact")
-    env = {"PYTHONPATH": str(site), "PATH": "/usr/bin:/bin"}
-    subprocess.run([sys.executable, "-c", code, str(site)], check=True, cwd=tmp_path, env=env,
-                   capture_output=True, text=True)
+    _in_wheel(site, code, cwd=tmp_path)
 
 
 def test_wheel_ships_the_full_machine_feed_with_its_landing_set(wheel, tmp_path):
@@ -70,6 +76,4 @@ def test_wheel_ships_the_full_machine_feed_with_its_landing_set(wheel, tmp_path)
             "c = load_config('configs/full_feed.toml'); assert c.feed.landings_file.startswith(sys.argv[1]), c.feed;"
             "assert read_landings(c.feed.landings_file).size > 1000;"
             "assert base_config('full-feed', None, {}).feed == c.feed")
-    env = {"PYTHONPATH": str(site), "PATH": "/usr/bin:/bin"}
-    subprocess.run([sys.executable, "-c", code, str(site)], check=True, cwd=tmp_path, env=env,
-                   capture_output=True, text=True)
+    _in_wheel(site, code, cwd=tmp_path)
