@@ -222,3 +222,15 @@ def test_stream_metrics_of_a_2s_and_a_4s_run_agree_within_their_errors():
             assert abs(a[k] - b[k]) < 3 * np.hypot(a[f"{k}_se"], b[f"{k}_se"]), (metric, k, a, b)
     assert runs[1]["throw_distance_m"]["parcels"] > 2 * runs[0]["throw_distance_m"]["parcels"]
     assert all(r["on_unit_at_end"]["in_steady_window"] == 0 for r in runs)
+
+
+def test_run_command_says_when_the_pool_was_regrown(tmp_path, capsys, monkeypatch):
+    from spreader_mj.sim import simulation
+    monkeypatch.setattr(simulation, "default_pool_sizes", lambda config: np.full(5, 2))
+    out = tmp_path / "run"
+    assert main(["run", "--scene", "single", "--duration", "0.1", "--out", str(out)]) == 0
+    regrown = json.loads((out / "summary.json").read_text())["solver_checks"]["pool_regrown"]
+    assert regrown and all(g["regrown_to"] == 2 * g["bodies_per_disc"] for g in regrown)
+    said = capsys.readouterr().out
+    assert "pool regrown and the run restarted" in said
+    assert f"size class {regrown[0]['size_class']} at {regrown[0]['time_s']:.3f} s: 2 → 4" in said

@@ -11,6 +11,7 @@ from spreader_mj.machine import frames
 from spreader_mj.sim.feeding import FeedPlan
 from spreader_mj.machine.model import build_model
 from spreader_mj.config.params import Config
+from spreader_mj.sim import simulation
 from spreader_mj.sim.simulation import simulate
 from spreader_mj.sim.feeding import plan_feed
 from spreader_mj.sim.guards import GuardError
@@ -150,6 +151,45 @@ def test_pool_guard_fires_when_the_pool_is_too_small():
                               flight={"handoff": False})
     result = simulate(config)
     assert result.stopped["guard"] == "pool" and "feed.pool_size" in result.stopped["message"]
+    assert result.stats["pool_regrown"] == []  # a pool the user set is not regrown
+
+
+def _pool_of(monkeypatch, sizes):
+    """Make the default pool ``sizes`` (per class and disc) for the runs that follow."""
+    monkeypatch.setattr(simulation, "default_pool_sizes", lambda config: np.array(sizes))
+
+
+def test_a_default_pool_that_runs_dry_is_regrown_and_the_run_is_that_of_the_larger_pool(monkeypatch):
+    # Two bodies a class run dry within the first blade passings of the dual scene's
+    # 1000 parcels/s a disc; each class is doubled when it does and the run starts over.
+    config = Config().replace(run={"scene": "dual", "duration_s": 0.25})
+    _pool_of(monkeypatch, [2] * 5)
+    small = simulate(config)
+    regrown = small.stats["pool_regrown"]
+    assert small.stopped is None and regrown
+    sizes = np.full(5, 2)
+    for step in regrown:  # each doubles what the class had then
+        assert step["bodies_per_disc"] == sizes[step["size_class"]] and step["regrown_to"] == 2 * step["bodies_per_disc"]
+        assert 0 < step["time_s"] <= 0.25
+        sizes[step["size_class"]] *= 2
+    assert small.pool.size == 2 * sizes.sum() and small.timings_s["pool_regrowth_s"] > 0
+    _pool_of(monkeypatch, sizes * 3)  # a pool that never runs dry
+    large = simulate(config)
+    assert large.stopped is None and large.stats["pool_regrown"] == []
+    for name in ("state", "feed_time_s", "exit_time_s", "exit_pos_m", "exit_vel_mps", "land_pos_m"):
+        a, b = getattr(small.events, name), getattr(large.events, name)
+        assert a.tobytes() == b.tobytes(), name  # bit-identical: a parked body touches nothing
+    assert [f.pos_m.tobytes() for f in small.exposure] == [f.pos_m.tobytes() for f in large.exposure]
+
+
+def test_a_pool_that_stays_dry_after_its_regrowths_stops_the_run(monkeypatch):
+    config = Config().replace(run={"scene": "single", "duration_s": 0.2})
+    _pool_of(monkeypatch, [1] * 5)
+    monkeypatch.setattr(simulation, "POOL_REGROWTHS", 1)
+    result = simulate(config)
+    dry = result.stopped["size_class"]
+    assert result.stopped["guard"] == "pool" and "size class" in result.stopped["message"]
+    assert [r["size_class"] for r in result.stats["pool_regrown"]].count(dry) == 1  # once, then it stops
 
 
 def test_feed_guard_fires_when_the_inlet_stays_blocked():

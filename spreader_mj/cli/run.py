@@ -153,6 +153,12 @@ def _print_summary(s: dict, out: Path) -> None:
         why = ", ".join(f"{reason} {n}" for reason, n in r["by_reason"].items() if n)
         print(f"  removed {r['count']} parcel(s) a guard found at fault ({why}): {r['mass_kg']:.3g} kg, "
               f"{100 * r['fraction_of_fed_mass']:.3g} % of the fed mass (events.npz removal_*)")
+    regrown = (s.get("solver_checks") or {}).get("pool_regrown") or []
+    if regrown:
+        steps = "; ".join(f"size class {g['size_class']} at {g['time_s']:.3f} s: {g['bodies_per_disc']} → "
+                          f"{g['regrown_to']}" for g in regrown)
+        print(f"  pool regrown and the run restarted ({steps} bodies a disc; the result is that of the larger "
+              f"pool, {s['timings_s'].get('pool_regrowth_s', 0):.1f} s spent on the restarts)")
     sp = s.get("spread_pattern") or {}
     if "racetrack" in sp:
         widths = "; ".join(

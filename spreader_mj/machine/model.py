@@ -265,14 +265,15 @@ def _add_housing(spec: mujoco.MjSpec, config: Config) -> None:
 
 
 def _add_pool(spec: mujoco.MjSpec, config: Config, scene: str, steel: dict[int, list[str]],
-              *, point_mass: bool) -> Pool:
-    """Pre-allocated, parked particle bodies and their steel contact pairs."""
+              *, point_mass: bool, per_class=None) -> Pool:
+    """Pre-allocated, parked particle bodies and their steel contact pairs (``per_class``: bodies per
+    size class and disc, :func:`default_pool_sizes` if None)."""
     m, c = config.material, config.contact
     sides = scene_sides(scene)
     if scene == "particle":
         diameters, classes, discs = [_reference_diameter(config)], [0], [1]
     else:
-        per_class = default_pool_sizes(config)
+        per_class = default_pool_sizes(config) if per_class is None else np.asarray(per_class, int)
         diameters, classes, discs = [], [], []
         for side in ((0,) if scene == "full" else sides):
             for k, count in enumerate(per_class * (len(sides) if scene == "full" else 1)):
@@ -342,7 +343,7 @@ def _add_deepest_contact_sensor(spec: mujoco.MjSpec) -> None:
 
 
 def build_spec(config: Config, *, scene: str | None = None, point_mass: bool = False,
-               pool: bool = True) -> tuple[mujoco.MjSpec, Pool]:
+               pool: bool = True, pool_sizes=None) -> tuple[mujoco.MjSpec, Pool]:
     """Compose the MjSpec of a scene.
 
     Args:
@@ -353,6 +354,8 @@ def build_spec(config: Config, *, scene: str | None = None, point_mass: bool = F
         joint, so they cannot rotate (the study's point-mass model).
       pool: False leaves the particle pool and its steel pairs out (the
         machine alone, for viewing; nothing can be fed to it).
+      pool_sizes: (K,) pool bodies per size class and disc, instead of
+        :func:`default_pool_sizes` (the simulation's regrown pool).
 
     Returns:
       (spec, pool): the spec (not compiled) and the particle pool layout
@@ -374,7 +377,7 @@ def build_spec(config: Config, *, scene: str | None = None, point_mass: bool = F
         add_hopper(spec, config)
     if scene == "full" and config.geometry.housing:
         _add_housing(spec, config)
-    layout = _add_pool(spec, config, scene, steel, point_mass=point_mass) if pool else NO_POOL
+    layout = _add_pool(spec, config, scene, steel, point_mass=point_mass, per_class=pool_sizes) if pool else NO_POOL
     _add_deepest_contact_sensor(spec)
     model = spec.compile()
     _add_keyframe(spec, model, config, sides)
@@ -382,9 +385,9 @@ def build_spec(config: Config, *, scene: str | None = None, point_mass: bool = F
 
 
 def build_model(config: Config, *, scene: str | None = None, point_mass: bool = False,
-                pool: bool = True) -> tuple[mujoco.MjModel, mujoco.MjSpec, Pool]:
+                pool: bool = True, pool_sizes=None) -> tuple[mujoco.MjModel, mujoco.MjSpec, Pool]:
     """Compile a scene; returns (model, spec, pool). Arguments as :func:`build_spec`."""
-    spec, layout = build_spec(config, scene=scene, point_mass=point_mass, pool=pool)
+    spec, layout = build_spec(config, scene=scene, point_mass=point_mass, pool=pool, pool_sizes=pool_sizes)
     return spec.compile(), spec, layout
 
 

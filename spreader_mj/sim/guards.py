@@ -11,7 +11,9 @@
                    (:class:`PenetrationGuard`)
 ``energy``         a particle faster than the machine can make it
                    (:func:`check_speeds`; the bound is the stepper's ``v_max``)
-``pool``           more parcels alive than the pool holds (:func:`pool_guard`)
+``pool``           more parcels alive than the pool holds (:func:`pool_guard`); a
+                   default pool is first regrown and the run restarted
+                   (:func:`~spreader_mj.sim.simulation.simulate`)
 ``feed``           a parcel's inlet patch blocked (by blades or particles) for
                    longer than ``FEED_BLOCK_PERIODS`` blade passings
                    (:func:`check_feed_wait`)
@@ -130,9 +132,17 @@ def check_feed_wait(t: float, parcel: int, wait_s: float, limit_s: float) -> Non
                          f"(feed.inlet_gap_m, feed.feed_radius_m) or widen feed.feed_spread_m")
 
 
-def pool_guard(t: float, exhausted: Exception) -> GuardError:
+class PoolRanDry(GuardError):
+    """Guard ``pool``: no pool body of size class ``size_class`` was free for a parcel."""
+
+    def __init__(self, time_s: float, detail: str, *, size_class: int):
+        super().__init__("pool", time_s, detail)
+        self.size_class = size_class
+
+
+def pool_guard(t: float, exhausted) -> PoolRanDry:
     """Guard ``pool``: the error to raise for :class:`~spreader_mj.sim.pool.PoolExhausted` ``exhausted``."""
-    return GuardError("pool", t, str(exhausted))
+    return PoolRanDry(t, str(exhausted), size_class=exhausted.size_class)
 
 
 class PenetrationGuard:

@@ -17,7 +17,11 @@ from spreader_mj.machine.model import Pool
 
 
 class PoolExhausted(RuntimeError):
-    """More parcels alive at once than the pool holds."""
+    """More parcels alive at once than the pool holds: none of ``size_class`` is free."""
+
+    def __init__(self, message: str, *, size_class: int):
+        super().__init__(message)
+        self.size_class = size_class
 
 
 class PoolSlots:
@@ -39,7 +43,7 @@ class PoolSlots:
         if not free:
             raise PoolExhausted(
                 f"particle pool exhausted for disc {disc:+d}, size class {size_class}; "
-                f"raise feed.pool_size or lower feed.parcels_per_second")
+                f"raise feed.pool_size or lower feed.parcels_per_second", size_class=size_class)
         return free.pop()
 
     def give(self, slots) -> None:

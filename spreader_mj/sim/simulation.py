@@ -20,8 +20,8 @@ from spreader_mj.sim.bookkeeping import Frame
 from spreader_mj.sim.feeders import feeder_for
 from spreader_mj.sim.feeding import Feeder
 from spreader_mj.sim.flight import FlightModel, fly_to_ground
-from spreader_mj.sim.guards import GuardError
-from spreader_mj.machine.model import Pool, build_model
+from spreader_mj.sim.guards import GuardError, PoolRanDry
+from spreader_mj.machine.model import Pool, build_model, default_pool_sizes
 from spreader_mj.config.derived import spreading_start_s
 from spreader_mj.config.params import Config
 from spreader_mj.sim.stepping import Stepper
@@ -102,15 +102,55 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
              progress: Callable[[float], None] | None = None) -> SimulationResult:
     """Run one simulation, fed by :func:`feeder_for`.
 
+    The default pool (``feed.pool_size`` 0) is sized by the feed's expected
+    demand (:func:`~spreader_mj.machine.model.default_pool_sizes`). Should a
+    size class run dry, the run is started again from t = 0 with that class's
+    pool doubled, up to :data:`POOL_REGROWTHS` times a class: a parked body touches
+    nothing and slots are taken lowest first, so the result is that of a run
+    built with the larger pool, with nothing lost. Each regrowth is recorded in
+    ``stats["pool_regrown"]`` and its cost in ``timings_s["pool_regrowth_s"]``.
+    A pool set by ``feed.pool_size`` is not regrown: running dry stops the run
+    (guard ``pool``).
+
     Args:
       config: validated parameters (``run.scene``, ``run.duration_s``, ``run.seed``).
       frame_rate_hz: record frames of every parcel at this rate (0: none).
       keep_snapshot_qpos: keep MuJoCo's state at the snapshot for a render.
-      progress: called with the simulated time as the run advances.
+      progress: called with the simulated time as the run advances (from 0
+        again after a regrowth).
     """
+    growable = not config.feed.pool_size and config.run.scene != "particle"
+    sizes = default_pool_sizes(config) if growable else None
+    regrown, lost_s = [], 0.0
+    while True:
+        t0 = time.perf_counter()
+        result = _simulate(config, pool_sizes=sizes, frame_rate_hz=frame_rate_hz,
+                           keep_snapshot_qpos=keep_snapshot_qpos, progress=progress)
+        dry = (result.stopped or {}).get("size_class")
+        if sizes is None or dry is None or sum(r["size_class"] == dry for r in regrown) == POOL_REGROWTHS:
+            break
+        lost_s += time.perf_counter() - t0
+        regrown.append({"time_s": result.stopped["time_s"], "size_class": int(dry),
+                        "bodies_per_disc": int(sizes[dry]), "regrown_to": int(2 * sizes[dry])})
+        sizes = sizes.copy()
+        sizes[dry] *= 2
+    result.stats["pool_regrown"] = regrown
+    result.timings_s["pool_regrowth_s"] = lost_s
+    return result
+
+
+POOL_REGROWTHS = 4
+"""Times :func:`simulate` doubles one size class's pool that ran dry before the guard ``pool`` stops
+the run: a class that needs 16 times its expected demand holds parcels that are not leaving (a
+clogged unit)."""
+
+
+def _simulate(config: Config, *, pool_sizes, frame_rate_hz: float, keep_snapshot_qpos: bool,
+              progress: Callable[[float], None] | None) -> SimulationResult:
+    """One attempt of :func:`simulate` with the pool ``pool_sizes`` (None: as the config sets it)."""
     t0 = time.perf_counter()
     feeder = feeder_for(config)
-    model, spec, pool = build_model(config)
+    model, spec, pool = build_model(config, pool_sizes=pool_sizes)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, model.key("spinning").id)
     duration = config.run.duration_s
@@ -132,6 +172,8 @@ def simulate(config: Config, *, frame_rate_hz: float = 0.0, keep_snapshot_qpos: 
         stepper.run_until(duration, progress=progress)
     except GuardError as exc:
         stopped = {"reason": "guard", "guard": exc.guard, "time_s": exc.time_s, "message": str(exc)}
+        if isinstance(exc, PoolRanDry):
+            stopped["size_class"] = exc.size_class
     except KeyboardInterrupt:
         stopped = {"reason": "interrupted", "guard": None, "time_s": float(data.time),
                    "message": f"interrupted at t = {data.time:.4f} s"}
