@@ -96,20 +96,16 @@ def side_name(side: int) -> str:
     return "disc_px" if side == 1 else "disc_nx"
 
 
-RESIDENCE_SAFETY = 2.0
-"""Factor on the estimated time a parcel holds its body (:func:`unit_residence_s`)."""
-
-
 def unit_residence_s(config: Config) -> float:
-    """How long a fed parcel holds its pool body before its hand-off to the flight model.
+    """How long a fed parcel holds its pool body before its hand-off to the flight model (s).
 
-    ``RESIDENCE_SAFETY`` times the sum of: the fall from the inlet to the face
-    (``inlet_gap_m`` plus ``inlet_height_m`` at the inlet velocity's
-    component toward the face, at least 0.5 m/s), half a
-    blade-passing period waiting for a blade, the slide out along it
-    (acosh(R / r_f) / ω, a frictionless radial blade from the feed radius, at
-    least R/10), and the flight out to the hand-off distance at ωR. At 700 rpm
-    and the default feed that is 0.10 s; at 300 rpm 0.20 s, at 1500 rpm 0.06 s.
+    The sum of: the fall from the inlet to the face (``inlet_gap_m`` plus
+    ``inlet_height_m`` at the inlet velocity's component toward the face, at
+    least 0.5 m/s), half a blade-passing period waiting for a blade, the slide
+    out along it (acosh(R / r_f) / ω, a frictionless radial blade from the feed
+    radius, at least R/10), and the flight out to the hand-off distance at ωR.
+    At 700 rpm and the default feed that is 0.050 s (measured: 0.039 s, the
+    mean live count over the feed rate); at 300 rpm 0.10 s, at 1500 rpm 0.030 s.
     """
     g, f = config.geometry, config.feed
     omega = config.operation.omega_radps
@@ -118,7 +114,7 @@ def unit_residence_s(config: Config) -> float:
     wait = math.pi / (g.blades_per_disc * omega)
     slide = math.acosh(g.disc_radius_m / max(min(f.feed_radius_m, g.disc_radius_m), 0.1 * g.disc_radius_m)) / omega
     out = config.flight.handoff_clearance_m / (omega * g.disc_radius_m)
-    return RESIDENCE_SAFETY * (fall + wait + slide + out)
+    return fall + wait + slide + out
 
 
 def default_pool_sizes(config: Config) -> np.ndarray:
@@ -128,9 +124,12 @@ def default_pool_sizes(config: Config) -> np.ndarray:
 
     A parcel occupies a body from release until hand-off
     (:func:`unit_residence_s`) or, without hand-off, until it lands (about
-    2.5 s); the expected count plus five standard deviations of its Poisson
-    fluctuation keeps the pool from running dry. Every parked body still costs
-    ~0.1 us a step, so the pool is not made larger than that.
+    2.5 s); the pool is the expected count plus five standard deviations of
+    its Poisson fluctuation, plus 2. Every parked body costs time in every step
+    (the broad-phase sweeps it, sleeping or not: docs/performance.md), so the
+    pool is sized by the expected demand, not by a margin for the rare run
+    that holds more: :func:`~spreader_mj.sim.simulation.simulate` regrows a
+    class that runs dry and starts again, which gives the same result.
     """
     fractions = np.asarray(config.material.mass_fractions, float)
     fractions = fractions / fractions.sum()
