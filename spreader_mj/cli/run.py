@@ -185,5 +185,5 @@ def _print_image_fan(fi: dict) -> None:
               + ("  (image split at x = 0)" if name else ""))
     c = fi.get("combined_fan")
     if c:
-        print(f"  fan (image, both discs): overall (combined fan) "
+        print("  fan (image, both discs): overall (combined fan) "
               + (f"n/a ({c['error']})" if "error" in c else _fmt(c["overall_scattering_angle_deg"], "°")))
