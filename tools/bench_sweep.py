@@ -90,6 +90,9 @@ def main(argv=None) -> int:
                           **{k.rpartition(".")[2]: int(float(v)) for k, v in r.items()
                              if k.startswith("removals.by_reason.") and v and float(v)}}
                for r in rows if r.get("removals.count") and float(r["removals.count"])}
+    # Runs whose default pool ran dry and was regrown (restarted): the time the restarts took
+    regrew = {r["run"]: float(r["timings_s.pool_regrowth_s"]) for r in rows
+              if r.get("timings_s.pool_regrowth_s") and float(r["timings_s.pool_regrowth_s"]) > 0}
     busy = sum(walls)
     cpus = [float(r["worker_cpu_s"]) for r in rows if r.get("worker_cpu_s")]
     ok_cpus = [float(r["worker_cpu_s"]) for r in rows if r.get("worker_cpu_s") and r["status"] == "ok"]
@@ -100,7 +103,8 @@ def main(argv=None) -> int:
                   "runs": runs, "ok": ok, "failed": len(failed), "exit_code": rc,
                   "failure_reasons": sorted({r["reason"] for r in failed}),
                   "runs_with_removals": removed,
-                  "max_removed_fraction": max((v["fraction_of_fed_mass"] for v in removed.values()), default=0.0)},
+                  "max_removed_fraction": max((v["fraction_of_fed_mass"] for v in removed.values()), default=0.0),
+                  "runs_with_pool_regrown_s": regrew},
         "total_wall_s": total,
         "sweep_wall_s": meta.get("wall_time_s"),
         "per_run_wall_s": {"mean": statistics.fmean(walls) if walls else None,
@@ -148,6 +152,8 @@ def main(argv=None) -> int:
           f"{100 * figures['sweep']['max_removed_fraction']:.3f} % of the fed mass"
           + "".join(f"\n    {name}: {v['count']} ({', '.join(f'{k} {n}' for k, n in v.items() if k not in ('count', 'fraction_of_fed_mass'))}; "
                     f"{100 * v['fraction_of_fed_mass']:.3f} %)" for name, v in removed.items()))
+    print(f"  pool regrown (run restarted) in {len(regrew)} of {runs} runs"
+          + (f": {', '.join(f'{name} {t:.1f} s' for name, t in regrew.items())} spent on restarts" if regrew else ""))
     print(f"  total wall {total:.1f} s (sweep itself {figures['sweep_wall_s'] or float('nan'):.1f} s); per run "
           f"mean {pr['mean'] or float('nan'):.2f} s, median {pr['median'] or float('nan'):.2f} s, max {pr['max'] or float('nan'):.2f} s")
     if figures["sim_s_per_wall_s_per_worker"]:
