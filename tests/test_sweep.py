@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from spreader_mj.cli import main
@@ -263,3 +264,19 @@ def test_a_dead_worker_fails_only_its_own_run():
     status = {r["name"]: (r["status"], r["reason"]) for r in records}
     assert len(records) == 4
     assert status == {"a": ("ok", ""), "b": ("ok", ""), "c": ("ok", ""), "crash": ("failed", "worker-died")}
+
+
+def test_a_sweep_fed_from_a_landing_set_reruns_nothing_and_refuses_another_set(tmp_path, capsys):
+    # Each run directory keeps its own copy of the landing set (landings.npz) and its
+    # config.toml names that copy: the same set is recognised by its bytes, not its path.
+    from spreader_mj.config.shipped import SHIPPED_DIR
+    args = ["sweep", "--preset", "full-feed", "--tau", "80", "--rpm", "700", "--repeats", "1",
+            "--duration", "0.05", "--no-plots", "--out", str(tmp_path / "sweep")]
+    assert main(args) == 0
+    assert main(args) == 0
+    assert "1 already complete (skipped), 0 to run" in capsys.readouterr().err
+    other = tmp_path / "other.npz"  # the same states, one arrival fewer: another set
+    with np.load(SHIPPED_DIR / "full_feed_landings.npz") as z:
+        np.savez(other, **{k: z[k][:-1] if z[k].ndim and len(z[k]) == len(z["disc"]) else z[k] for k in z.files})
+    assert main([*args, "--set", f"feed.landings_file={other}"]) == 2
+    assert "made with other parameters (feed.landings_file: 'sha256:" in capsys.readouterr().err

@@ -139,10 +139,15 @@ def read_landings(path: str | Path) -> LandingSet:
                       window_s=window.astype(float))
 
 
+def landings_digest(path: str | Path) -> str:
+    """The sha256 of a landing set file's bytes: what identifies the set wherever a copy of it lies."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def landing_record(path: str | Path) -> dict:
     """summary.json's ``feed_landings``: which landing set a run resampled, with its content hash."""
     landings = read_landings(path)
-    return {"source": str(path), "file": RUN_COPY, "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
+    return {"source": str(path), "file": RUN_COPY, "sha256": landings_digest(path),
             "states": landings.size,
             "states_per_disc": {"px": int(np.sum(landings.disc == 1)), "nx": int(np.sum(landings.disc == -1))},
             "definition": ("The measured arrival states (spreader_mj.config.landings) the inlets resampled; file is the "

@@ -60,6 +60,7 @@ from spreader_mj.config.params import (SCENES, Config, ParameterError, Run, from
 from spreader_mj.config.rules import Bounds, field_bounds, out_of_range
 from spreader_mj.config.files import TEMP_SUFFIX, atomic_path, write_atomic, write_json
 from spreader_mj.config.shipped import FULL_FEED, STUDY_DEM, shipped_tables
+from spreader_mj.config.landings import landings_digest
 from spreader_mj.measure.pattern import DRIVINGS, driving_key, limit_key
 from spreader_mj.study.rundir import COMPLETE_MARKER, is_complete
 
@@ -230,8 +231,29 @@ def conditions_note(config: Config) -> str:
     return "; ".join(parts)
 
 
+def _same_parameters(made: Config, wanted: Config) -> bool:
+    """Whether a finished run's config ``made`` (its config.toml) is the sweep's ``wanted`` one.
+
+    A run directory keeps a copy of the landing set its inlets drew from and
+    names that copy (``feed.landings_file``), so two landing sets are the same
+    when their bytes are, wherever they lie."""
+    return _without_landings_path(made) == _without_landings_path(wanted)
+
+
+def _without_landings_path(config: Config) -> Config:
+    """``config`` with ``feed.landings_file`` replaced by its set's content hash (unchanged if empty)."""
+    path = config.feed.landings_file
+    if not path:
+        return config
+    try:
+        digest = landings_digest(path)
+    except OSError:
+        digest = f"unreadable: {path}"
+    return dataclasses.replace(config, feed=dataclasses.replace(config.feed, landings_file=f"sha256:{digest}"))
+
+
 def _diff(a: Config, b: Config) -> str:
-    da, db = to_dict(a), to_dict(b)
+    da, db = to_dict(_without_landings_path(a)), to_dict(_without_landings_path(b))
     for section in da:
         for name in da[section]:
             if da[section][name] != db[section][name]:
@@ -986,7 +1008,7 @@ def _run_sweep(sweep: Sweep, *, executor: str, client, jobs: int | None, schedul
             path = sweep.run_dir(spec)
             if is_complete(path):
                 made = load_config(path / "config.toml")
-                if made != sweep.configs[spec.name]:
+                if not _same_parameters(made, sweep.configs[spec.name]):
                     raise ParameterError(
                         f"--out {sweep.out}: run {spec.name} there was made with other parameters "
                         f"({_diff(made, sweep.configs[spec.name])}); use another --out")
