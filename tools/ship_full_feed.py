@@ -55,6 +55,8 @@ def ship(run_dir: Path) -> Path:
     code = cli_main(["feed", str(run_dir), "--out", str(out), "--force"])
     if code:
         raise SystemExit(code)
+    # The header names the run directory it came from: a scratch path nobody else has.
+    out.write_text(out.read_text().replace(f"({run_dir},", "(tools/ship_full_feed.py, full_feed_measured.json,", 1))
     summary = json.loads((run_dir / "summary.json").read_text())
     measured = json.loads((run_dir / "feed_measured.json").read_text())
     write_json(SHIPPED_DIR / MEASURED, {
