@@ -32,6 +32,7 @@ blob of light at the outlet, a stream whose density fades out with no edge).
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import sys
@@ -241,11 +242,9 @@ def benchmark_cases(n: int = 24, *, seed: int = 2026) -> list[PhotoCase]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = sys.argv[1:] if argv is None else argv
-    if len(args) != 1:
-        print("usage: python tools/photo_fans.py OUT_DIR", file=sys.stderr)
-        return 2
-    out = Path(args[0])
+    parser = argparse.ArgumentParser(description="Write the benchmark's photo-like fan pictures and their truth.json.")
+    parser.add_argument("out_dir", metavar="OUT_DIR", help="directory for the pictures (made if missing)")
+    out = Path(parser.parse_args(argv).out_dir)
     out.mkdir(parents=True, exist_ok=True)
     truth = {}
     for case in benchmark_cases():
