@@ -310,3 +310,15 @@ def test_the_free_fall_inlet_at_the_full_runs_feed_point_reproduces_the_full_run
     assert_same_exit_speed(full, dual)
     assert_same_elevation(full, dual)
     assert_same_fan_edges(full, dual)
+
+
+def test_the_shipped_coarse_hopper_is_the_measured_one_and_only_the_pile_changes():
+    coarse = load_config("configs/coarse_hopper.toml").replace(run={"scene": "full"})
+    default = Config().replace(run={"scene": "full"})
+    assert (coarse.hopper.parcel_diameter_m, coarse.hopper.timestep_s) == (0.025, 1e-3)
+    assert coarse.replace(hopper={"parcel_diameter_m": 0.02, "timestep_s": 5e-4}) == default
+    lay = hopper_layout(coarse)  # as its comments say: k = 2, 24.3 mm, 2000 pile parcels for 12 kg
+    assert lay.fine_per_parcel == 2 and lay.generated == 2000
+    assert lay.parcel_diameter_m == pytest.approx(0.0243, abs=5e-5)
+    assert lay.unit_parcel_mass_kg == hopper_layout(default).unit_parcel_mass_kg  # the unit's parcels as before
+    check_hopper(coarse)
