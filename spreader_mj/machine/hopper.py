@@ -137,7 +137,7 @@ def unit_pool_demand(config: Config, residence_s: float) -> tuple[float, float]:
     ``feed.feed_rate_kgps`` and 1.2x :func:`expected_outlet_flow_kgps`
     counts), and parcels enter MuJoCo a little before the unit
     (``sim.hopper.INSERT_MARGIN_M``), so they stay 0.05 s longer than an inlet's.
-    A pool that runs dry stops the run (guard ``pool``): raise ``feed.pool_size``.
+    A class of the pool that runs dry is regrown and the run restarted (``sim.simulation.simulate``).
     """
     rate_kgps = max(config.feed.feed_rate_kgps, 1.2 * expected_outlet_flow_kgps(config))
     return rate_kgps / 2 / parcel_mass_kg(config), residence_s + 0.05
