@@ -272,7 +272,9 @@ class Feed:
     every state of the set at its measured time after the full run's spreading start (its flow's
     delay, rise and fall included; parcels_per_second must then give the set's parcel mass)."""
     pool_size: int = bounded(0, 0, 1_000_000)
-    """Particle bodies pre-allocated per disc; 0 sizes the pool from the feed."""
+    """Particle bodies pre-allocated per disc; 0 sizes the pool from the feed's expected demand and
+    regrows a size class that runs dry (the run restarts with the same result). A set size is kept:
+    running dry stops the run."""
 
 
 @dataclass(frozen=True)
