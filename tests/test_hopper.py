@@ -322,3 +322,57 @@ def test_the_shipped_coarse_hopper_is_the_measured_one_and_only_the_pile_changes
     assert lay.parcel_diameter_m == pytest.approx(0.0243, abs=5e-5)
     assert lay.unit_parcel_mass_kg == hopper_layout(default).unit_parcel_mass_kg  # the unit's parcels as before
     check_hopper(coarse)
+
+
+def test_the_hopper_model_reserves_an_arena_of_its_pile_not_of_mujocos_default():
+    # Left to MuJoCo, the study's 4000-parcel pile reserved 22.6 GiB (and a 4800-parcel one
+    # could not be allocated at all on a 23 GiB machine). Its peak use is 61.6 MiB.
+    from spreader_mj.machine import hopper as machine_hopper
+    study = Config().replace(run={"scene": "full"})
+    model, lay = build_hopper_model(study)
+    assert lay.generated == 4000
+    assert model.narena == machine_hopper.hopper_arena_bytes(model.nbody) < 1 << 30
+    assert model.narena >= 4.5 * 61.6 * 2**20  # the measured peak use, with a margin of about 5
+    big = study.replace(hopper={"parcel_diameter_m": 0.0153}, feed={"parcels_per_second": 2000})
+    assert build_hopper_model(big)[0].nbody == 8003  # compiles (MuJoCo's default arena could not be allocated)
+
+
+def test_a_pile_too_large_for_its_arena_is_refused_before_anything_runs(monkeypatch):
+    # With 1 byte a body pair, the 400-parcel pile cannot even be compiled (MuJoCo's forward
+    # pass at compile time needs ~3): a configuration error, exit 2, nothing run.
+    from spreader_mj.machine import hopper as machine_hopper
+    from spreader_mj.sim.hopper import HopperRun
+    monkeypatch.setattr(machine_hopper, "ARENA_MIN_BYTES", 1 << 16)
+    monkeypatch.setattr(machine_hopper, "ARENA_BYTES_PER_BODY_PAIR", 1)
+    config = Config().replace(run={"scene": "full", "duration_s": 0.5},
+                              hopper={"fill_time_s": 0.2, "baffle_open_time_s": 0.1})
+    with pytest.raises(ParameterError, match=r"arena .* is too small: .*raise hopper\.parcel_diameter_m"):
+        HopperRun(config)
+
+
+def test_an_arena_that_runs_out_while_the_pile_moves_stops_the_run_with_guard_hopper_memory(monkeypatch):
+    # The pile's peak need (4 bytes a pair) is reached as it moves, past a compile that fits:
+    # MuJoCo then raises its engine error from mj_step, here the one it raised for a
+    # 1.9 MB arena, on the fifth step.
+    import mujoco as mj
+    from spreader_mj.sim import hopper as sim_hopper
+    from spreader_mj.sim.simulation import simulate
+    message = ("Error: engine error: mj_stackAlloc: out of memory, stack overflow at mj_broadphase, line 1848\n"
+               "  max = 1934427, available = 604648, requested = 1284804, narena = 1934427")
+    config = Config().replace(run={"scene": "full", "duration_s": 0.5},
+                              hopper={"fill_time_s": 0.2, "baffle_open_time_s": 0.1})
+    real_step, hopper_steps = mj.mj_step, []
+
+    def step(m, d):
+        if m.opt.timestep == config.hopper.timestep_s:  # the hopper's model, not the unit's
+            hopper_steps.append(d.time)
+            if len(hopper_steps) == 5:
+                raise ValueError(message)
+        real_step(m, d)
+
+    monkeypatch.setattr(sim_hopper.mujoco, "mj_step", step)
+    monkeypatch.setenv("SPREADER_MJ_CACHE", "off")
+    result = simulate(config)
+    assert len(hopper_steps) == 5
+    assert result.stopped["guard"] == "hopper_memory"
+    assert "arena" in result.stopped["message"] and "hopper.parcel_diameter_m" in result.stopped["message"]

@@ -148,6 +148,21 @@ def hopper_contact(config: Config) -> dict:
     return dict(solref=[config.hopper.contact_timeconst_s, 1.0], solimp=[0.9, 0.95, 0.001, 0.5, 2.0])
 
 
+ARENA_BYTES_PER_BODY_PAIR = 20
+"""The hopper model's arena (MuJoCo's ``size memory``), per pair of its bodies. The pile's peak
+use grows with the square of its bodies (the broad-phase's buffers): 61.6 MiB at most for the
+study's pile of 4003 bodies filling and draining (4.03 bytes a body pair), 22.3 MiB for 2403
+(4.05), so 20 leaves a margin of about 5 (4.96). Left to MuJoCo (``memory`` -1), the study's pile reserved
+22.6 GiB: a machine with less memory than that cannot even build it."""
+ARENA_MIN_BYTES = 64 << 20
+"""Least arena of the hopper model (small piles)."""
+
+
+def hopper_arena_bytes(n_bodies: int) -> int:
+    """Arena (bytes) the hopper model of ``n_bodies`` bodies is compiled with (:data:`ARENA_BYTES_PER_BODY_PAIR`)."""
+    return max(ARENA_MIN_BYTES, ARENA_BYTES_PER_BODY_PAIR * n_bodies * n_bodies)
+
+
 def build_hopper_spec(config: Config) -> tuple[mujoco.MjSpec, HopperLayout]:
     """MjSpec of the hopper model: the full scene's hopper and one body per hopper parcel."""
     check_hopper(config)
@@ -183,6 +198,7 @@ def build_hopper_spec(config: Config) -> tuple[mujoco.MjSpec, HopperLayout]:
                              mass=lay.parcel_mass_kg, friction=[c.particle_friction, 0.005, 0.0001],
                              rgba=(0.6, 0.45, 0.25, 1.0), **contact)
         geom.contype, geom.conaffinity = 1, 3  # each other (bit 0) and the steel (bit 1)
+    spec.memory = hopper_arena_bytes(len(spec.bodies))
     return spec, lay
 
 

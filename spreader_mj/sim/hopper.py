@@ -92,7 +92,7 @@ from spreader_mj.machine import frames
 from spreader_mj.config.derived import class_probabilities, sphere_mass_kg, spreading_start_s
 from spreader_mj.sim.flight import FlightModel, step as flight_step
 from spreader_mj.config.landings import LandingSet
-from spreader_mj.machine.hopper import build_hopper_model, expected_outlet_flow_kgps
+from spreader_mj.machine.hopper import build_hopper_model, build_hopper_spec, expected_outlet_flow_kgps
 from spreader_mj.sim.feeding import FeedOutputs, FeedPlan
 from spreader_mj.sim.guards import GuardError
 from spreader_mj.config.files import json_clean
@@ -203,6 +203,16 @@ def landing_stats(rec: dict, rows: np.ndarray) -> dict | None:
 
 # -- the driver -------------------------------------------------------------------
 
+def _arena_error(exc: ValueError, *, arena_bytes: int, bodies: int) -> str | None:
+    """What to say of MuJoCo engine error ``exc`` if it is the hopper model's arena running out
+    (``machine.hopper.hopper_arena_bytes``), else None."""
+    if "out of memory" not in str(exc):
+        return None
+    return (f"the hopper model's {arena_bytes / 2**20:.1f} MiB arena (machine.hopper.ARENA_BYTES_PER_BODY_PAIR "
+            f"per pair of its {bodies} bodies) is too small: {str(exc).splitlines()[0]}; raise "
+            f"hopper.parcel_diameter_m (fewer, larger pile parcels)")
+
+
 class HopperRun:
     """Fill, baffle and outlet of the full machine, driven alongside the full scene's Stepper.
 
@@ -217,9 +227,16 @@ class HopperRun:
         if config.run.scene != "full":
             raise ParameterError(f"the hopper drives scene 'full', not {config.run.scene!r}")
         self.config = config
-        self.model, self.layout = build_hopper_model(config)
-        self.data = mujoco.MjData(self.model)
-        mujoco.mj_forward(self.model, self.data)
+        try:
+            self.model, self.layout = build_hopper_model(config)
+            self.data = mujoco.MjData(self.model)
+            mujoco.mj_forward(self.model, self.data)
+        except ValueError as exc:  # before anything ran: the configuration's pile does not fit
+            spec = build_hopper_spec(config)[0]
+            why = _arena_error(exc, arena_bytes=spec.memory, bodies=len(spec.bodies))
+            if why is None:
+                raise
+            raise ParameterError(why) from None
         lay, g = self.layout, config.geometry
         m = self.model
         self.rng = np.random.default_rng([config.run.seed, 8])
@@ -446,7 +463,13 @@ class HopperRun:
                 d.qpos[self.slide_q], d.qvel[self.slide_v] = q, v
             if h.conveyor_speed_mps > 0:
                 self._belt()
-            mujoco.mj_step(m, d)
+            try:
+                mujoco.mj_step(m, d)
+            except ValueError as exc:  # MuJoCo's engine errors; only the arena's is expected
+                why = _arena_error(exc, arena_bytes=m.narena, bodies=m.nbody)
+                if why is None:
+                    raise
+                raise GuardError("hopper_memory", float(d.time), why) from None
             self.hopper_steps += 1
         for warning in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
                         mujoco.mjtWarning.mjWARN_BADQACC):
