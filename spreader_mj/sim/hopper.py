@@ -206,7 +206,7 @@ def landing_stats(rec: dict, rows: np.ndarray) -> dict | None:
 def _arena_error(exc: ValueError, *, arena_bytes: int, bodies: int) -> str | None:
     """What to say of MuJoCo engine error ``exc`` if it is the hopper model's arena running out
     (``machine.hopper.hopper_arena_bytes``), else None."""
-    if "out of memory" not in str(exc):
+    if "out of memory" not in str(exc) and "Could not allocate memory" not in str(exc):
         return None
     return (f"the hopper model's {arena_bytes / 2**20:.1f} MiB arena (machine.hopper.ARENA_BYTES_PER_BODY_PAIR "
             f"per pair of its {bodies} bodies) is too small: {str(exc).splitlines()[0]}; raise "
