@@ -234,3 +234,9 @@ def test_run_command_says_when_the_pool_was_regrown(tmp_path, capsys, monkeypatc
     said = capsys.readouterr().out
     assert "pool regrown and the run restarted" in said
     assert f"size class {regrown[0]['size_class']} at {regrown[0]['time_s']:.3f} s: 2 → 4" in said
+
+
+def test_a_run_too_short_for_a_steady_window_says_so_on_its_first_line(tmp_path, capsys):
+    assert main(["run", "--duration", "0.1", "--out", str(tmp_path / "short")]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.endswith("no steady window (the run is too short: see below)"), first

@@ -114,9 +114,10 @@ def _se(value, se, unit="") -> str:
 def _print_summary(s: dict, out: Path) -> None:
     t, v, f, m = s["throw_distance_m"], s["exit_speed_mps"], s["fan_particles"], s["mass_balance_kg"]
     w = s["steady_window_s"]
+    window = (f"stream metrics over parcels fed in {w['start']:.2f}–{w['end']:.2f} s" if w["end"] > w["start"] else
+              "no steady window (the run is too short: see below)")
     print(f"run written to {out}/ ({s['particles_simulated']} parcels, {s['wall_time_s']:.1f} s wall "
-          f"for {s['sim_time_s']:.2f} s simulated); stream metrics over parcels fed in "
-          f"{w['start']:.2f}–{w['end']:.2f} s")
+          f"for {s['sim_time_s']:.2f} s simulated); {window}")
     if not s["particles_simulated"]:
         why = (" (scene full: the hopper's baffle opens at hopper.baffle_open_time_s and the parcels then "
                "fall to the discs)" if s.get("scene") == "full" else "")
