@@ -32,7 +32,7 @@ import sys
 from pathlib import Path
 
 from spreader_mj.cli import main as cli_main
-from spreader_mj.config.files import write_json
+from spreader_mj.config.files import write_atomic, write_json
 from spreader_mj.config.shipped import FULL_FEED, SHIPPED_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -56,7 +56,11 @@ def ship(run_dir: Path) -> Path:
     if code:
         raise SystemExit(code)
     # The header names the run directory it came from: a scratch path nobody else has.
-    out.write_text(out.read_text().replace(f"({run_dir},", "(tools/ship_full_feed.py, full_feed_measured.json,", 1))
+    text, scratch = out.read_text(), f"({run_dir},"
+    if scratch not in text:
+        raise SystemExit(f"{out}: its header does not name {run_dir} as `spreader-mj feed` writes it; "
+                         f"update ship() to the header's new form")
+    write_atomic(out, text.replace(scratch, "(tools/ship_full_feed.py, full_feed_measured.json,", 1))
     summary = json.loads((run_dir / "summary.json").read_text())
     measured = json.loads((run_dir / "feed_measured.json").read_text())
     write_json(SHIPPED_DIR / MEASURED, {
