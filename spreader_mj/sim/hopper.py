@@ -92,7 +92,7 @@ from spreader_mj.machine import frames
 from spreader_mj.config.derived import class_probabilities, sphere_mass_kg, spreading_start_s
 from spreader_mj.sim.flight import FlightModel, step as flight_step
 from spreader_mj.config.landings import LandingSet
-from spreader_mj.machine.hopper import build_hopper_model, build_hopper_spec, expected_outlet_flow_kgps
+from spreader_mj.machine.hopper import build_hopper_spec, expected_outlet_flow_kgps
 from spreader_mj.sim.feeding import FeedOutputs, FeedPlan
 from spreader_mj.sim.guards import GuardError
 from spreader_mj.config.files import json_clean
@@ -227,12 +227,12 @@ class HopperRun:
         if config.run.scene != "full":
             raise ParameterError(f"the hopper drives scene 'full', not {config.run.scene!r}")
         self.config = config
+        spec, self.layout = build_hopper_spec(config)
         try:
-            self.model, self.layout = build_hopper_model(config)
+            self.model = spec.compile()
             self.data = mujoco.MjData(self.model)
             mujoco.mj_forward(self.model, self.data)
         except ValueError as exc:  # before anything ran: the configuration's pile does not fit
-            spec = build_hopper_spec(config)[0]
             why = _arena_error(exc, arena_bytes=spec.memory, bodies=len(spec.bodies))
             if why is None:
                 raise
