@@ -261,15 +261,16 @@ def test_single_disc_console_says_the_two_disc_values_are_mirrored(tmp_path, cap
 def test_failed_directory_holds_what_readme_says_and_a_rerun_says_it_replaces_it(tmp_path, capsys):
     out = tmp_path / "tight"
     guard = ["--set", "solver.max_penetration_ratio=0.02"]
-    assert main(["run", "--duration", "0.1", "--out", str(out), *guard]) == 3
+    assert main(["run", "--duration", "0.2", "--out", str(out), *guard]) == 3
     failed = tmp_path / "tight.failed"
-    assert sorted(p.name for p in failed.iterdir()) == ["config.toml", "error.json", "events.npz", "model.xml"]
+    assert sorted(p.name for p in failed.iterdir()) == ["config.toml", "error.json", "events.npz", "landings.npz",
+                                                        "model.xml"]
     capsys.readouterr()
     assert main(["run", "--out", str(out), *TINY_RUN]) == 0
     assert f"note: {failed}/ of an earlier attempt is replaced by this run" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["tight"]
     # With a recording the note says that it goes too.
-    assert main(["run", "--duration", "0.1", "--out", str(out), "--force", "--rerun", *guard]) == 3
+    assert main(["run", "--duration", "0.2", "--out", str(out), "--force", "--rerun", *guard]) == 3
     assert (failed / "recording.rrd").is_file()
     capsys.readouterr()
     assert main(["run", "--out", str(out), "--force", *TINY_RUN]) == 0
@@ -308,6 +309,7 @@ def test_sweep_json_says_what_was_simulated_and_names_runs_of_an_earlier_grid(tm
     assert main([*small, "--scene", "single", "--tau", "70"]) == 0
     note = json.loads((out / "sweep.json").read_text())["preset_note"]
     assert "one disc, mirrored in x = 0" in note and "both discs" not in note and "drag on" in note
+    assert note.endswith("fed from a landing set")
     capsys.readouterr()
     assert main([*small, "--scene", "single", "--tau", "80"]) == 0
     err = capsys.readouterr().err
@@ -424,7 +426,7 @@ def test_run_directory_modes_follow_the_umask(tmp_path):
     try:
         assert main(["run", "--out", str(tmp_path / "r"), *TINY_RUN]) == 0
         assert main(["run", "--out", str(tmp_path / "g"), *TINY_RUN, "--set", "solver.max_penetration_ratio=0.02",
-                     "--duration", "0.1"]) == 3
+                     "--duration", "0.1", "--set", "feed.landings_file="]) == 3
     finally:
         os.umask(old)
     for directory in (tmp_path / "r", tmp_path / "g.failed"):

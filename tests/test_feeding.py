@@ -13,9 +13,12 @@ from spreader_mj.sim.feeding import RELEASE_ALTERNATIVES, FeedPlan, plan_feed, r
 from spreader_mj.sim.hopper import HopperRun
 from spreader_mj.config.params import Config, ParameterError
 
+BOX = Config().replace(feed={"landings_file": ""})
+"""The release box, which these tests measure (the default feed is the shipped landing set)."""
+
 
 def test_mass_fractions_hold_within_sampling_error():
-    config = Config().replace(run={"scene": "dual"})
+    config = BOX.replace(run={"scene": "dual"})
     plan = plan_feed(config, duration_s=10.0, seed=3)
     n = plan.size
     assert n == pytest.approx(2 * 10.0 * 1000, rel=1e-3)
@@ -31,7 +34,7 @@ def test_mass_fractions_hold_within_sampling_error():
 
 
 def test_parcel_mass_and_rate():
-    config = Config()
+    config = BOX
     # 6 kg/s for both discs, 1000 parcels/s per disc -> 3 g per parcel.
     assert parcel_mass_kg(config) == pytest.approx(0.003)
     t = release_times(config, duration_s=2.0, rng=np.random.default_rng(0))
@@ -44,7 +47,7 @@ def test_pulsed_feed_releases_at_the_set_blade_phase():
     omega = 700 * math.pi / 30
     period = 2 * math.pi / (4 * omega)
     for phase_deg, duty in ((45.0, 0.2), (10.0, 0.5), (80.0, 0.0)):
-        config = Config().replace(feed={"pulsed": True, "pulse_blade_phase_deg": phase_deg, "pulse_duty": duty})
+        config = BOX.replace(feed={"pulsed": True, "pulse_blade_phase_deg": phase_deg, "pulse_duty": duty})
         t = release_times(config, duration_s=1.0, rng=np.random.default_rng(0))
         past = np.degrees(math.radians(95.0) + omega * t) % 90.0
         lag = (past - phase_deg + 1e-6) % 90.0 - 1e-6  # blade turn since the pulse started (rounding at 0)
@@ -55,7 +58,7 @@ def test_pulsed_feed_releases_at_the_set_blade_phase():
 
 
 def test_release_points_lie_on_the_far_side_and_do_not_overlap():
-    config = Config().replace(run={"scene": "single"})
+    config = BOX.replace(run={"scene": "single"})
     plan = plan_feed(config, duration_s=0.5, seed=1)
     assert np.all(plan.disc == 1)
     # Far side (-y) near mid-height, inlet_gap_m off the face along x'.
@@ -73,7 +76,7 @@ FREE_FALL = {"inlet_velocity_mps": (0.17, -0.28, -2.50), "inlet_height_m": 0.03}
 
 
 def test_release_and_alternative_points_fill_the_release_box():
-    config = Config().replace(run={"scene": "dual"}, feed=FREE_FALL)
+    config = BOX.replace(run={"scene": "dual"}, feed=FREE_FALL)
     f, g = config.feed, config.geometry
     plan = plan_feed(config, duration_s=0.2, seed=2)
     assert plan.alt_pos_m.shape == (plan.size, RELEASE_ALTERNATIVES, 3)
@@ -103,7 +106,7 @@ def test_a_plane_patch_moving_along_its_normal_is_the_old_patch():
     # inlet_gap_m off the face and moves toward it, on both discs (the mirror image of −x′ is
     # the −x disc's −x′).
     a = math.radians(75)
-    config = Config().replace(run={"scene": "dual"}, feed={"inlet_height_m": 0.0,
+    config = BOX.replace(run={"scene": "dual"}, feed={"inlet_height_m": 0.0,
                                                           "inlet_velocity_mps": (2.5 * math.sin(a), 0.0, -2.5 * math.cos(a))})
     plan = plan_feed(config, duration_s=0.1, seed=1)
     radii = np.asarray(config.material.size_classes_mm)[plan.size_class] / 2000
@@ -132,7 +135,7 @@ def _overlaps(plan, radii) -> int:
 def test_a_falling_stream_through_the_peers_inlet_box_delivers_the_set_rate_without_overlaps():
     # 1000 parcels/s of 5 mm spheres falling straight down at 2.5 m/s through a box of
     # half-width 7.5 mm and 15 mm high: all 1000 fed in the second, none overlapping.
-    config = Config().replace(run={"scene": "single"}, material=PEER_INLET,
+    config = BOX.replace(run={"scene": "single"}, material=PEER_INLET,
                               feed={"parcels_per_second": 1000.0, "feed_spread_m": 0.0075, "inlet_height_m": 0.015,
                                     "inlet_velocity_mps": (0.0, 0.0, -2.5)})
     plan = plan_feed(config, duration_s=1.0, seed=4)
@@ -150,7 +153,7 @@ def test_an_inlet_too_slow_or_too_thin_for_its_feed_is_refused_naming_its_parame
     # The same falling stream through the plane patch (height 0) or at 0.3 m/s would fill
     # more of the box than random releases can clear.
     for feed in ({"inlet_height_m": 0.0}, {"inlet_velocity_mps": (0.0, 0.0, -0.3)}):
-        config = Config().replace(run={"scene": "single"}, material=PEER_INLET,
+        config = BOX.replace(run={"scene": "single"}, material=PEER_INLET,
                                   feed={"feed_spread_m": 0.0075, "inlet_height_m": 0.015,
                                         "inlet_velocity_mps": (0.0, 0.0, -2.5), **feed})
         with pytest.raises(ParameterError, match=r"feed\.inlet_velocity_mps = .*feed\.inlet_height_m = .*allowed: at most"):
@@ -164,7 +167,7 @@ def test_nothing_is_fed_at_inlets_in_the_full_scene():
 def test_a_plans_event_table_has_a_row_per_parcel_with_its_size_mass_and_count():
     # The inlets' feeder gives the stepper its event table: each planned parcel's disc and
     # size class diameter, the common parcel mass, and the real particles that mass makes.
-    config = Config().replace(run={"scene": "dual"})
+    config = BOX.replace(run={"scene": "dual"})
     plan = plan_feed(config, duration_s=0.2, seed=2)
     e = plan.event_table(config)
     assert len(e) == plan.size > 100 and set(e.disc.tolist()) == {1, -1}
@@ -180,7 +183,7 @@ def test_a_plans_event_table_has_a_row_per_parcel_with_its_size_mass_and_count()
 
 
 def test_each_scene_gets_its_feeder_and_spreading_starts_when_that_feeder_reaches_the_discs():
-    single = feeder_for(Config().replace(run={"scene": "single", "duration_s": 0.3}))
+    single = feeder_for(BOX.replace(run={"scene": "single", "duration_s": 0.3}))
     assert isinstance(single, FeedPlan) and single.size > 0 and single.spreading_start_s == 0.0
     config = Config().replace(run={"scene": "full", "duration_s": 0.3},
                               hopper={"fill_time_s": 0.1, "baffle_open_time_s": 0.15})

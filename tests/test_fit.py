@@ -134,6 +134,7 @@ def test_bad_measurements_are_refused(tmp_path, text, message):
 
 
 TINY = ["--scene", "single", "--duration", "0.2", "--set", "camera.snapshot_after_s=0.15", "--jobs", "2",
+        "--set", "feed.landings_file=",  # the release box, whose feed point these fits vary
         # a steady window that fits 0.2 s (the default one, 0.2 s to 0.25 s before the end, is empty)
         "--set", "measure.steady_start_s=0.02", "--set", "measure.steady_end_margin_s=0.05"]
 
@@ -209,7 +210,8 @@ def test_simulator_recovers_feed_point_from_its_own_measurements(tmp_path):
     rows = []
     for tau, rpm in [(70.0, 700.0), (85.0, 700.0), (70.0, 900.0), (85.0, 900.0)]:
         config = Config().replace(run={"duration_s": 0.5, "seed": 7}, camera={"snapshot_after_s": 0.4},
-                                  geometry={"tau_deg": tau}, operation={"speed_rpm": rpm}, feed=hidden,
+                                  geometry={"tau_deg": tau}, operation={"speed_rpm": rpm},
+                                  feed={**hidden, "landings_file": ""},
                                   measure={"steady_end_margin_s": 0.05})
         s = run_job(config, tmp_path / f"machine_tau{tau:g}_rpm{rpm:g}")
         fan = s["fan_particles"]
@@ -223,7 +225,7 @@ def test_simulator_recovers_feed_point_from_its_own_measurements(tmp_path):
     assert main(["fit", "--measured", str(measured), "--vary", "feed.feed_phi_deg=80:120",
                  "--vary", "feed.feed_radius_m=0.05:0.12", "--budget", "68", "--duration", "0.5",
                  "--set", "camera.snapshot_after_s=0.4", "--set", "measure.steady_end_margin_s=0.05",
-                 "--jobs", "2", "--out", str(out)]) == 0
+                 "--set", "feed.landings_file=", "--jobs", "2", "--out", str(out)]) == 0
     result = json.loads((out / "fit.json").read_text())
     for key, width in ((PHI, 40.0), (RADIUS, 0.07)):
         p = result["parameters"][key]

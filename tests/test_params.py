@@ -9,7 +9,7 @@ import pytest
 from spreader_mj.cli import main
 from spreader_mj.config.rules import RULE, Bounds
 from spreader_mj.config.values import parse_values
-from spreader_mj.config.params import Config, ParameterError, load_config, to_toml
+from spreader_mj.config.params import BOX_FIELDS, Config, ParameterError, load_config, to_toml
 
 
 def test_params_command_prints_toml_that_reads_back(tmp_path, capsys):
@@ -23,7 +23,7 @@ def test_params_command_prints_toml_that_reads_back(tmp_path, capsys):
 
 def test_to_toml_round_trips_every_field(tmp_path):
     config = Config().replace(material={"size_classes_mm": [2.0, 4.0], "mass_fractions": [0.5, 0.5]},
-                              run={"scene": "dual", "seed": 7})
+                              run={"scene": "dual", "seed": 7}, feed={"landings_file": ""})
     path = tmp_path / "c.toml"
     path.write_text(to_toml(config))
     assert load_config(path) == config
@@ -81,7 +81,8 @@ _EVERY_FIELD = [(s.name, f) for s in dataclasses.fields(Config)
 @pytest.mark.parametrize("section, f", _EVERY_FIELD, ids=[f"{s}.{f.name}" for s, f in _EVERY_FIELD])
 def test_to_toml_round_trips_each_field_bit_for_bit(tmp_path, section, f):
     value = _nearby(getattr(Config(), section), f)
-    config = Config().replace(**{section: {f.name: value}})
+    box = {"landings_file": ""} if section == "feed" and f.name in BOX_FIELDS else {}  # the landing set reads none
+    config = Config().replace(**{section: {f.name: value, **box}})
     assert getattr(getattr(config, section), f.name) == value != getattr(getattr(Config(), section), f.name)
     path = tmp_path / "c.toml"
     path.write_text(to_toml(config))

@@ -152,6 +152,7 @@ def test_a_rolling_coefficient_out_of_range_is_refused_and_nothing_written(tmp_p
 def test_soil_rolling_friction_serves_at_most_30_size_classes():
     from spreader_mj.config.params import ParameterError
     classes = {"size_classes_mm": tuple(1.0 + 0.1 * k for k in range(31)), "mass_fractions": (1.0,) * 31}
-    Config().replace(material=classes)  # without soil rolling friction any number will do
+    box = {"landings_file": ""}  # the shipped landing set holds the default classes only
+    Config().replace(material=classes, feed=box)  # without soil rolling friction any number will do
     with pytest.raises(ParameterError, match=r"material.size_classes_mm = .* at most 30 classes"):
-        Config().replace(material=classes, contact={"soil_rolling_friction": 0.18})
+        Config().replace(material=classes, contact={"soil_rolling_friction": 0.18}, feed=box)

@@ -12,12 +12,17 @@ from spreader_mj.cli import main
 from spreader_mj.sim.events import load_events
 from spreader_mj.sim.flight import FlightModel, fly_to_ground
 from spreader_mj.machine.model import build_model
+from spreader_mj.config.landings import landings_digest, read_landings
 from spreader_mj.config.params import Config, load_config
 from spreader_mj.sim.feeding import plan_feed
 from spreader_mj.sim.simulation import simulate
 from spreader_mj.sim.stepping import Stepper
 
 SHORT = {"run": {"scene": "single", "duration_s": 0.35}}
+BOX = {"feed": {"landings_file": ""}}
+"""The release box: the exit-speed and hand-off bounds below were derived on its stream."""
+ONSET_S = float(read_landings(Config().feed.landings_file).time_s.min())
+"""When the default feed (the shipped landing set) starts: its first measured arrival (0.14 s)."""
 
 
 @pytest.fixture(scope="module")
@@ -25,11 +30,17 @@ def short_run():
     return simulate(Config().replace(**SHORT))
 
 
+@pytest.fixture(scope="module")
+def box_run():
+    return simulate(Config().replace(**SHORT, **BOX))
+
+
 def test_every_particle_is_accounted_for(short_run):
     e = short_run.events
     assert short_run.stopped is None
     released = e.state != ev.PENDING
-    assert released.sum() > 300
+    # The default feed releases 1000 parcels/s from its onset on (Poisson: 3 sigma is ~15 %).
+    assert released.sum() > 0.85 * 1000 * (0.35 - ONSET_S)
     assert not np.any(e.state == ev.LOST)
     balance = metrics.mass_balance(e.subset(np.flatnonzero(released)), end_time_s=short_run.end_time_s)
     assert balance["lost"] == 0.0 and balance["airborne"] == 0.0
@@ -42,14 +53,20 @@ def test_every_particle_is_accounted_for(short_run):
 def test_all_thrown_mass_has_a_landing_point(short_run):
     e = short_run.events
     left = np.isfinite(e.exit_time_s)  # left the unit, thrown or not
-    assert left.sum() > 300
+    # Most of what was fed more than a residence (<= 0.06 s at 700 rpm) before the end has left.
+    assert left.sum() > 0.5 * np.sum(e.state != ev.PENDING)
     assert np.all(np.isfinite(e.land_pos_m[left])) and np.all(e.state[left] == ev.LANDED)
     assert np.all(e.land_pos_m[left, 2] == FlightModel.from_config(short_run.config).ground_z_m)
     assert np.all(e.land_time_s[left] > e.exit_time_s[left])
     late = e.land_time_s[left] > short_run.end_time_s
     assert late.sum() > 0 and short_run.stats["airborne_at_end_flown_on"] > 0
-    # What had not left the unit is reported there, not in the air.
-    assert np.all(e.state[~left & (e.state != ev.PENDING)] == ev.ON_UNIT)
+    # What had not left the unit is reported there, not in the air; what never touched it (the
+    # falling stream brings some parcels past the disc) landed without an exit record.
+    stayed = ~left & (e.state != ev.PENDING)
+    touched = np.isfinite(e.first_contact_time_s)
+    assert np.all(e.state[stayed & touched] == ev.ON_UNIT)
+    assert np.all(np.isin(e.state[stayed & ~touched], (ev.ON_UNIT, ev.LANDED)))  # still falling to it, or past it
+    assert np.any(e.state[stayed & ~touched] == ev.LANDED)
 
 
 @pytest.mark.slow
@@ -75,8 +92,8 @@ def test_throw_distance_does_not_depend_on_when_the_run_stops():
         assert abs(a[q] - b[q]) < 0.01, (q, a, b)
 
 
-def test_exit_speeds_are_physical_at_700_rpm(short_run):
-    e = short_run.events
+def test_exit_speeds_are_physical_at_700_rpm(box_run):
+    e = box_run.events
     thrown = np.isfinite(e.exit_time_s) & np.isfinite(e.first_contact_time_s)
     v = np.linalg.norm(e.exit_vel_mps[thrown], axis=1)
     assert len(v) > 100
@@ -94,8 +111,9 @@ def test_same_seed_same_numbers(short_run):
         assert np.array_equal(getattr(again.events, field), getattr(short_run.events, field), equal_nan=True)
 
 
-def test_handoff_changes_landing_and_fan_angles_less_than_stated(short_run):
+def test_handoff_changes_landing_and_fan_angles_less_than_stated(box_run):
     """The first 80 hand-offs of the short run, carried on inside MuJoCo to the ground, against the flight model."""
+    short_run = box_run
     config = short_run.config
     parcel, t0, pos, vel, angvel = (x[:80] for x in short_run.handoff)
     diam = short_run.events.diameter_m[parcel]
@@ -144,8 +162,12 @@ def _keep_in_mujoco(config, t0, pos, vel, angvel, diam, *, snapshot):
 def test_run_command_writes_a_complete_directory(tmp_path):
     out = tmp_path / "runs" / "short"
     assert main(["run", "--scene", "single", "--duration", "0.2", "--out", str(out), "--json"]) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["config.toml", "events.npz", "model.xml", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["config.toml", "events.npz", "landings.npz", "model.xml",
+                                                     "summary.json"]
     summary = json.loads((out / "summary.json").read_text())
+    # The default feed is the shipped landing set; the directory keeps a copy, which its config names.
+    shipped = Config().feed.landings_file
+    assert summary["feed_landings"]["sha256"] == landings_digest(shipped) == landings_digest(out / "landings.npz")
     for key in ("throw_distance_m", "exit_speed_mps", "fan_particles", "fan_snapshot", "mass_balance_kg",
                 "particles_simulated", "wall_time_s", "sim_time_s", "numerical_error", "on_unit_at_end"):
         assert key in summary
@@ -159,7 +181,8 @@ def test_run_command_writes_a_complete_directory(tmp_path):
     events = load_events(out / "events.npz")
     assert (events.state != ev.PENDING).sum() == summary["particles_simulated"]
     # config.toml repeats the run exactly.
-    assert load_config(out / "config.toml") == Config().replace(run={"scene": "single", "duration_s": 0.2})
+    assert load_config(out / "config.toml") == Config().replace(run={"scene": "single", "duration_s": 0.2},
+                                                                feed={"landings_file": str(out / "landings.npz")})
     again = tmp_path / "again"
     assert main(["run", "--config", str(out / "config.toml"), "--out", str(again)]) == 0
     assert load_events(again / "events.npz").exit_vel_mps.tobytes() == events.exit_vel_mps.tobytes()
@@ -178,7 +201,8 @@ def test_run_refuses_an_inlet_that_cannot_deliver_its_feed_and_writes_nothing(tm
     # A stream falling at 0.3 m/s cannot carry 1000 parcels/s of 5 mm spheres out of a
     # 15 mm box; a velocity component beyond 20 m/s is out of its range.
     out = tmp_path / "slow_inlet"
-    assert main(["run", "--duration", "0.2", "--out", str(out), "--set", "material.size_classes_mm=5",
+    assert main(["run", "--duration", "0.2", "--out", str(out), "--set", "feed.landings_file=",
+                 "--set", "material.size_classes_mm=5",
                  "--set", "material.mass_fractions=1", "--set", "feed.feed_spread_m=0.0075",
                  "--set", "feed.inlet_height_m=0.015", "--set", "feed.inlet_velocity_mps=0,0,-0.3"]) == 2
     err = capsys.readouterr().err
@@ -191,7 +215,7 @@ def test_run_refuses_an_inlet_that_cannot_deliver_its_feed_and_writes_nothing(tm
 
 def test_run_stopped_by_a_guard_leaves_no_complete_directory(tmp_path, capsys):
     out = tmp_path / "tight"
-    code = main(["run", "--duration", "0.1", "--out", str(out), "--set", "solver.max_penetration_ratio=0.02"])
+    code = main(["run", "--duration", "0.2", "--out", str(out), "--set", "solver.max_penetration_ratio=0.02"])
     assert code == 3
     assert not out.exists()
     error = json.loads((tmp_path / "tight.failed" / "error.json").read_text())
@@ -228,7 +252,7 @@ def test_run_command_says_when_the_pool_was_regrown(tmp_path, capsys, monkeypatc
     from spreader_mj.sim import simulation
     monkeypatch.setattr(simulation, "default_pool_sizes", lambda config: np.full(5, 2))
     out = tmp_path / "run"
-    assert main(["run", "--scene", "single", "--duration", "0.1", "--out", str(out)]) == 0
+    assert main(["run", "--scene", "single", "--duration", "0.2", "--out", str(out)]) == 0
     regrown = json.loads((out / "summary.json").read_text())["solver_checks"]["pool_regrown"]
     assert regrown and all(g["regrown_to"] == 2 * g["bodies_per_disc"] for g in regrown)
     said = capsys.readouterr().out

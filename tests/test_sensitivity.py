@@ -89,7 +89,7 @@ def test_sobol_uses_the_largest_power_of_two_that_fits():
 
 
 def test_ranges_are_checked_at_both_bounds():
-    base = Config()
+    base = Config().replace(feed={"landings_file": ""})
     assert parse_ranges(["feed.feed_phi_deg=85:105"], base) == [Factor("feed.feed_phi_deg", 85.0, 105.0)]
     with pytest.raises(ParameterError, match=r"contact\.steel_friction = 6 is out of range; allowed: \[0, 5\]"):
         parse_ranges(["contact.steel_friction=0.11:6"], base)
@@ -115,6 +115,7 @@ def test_metric_names_resolve_any_dotted_path():
 
 
 TINY = ["--scene", "single", "--duration", "0.2",
+        "--set", "feed.landings_file=",  # the release box, whose feed point these studies vary
         "--set", "camera.snapshot_after_s=0.15", "--jobs", "2",
         # a steady window that fits 0.2 s (the default one, 0.2 s to 0.25 s before the end, is empty)
         "--set", "measure.steady_start_s=0.02", "--set", "measure.steady_end_margin_s=0.05"]
@@ -161,3 +162,16 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, change, message)
     assert main(argv + change) == 2
     assert message in capsys.readouterr().err
     assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_varying_the_feed_point_of_the_default_landing_set_feed_is_refused(tmp_path, capsys):
+    # The default feed draws every parcel's place from the shipped landing set: a study of
+    # feed.feed_phi_deg there would vary nothing, so it is refused, saying how to get the box.
+    out = tmp_path / "study"
+    argv = ["sensitivity", "--vary", "feed.feed_phi_deg=85:105", "--metric", "exit_speed_mps.mean",
+            "--budget", "4", "--scene", "single", "--duration", "0.2", "--out", str(out)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "--vary feed.feed_phi_deg=85:105: feed.feed_phi_deg = 85 does nothing" in err
+    assert "--set feed.landings_file=" in err
+    assert not out.exists() and not list(tmp_path.iterdir())

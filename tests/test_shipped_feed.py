@@ -20,7 +20,8 @@ import pytest
 
 from spreader_mj.cli import main
 from spreader_mj.config.landings import read_landings
-from spreader_mj.config.params import load_config
+from spreader_mj.config.params import inlet_landings, load_config
+from spreader_mj.sim.feeding import plan_feed
 from spreader_mj.config.shipped import FULL_FEED, SHIPPED_DIR
 from spreader_mj.study.sweep import PRESETS, base_config
 from stream_checks import assert_same_elevation, assert_same_exit_speed, assert_same_fan_edges
@@ -77,15 +78,31 @@ def test_a_broken_copy_of_the_shipped_feed_is_refused_and_nothing_is_written(tmp
     assert not out.exists()
 
 
+def test_the_default_feed_of_the_cheap_scenes_is_the_shipped_set():
+    config = load_config()
+    assert config.feed.landings_file == "configs/full_feed_landings.npz"
+    for scene in ("single", "dual"):
+        assert inlet_landings(config.replace(run={"scene": scene})).resolve() == LANDINGS
+    assert inlet_landings(config.replace(run={"scene": "full"})) is None  # the hopper feeds it
+    plan = plan_feed(config, duration_s=0.4, seed=1)
+    states = read_landings(LANDINGS)
+    assert plan.time_s.min() >= states.time_s.min()  # from the first measured arrival on
+    # Every release is a measured state, put in its disc's axes: its speed is one of the set's.
+    measured = np.linalg.norm(states.vel_disc_mps, axis=1)
+    released = np.linalg.norm(plan.vel_mps, axis=1)
+    assert np.all(np.min(np.abs(released[:, None] - measured[None, :]), axis=1) < 1e-9)
+
+
 @pytest.mark.slow
-def test_a_dual_run_fed_from_the_shipped_set_throws_what_the_full_machine_threw(tmp_path):
-    """The shipped feed's purpose: a ``dual`` run of the full run's throw phase (4.5 s after the
-    opening), fed from the shipped set, gives the full run's exit speed, exit elevation and fan
-    edges (``full_feed_measured.json``), within the spreads of ``stream_checks``."""
+def test_the_default_dual_run_throws_what_the_full_machine_threw(tmp_path):
+    """The default feed's purpose: a default ``dual`` run of the full run's throw phase (4.5 s
+    after the opening), fed from the shipped set at the default 6 kg/s (the full run's steady
+    flow was 5.78 kg/s), gives the full run's exit speed, exit elevation and fan edges
+    (``full_feed_measured.json``), within the spreads of ``stream_checks``."""
     from spreader_mj.study.jobs import run_job
 
     full = MEASURED["full_run"]
-    config = base_config("full-feed", None, {"run": {"duration_s": 4.5}})
+    config = base_config("default", None, {"run": {"duration_s": 4.5}})
     dual = run_job(config, tmp_path / "dual")
     assert dual["removals"]["fraction_of_fed_mass"] <= 0.001
     assert_same_exit_speed(full, dual)

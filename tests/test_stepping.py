@@ -217,7 +217,7 @@ def test_feed_guard_fires_when_the_inlet_stays_blocked():
 
 
 def test_pool_reuse_loses_nothing():
-    config = Config().replace(run={"scene": "single", "duration_s": 0.6}, feed={"pool_size": 100})
+    config = Config().replace(run={"scene": "single", "duration_s": 0.6}, feed={"pool_size": 100, "landings_file": ""})
     result = simulate(config)
     assert result.stopped is None
     e = result.events
@@ -238,7 +238,7 @@ def test_mujoco_contact_dist_never_exceeds_the_true_signed_distance():
     # contacts whose -dist is deep enough; that is sound only if dist is never
     # above the true signed distance. Check it on every step of a crowded dual
     # run (particle-particle, blades, plates, ground) with small spheres in it.
-    config = Config().replace(run={"scene": "dual", "duration_s": 0.25})
+    config = Config().replace(run={"scene": "dual", "duration_s": 0.25}, feed={"landings_file": ""})  # from t = 0
     stepper, model, data = _planned(config, plan_feed(config, duration_s=0.25, seed=3))
     worst, checked, deepest = [-np.inf], [0], {True: 0.0, False: 0.0}
 
@@ -275,7 +275,8 @@ def test_no_tunnelling_of_the_smallest_spheres_at_900_rpm_up_to_the_largest_step
     config = Config().replace(run={"scene": "single", "duration_s": 0.12}, operation={"speed_rpm": 900},
                               material={"size_classes_mm": [1.25], "mass_fractions": [1.0]},
                               solver={"timestep_s": dt, "guard_interval_steps": 10},
-                              feed={"parcels_per_second": 2000}, contact={"friction_timeconst_s": 3.5 * dt})
+                              feed={"parcels_per_second": 2000, "landings_file": ""},
+                              contact={"friction_timeconst_s": 3.5 * dt})
     result = simulate(config)
     assert result.stopped is None, result.stopped
     assert result.stats["handoffs"] > 100  # the blades really threw them

@@ -69,6 +69,8 @@ def test_presets_and_precedence(tmp_path):
     assert (study.run.scene, study.flight.drag, study.camera.snapshot_after_s) == ("single", False, 1.0)
     default = base_config("default", None, {})
     assert (default.run.scene, default.flight.drag) == ("dual", True)
+    # The study set its feed point (the release box); the default feeds as the full machine does.
+    assert study.feed.landings_file == "" and default.feed.landings_file == "configs/full_feed_landings.npz"
     # Explicit settings beat the preset: a config file, then --set / flags.
     toml = tmp_path / "c.toml"
     toml.write_text("[flight]\ndrag = true\n[run]\nscene = \"dual\"\n")
@@ -79,7 +81,7 @@ def test_presets_and_precedence(tmp_path):
     assert sweep.axes == {TAU: [65.0, 90.0], RPM: [700.0]}
     cfg = sweep.configs["tau90_rpm700_r1"]
     assert cfg == Config().replace(geometry={"tau_deg": 90.0}, run={"scene": "single", "seed": 2},
-                                   flight={"drag": False})
+                                   flight={"drag": False}, feed={"landings_file": ""})
 
 
 @pytest.mark.parametrize("argv", [

@@ -36,6 +36,8 @@ DEFAULT_VARY = ["feed.feed_phi_deg=80:110", "feed.feed_radius_m=0.06:0.10", "fee
 DEFAULT_METRICS = ["fan_particles.inner_edge_deg", "fan_particles.outer_edge_deg", "exit_speed_mps.mean",
                    "throw_distance_m.p95"]
 HIDDEN = {"feed.feed_phi_deg": 100.0, "feed.feed_radius_m": 0.095}
+BOX = ["--set", "feed.landings_file="]
+"""The release box: the study varies, and the fit recovers, its feed point (the default landing set fixes it)."""
 FIT_CONDITIONS = [(70.0, 700.0), (85.0, 700.0), (70.0, 900.0), (85.0, 900.0)]
 
 
@@ -58,7 +60,7 @@ def _run_time(evaluations: Path) -> float:
 
 def study(out: Path, *, budget: int, duration: float, jobs: int) -> dict:
     cmd = [sys.executable, "-m", "spreader_mj.cli", "sensitivity", "--method", "morris", "--budget", str(budget),
-           "--duration", str(duration), "--scene", "single", "--jobs", str(jobs), "--out", str(out)]
+           "--duration", str(duration), "--scene", "single", "--jobs", str(jobs), "--out", str(out), *BOX]
     for v in DEFAULT_VARY:
         cmd += ["--vary", v]
     for m in DEFAULT_METRICS:
@@ -82,7 +84,7 @@ def fit(out: Path, *, budget: int, duration: float, snapshot: float, jobs: int) 
 
     t0 = time.perf_counter()
     rows = []
-    feed = {k.partition(".")[2]: v for k, v in HIDDEN.items()}
+    feed = {**{k.partition(".")[2]: v for k, v in HIDDEN.items()}, "landings_file": ""}
     for tau, rpm in FIT_CONDITIONS:
         config = Config().replace(run={"duration_s": duration, "seed": 7}, camera={"snapshot_after_s": snapshot},
                                   geometry={"tau_deg": tau}, operation={"speed_rpm": rpm}, feed=feed,
@@ -97,7 +99,7 @@ def fit(out: Path, *, budget: int, duration: float, snapshot: float, jobs: int) 
     with open(measured, "w", newline="") as f:
         csv.writer(f).writerows([["tau_deg", "speed_rpm", "metric", "value", "uncertainty"], *rows])
     cmd = [sys.executable, "-m", "spreader_mj.cli", "fit", "--measured", str(measured), "--budget", str(budget),
-           "--vary", "feed.feed_phi_deg=80:120", "--vary", "feed.feed_radius_m=0.05:0.12",
+           "--vary", "feed.feed_phi_deg=80:120", "--vary", "feed.feed_radius_m=0.05:0.12", *BOX,
            "--duration", str(duration), "--set", f"camera.snapshot_after_s={snapshot}",
            "--set", f"measure.steady_end_margin_s={FIT_END_MARGIN_S}", "--jobs", str(jobs),
            "--out", str(out / "fit")]

@@ -137,9 +137,12 @@ CASES = (
 
 
 def case_config(case: Case, base: Config | None = None, *, duration_s: float | None = None) -> Config:
-    """The case's configuration: scene ``single``, its overrides, the stiff constants at their minimum."""
+    """The case's configuration: scene ``single`` fed through the release box (the cases widen and
+    densify it, and change the sizes a landing set would fix), its overrides, the stiff constants
+    at their minimum."""
     base = base or Config()
-    over = _merge({"run": {"scene": "single", "duration_s": duration_s or case.duration_s}}, case.overrides)
+    over = _merge({"run": {"scene": "single", "duration_s": duration_s or case.duration_s},
+                   "feed": {"landings_file": ""}}, case.overrides)
     dt = over.get("solver", {}).get("timestep_s", base.solver.timestep_s)
     contact = over.get("contact", {})
     if "friction_timeconst_s" in contact and contact["friction_timeconst_s"] is None:

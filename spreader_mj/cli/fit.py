@@ -27,8 +27,10 @@ def register(subparsers) -> None:
                     "predictions at the τ/speed not measured), trials.csv and fit.png. Rerunning the same "
                     "command resumes (complete runs are not simulated again). Exit 2 for bad input (nothing "
                     "written), 1 if any simulation failed.",
-        epilog="Example: spreader-mj fit --measured photos.csv --vary feed.feed_phi_deg=80:110 --vary "
-               "feed.feed_radius_m=0.05:0.11 --budget 60 --duration 1.5 --out fits/prototype")
+        epilog="Example: spreader-mj fit --measured photos.csv --set feed.landings_file= --vary "
+               "feed.feed_phi_deg=80:110 --vary feed.feed_radius_m=0.05:0.11 --budget 60 --duration 1.5 "
+               "--out fits/prototype (the feed point is the release box's: feed.landings_file = '' replaces "
+               "the default landing set, which fixes it)")
     p.add_argument("--measured", metavar="FILE.csv", required=True, help="the measurements (see above)")
     p.add_argument("--vary", metavar="SECTION.FIELD=LO:HI", action="append", default=[], required=True,
                    help="a parameter to fit and its range, e.g. feed.feed_phi_deg=80:110 (repeatable)")

@@ -22,9 +22,10 @@ def register(subparsers) -> None:
                     "S1 and ST with 95 %% intervals), design.csv, sensitivity.json and sensitivity.png "
                     "(μ*–σ or S1/ST bars). Rerunning the same command skips complete runs. Exit 2 for bad input "
                     "(nothing written), 1 if any simulation failed.",
-        epilog="Example: spreader-mj sensitivity --vary feed.feed_phi_deg=85:105 --vary contact.steel_friction="
-               "0.11:0.7 --metric fan_particles.inner_edge_deg --metric throw_distance_m.p95 --method morris "
-               "--budget 30 --duration 1.5 --out studies/feed")
+        epilog="Example: spreader-mj sensitivity --set feed.landings_file= --vary feed.feed_phi_deg=85:105 --vary "
+               "contact.steel_friction=0.11:0.7 --metric fan_particles.inner_edge_deg --metric throw_distance_m.p95 "
+               "--method morris --budget 30 --duration 1.5 --out studies/feed (the feed point is the release "
+               "box's: feed.landings_file = '' replaces the default landing set, which fixes it)")
     p.add_argument("--vary", metavar="SECTION.FIELD=LO:HI", action="append", default=[], required=True,
                    help="a parameter and its range, e.g. feed.feed_phi_deg=85:105 (repeatable)")
     p.add_argument("--metric", metavar="NAME", action="append", default=[], required=True,

@@ -45,9 +45,11 @@ from pathlib import Path
 import numpy as np
 
 from spreader_mj.config.files import atomic_path
+from spreader_mj.config.shipped import resolve_landings_path
 
 FORMAT_VERSION = 1
 RUN_COPY = "landings.npz"
+DEFAULT_LANDINGS = "configs/full_feed_landings.npz"
 """Name of the copy of the landing set a run resampled in its run directory (its config.toml names it)."""
 FIELDS = {"pos_disc_m": 2, "vel_disc_mps": 2, "disc": 1, "diameter_m": 1, "mass_kg": 1, "time_s": 1}
 """Array name -> number of dimensions."""
@@ -99,7 +101,7 @@ def read_landings(path: str | Path) -> LandingSet:
         lacks an array, has arrays of inconsistent shapes, non-finite values,
         a disc other than ±1, non-positive diameters or masses, or no states.
     """
-    p = Path(path)
+    p = resolve_landings_path(path)
     if not p.is_file():
         raise ValueError(f"{p} does not exist")
     try:
@@ -141,13 +143,14 @@ def read_landings(path: str | Path) -> LandingSet:
 
 def landings_digest(path: str | Path) -> str:
     """The sha256 of a landing set file's bytes: what identifies the set wherever a copy of it lies."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    return hashlib.sha256(resolve_landings_path(path).read_bytes()).hexdigest()
 
 
-def landing_record(path: str | Path) -> dict:
-    """summary.json's ``feed_landings``: which landing set a run resampled, with its content hash."""
+def landing_record(path: str | Path, *, source: str | None = None) -> dict:
+    """summary.json's ``feed_landings``: which landing set a run resampled, with its content hash;
+    ``source`` is how the configuration named it (default: ``path``)."""
     landings = read_landings(path)
-    return {"source": str(path), "file": RUN_COPY, "sha256": landings_digest(path),
+    return {"source": str(path) if source is None else source, "file": RUN_COPY, "sha256": landings_digest(path),
             "states": landings.size,
             "states_per_disc": {"px": int(np.sum(landings.disc == 1)), "nx": int(np.sum(landings.disc == -1))},
             "definition": ("The measured arrival states (spreader_mj.config.landings) the inlets resampled; file is the "

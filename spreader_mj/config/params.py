@@ -23,10 +23,10 @@ from typing import Any, Mapping
 import numpy as np
 import tomli_w
 
-from spreader_mj.config.landings import read_landings
-from spreader_mj.config.shipped import landings_beside, resolve_config_path, shipped_names
+from spreader_mj.config.landings import DEFAULT_LANDINGS, read_landings
+from spreader_mj.config.shipped import landings_beside, resolve_config_path, resolve_landings_path, shipped_names
 from spreader_mj.config.rules import (NONNEGATIVE, POSITIVE, UNIT, Bounds, ParameterError, bounded, check_fields,
-                                      components, one_of, out_of_range)
+                                      components, one_of, out_of_range, shown)
 
 SCENES = ("particle", "single", "dual", "full")
 INTEGRATORS = ("Euler", "implicitfast", "implicit", "RK4")
@@ -223,9 +223,10 @@ class Feed:
     parcels_per_second: float = bounded(1000.0, 1.0, 1e6)
     """Simulated parcels per second per disc; each carries the mass it stands for."""
     feed_phi_deg: float = bounded(95.0, 0.0, 360.0)
-    """Assumption: angle φ_f on the face where the feed lands (0° top, 90° far side)."""
+    """Assumption, release box only (``landings_file = ""``): angle φ_f on the face where the feed
+    lands (0° top, 90° far side)."""
     feed_radius_m: float = bounded(0.08, NONNEGATIVE)
-    """Assumption: radius r_f on the face where the feed lands."""
+    """Assumption, release box only: radius r_f on the face where the feed lands."""
     feed_spread_m: float = bounded(0.03, NONNEGATIVE)
     """Half-width of the square inlet patch around the feed point (along the face's radial and
     tangential directions)."""
@@ -249,8 +250,8 @@ class Feed:
     mean arrival velocity of its steady window (default hopper, fill 0.6 s, opening at 0.4 s,
     398 arrivals, standard deviations (0.23, 0.26, 0.43); docs/parameters.md), 2.5 m/s down,
     a fall of about 0.32 m, slightly outward (+x on disc_px) and toward the far side (−y). It
-    is not yet the default: with it five tests of the default run's physics fail
-    (docs/parameters.md)."""
+    is not the box's default, which keeps the release its figures were measured with: the
+    physical default feed is the landing set (landings_file; docs/parameters.md)."""
     pulsed: bool = False
     """Release in step with the blades instead of continuously."""
     pulse_blade_phase_deg: float = bounded(45.0, 0.0, 360.0, hi_inclusive=False)
@@ -259,13 +260,19 @@ class Feed:
     pulse_duty: float = bounded(0.2, UNIT)
     """With pulsed: the share of each blade-passing period over which a pulse's parcels are
     released (0: all at once, an instantaneous pulse)."""
-    landings_file: str = ""
+    landings_file: str = DEFAULT_LANDINGS
     """A measured landing set (``feed_landings.npz`` of a ``full`` run, :mod:`spreader_mj.config.landings`)
-    the inlets draw from instead of the square patch: each parcel's size, release position and
+    the inlets of the single and dual scenes draw from: each parcel's size, release position and
     velocity are one measured arrival state of its disc, in that disc's axes, so a set measured
-    on one disc feeds the other mirrored. Empty: the patch's release box (feed_phi_deg,
-    feed_radius_m, feed_spread_m, inlet_gap_m, inlet_height_m, inlet_velocity_mps). A relative path in a TOML file is relative to
-    that file's directory."""
+    on one disc feeds the other mirrored. Default: the set measured once on the ``full`` scene
+    and shipped with the package (``configs/full_feed_landings.npz``, which names the shipped file
+    wherever no such file exists; docs/full_machine.md): the cheap scenes are fed as the
+    hopper feeds the discs, and reproduce the full machine's exit speed, elevation and fan edges.
+    It holds the default size classes only, and the box fields (:data:`BOX_FIELDS`) do nothing
+    with it; both are refused. Empty: the release box (feed_phi_deg, feed_radius_m,
+    feed_spread_m, inlet_gap_m, inlet_height_m, inlet_velocity_mps), the reference study's feed
+    point (sweep preset ``study``). A relative path in a TOML file is relative to that file's
+    directory. The full and particle scenes ignore the default and refuse any other set."""
     landings_timing: str = one_of("steady", LANDINGS_TIMINGS)
     """With landings_file: "steady" releases at parcels_per_second (continuous or pulsed) states
     resampled (mass-weighted, with replacement) from the set's steady window; "measured" replays
@@ -505,8 +512,11 @@ def validate(config: Config) -> Config:
         steps = Bounds(2 * s.timestep_s, math.inf, hi_inclusive=False, lo_name="2 * solver.timestep_s")
         _fail("contact", "friction_timeconst_s", config.contact.friction_timeconst_s, steps.text())
     _check_pattern(config.pattern)
-    if config.feed.landings_file:
+    if config.feed.landings_file and not (config.feed.landings_file == DEFAULT_LANDINGS
+                                          and config.run.scene not in INLET_SCENES):
         _check_landings(config)
+    if inlet_landings(config) is not None:
+        _check_box_unused(config.feed)
     return config
 
 
@@ -525,12 +535,44 @@ def _check_pattern(p: Pattern) -> None:
         _fail("pattern", "cv_limits_pct", p.cv_limits_pct, f"one or more limits in {limit.text()} %")
 
 
+INLET_SCENES = ("single", "dual")
+"""The scenes whose discs are fed by inlets (:mod:`spreader_mj.sim.feeding`); the ``full`` scene's
+hopper feeds its own, and the ``particle`` scene holds one sphere."""
+
+
+def inlet_landings(config: Config) -> Path | None:
+    """The landing set file the inlets of ``config`` draw from (``feed.landings_file`` resolved, a
+    shipped name included), or None: they release from the box, or the scene has no inlets (the
+    default set is then ignored, as every other ``[feed]`` value is)."""
+    if not config.feed.landings_file or config.run.scene not in INLET_SCENES:
+        return None
+    return resolve_landings_path(config.feed.landings_file)
+
+
+BOX_FIELDS = ("feed_phi_deg", "feed_radius_m", "feed_spread_m", "inlet_gap_m", "inlet_height_m", "inlet_velocity_mps")
+"""``[feed]`` fields of the release box, which a landing-set inlet does not read: the set gives
+every parcel's position and velocity."""
+
+BOX_ADVICE = "feed.landings_file = '' feeds through the release box instead (--set feed.landings_file=)"
+
+
+def _check_box_unused(f: Feed) -> None:
+    """A box field set away from its default while a landing set feeds would silently do nothing."""
+    default = Feed()
+    for name in BOX_FIELDS:
+        if getattr(f, name) != getattr(default, name):
+            raise ParameterError(
+                f"feed.{name} = {shown(getattr(f, name))} does nothing while the inlets draw from the landing set "
+                f"feed.landings_file = {f.landings_file!r} (the default, measured on the full machine: "
+                f"docs/full_machine.md); leave feed.{name} at {shown(getattr(default, name))}, or: {BOX_ADVICE}")
+
+
 def _check_landings(config: Config) -> None:
     """``feed.landings_file``: a readable landing set whose sizes are this run's size classes."""
     path = config.feed.landings_file
-    if config.run.scene not in ("single", "dual"):
-        _fail("feed", "landings_file", path, f"'' for scene {config.run.scene!r} (only the single and dual "
-              f"scenes have inlets; the full scene is fed by its hopper)")
+    if config.run.scene not in INLET_SCENES:
+        _fail("feed", "landings_file", path, f"'' or the default {DEFAULT_LANDINGS!r} for scene "
+              f"{config.run.scene!r} (only the single and dual scenes have inlets; the full scene is fed by its hopper)")
     try:
         landings = read_landings(path)
     except ValueError as exc:
@@ -538,8 +580,10 @@ def _check_landings(config: Config) -> None:
     classes = np.asarray(config.material.size_classes_mm, float) / 1000
     known = np.isclose(landings.diameter_m[:, None], classes[None, :], rtol=1e-6, atol=0).any(axis=1)
     if not known.all():
-        _fail("feed", "landings_file", path, f"a landing set whose diameters are material.size_classes_mm "
-              f"(it holds {1000 * landings.diameter_m[~known][0]:g} mm)")
+        held = ", ".join(f"{1000 * d:g}" for d in np.unique(landings.diameter_m))
+        _fail("feed", "landings_file", path, f"a landing set whose diameters are material.size_classes_mm = "
+              f"{shown(config.material.size_classes_mm)} (it holds {held} mm); to feed other sizes, measure a "
+              f"set of them with `spreader-mj feed`, or: {BOX_ADVICE}")
     f = config.feed
     parcel = f.feed_rate_kgps / 2 / f.parcels_per_second  # as feeding.parcel_mass_kg
     if f.landings_timing == "measured" and not np.allclose(landings.mass_kg, parcel, rtol=1e-3, atol=0):

@@ -143,15 +143,18 @@ def allowed(owner: Any, name: str) -> str:
     return "one of " + ", ".join(rule)
 
 
+def shown(value: Any) -> str:
+    """``value`` as the errors quote it: numbers short, sequences of numbers in parentheses."""
+    if isinstance(value, numbers.Real) and not isinstance(value, bool):
+        return _number(value)
+    if isinstance(value, (tuple, list)) and all(isinstance(v, numbers.Real) for v in value):
+        return "(" + ", ".join(_number(v) for v in value) + ")"
+    return repr(value)
+
+
 def out_of_range(label: str, value: Any, allowed_text: str) -> ParameterError:
     """The error of every range check: names the parameter, its value and what is allowed."""
-    if isinstance(value, numbers.Real) and not isinstance(value, bool):
-        shown = _number(value)
-    elif isinstance(value, (tuple, list)) and all(isinstance(v, numbers.Real) for v in value):
-        shown = "(" + ", ".join(_number(v) for v in value) + ")"
-    else:
-        shown = repr(value)
-    return ParameterError(f"{label} = {shown} is out of range; allowed: {allowed_text}")
+    return ParameterError(f"{label} = {shown(value)} is out of range; allowed: {allowed_text}")
 
 
 def check_fields(obj: Any, *, prefix: str = "") -> None:

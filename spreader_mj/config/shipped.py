@@ -52,6 +52,26 @@ def landings_beside(tables: dict[str, Any], directory: Path) -> dict[str, Any]:
     relative to that directory: a file a config names lives beside it (a run directory's
     config.toml and its landing set, a shipped feed and its set). Changes ``tables`` in place."""
     feed = tables.get("feed")
-    if isinstance(feed, dict) and isinstance(feed.get("landings_file"), str) and feed["landings_file"]:
-        feed["landings_file"] = str(directory / feed["landings_file"])
+    value = feed.get("landings_file") if isinstance(feed, dict) else None
+    if isinstance(value, str) and value and not _names_shipped(value, directory):
+        feed["landings_file"] = str(directory / value)
     return tables
+
+
+def resolve_landings_path(value: str | Path) -> Path:
+    """The landing set file ``value`` names: ``value`` itself if it exists; else, for
+    ``configs/NAME``, the shipped ``NAME`` (as the default ``feed.landings_file`` names the shipped
+    set in a checkout and an installed package alike); else ``value`` unchanged, for the reader's
+    "does not exist" message."""
+    p = Path(value)
+    if p.exists() or p.parent != Path("configs"):
+        return p
+    shipped = SHIPPED_DIR / p.name
+    return shipped if shipped.is_file() else p
+
+
+def _names_shipped(value: str, directory: Path) -> bool:
+    """Whether ``value``, found in a file in ``directory``, names a shipped landing set
+    (``configs/NAME``) and no file beside that file: the default ``feed.landings_file`` written
+    into any TOML keeps naming the shipped set."""
+    return not (directory / value).exists() and resolve_landings_path(value).resolve().parent == SHIPPED_DIR

@@ -32,7 +32,7 @@ from spreader_mj.machine import frames
 from spreader_mj.config.landings import LandingSet, read_landings
 from spreader_mj.machine.model import scene_sides
 from spreader_mj.config.derived import class_probabilities, inlet_velocity_mps, parcel_mass_kg, sphere_mass_kg
-from spreader_mj.config.params import Config, ParameterError
+from spreader_mj.config.params import Config, ParameterError, inlet_landings
 from spreader_mj.sim import events as ev
 
 
@@ -231,7 +231,8 @@ def plan_feed(config: Config, *, duration_s: float, seed: int) -> FeedPlan:
     stream, and the fan at the snapshot depends on how long it has run.
     """
     f = config.feed
-    landings = read_landings(f.landings_file) if f.landings_file else None
+    path = inlet_landings(config)
+    landings = read_landings(path) if path is not None else None
     parts = []
     for side in fed_discs(config):
         streams = feed_streams(seed, side=side)

@@ -986,7 +986,8 @@ def feed_settings(measured: dict, config: Config | None = None, *, disc: str = "
     ``inlet_velocity_mps`` = the mean landing velocity (``vel_disc_mps_mean``)
     in world axes as on the +x disc (the inlet mirrors it onto the −x disc);
     ``feed_rate_kgps`` = the mass reaching the unit per second (both discs);
-    ``parcels_per_second`` such that a parcel carries the full run's parcel mass.
+    ``parcels_per_second`` such that a parcel carries the full run's parcel mass;
+    ``landings_file`` = "" (the release box, not the default landing set).
     """
     stats = (measured.get("landing") or {}).get(disc)
     if not stats:
@@ -1006,6 +1007,7 @@ def feed_settings(measured: dict, config: Config | None = None, *, disc: str = "
     # keep the square patch on the face: no release beyond the rim or across the centre
     spread = min(spread, rim - stats["radius_m_mean"] - largest, stats["radius_m_mean"])
     out = {
+        "landings_file": "",
         "feed_phi_deg": round(stats["phi_deg_mean"], 3),
         "feed_radius_m": round(stats["radius_m_mean"], 5),
         "feed_spread_m": round(spread, 5),

@@ -484,9 +484,12 @@ JET_SNAPSHOT_S = 0.25
 
 
 def jet_config(config: Config, *, duration_s: float = JET_DURATION_S, seed: int = 1) -> Config:
-    """Scene ``single`` for ``duration_s`` with the snapshot inside the run; the feed as configured."""
+    """Scene ``single`` for ``duration_s`` with the snapshot inside the run, fed through the
+    configured release box: it feeds from t = 0, where a landing set's stream would arrive
+    0.14 s into a 0.3 s jet (the accuracy figures are the solver's, measured on this jet)."""
     return config.replace(run={"scene": "single", "duration_s": duration_s, "seed": seed},
-                          camera={"snapshot_after_s": min(JET_SNAPSHOT_S, duration_s)})
+                          camera={"snapshot_after_s": min(JET_SNAPSHOT_S, duration_s)},
+                          feed={"landings_file": ""})
 
 
 JET_METRICS = ("exit_speed_mean_mps", "exit_speed_p5_mps", "exit_speed_p95_mps",

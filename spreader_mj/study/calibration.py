@@ -133,7 +133,8 @@ def _surface_scene(config: Config, pair: str, diameter_m: float, start_gap_m: fl
     elif pair == "soil":
         level = _soil_level(config)
         # The probe sphere is the one size class, so the ground's class-0 plane is its own.
-        config = config.replace(material={"size_classes_mm": (diameter_m * 1000,), "mass_fractions": (1.0,)})
+        config = config.replace(material={"size_classes_mm": (diameter_m * 1000,), "mass_fractions": (1.0,)},
+                                feed={"landings_file": ""})  # no inlet here; a landing set holds other sizes
         add_ground(spec, config)
         _add_sphere(spec, config, "p0", diameter_m, (0, 0, level + r + start_gap_m))
     elif pair == "particle":

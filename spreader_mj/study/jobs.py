@@ -39,7 +39,7 @@ from typing import Callable
 
 from spreader_mj.sim.events import save_events
 from spreader_mj.config.landings import RUN_COPY, landing_record, write_landings
-from spreader_mj.config.params import Config, to_toml
+from spreader_mj.config.params import Config, inlet_landings, to_toml
 from spreader_mj.config.files import current_umask, write_json
 from spreader_mj.study.rundir import staged_directory
 from spreader_mj.sim.simulation import simulate
@@ -99,9 +99,10 @@ def _write_run(config: Config, out: Path, tmp: Path, *, t0: float, render: bool,
     for name, landing_set in fed.landing_files.items():
         write_landings(tmp / name, landing_set)
     landings = None
-    if config.feed.landings_file:  # the run directory keeps the landing set its inlets resampled
-        landings = landing_record(config.feed.landings_file)
-        shutil.copyfile(config.feed.landings_file, tmp / RUN_COPY)
+    source = inlet_landings(config)
+    if source is not None:  # the run directory keeps the landing set its inlets resampled
+        landings = landing_record(source, source=config.feed.landings_file)
+        shutil.copyfile(source, tmp / RUN_COPY)
         repeat = dataclasses.replace(config, feed=dataclasses.replace(config.feed, landings_file=RUN_COPY))
         (tmp / "config.toml").write_text(to_toml(repeat))
     else:

@@ -55,8 +55,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from spreader_mj.config.values import parse_values
-from spreader_mj.config.params import (SCENES, Config, ParameterError, Run, from_dict, load_config, merge_tables, to_dict,
-                                       validate)
+from spreader_mj.config.params import (INLET_SCENES, SCENES, Config, ParameterError, Run, from_dict, inlet_landings,
+                                       load_config, merge_tables, to_dict, validate)
 from spreader_mj.config.rules import Bounds, field_bounds, out_of_range
 from spreader_mj.config.files import TEMP_SUFFIX, atomic_path, write_atomic, write_json
 from spreader_mj.config.shipped import FULL_FEED, STUDY_DEM, shipped_tables
@@ -74,30 +74,32 @@ AXIS_COLUMNS = {TAU: "tau_deg", RPM: "speed_rpm"}
 _DEFAULT_PRESET = {"run": {"scene": "dual"}, "flight": {"drag": True}}
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "default": _DEFAULT_PRESET,
-    "study": {"run": {"scene": "single"}, "flight": {"drag": False}, "camera": {"snapshot_after_s": 1.0}},
+    "study": {"run": {"scene": "single"}, "flight": {"drag": False}, "camera": {"snapshot_after_s": 1.0},
+              "feed": {"landings_file": ""}},
     "study-dem": merge_tables(merge_tables({}, _DEFAULT_PRESET), shipped_tables(STUDY_DEM)),
     "full-feed": merge_tables(merge_tables({}, _DEFAULT_PRESET), shipped_tables(FULL_FEED)),
 }
 """Sweep presets, applied under the config file, ``--set`` and the flags.
 
-``default``: the most faithful physics, air drag on and both discs simulated
-together. ``study``: the study's conditions, no drag, one disc mirrored in
-x = 0 for the two-disc angles, the snapshot 1 s after spreading starts.
+``default``: the most faithful physics, air drag on, both discs simulated
+together and fed as the full machine feeds them (the default feed, the
+shipped landing set). ``study``: the study's conditions, no drag, one disc
+mirrored in x = 0 for the two-disc angles, the snapshot 1 s after spreading
+starts, fed through the release box at the study's feed point.
 ``study-dem``: ``default`` with the study's DEM contact table, the shipped
 ``configs/study_dem.toml`` (for the study's conditions with it: ``--preset
-study --config configs/study_dem.toml``). ``full-feed``: ``default`` fed as the
-full machine feeds its discs, from the landing set of the shipped
-``configs/full_feed.toml`` (its feed point, spread and rate are the hopper's,
-so ``feed.feed_phi_deg``, ``feed_radius_m`` and ``feed_spread_m`` do nothing there).
+study --config configs/study_dem.toml``). ``full-feed``: ``default`` at the
+full run's measured feed rate too (5.78 kg/s, ``configs/full_feed.toml``).
 """
 
 PRESET_NOTES = {
-    "default": "drag on; both discs simulated together (two-disc angles direct)",
-    "study": "no drag; one disc, mirrored in x = 0 for the two-disc angles; snapshot 1 s after spreading starts",
+    "default": "drag on; both discs simulated together (two-disc angles direct); fed from the landing set "
+               "measured on the full machine",
+    "study": "no drag; one disc, mirrored in x = 0 for the two-disc angles; snapshot 1 s after spreading starts; "
+             "fed through the release box at the study's feed point",
     "study-dem": "as default, with the study's DEM contact table (configs/study_dem.toml: steel friction 0.70, "
                  "rolling friction 0.11 / 0.10 / 0.18 with steel / particles / soil)",
-    "full-feed": "as default, fed from the landing set measured once on the full machine "
-                 "(configs/full_feed.toml; the hopper sets the feed point and rate)",
+    "full-feed": "as default, at the full run's measured feed rate (configs/full_feed.toml: 5.78 kg/s)",
 }
 
 SUMMARY_CSV, CURVES_CSV, SWEEP_JSON, FAILURES_JSON = "summary.csv", "curves.csv", "sweep.json", "failures.json"
@@ -227,7 +229,9 @@ def conditions_note(config: Config) -> str:
     parts = ["drag on" if config.flight.drag else "no drag",
              "both discs simulated together (two-disc angles direct)" if config.run.scene in ("dual", "full")
              else "one disc, mirrored in x = 0 for the two-disc angles",
-             f"snapshot {config.camera.snapshot_after_s:g} s after spreading starts"]
+             f"snapshot {config.camera.snapshot_after_s:g} s after spreading starts",
+             "fed from a landing set" if inlet_landings(config) is not None else
+             ("fed through the release box" if config.run.scene in INLET_SCENES else "fed by the hopper")]
     return "; ".join(parts)
 
 
