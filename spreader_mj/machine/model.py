@@ -51,7 +51,8 @@ import numpy as np
 from spreader_mj.machine import frames
 from spreader_mj.config.files import write_atomic
 from spreader_mj.config.derived import inlet_velocity_mps
-from spreader_mj.config.params import SCENES, Config, Run
+from spreader_mj.config.landings import read_landings
+from spreader_mj.config.params import SCENES, Config, Run, inlet_landings
 from spreader_mj.config.rules import allowed, out_of_range
 from spreader_mj.machine.hopper import add_hopper, unit_pool_demand
 from spreader_mj.machine.parts import (BIT_PARTICLE, BIT_STATIC, BLADE_RGBA, GROUND_RGBA, PARK_HEIGHT_M, PARK_SPACING_M,
@@ -104,17 +105,49 @@ def unit_residence_s(config: Config) -> float:
     least 0.5 m/s), half a blade-passing period waiting for a blade, the slide
     out along it (acosh(R / r_f) / ω, a frictionless radial blade from the feed
     radius, at least R/10), and the flight out to the hand-off distance at ωR.
-    At 700 rpm and the default feed that is 0.050 s (measured: 0.039 s, the
+    At 700 rpm and the release box that is 0.050 s (measured: 0.039 s, the
     mean live count over the feed rate); at 300 rpm 0.10 s, at 1500 rpm 0.030 s.
+    A landing-set feed (:func:`~spreader_mj.config.params.inlet_landings`) takes
+    the fall and the slide from its steady states, mass-weighted: each state
+    falls from its height over the blade tops (they catch it there) at its
+    speed toward the face, and slides from its radius. At 700 rpm and the
+    default (shipped) set that is 0.074 s (measured: 0.067 s), at 900 rpm
+    0.068 s (0.060 s), at 500 rpm 0.084 s.
     """
     g, f = config.geometry, config.feed
     omega = config.operation.omega_radps
-    face_normal = frames.disc_axes(side=1, tilt_rad=math.radians(g.disc_tilt_deg))[0]
-    fall = (f.inlet_gap_m + f.inlet_height_m) / max(-float(inlet_velocity_mps(config, side=1) @ face_normal), 0.5)
     wait = math.pi / (g.blades_per_disc * omega)
-    slide = math.acosh(g.disc_radius_m / max(min(f.feed_radius_m, g.disc_radius_m), 0.1 * g.disc_radius_m)) / omega
     out = config.flight.handoff_clearance_m / (omega * g.disc_radius_m)
-    return fall + wait + slide + out
+    path = inlet_landings(config)
+    if path is None:
+        face_normal = frames.disc_axes(side=1, tilt_rad=math.radians(g.disc_tilt_deg))[0]
+        fall = (f.inlet_gap_m + f.inlet_height_m) / max(-float(inlet_velocity_mps(config, side=1) @ face_normal), 0.5)
+        return fall + wait + _slide_s(config, np.array([f.feed_radius_m])).item() + out
+    states = read_landings(path).steady()
+    above_blades = np.maximum(states.pos_disc_m[:, 0] - g.blade_height_m, 0.0)
+    fall = above_blades / np.maximum(-states.vel_disc_mps[:, 0], 0.5)
+    radius = np.hypot(states.pos_disc_m[:, 1], states.pos_disc_m[:, 2])
+    return float(np.average(fall + _slide_s(config, radius), weights=states.mass_kg)) + wait + out
+
+
+def _slide_s(config: Config, radius_m: np.ndarray) -> np.ndarray:
+    """Time to slide out along a frictionless radial blade from ``radius_m`` (at least R/10) to the rim."""
+    rim = config.geometry.disc_radius_m
+    return np.arccosh(rim / np.clip(radius_m, 0.1 * rim, rim)) / config.operation.omega_radps
+
+
+def _feed_fractions(config: Config) -> np.ndarray:
+    """(C,) share of the fed parcels in each size class: the material's mass fractions, or a
+    landing-set feed's own (mass-weighted steady states, as the inlets resample them)."""
+    path = inlet_landings(config)
+    if path is None:
+        fractions = np.asarray(config.material.mass_fractions, float)
+        return fractions / fractions.sum()
+    states = read_landings(path).steady()
+    sizes = np.asarray(config.material.size_classes_mm, float) / 1000
+    cls = np.argmin(np.abs(states.diameter_m[:, None] - sizes[None, :]), axis=1)
+    mass = np.bincount(cls, weights=states.mass_kg, minlength=len(sizes))
+    return mass / mass.sum()
 
 
 def default_pool_sizes(config: Config) -> np.ndarray:
@@ -131,8 +164,7 @@ def default_pool_sizes(config: Config) -> np.ndarray:
     that holds more: :func:`~spreader_mj.sim.simulation.simulate` regrows a
     class that runs dry and starts again, which gives the same result.
     """
-    fractions = np.asarray(config.material.mass_fractions, float)
-    fractions = fractions / fractions.sum()
+    fractions = _feed_fractions(config)
     residence_s = unit_residence_s(config) if config.flight.handoff else 2.5
     rate = config.feed.parcels_per_second
     if config.run.scene == "full":
