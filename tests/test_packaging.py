@@ -75,5 +75,9 @@ def test_wheel_ships_the_full_machine_feed_with_its_landing_set(wheel, tmp_path)
             "from spreader_mj.config.landings import read_landings;"
             "c = load_config('configs/full_feed.toml'); assert c.feed.landings_file.startswith(sys.argv[1]), c.feed;"
             "assert read_landings(c.feed.landings_file).size > 1000;"
-            "assert base_config('full-feed', None, {}).feed == c.feed")
+            "assert base_config('full-feed', None, {}).feed == c.feed;"
+            # the default feed names the wheel's set too, and a run's plan draws from it
+            "from spreader_mj.config.params import Config, inlet_landings; from spreader_mj.sim.feeding import plan_feed;"
+            "p = inlet_landings(Config()); assert str(p.resolve()).startswith(sys.argv[1]), p;"
+            "assert plan_feed(Config(), duration_s=0.3, seed=1).size > 100")
     _in_wheel(site, code, cwd=tmp_path)
