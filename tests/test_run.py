@@ -264,3 +264,25 @@ def test_a_run_too_short_for_a_steady_window_says_so_on_its_first_line(tmp_path,
     assert main(["run", "--duration", "0.1", "--out", str(tmp_path / "short")]) == 0
     first = capsys.readouterr().out.splitlines()[0]
     assert first.endswith("no steady window (the run is too short: see below)"), first
+
+
+def test_parcels_that_fall_past_the_unit_are_reported_not_thrown(tmp_path, capsys):
+    # The default landing set brings parcels down beyond the rim (the hopper's stream is wider
+    # than the disc): they never touch the unit, so they are counted apart, in no stream metric.
+    states = read_landings(Config().feed.landings_file).steady()
+    assert np.mean(np.hypot(states.pos_disc_m[:, 1], states.pos_disc_m[:, 2]) > Config().geometry.disc_radius_m) > 0.05
+    out = tmp_path / "run"
+    assert main(["run", "--scene", "single", "--duration", "0.6", "--set", "measure.steady_end_margin_s=0.1",
+                 "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    e = load_events(out / "events.npz")
+    window = summary["steady_window_s"]["start"], summary["steady_window_s"]["end"]
+    fed = (e.state != ev.PENDING) & metrics.in_window(e.feed_time_s, window)
+    past = fed & np.isnan(e.first_contact_time_s) & np.isin(e.state, (ev.AIRBORNE, ev.LANDED))
+    missed = summary["missed_unit"]
+    assert missed["parcels"] == past.sum() > 0
+    assert missed["fraction_of_fed_mass"] == pytest.approx(e.mass_kg[past].sum() / e.mass_kg[fed].sum())
+    assert summary["exit_speed_mps"]["parcels"] == np.sum(fed & np.isfinite(e.first_contact_time_s)
+                                                          & np.all(np.isfinite(e.exit_vel_mps), axis=1))
+    assert f"fell past the unit without touching it: {missed['parcels']} parcels" in said

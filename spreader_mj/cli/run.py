@@ -149,6 +149,10 @@ def _print_summary(s: dict, out: Path) -> None:
     print(f"  mass (kg): fed {m['fed']:.3f} = landed by the end {m['landed_by_end']:.3f} + in the air at the end "
           f"(flown on) {m['airborne_at_end_flown_on']:.3f} + on unit {m['on_unit']:.3f} + removed {m['removed']:.3f} "
           f"+ lost {m['lost']:.3f}")
+    missed = s.get("missed_unit") or {}
+    if missed.get("parcels"):
+        print(f"  fell past the unit without touching it: {missed['parcels']} parcels, {missed['mass_kg']:.3g} kg, "
+              f"{100 * missed['fraction_of_fed_mass']:.3g} % of the mass fed in the steady window (not thrown)")
     r = s["removals"]
     if r["count"]:
         why = ", ".join(f"{reason} {n}" for reason, n in r["by_reason"].items() if n)

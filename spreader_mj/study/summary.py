@@ -11,7 +11,7 @@ import numpy as np
 
 from spreader_mj.measure import metrics
 from spreader_mj.measure import pattern
-from spreader_mj.sim.events import ON_UNIT, PENDING, REMOVED
+from spreader_mj.sim.events import AIRBORNE, LANDED, ON_UNIT, PENDING, REMOVED
 from spreader_mj.machine.model import scene_sides
 from spreader_mj.config.files import json_clean
 from spreader_mj.config.params import ParameterError, to_dict
@@ -210,6 +210,21 @@ def on_unit_at_end(result: SimulationResult) -> dict:
             "in_steady_window": int((on_unit & metrics.in_window(e.feed_time_s, window)).sum())}
 
 
+def missed_unit(result: SimulationResult) -> dict:
+    """Parcels fed in the steady window that fell past the unit without touching it: thrown by
+    nothing, so in no stream metric (a landing-set feed brings some down beyond the rim)."""
+    e = result.events
+    window = metrics.steady_window_s(result.config)
+    fed = (e.state != PENDING) & metrics.in_window(e.feed_time_s, window)
+    missed = fed & np.isnan(e.first_contact_time_s) & np.isin(e.state, (AIRBORNE, LANDED))
+    fed_kg = float(e.mass_kg[fed].sum())
+    return {"parcels": int(missed.sum()), "mass_kg": float(e.mass_kg[missed].sum()),
+            "fraction_of_fed_mass": float(e.mass_kg[missed].sum() / fed_kg) if fed_kg > 0 else None,
+            "definition": ("Parcels fed in the steady window that left the scene without touching the unit "
+                           "(fell past the discs, or were struck away by other parcels before reaching them); "
+                           "fraction of the mass fed in the window. Not thrown: in no stream metric.")}
+
+
 def spread_pattern(result: SimulationResult) -> dict:
     """summary.json's ``spread_pattern``: the headline of :func:`spreader_mj.measure.pattern.spread_pattern`.
 
@@ -269,6 +284,7 @@ def build_summary(result: SimulationResult, *, wall_time_s: float) -> dict:
                                                     "airborne", "on_unit", "removed", "lost")},
         "removals": metrics.removals(e),
         "on_unit_at_end": on_unit_at_end(result),
+        "missed_unit": missed_unit(result),
         "particles_simulated": int(released.sum()),
         "parcel_mass_kg": float(e.mass_kg[0]) if len(e) else None,
         "real_particles_represented": float(np.nansum(e.count[released])),
