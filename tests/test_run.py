@@ -267,8 +267,9 @@ def test_a_run_too_short_for_a_steady_window_says_so_on_its_first_line(tmp_path,
 
 
 def test_parcels_that_fall_past_the_unit_are_reported_not_thrown(tmp_path, capsys):
-    # The default landing set brings parcels down beyond the rim (the hopper's stream is wider
-    # than the disc): they never touch the unit, so they are counted apart, in no stream metric.
+    # The default landing set's stream falls nearly along the steep face (the full machine's
+    # hopper): part of it passes the rim before it comes down to the blades. Those parcels never
+    # touch the unit, so they are counted apart, in no stream metric.
     states = read_landings(Config().feed.landings_file).steady()
     assert np.mean(np.hypot(states.pos_disc_m[:, 1], states.pos_disc_m[:, 2]) > Config().geometry.disc_radius_m) > 0.05
     out = tmp_path / "run"

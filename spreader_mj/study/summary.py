@@ -212,7 +212,8 @@ def on_unit_at_end(result: SimulationResult) -> dict:
 
 def missed_unit(result: SimulationResult) -> dict:
     """Parcels fed in the steady window that fell past the unit without touching it: thrown by
-    nothing, so in no stream metric (a landing-set feed brings some down beyond the rim)."""
+    nothing, so in no stream metric (a landing-set feed's stream falls nearly along the steep face,
+    and part of it passes the rim before it comes down to the blades)."""
     e = result.events
     window = metrics.steady_window_s(result.config)
     fed = (e.state != PENDING) & metrics.in_window(e.feed_time_s, window)
