@@ -271,7 +271,9 @@ def test_parcels_that_fall_past_the_unit_are_reported_not_thrown(tmp_path, capsy
     # hopper): part of it passes the rim before it comes down to the blades. Those parcels never
     # touch the unit, so they are counted apart, in no stream metric.
     states = read_landings(Config().feed.landings_file).steady()
-    assert np.mean(np.hypot(states.pos_disc_m[:, 1], states.pos_disc_m[:, 2]) > Config().geometry.disc_radius_m) > 0.05
+    above, toward = states.pos_disc_m[:, 0], -states.vel_disc_mps[:, 0]  # x′: the face normal
+    along = np.hypot(states.vel_disc_mps[:, 1], states.vel_disc_mps[:, 2])
+    assert np.median(above) > Config().geometry.blade_height_m and np.median(toward) < np.median(along) / 2
     out = tmp_path / "run"
     assert main(["run", "--scene", "single", "--duration", "0.6", "--set", "measure.steady_end_margin_s=0.1",
                  "--out", str(out)]) == 0
