@@ -19,7 +19,8 @@ be simulated: the stepping core needs the pool.
 
 Names other tools rely on: bodies ``disc_px``/``disc_nx``, hinges
 ``disc_px_spin``/``disc_nx_spin``, blade geoms ``disc_px_blade0`` …, disc plates
-``disc_px_plate``, inlet sites ``disc_px_inlet``, motors ``disc_px_motor``, body
+``disc_px_plate``, inlet sites ``disc_px_inlet`` (the release box, or a landing set's mean
+arrival point), motors ``disc_px_motor``, body
 ``hopper``, body ``baffle`` with joint ``baffle_slide``, geom ``ground``, pool
 bodies and geoms ``particle_<i>``.
 
@@ -247,10 +248,17 @@ def _add_disc(spec: mujoco.MjSpec, config: Config, side: int) -> list[str]:
         blade.contype = blade.conaffinity = 0
         steel.append(blade.name)
     f = config.feed
-    inlet = (frames.face_direction(side=side, tilt_rad=tilt, phi_rad=math.radians(f.feed_phi_deg)) * f.feed_radius_m
-             + frames.disc_axes(side=side, tilt_rad=tilt)[0] * f.inlet_gap_m)
+    path = inlet_landings(config)
+    if path is None:  # the release box
+        inlet = (frames.face_direction(side=side, tilt_rad=tilt, phi_rad=math.radians(f.feed_phi_deg)) * f.feed_radius_m
+                 + frames.disc_axes(side=side, tilt_rad=tilt)[0] * f.inlet_gap_m)
+        size = max(f.feed_spread_m, 0.005)
+    else:  # a landing set arrives over a wide arc: mark its mean arrival point, small
+        states = read_landings(path).steady().for_disc(side)
+        mean = np.average(states.pos_disc_m, axis=0, weights=states.mass_kg)
+        inlet, size = mean @ frames.disc_axes(side=side, tilt_rad=tilt), 0.01
     spec.worldbody.add_site(name=f"{name}_inlet", pos=(centre + inlet).tolist(),
-                            size=[max(f.feed_spread_m, 0.005), 0, 0], rgba=(0.2, 0.9, 0.2, 0.3))
+                            size=[size, 0, 0], rgba=(0.2, 0.9, 0.2, 0.3))
     act = spec.add_actuator(name=f"{name}_motor", target=f"{name}_spin",
                             trntype=mujoco.mjtTrn.mjTRN_JOINT)
     act.set_to_velocity(kv=op.spin_kp)
