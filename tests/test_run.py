@@ -82,7 +82,9 @@ def test_throw_distance_does_not_depend_on_when_the_run_stops():
     assert np.array_equal(short.diameter_m, long.diameter_m)
     thrown = [np.isfinite(e.exit_time_s) & np.isfinite(e.first_contact_time_s) & (e.exit_time_s <= 1.2)
               for e in (short, long)]
-    assert np.array_equal(thrown[0], thrown[1]) and thrown[0].sum() > 1000
+    # Most of the first 1.2 s's parcels were thrown by then (a fifth of the default feed falls past
+    # the unit; the last ~0.07 s's were still on it).
+    assert np.array_equal(thrown[0], thrown[1]) and thrown[0].sum() > 0.6 * np.sum(short.state != ev.PENDING)
     t = thrown[0]
     assert np.array_equal(short.exit_vel_mps[t], long.exit_vel_mps[t])
     assert np.all(np.isfinite(short.land_pos_m[t]))
