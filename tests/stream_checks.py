@@ -31,8 +31,8 @@ def assert_same_elevation(full: dict, cheap: dict) -> None:
     assert abs(a["mean"] - b["mean"]) < 3 * math.hypot(a["mean_se"], b["mean_se"]) + 2.0, (a, b)
 
 
-def assert_same_fan_edges(full: dict, cheap: dict) -> None:
-    for disc in ("px", "nx"):
+def assert_same_fan_edges(full: dict, cheap: dict, *, discs: tuple[str, ...] = ("px", "nx")) -> None:
+    for disc in discs:
         f = full["fan_particles"] if disc == "px" else full["fan_particles"]["nx"]
         d = cheap["fan_particles"] if disc == "px" else cheap["fan_particles"]["nx"]
         for key in ("inner_edge", "outer_edge"):

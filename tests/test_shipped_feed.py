@@ -94,17 +94,18 @@ def test_the_default_feed_of_the_cheap_scenes_is_the_shipped_set():
 
 
 @pytest.mark.slow
-def test_the_default_dual_run_throws_what_the_full_machine_threw(tmp_path):
-    """The default feed's purpose: a default ``dual`` run of the full run's throw phase (4.5 s
-    after the opening), fed from the shipped set at the default 6 kg/s (the full run's steady
-    flow was 5.78 kg/s), gives the full run's exit speed, exit elevation and fan edges
-    (``full_feed_measured.json``), within the spreads of ``stream_checks``."""
+@pytest.mark.parametrize("scene", ["dual", "single"])
+def test_the_default_cheap_scenes_throw_what_the_full_machine_threw(tmp_path, scene):
+    """The default feed's purpose: a default ``dual`` (or ``single``: its disc, disc_px) run of the
+    full run's throw phase (4.5 s after the opening), fed from the shipped set at the default
+    6 kg/s (the full run's steady flow was 5.78 kg/s), gives the full run's exit speed, exit
+    elevation and fan edges (``full_feed_measured.json``), within the spreads of ``stream_checks``."""
     from spreader_mj.study.jobs import run_job
 
     full = MEASURED["full_run"]
-    config = base_config("default", None, {"run": {"duration_s": 4.5}})
-    dual = run_job(config, tmp_path / "dual")
+    config = base_config("default", None, {"run": {"duration_s": 4.5, "scene": scene}})
+    dual = run_job(config, tmp_path / scene)
     assert dual["removals"]["fraction_of_fed_mass"] <= 0.001
     assert_same_exit_speed(full, dual)
     assert_same_elevation(full, dual)
-    assert_same_fan_edges(full, dual)
+    assert_same_fan_edges(full, dual, discs=("px", "nx") if scene == "dual" else ("px",))
