@@ -109,3 +109,15 @@ def test_the_default_cheap_scenes_throw_what_the_full_machine_threw(tmp_path, sc
     assert_same_exit_speed(full, dual)
     assert_same_elevation(full, dual)
     assert_same_fan_edges(full, dual, discs=("px", "nx") if scene == "dual" else ("px",))
+
+
+def test_a_default_run_without_the_shipped_set_is_refused_and_nothing_is_written(tmp_path, capsys, monkeypatch):
+    # An install that lost its package data: the default feed names a set that is not there.
+    from spreader_mj.config import shipped
+    monkeypatch.setattr(shipped, "SHIPPED_DIR", tmp_path / "no_package_data")
+    monkeypatch.chdir(tmp_path)  # no checkout's configs/ here either
+    out = tmp_path / "run"
+    assert main(["run", "--scene", "single", "--duration", "0.3", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "feed.landings_file = 'configs/full_feed_landings.npz' is not a usable landing set" in err
+    assert "does not exist" in err and sorted(p.name for p in tmp_path.iterdir()) == []
