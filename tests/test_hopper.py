@@ -42,7 +42,7 @@ def test_layout_mass_and_outlet_geometry():
     assert lay.parcel_mass_kg == pytest.approx(lay.fine_per_parcel * lay.unit_parcel_mass_kg)
     assert 800 * math.pi / 6 * lay.parcel_diameter_m ** 3 == pytest.approx(lay.parcel_mass_kg, rel=1e-9)
     coarse = hopper_layout(config.replace(hopper={"parcel_diameter_m": 0.03}))
-    assert coarse.fine_per_parcel == 4 and coarse.generated == lay.generated // 4
+    assert coarse.fine_per_parcel == 4 and coarse.generated == lay.generated * lay.fine_per_parcel // 4
     # The full scene: twin slots over the discs' faces, the baffle under both.
     model, _, _ = build_model(config.replace(feed={"pool_size": 10}))
     data = mujoco.MjData(model)
@@ -80,7 +80,8 @@ def test_baffle_schedule():
 
 @pytest.fixture(scope="module")
 def settled():
-    """500 hopper parcels generated over 0.25 s behind a baffle closed until 1 s; the hopper alone to 0.95 s."""
+    """1.5 kg of hopper parcels (250 at the default 6 g) generated over 0.25 s behind a baffle closed
+    until 1 s; the hopper alone to 0.95 s."""
     config = _full({"fill_time_s": 0.25, "baffle_open_time_s": 1.0}, 1.0)
     run = HopperRun(config)
     return run, run.run_alone(0.95)
@@ -88,7 +89,7 @@ def settled():
 
 def test_pile_settles_and_stays_put(settled):
     run, m = settled
-    assert m["generated_kg"] == pytest.approx(1.5) and run.n_generated == 500
+    assert m["generated_kg"] == pytest.approx(1.5) and run.n_generated == round(1.5 / run.layout.parcel_mass_kg)
     # Nothing leaves while the baffle is closed ...
     assert m["settle"]["left_while_closed"] == 0 and m["escaped_kg"] == 0 and m["through_outlet_kg"] == 0
     assert m["in_hopper_kg"] == pytest.approx(m["generated_kg"])
@@ -312,23 +313,30 @@ def test_the_free_fall_inlet_at_the_full_runs_feed_point_reproduces_the_full_run
     assert_same_fan_edges(full, dual)
 
 
-def test_the_shipped_coarse_hopper_is_the_measured_one_and_only_the_pile_changes():
-    coarse = load_config("configs/coarse_hopper.toml").replace(run={"scene": "full"})
+def test_the_shipped_hopper_configs_change_only_the_pile_and_coarse_is_the_default():
+    # The default hopper is the one the shipped feed was measured with (coarse_hopper.toml, kept
+    # for the commands that name it); fine_hopper.toml is the finer pile that was the default before.
     default = Config().replace(run={"scene": "full"})
-    assert (coarse.hopper.parcel_diameter_m, coarse.hopper.timestep_s) == (0.025, 1e-3)
-    assert coarse.replace(hopper={"parcel_diameter_m": 0.02, "timestep_s": 5e-4}) == default
-    lay = hopper_layout(coarse)  # as its comments say: k = 2, 24.3 mm, 2000 pile parcels for 12 kg
+    coarse = load_config("configs/coarse_hopper.toml").replace(run={"scene": "full"})
+    fine = load_config("configs/fine_hopper.toml").replace(run={"scene": "full"})
+    assert coarse == default and (default.hopper.parcel_diameter_m, default.hopper.timestep_s) == (0.025, 1e-3)
+    assert (fine.hopper.parcel_diameter_m, fine.hopper.timestep_s) == (0.02, 5e-4)
+    assert fine.replace(hopper={"parcel_diameter_m": 0.025, "timestep_s": 1e-3}) == default
+    lay = hopper_layout(default)  # as the comments say: k = 2, 24.3 mm, 2000 pile parcels for 12 kg
     assert lay.fine_per_parcel == 2 and lay.generated == 2000
     assert lay.parcel_diameter_m == pytest.approx(0.0243, abs=5e-5)
-    assert lay.unit_parcel_mass_kg == hopper_layout(default).unit_parcel_mass_kg  # the unit's parcels as before
-    check_hopper(coarse)
+    fine_lay = hopper_layout(fine)  # k = 1, 19.3 mm, 4000
+    assert fine_lay.fine_per_parcel == 1 and fine_lay.generated == 4000
+    assert fine_lay.parcel_diameter_m == pytest.approx(0.0193, abs=5e-5)
+    assert lay.unit_parcel_mass_kg == fine_lay.unit_parcel_mass_kg  # the unit's parcels are the same
+    check_hopper(fine)
 
 
 def test_the_hopper_model_reserves_an_arena_of_its_pile_not_of_mujocos_default():
     # Left to MuJoCo, the study's 4000-parcel pile reserved 22.6 GiB (and a 4800-parcel one
     # could not be allocated at all on a 23 GiB machine). Its peak use is 61.6 MiB.
     from spreader_mj.machine import hopper as machine_hopper
-    study = Config().replace(run={"scene": "full"})
+    study = load_config("configs/fine_hopper.toml").replace(run={"scene": "full"})
     model, lay = build_hopper_model(study)
     assert lay.generated == 4000
     assert model.narena == machine_hopper.hopper_arena_bytes(model.nbody) < 1 << 30

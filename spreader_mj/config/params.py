@@ -332,11 +332,15 @@ class Hopper:
     fill_time_s: float = bounded(2.0, NONNEGATIVE)
     """Parcels are generated in the hopper from t = 0 until this time at feed.feed_rate_kgps
     (study: 0-2 s at 6 kg/s); generation goes on after the baffle opens if this is later."""
-    parcel_diameter_m: float = bounded(0.02, 0.001, 0.2)
+    parcel_diameter_m: float = bounded(0.025, 0.001, 0.2)
     """Requested diameter of the coarse parcels the pile is made of; rounded so that one
-    carries a whole number k >= 1 of the unit's parcels (k · parcel mass = its sphere's mass)."""
-    timestep_s: float = bounded(5e-4, 1e-5, 2e-3)
-    """Step of the hopper's own MuJoCo model (the pile needs no blade-sized step)."""
+    carries a whole number k >= 1 of the unit's parcels (k · parcel mass = its sphere's mass).
+    Default 0.025 (k = 2, 24.3 mm at 3 g unit parcels): the pile the shipped default feed of the
+    cheap scenes was measured with, at a third of the finer pile's cost; the outlet flow is not
+    converged in this size (docs/full_machine.md; the finer 0.02: ``configs/fine_hopper.toml``)."""
+    timestep_s: float = bounded(1e-3, 1e-5, 2e-3)
+    """Step of the hopper's own MuJoCo model (the pile needs no blade-sized step); default 1 ms
+    with the default pile (0.5 ms with ``configs/fine_hopper.toml``'s)."""
     contact_timeconst_s: float = bounded(2e-3, POSITIVE)
     """Time constant of the pile's soft contacts (solref, critically damped); >= 2 timestep_s."""
     solver_tolerance: float = bounded(1e-4, 1e-12, 0.1)
