@@ -49,8 +49,10 @@ from spreader_mj.config.shipped import resolve_landings_path
 
 FORMAT_VERSION = 1
 RUN_COPY = "landings.npz"
-DEFAULT_LANDINGS = "configs/full_feed_landings.npz"
 """Name of the copy of the landing set a run resampled in its run directory (its config.toml names it)."""
+DEFAULT_LANDINGS = "configs/full_feed_landings.npz"
+"""The default ``feed.landings_file``: the set shipped in ``spreader_mj/configs/``, which this name
+finds wherever no such file exists (``shipped.resolve_landings_path``)."""
 FIELDS = {"pos_disc_m": 2, "vel_disc_mps": 2, "disc": 1, "diameter_m": 1, "mass_kg": 1, "time_s": 1}
 """Array name -> number of dimensions."""
 
