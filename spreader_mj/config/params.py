@@ -516,11 +516,13 @@ def validate(config: Config) -> Config:
         steps = Bounds(2 * s.timestep_s, math.inf, hi_inclusive=False, lo_name="2 * solver.timestep_s")
         _fail("contact", "friction_timeconst_s", config.contact.friction_timeconst_s, steps.text())
     _check_pattern(config.pattern)
-    if config.feed.landings_file and not (config.feed.landings_file == DEFAULT_LANDINGS
-                                          and config.run.scene not in INLET_SCENES):
-        _check_landings(config)
     if inlet_landings(config) is not None:
+        _check_landings(config)
         _check_box_unused(config.feed)
+    elif config.feed.landings_file not in ("", DEFAULT_LANDINGS):  # a set named for a scene without inlets
+        _fail("feed", "landings_file", config.feed.landings_file, f"'' or the default {DEFAULT_LANDINGS!r} for "
+              f"scene {config.run.scene!r} (only the single and dual scenes have inlets; the full scene is fed by "
+              f"its hopper)")
     return config
 
 
@@ -574,9 +576,6 @@ def _check_box_unused(f: Feed) -> None:
 def _check_landings(config: Config) -> None:
     """``feed.landings_file``: a readable landing set whose sizes are this run's size classes."""
     path = config.feed.landings_file
-    if config.run.scene not in INLET_SCENES:
-        _fail("feed", "landings_file", path, f"'' or the default {DEFAULT_LANDINGS!r} for scene "
-              f"{config.run.scene!r} (only the single and dual scenes have inlets; the full scene is fed by its hopper)")
     try:
         landings = read_landings(path)
     except ValueError as exc:
