@@ -23,7 +23,7 @@ from typing import Any, Mapping
 import numpy as np
 import tomli_w
 
-from spreader_mj.config.landings import DEFAULT_LANDINGS, read_landings
+from spreader_mj.config.landings import DEFAULT_LANDINGS, LandingSet, read_landings
 from spreader_mj.config.shipped import landings_beside, resolve_config_path, resolve_landings_path, shipped_names
 from spreader_mj.config.rules import (NONNEGATIVE, POSITIVE, UNIT, Bounds, ParameterError, bounded, check_fields,
                                       components, one_of, out_of_range, shown)
@@ -553,6 +553,12 @@ def inlet_landings(config: Config) -> Path | None:
     if not config.feed.landings_file or config.run.scene not in INLET_SCENES:
         return None
     return resolve_landings_path(config.feed.landings_file)
+
+
+def inlet_landing_set(config: Config) -> LandingSet | None:
+    """The landing set the inlets of ``config`` draw from, read, or None (:func:`inlet_landings`)."""
+    path = inlet_landings(config)
+    return None if path is None else read_landings(path)
 
 
 BOX_FIELDS = ("feed_phi_deg", "feed_radius_m", "feed_spread_m", "inlet_gap_m", "inlet_height_m", "inlet_velocity_mps")

@@ -52,8 +52,7 @@ import numpy as np
 from spreader_mj.machine import frames
 from spreader_mj.config.files import write_atomic
 from spreader_mj.config.derived import inlet_velocity_mps
-from spreader_mj.config.landings import read_landings
-from spreader_mj.config.params import SCENES, Config, Run, inlet_landings
+from spreader_mj.config.params import SCENES, Config, Run, inlet_landing_set
 from spreader_mj.config.rules import allowed, out_of_range
 from spreader_mj.machine.hopper import add_hopper, unit_pool_demand
 from spreader_mj.machine.parts import (BIT_PARTICLE, BIT_STATIC, BLADE_RGBA, GROUND_RGBA, PARK_HEIGHT_M, PARK_SPACING_M,
@@ -108,7 +107,7 @@ def unit_residence_s(config: Config) -> float:
     radius, at least R/10), and the flight out to the hand-off distance at ωR.
     At 700 rpm and the release box that is 0.050 s (measured: 0.039 s, the
     mean live count over the feed rate); at 300 rpm 0.10 s, at 1500 rpm 0.030 s.
-    A landing-set feed (:func:`~spreader_mj.config.params.inlet_landings`) takes
+    A landing-set feed (:func:`~spreader_mj.config.params.inlet_landing_set`) takes
     the fall and the slide from its steady states, mass-weighted: each state
     falls from its height over the blade tops (they catch it there) at its
     speed toward the face, and slides from its radius. At 700 rpm and the
@@ -119,12 +118,12 @@ def unit_residence_s(config: Config) -> float:
     omega = config.operation.omega_radps
     wait = math.pi / (g.blades_per_disc * omega)
     out = config.flight.handoff_clearance_m / (omega * g.disc_radius_m)
-    path = inlet_landings(config)
-    if path is None:
+    landings = inlet_landing_set(config)
+    if landings is None:
         face_normal = frames.disc_axes(side=1, tilt_rad=math.radians(g.disc_tilt_deg))[0]
         fall = (f.inlet_gap_m + f.inlet_height_m) / max(-float(inlet_velocity_mps(config, side=1) @ face_normal), 0.5)
         return fall + wait + _slide_s(config, np.array([f.feed_radius_m])).item() + out
-    states = read_landings(path).steady()
+    states = landings.steady()
     above_blades = np.maximum(states.pos_disc_m[:, 0] - g.blade_height_m, 0.0)
     fall = above_blades / np.maximum(-states.vel_disc_mps[:, 0], 0.5)
     radius = np.hypot(states.pos_disc_m[:, 1], states.pos_disc_m[:, 2])
@@ -140,11 +139,11 @@ def _slide_s(config: Config, radius_m: np.ndarray) -> np.ndarray:
 def _feed_fractions(config: Config) -> np.ndarray:
     """(C,) share of the fed parcels in each size class: the material's mass fractions, or a
     landing-set feed's own (mass-weighted steady states, as the inlets resample them)."""
-    path = inlet_landings(config)
-    if path is None:
+    landings = inlet_landing_set(config)
+    if landings is None:
         fractions = np.asarray(config.material.mass_fractions, float)
         return fractions / fractions.sum()
-    states = read_landings(path).steady()
+    states = landings.steady()
     sizes = np.asarray(config.material.size_classes_mm, float) / 1000
     cls = np.argmin(np.abs(states.diameter_m[:, None] - sizes[None, :]), axis=1)
     mass = np.bincount(cls, weights=states.mass_kg, minlength=len(sizes))
@@ -248,13 +247,13 @@ def _add_disc(spec: mujoco.MjSpec, config: Config, side: int) -> list[str]:
         blade.contype = blade.conaffinity = 0
         steel.append(blade.name)
     f = config.feed
-    path = inlet_landings(config)
-    if path is None:  # the release box
+    landings = inlet_landing_set(config)
+    if landings is None:  # the release box
         inlet = (frames.face_direction(side=side, tilt_rad=tilt, phi_rad=math.radians(f.feed_phi_deg)) * f.feed_radius_m
                  + frames.disc_axes(side=side, tilt_rad=tilt)[0] * f.inlet_gap_m)
         size = max(f.feed_spread_m, 0.005)
     else:  # a landing set arrives over a wide arc: mark its mean arrival point, small
-        states = read_landings(path).steady().for_disc(side)
+        states = landings.steady().for_disc(side)
         mean = np.average(states.pos_disc_m, axis=0, weights=states.mass_kg)
         inlet, size = mean @ frames.disc_axes(side=side, tilt_rad=tilt), 0.01
     spec.worldbody.add_site(name=f"{name}_inlet", pos=(centre + inlet).tolist(),

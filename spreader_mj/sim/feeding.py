@@ -29,10 +29,10 @@ from typing import Protocol
 import numpy as np
 
 from spreader_mj.machine import frames
-from spreader_mj.config.landings import LandingSet, read_landings
+from spreader_mj.config.landings import LandingSet
 from spreader_mj.machine.model import scene_sides
 from spreader_mj.config.derived import class_probabilities, inlet_velocity_mps, parcel_mass_kg, sphere_mass_kg
-from spreader_mj.config.params import Config, ParameterError, inlet_landings
+from spreader_mj.config.params import Config, ParameterError, inlet_landing_set
 from spreader_mj.sim import events as ev
 
 
@@ -231,8 +231,7 @@ def plan_feed(config: Config, *, duration_s: float, seed: int) -> FeedPlan:
     stream, and the fan at the snapshot depends on how long it has run.
     """
     f = config.feed
-    path = inlet_landings(config)
-    landings = read_landings(path) if path is not None else None
+    landings = inlet_landing_set(config)
     parts = []
     for side in fed_discs(config):
         streams = feed_streams(seed, side=side)
