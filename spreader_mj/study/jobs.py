@@ -99,10 +99,10 @@ def _write_run(config: Config, out: Path, tmp: Path, *, t0: float, render: bool,
     for name, landing_set in fed.landing_files.items():
         write_landings(tmp / name, landing_set)
     landings = None
-    source = inlet_landings(config)
-    if source is not None:  # the run directory keeps the landing set its inlets resampled
-        landings = landing_record(source, source=config.feed.landings_file)
-        shutil.copyfile(source, tmp / RUN_COPY)
+    set_path = inlet_landings(config)
+    if set_path is not None:  # the run directory keeps the landing set its inlets resampled
+        landings = landing_record(set_path, source=config.feed.landings_file)
+        shutil.copyfile(set_path, tmp / RUN_COPY)
         repeat = dataclasses.replace(config, feed=dataclasses.replace(config.feed, landings_file=RUN_COPY))
         (tmp / "config.toml").write_text(to_toml(repeat))
     else:

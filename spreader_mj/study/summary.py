@@ -218,9 +218,9 @@ def missed_unit(result: SimulationResult) -> dict:
     window = metrics.steady_window_s(result.config)
     fed = (e.state != PENDING) & metrics.in_window(e.feed_time_s, window)
     missed = fed & np.isnan(e.first_contact_time_s) & np.isin(e.state, (AIRBORNE, LANDED))
-    fed_kg = float(e.mass_kg[fed].sum())
-    return {"parcels": int(missed.sum()), "mass_kg": float(e.mass_kg[missed].sum()),
-            "fraction_of_fed_mass": float(e.mass_kg[missed].sum() / fed_kg) if fed_kg > 0 else None,
+    fed_kg, missed_kg = float(e.mass_kg[fed].sum()), float(e.mass_kg[missed].sum())
+    return {"parcels": int(missed.sum()), "mass_kg": missed_kg,
+            "fraction_of_fed_mass": missed_kg / fed_kg if fed_kg > 0 else None,
             "definition": ("Parcels fed in the steady window that left the scene without touching the unit "
                            "(fell past the discs, or were struck away by other parcels before reaching them); "
                            "fraction of the mass fed in the window. Not thrown: in no stream metric.")}
